@@ -1,0 +1,1 @@
+"""Warp kernels of warpfiber, one module per pipeline stage."""
