@@ -1,0 +1,292 @@
+"""Tests of warpfiber.analysis and warpfiber.plots on synthetic HDF5 run files (SPEC §4)."""
+import math
+import sys
+import types
+
+import h5py
+import numpy as np
+import pytest
+
+from warpfiber import analysis as an
+from warpfiber import plots
+
+D_F = 0.5
+L_SEG = D_F * (1 + 1e-3)
+RHO, G = 0.81 * 6 / math.pi, 1.0
+
+
+def straight(n_seg, l=L_SEG, angle=90.0):
+    """Straight chain of n_seg+1 nodes, centred on the origin, at `angle` deg from +x."""
+    s = (np.arange(n_seg + 1) - n_seg / 2) * l
+    a = math.radians(angle)
+    return np.stack([s * math.cos(a), s * math.sin(a)], axis=1)
+
+
+def folded(m, l=L_SEG):
+    """Hairpin: two arms of m nodes spacing l along y, a distance l apart in x (2m nodes)."""
+    up = np.stack([np.zeros(m), np.arange(m) * l], axis=1)
+    down = np.stack([np.full(m, l), np.arange(m)[::-1] * l], axis=1)
+    return np.concatenate([up, down])
+
+
+def write_run(path, *, nodes, drag, lift, kind="fiber", L_f=20.5, d_f=D_F, eta=0.1, h=22.0,
+              angle=90.0, rigid=False, friction=0.6, dx=0.05, distance=60.0, attrs=True,
+              segments=True):
+    """Synthetic run file following SPEC §4. drag/lift: callables of displacement."""
+    x = np.arange(0.0, distance + dx / 2, dx)
+    n = len(x)
+    nodes = np.broadcast_to(np.asarray(nodes, float), (n, *np.shape(nodes))).copy()
+    nodes[:, :, 0] += x[:, None]  # the fiber moves with the drag
+    fib = f'kind = "{kind}"\nlength = {L_f}\ndiameter = {d_f}\neta = {eta}\ndepth = {h}\n' \
+          f'angle = {angle}\nrigid = {str(rigid).lower()}\nfriction = {friction}\n'
+    if kind == "disk":
+        fib += f"disk_diameter = {d_f}\n"
+    config = f'[run]\nname = "{path.stem}"\n[fiber]\n{fib}[drag]\ndistance = {distance}\n' \
+             'steady_from = 40.0\n[gravity]\ng = 1.0\n'
+    with h5py.File(path, "w") as f:
+        f.attrs.update(config=config, version="test", device="cpu", dt=2e-6, phi=0.81,
+                       rho=RHO, n_grains=10, n_nodes=nodes.shape[1])
+        if attrs:
+            f.attrs.update(fiber_diameter=d_f, fiber_length=L_f, E_f=eta * 5e7, gravity=G,
+                           depth_effective=h, steady_from=40.0, steady_to=distance,
+                           chi=an.chi(eta * 5e7, RHO, G, h, d_f, L_f))
+        s = f.create_group("series")
+        s["time"] = x / 0.5
+        s["displacement"] = x
+        s["drag"] = drag(x)
+        s["lift"] = lift(x)
+        f["fiber/nodes"] = nodes
+        if segments:
+            nseg = nodes.shape[1] - 1
+            f["fiber/segment_force"] = np.stack(
+                [np.broadcast_to(drag(x)[:, None] / nseg, (n, nseg)),
+                 np.broadcast_to(lift(x)[:, None] / nseg, (n, nseg))], axis=-1)
+        f["bed/radii"] = np.full(10, 0.5)
+        f.create_group("summary")
+    return path
+
+
+@pytest.fixture
+def summary_writer(monkeypatch):
+    """warpfiber.recorder.write_summary, or an h5py stand-in while recorder.py is missing."""
+    try:
+        from warpfiber.recorder import write_summary  # noqa: F401
+    except ImportError:
+        def write_summary(path, summary):
+            with h5py.File(path, "r+") as f:
+                f.require_group("summary").attrs.update(summary)
+        mod = types.ModuleType("warpfiber.recorder")
+        mod.write_summary = write_summary
+        monkeypatch.setitem(sys.modules, "warpfiber.recorder", mod)
+
+
+# ----------------------------------------------------------------------------- geometry
+def test_straight_fiber_extents_and_rg():
+    n = 40
+    nodes = straight(n)
+    sx, sy = an.fiber_extents(nodes, D_F)
+    # exact up to the rounding of the node coordinates (~1e-15 d)
+    assert sx == pytest.approx(D_F, abs=1e-12)
+    assert sy == pytest.approx(n * L_SEG + D_F, abs=1e-12)
+    # discrete uniform distribution of n+1 points: variance l^2 ((n+1)^2 - 1) / 12
+    assert an.gyration_radius(nodes) == pytest.approx(
+        L_SEG * math.sqrt((n + 1) ** 2 - 1) / math.sqrt(12), rel=1e-12)
+
+
+def test_folded_fiber():
+    m = 21
+    nodes = folded(m)
+    sx, sy = an.fiber_extents(nodes, D_F)
+    assert sx == pytest.approx(L_SEG + D_F, abs=1e-12)
+    assert sy == pytest.approx((m - 1) * L_SEG + D_F, abs=1e-12)
+    # arms at x = +-l/2 about the centre, each a discrete uniform of m points along y
+    rg = math.sqrt((L_SEG / 2) ** 2 + L_SEG ** 2 * (m ** 2 - 1) / 12)
+    assert an.gyration_radius(nodes) == pytest.approx(rg, rel=1e-12)
+    # folding in half halves R_g in the limit of many nodes (paper, Eq. RcChi)
+    big = an.gyration_radius(folded(2000)) / an.gyration_radius(straight(3999))
+    assert big == pytest.approx(0.5, rel=1e-3)
+
+
+def test_disk_lambda_is_diameter():
+    D = 3.7
+    nodes = np.array([[5.0, 2.0], [5.0, 2.0]])
+    sx, sy = an.fiber_extents(nodes, D)
+    assert sx == sy == pytest.approx(D)
+    assert sx * sy / D == pytest.approx(D)
+
+
+def test_extents_vectorized_over_samples():
+    stack = np.stack([straight(10), straight(10, angle=0.0)])
+    sx, sy = an.fiber_extents(stack, D_F)
+    assert sx == pytest.approx([D_F, 10 * L_SEG + D_F])
+    assert an.gyration_radius(stack) == pytest.approx([an.gyration_radius(straight(10))] * 2)
+
+
+# ----------------------------------------------------------------------------- statistics
+def test_block_mean_sinusoid():
+    x = 40.0 + 0.05 * np.arange(401)          # 40 .. 60 inclusive, 20 samples per d
+    amp, c = 2.0, 5.0
+    v = c + amp * np.sin(2 * np.pi * (x - 40.0))  # period = block = 1 d
+    mean, std, sem = an.block_mean(v, x, block=1.0)
+    # 20 full periods (+ one sample at sin = 0): each block mean is c to rounding
+    assert sem < 1e-12
+    assert mean == pytest.approx(c, abs=1e-12)
+    # 400/401 of the samples are full periods: std = amp/sqrt(2) sqrt(400/401), within 0.2 %
+    assert std == pytest.approx(amp / math.sqrt(2), rel=0.01)
+
+
+def test_block_mean_needs_two_blocks():
+    x = np.linspace(0.0, 0.9, 10)
+    mean, std, sem = an.block_mean(np.arange(10.0), x, block=1.0)
+    assert mean == pytest.approx(4.5) and math.isnan(sem)
+
+
+def test_block_mean_sem_of_step_series():
+    # block means 0, 1, 2, 3: sem = std([0,1,2,3], ddof=1)/2
+    x = 0.25 * np.arange(16)
+    v = np.floor(x)
+    assert an.block_mean(v, x)[2] == pytest.approx(np.std([0, 1, 2, 3], ddof=1) / 2)
+
+
+def params(**kw):
+    p = dict(d_f=D_F, L_f=20.5, E_f=5e6, rho=RHO, g=G, h=22.0, steady_from=40.0, steady_to=60.0)
+    p.update(kw)
+    return p
+
+
+def test_summarize_constant_forces():
+    x = np.arange(0.0, 60.0 + 1e-9, 0.05)
+    n_seg = 40
+    nodes = np.broadcast_to(straight(n_seg), (len(x), n_seg + 1, 2))
+    fd, fl = 123.0, 45.0
+    s = an.summarize(x, np.full_like(x, fd), np.full_like(x, fl), nodes, **params())
+    assert set(an.SUMMARY_KEYS) | {"n_samples", "steady_from", "steady_to"} == set(s)
+    lam = D_F * (n_seg * L_SEG + D_F) / 20.5
+    rg = L_SEG * math.sqrt((n_seg + 1) ** 2 - 1) / math.sqrt(12)
+    p = RHO * G * 22.0
+    assert s["n_samples"] == 401
+    assert s["lambda"] == pytest.approx(lam, rel=1e-12)
+    assert s["Rg"] == pytest.approx(rg, rel=1e-12)
+    assert s["Cd"] == pytest.approx(fd / (p * lam), rel=1e-12)
+    assert s["Cl"] == pytest.approx(fl * rg / (p * lam ** 2), rel=1e-12)
+    assert s["drag_std"] == pytest.approx(0, abs=1e-10) and s["drag_sem"] == pytest.approx(0, abs=1e-10)
+    assert s["chi"] == pytest.approx(math.pi * 5e6 / (32 * p) * (D_F / 20.5) ** 3)
+
+
+def test_summarize_empty_window_raises():
+    x = np.linspace(0, 30, 61)
+    nodes = np.zeros((61, 3, 2))
+    with pytest.raises(ValueError, match=r"\[40.0, 60.0\].*0.*30"):
+        an.summarize(x, x, x, nodes, **params())
+
+
+# ----------------------------------------------------------------------------- laws
+def test_law_limits():
+    L = 20.5
+    assert an.lambda_of_chi(1e9, L) == pytest.approx(L / 2)
+    assert an.lambda_of_chi(0.0, L) == pytest.approx((1 - 0.85) * L / 2)
+    assert an.rg_of_chi(1e9, L) == pytest.approx(L / math.sqrt(12))
+    assert an.rg_of_chi(0.0, L) == pytest.approx(L / (2 * math.sqrt(12)))
+    assert an.cd_law(1e9) == pytest.approx(3.8)
+    assert an.cd_law(0.0) == pytest.approx(3.8 * 3.6)
+    assert an.drag_law(4.0, RHO, G, 22.0) == pytest.approx(an.cd_law(4.0) * RHO * 22 * 4)
+    assert an.lift_law(4.0, 2.0, RHO, G, 22.0) == pytest.approx(2 * RHO * 22 * 8)
+    # long-fiber lift-to-drag limits quoted by the paper: about 0.3 .. 0.95
+    assert 0.25 < an.lift_to_drag_law(0.0) < 0.35 and 0.85 < an.lift_to_drag_law(1e9) < 0.95
+
+
+# ----------------------------------------------------------------------------- files
+def test_analyze_file_writes_summary(tmp_path, summary_writer):
+    p = write_run(tmp_path / "run.h5", nodes=straight(40),
+                  drag=lambda x: 100 + np.sin(2 * np.pi * x), lift=lambda x: np.full_like(x, 20.0))
+    s = an.analyze_file(p)
+    assert s["drag_mean"] == pytest.approx(100, abs=1e-9)
+    assert s["drag_std"] == pytest.approx(1 / math.sqrt(2), rel=0.01)
+    with h5py.File(p, "r") as f:
+        for k in an.SUMMARY_KEYS:
+            assert f["summary"].attrs[k] == pytest.approx(s[k], nan_ok=True)
+    # explicit window overrides the file's
+    assert an.analyze_file(p, write=False, steady_from=10, steady_to=20)["n_samples"] == 201
+    text = an.format_summary(s, reference={"Cd": 4.0, "lambda": 5.0})
+    assert "Cd" in text and "reference" in text and "4" in text
+
+
+def test_parameters_from_config_when_attrs_missing(tmp_path):
+    p = write_run(tmp_path / "cfg.h5", nodes=straight(40), drag=np.ones_like,
+                  lift=np.ones_like, attrs=False, eta=1.0, h=20.0)
+    with h5py.File(p, "r") as f:
+        d_f, L_f, E_f, rho, g, h, s0, s1 = an.run_parameters(f)
+    assert (d_f, L_f, E_f, rho, g, h, s0, s1) == pytest.approx(
+        (D_F, 20.5, 5e7, RHO, 1.0, 20.0, 40.0, 60.0))
+
+
+def test_collect_runs_skips_short(tmp_path):
+    write_run(tmp_path / "a.h5", nodes=straight(40), drag=np.ones_like, lift=np.ones_like)
+    (tmp_path / "sub").mkdir()
+    write_run(tmp_path / "sub" / "short.h5", nodes=straight(40), drag=np.ones_like,
+              lift=np.ones_like, distance=20.0)
+    with pytest.warns(UserWarning, match="short.h5"):
+        recs = an.collect_runs(tmp_path)
+    assert len(recs) == 1
+    r = recs[0]
+    assert r["fiber.kind"] == "fiber" and r["fiber.length"] == 20.5 and r["drag_mean"] == 1.0
+    assert r["rho_g_h"] == pytest.approx(RHO * G * 22.0)
+
+
+def make_study(d):
+    """A few synthetic runs of each kind the report knows."""
+    d.mkdir(exist_ok=True)
+    for i, (shape, eta) in enumerate([(straight(40), 10.0), (folded(21), 1e-3),
+                                      (straight(40, angle=60), 0.1)]):
+        write_run(d / f"flex{i}.h5", nodes=shape, eta=eta,
+                  drag=lambda x, i=i: 300.0 + 50 * i + np.sin(x), lift=lambda x: 80.0 + 0 * x)
+    write_run(d / "short.h5", nodes=straight(14), L_f=7.5, eta=0.1,
+              drag=lambda x: 120 + 0 * x, lift=lambda x: 30 + 0 * x)
+    for D in (1.0, 3.0):
+        write_run(d / f"disk{D}.h5", kind="disk", d_f=D, L_f=D, nodes=np.zeros((2, 2)),
+                  drag=lambda x, D=D: 60 * D + 0 * x, lift=lambda x: 5 + 0 * x)
+    for ang in (0.0, 45.0, 90.0):
+        write_run(d / f"rigid{ang:g}.h5", rigid=True, angle=ang, nodes=straight(40, angle=ang),
+                  drag=lambda x, a=ang: 100 + a + 0 * x, lift=lambda x, a=ang: a + 0 * x)
+    for L, mu in ((7.5, 0.6), (30.5, 0.6), (20.5, 0.0)):
+        n = round((L - D_F) / L_SEG)
+        write_run(d / f"along{L:g}_{mu:g}.h5", rigid=True, angle=0.0, L_f=L, friction=mu,
+                  nodes=straight(n, angle=0.0), drag=lambda x, L=L: 5 * L + 0 * x,
+                  lift=np.zeros_like)
+
+
+def test_report_writes_figures(tmp_path):
+    make_study(tmp_path / "runs")
+    paths = plots.report(tmp_path / "runs", tmp_path / "out")
+    names = {p.rsplit("/", 1)[-1] for p in paths}
+    assert names == {"fig2a_drag_vs_lambda.png", "fig2b_cd_vs_lambda.png",
+                     "fig3_lift_vs_lambda2_rg.png", "fig4a_lambda_vs_chi.png",
+                     "fig4b_rg_vs_chi.png", "fig6_lift_to_drag_vs_chi.png",
+                     "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "report.md"}
+    for p in paths:
+        assert (tmp_path / "out" / p.rsplit("/", 1)[-1]).stat().st_size > 0
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "![fig2a_drag_vs_lambda.png]" in md and "(4 runs)" in md and "(6 runs)" in md
+
+
+def test_report_only_disks(tmp_path):
+    d = tmp_path / "runs"
+    d.mkdir()
+    write_run(d / "disk.h5", kind="disk", d_f=2.0, L_f=2.0, nodes=np.zeros((2, 2)),
+              drag=lambda x: 100 + 0 * x, lift=np.zeros_like)
+    paths = plots.report(d, tmp_path / "out")
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "report.md"]
+
+
+def test_plot_run(tmp_path):
+    p = write_run(tmp_path / "run.h5", nodes=folded(21), drag=lambda x: 100 + np.sin(x),
+                  lift=lambda x: 20 + np.cos(x))
+    out = plots.plot_run(p, tmp_path / "run.png")
+    assert out == str(tmp_path / "run.png")
+    assert (tmp_path / "run.png").stat().st_size > 10_000
+    # also without segment forces
+    q = write_run(tmp_path / "noseg.h5", nodes=straight(40), drag=np.ones_like,
+                  lift=np.ones_like, segments=False)
+    assert (tmp_path / "n.png").exists() is False
+    plots.plot_run(q, tmp_path / "n.png")
+    assert (tmp_path / "n.png").stat().st_size > 0

@@ -1,0 +1,274 @@
+"""Steady-state analysis of warpfiber runs (SPEC §3) and the paper's scaling laws.
+
+Units are those of the simulation: lengths in grain diameters d, forces in m g,
+densities in m / d^3, g = 1. Pure numpy/h5py; no Warp.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
+SUMMARY_KEYS = ("drag_mean", "drag_std", "drag_sem", "lift_mean", "lift_std", "lift_sem",
+                "Sx", "Sy", "lambda", "Rg", "chi", "Cd", "Cl")
+
+# Paper's reference values, used where a config section omits a key (SPEC §4).
+CONFIG_DEFAULTS = {
+    "fiber": {"kind": "fiber", "length": 20.5, "diameter": 0.5, "eta": 0.1, "depth": 22.0,
+              "angle": 90.0, "rigid": False, "friction": 0.6},
+    "bed": {"length": 200.0, "height": 50.0, "polydispersity": 0.1,
+            "density": 6.0 / math.pi, "top_pressure": 0.0},
+    "drag": {"velocity": 0.5, "distance": 60.0, "steady_from": 40.0},
+    "contact": {"young": 5e7, "friction": 0.6, "tangential_ratio": 2.0 / 7.0,
+                "damping_ratio": 0.3},
+    "gravity": {"g": 1.0},
+}
+
+
+# ----------------------------------------------------------------------------- shape measures
+def chi(E_f, rho, g, h, d_f, L_f):
+    """Elastogranular parameter chi = pi E_f / (32 rho g h) (d_f/L_f)^3 (paper Eq. chiParam)."""
+    return math.pi * E_f / (32.0 * rho * g * h) * (d_f / L_f) ** 3
+
+
+def fiber_extents(nodes, d_f):
+    """Envelope extents (S_x, S_y) [d] of the capsule chain: node range + d_f along each axis.
+
+    nodes: (..., n_nodes, 2). Returns two arrays of shape (...) (floats for one shape).
+    """
+    nodes = np.asarray(nodes, dtype=float)
+    s = nodes.max(axis=-2) - nodes.min(axis=-2) + d_f
+    return s[..., 0], s[..., 1]
+
+
+def gyration_radius(nodes):
+    """R_g = sqrt(mean_i |r_i - r_cm|^2) [d] over the nodes; nodes: (..., n_nodes, 2)."""
+    nodes = np.asarray(nodes, dtype=float)
+    r = nodes - nodes.mean(axis=-2, keepdims=True)
+    return np.sqrt((r ** 2).sum(axis=-1).mean(axis=-1))
+
+
+def block_mean(values, displacement, block=1.0):
+    """(mean, std, sem) of a series sampled along displacement [d].
+
+    std is that of the raw samples (ddof=0); sem = std(block means, ddof=1)/sqrt(n_blocks)
+    over consecutive blocks of `block` d starting at the first sample. A trailing block that
+    the data do not cover entirely is left out of the sem; fewer than 2 blocks give sem = nan.
+    """
+    v = np.asarray(values, dtype=float)
+    x = np.asarray(displacement, dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    mean, std = float(v.mean()), float(v.std())
+    dx = float(np.median(np.diff(x))) if x.size > 1 else 0.0
+    n_blocks = int(math.floor((x[-1] - x[0] + dx) / block + 1e-9))
+    idx = np.floor((x - x[0]) / block + 1e-9).astype(int)
+    means = [v[idx == b].mean() for b in range(n_blocks) if np.any(idx == b)]
+    if len(means) < 2:
+        return mean, std, math.nan
+    return mean, std, float(np.std(means, ddof=1) / math.sqrt(len(means)))
+
+
+def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
+              steady_from, steady_to, block=1.0):
+    """Steady-window summary (SPEC §3/§4 /summary keys, plus n_samples and the window).
+
+    displacement, drag, lift: (samples,); nodes: (samples, n_nodes, 2). Lengths in d,
+    forces in m g. Raises ValueError when no sample lies in [steady_from, steady_to].
+    """
+    x = np.asarray(displacement, dtype=float)
+    n = min(len(x), len(drag), len(lift), len(nodes))
+    x = x[:n]
+    win = (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
+    if not win.any():
+        rng = f"[{x.min():.3g}, {x.max():.3g}] d" if n else "empty"
+        raise ValueError(f"steady window [{steady_from}, {steady_to}] d holds no samples; "
+                         f"recorded displacement range is {rng}")
+    xw = x[win]
+    fd = block_mean(np.asarray(drag, dtype=float)[:n][win], xw, block)
+    fl = block_mean(np.asarray(lift, dtype=float)[:n][win], xw, block)
+    nw = np.asarray(nodes, dtype=float)[:n][win]
+    sx, sy = fiber_extents(nw, d_f)
+    Sx, Sy, Rg = float(sx.mean()), float(sy.mean()), float(gyration_radius(nw).mean())
+    lam = Sx * Sy / L_f
+    p = rho * g * h  # hydrostatic pressure at the fiber [m g / d^2]
+    out = dict(drag_mean=fd[0], drag_std=fd[1], drag_sem=fd[2],
+               lift_mean=fl[0], lift_std=fl[1], lift_sem=fl[2],
+               Sx=Sx, Sy=Sy, Rg=Rg, chi=chi(E_f, rho, g, h, d_f, L_f),
+               Cd=fd[0] / (p * lam), Cl=fl[0] * Rg / (p * lam ** 2))
+    out["lambda"] = lam
+    out = {k: float(out[k]) for k in SUMMARY_KEYS}
+    out.update(n_samples=int(win.sum()), steady_from=float(steady_from),
+               steady_to=float(steady_to))
+    return out
+
+
+# ----------------------------------------------------------------------------- run files
+def _open(path):
+    """Open a run file read-only, also while another process is writing it."""
+    try:
+        return h5py.File(path, "r", libver="latest", swmr=True)
+    except (OSError, ValueError):
+        pass
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        return h5py.File(path, "r", locking=False)
+
+
+def _attr(f, key, default=None):
+    v = f.attrs.get(key, default)
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        v = v.item()
+    return v
+
+
+def read_config(f):
+    """Resolved config (dict) of an open run file, with the paper's defaults filled in."""
+    text = _attr(f, "config", "") or ""
+    cfg = tomllib.loads(text) if text else {}
+    for sec, vals in CONFIG_DEFAULTS.items():
+        cfg[sec] = {**vals, **cfg.get(sec, {})}
+    return cfg
+
+
+def run_parameters(f):
+    """(d_f, L_f, E_f, rho, g, h, steady_from, steady_to) of an open run file.
+
+    Root attrs first (fiber_diameter, fiber_length, E_f, rho, gravity, depth_effective,
+    steady_from, steady_to); missing ones are derived from the config text.
+    """
+    cfg = read_config(f)
+    fib, bed = cfg["fiber"], cfg["bed"]
+    disk = fib["kind"] == "disk"
+    D = fib.get("disk_diameter", fib["diameter"])
+    g = _attr(f, "gravity", cfg["gravity"]["g"])
+    rho = _attr(f, "rho", _attr(f, "phi", 0.81) * bed["density"])
+    h = _attr(f, "depth_effective", fib["depth"] + bed["top_pressure"] / (rho * g))
+    return (float(_attr(f, "fiber_diameter", D if disk else fib["diameter"])),
+            float(_attr(f, "fiber_length", D if disk else fib["length"])),
+            float(_attr(f, "E_f", fib["eta"] * cfg["contact"]["young"])),
+            float(rho), float(g), float(h),
+            float(_attr(f, "steady_from", cfg["drag"]["steady_from"])),
+            float(_attr(f, "steady_to", cfg["drag"]["distance"])))
+
+
+def analyze_file(path, write=True, steady_from=None, steady_to=None):
+    """Summarize one run file (SPEC §4 layout); if write, store it as /summary attrs.
+
+    Writing goes through warpfiber.recorder.write_summary(path, summary).
+    """
+    with _open(path) as f:
+        d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
+        ser = f["series"]
+        x, fd, fl = (ser[k][()] for k in ("displacement", "drag", "lift"))
+        nodes = f["fiber/nodes"][()]
+    s0 = s0 if steady_from is None else float(steady_from)
+    s1 = s1 if steady_to is None else float(steady_to)
+    summary = summarize(x, fd, fl, nodes, d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h,
+                        steady_from=s0, steady_to=s1)
+    if write:
+        from warpfiber.recorder import write_summary
+        write_summary(path, summary)
+    return summary
+
+
+def format_summary(summary, reference=None):
+    """Readable table of a summary; with `reference` (e.g. the paper's values), side by side."""
+    keys = [k for k in SUMMARY_KEYS + ("n_samples", "steady_from", "steady_to") if k in summary]
+    keys += [k for k in summary if k not in keys]
+    ref = reference or {}
+    head = f"{'quantity':<12}{'value':>14}"
+    if reference is not None:
+        head += f"{'reference':>14}{'ratio':>9}"
+    lines = [head, "-" * len(head)]
+    for k in keys:
+        v = summary[k]
+        line = f"{k:<12}{v:>14.6g}" if isinstance(v, (int, float)) else f"{k:<12}{v!s:>14}"
+        if reference is not None and k in ref:
+            r = ref[k]
+            ratio = f"{v / r:9.3f}" if isinstance(v, (int, float)) and r else f"{'':>9}"
+            line += f"{r:>14.6g}{ratio}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- paper laws
+def cd_law(lam, Cinf=3.8, alpha0=2.6, lam_tilde=2.0):
+    """Drag coefficient C_d = Cinf [1 + alpha0 exp(-lambda / (lam_tilde d))] (paper Eq. eq_cd)."""
+    return Cinf * (1.0 + alpha0 * np.exp(-np.asarray(lam, dtype=float) / lam_tilde))
+
+
+def drag_law(lam, rho, g, h):
+    """Drag force F_d = C_d(lambda) rho g h lambda d [m g] (paper Eqs. eq_fd, eq_cd)."""
+    return cd_law(lam) * rho * g * h * np.asarray(lam, dtype=float)
+
+
+def lift_law(lam, Rg, rho, g, h, Cl=2.0):
+    """Lift force F_l = C_l rho g h lambda^2 / R_g d [m g], C_l = 2 (paper Eq. eq_fl)."""
+    return Cl * rho * g * h * np.asarray(lam, dtype=float) ** 2 / np.asarray(Rg, dtype=float)
+
+
+def lambda_of_chi(chi, L_f, alpha=0.85, chi_l=0.17):
+    """lambda = [1 - alpha exp(-chi/chi_l)] L_f/2 [d] (paper Eq. eq_lamChi)."""
+    return (1.0 - alpha * np.exp(-np.asarray(chi, dtype=float) / chi_l)) * L_f / 2.0
+
+
+def rg_of_chi(chi, L_f, chi_rg=0.13):
+    """R_g = [1 - 0.5 exp(-chi/chi_rg)] L_f/sqrt(12) [d] (paper Eq. eq_RcChi)."""
+    return (1.0 - 0.5 * np.exp(-np.asarray(chi, dtype=float) / chi_rg)) * L_f / math.sqrt(12)
+
+
+def lift_to_drag_law(chi, L_f=None, Cl=2.0, Cinf=3.8):
+    """F_l/F_d = (C_l/C_d) lambda/R_g from chi (paper Eq. lift2drag).
+
+    With L_f = None, the long-fiber limit C_d = Cinf (independent of L_f).
+    """
+    lam_n = lambda_of_chi(chi, 1.0)
+    rg_n = rg_of_chi(chi, 1.0)
+    cd = Cinf if L_f is None else cd_law(lam_n * L_f, Cinf=Cinf)
+    return Cl / cd * lam_n / rg_n
+
+
+# ----------------------------------------------------------------------------- directories
+def collect_runs(directory):
+    """One flat record per *.h5 under directory (recursively).
+
+    Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
+    attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
+    at the fiber, m g/d^2) and the /summary values (computed, not written, when absent).
+    Files too short for the steady window, or unreadable, are skipped with a warning.
+    """
+    records = []
+    for path in sorted(Path(directory).rglob("*.h5")):
+        try:
+            with _open(path) as f:
+                cfg = read_config(f)
+                d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
+                rec = {"path": str(path)}
+                for k in ("phi", "rho", "chi", "version", "device", "dt", "n_grains", "n_nodes"):
+                    if k in f.attrs:
+                        rec[k] = _attr(f, k)
+                for sec in ("fiber", "bed", "drag", "contact", "gravity"):
+                    rec.update({f"{sec}.{k}": v for k, v in cfg.get(sec, {}).items()})
+                rec.update(d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h, rho_g_h=rho * g * h)
+                summ = {k: _attr(f["summary"], k) for k in f["summary"].attrs} \
+                    if "summary" in f and len(f["summary"].attrs) else None
+            if summ is None or "drag_mean" not in summ:
+                summ = analyze_file(path, write=False)
+        except (ValueError, OSError, KeyError) as e:
+            warnings.warn(f"skipping {path}: {e}")
+            continue
+        rec.update(summ)
+        records.append(rec)
+    return records
