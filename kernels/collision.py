@@ -1,0 +1,211 @@
+"""Collider: Verlet neighbour lists built on a binning grid, periodic in x.
+
+Grains are binned into cells of width >= 2 r_max + skin (nx cells exactly spanning L_x, so the
+grid wraps with the box). Each grain lists the grains within r_i + r_j + skin (sorted by index,
+so the list does not depend on the binning order) and the fiber segments within r_i + r_f +
+skin. The lists are rebuilt only when some grain or node has moved more than skin / 2 since the
+last build (flag set on the device by the integrator). Tangential histories are carried across
+a rebuild by partner id.
+"""
+
+import warp as wp
+
+from .common import (
+    CELL_CAPACITY,
+    MAX_NEIGHBOURS,
+    MAX_SEGMENTS,
+    OVERFLOW_CELL,
+    OVERFLOW_NEIGHBOURS,
+    OVERFLOW_SEGMENTS,
+    ZERO,
+    ONE,
+    Params,
+    min_image,
+    segment_param,
+    vec16i,
+)
+
+
+@wp.func
+def cell_of(x: wp.vec2d, prm: Params, nx: int, ny: int):
+    """Cell (cx, cy) of a wrapped position; rows are clamped to the grid."""
+    cx = int(wp.floor(x[0] / prm.cell_width)) % nx
+    if cx < 0:
+        cx += nx
+    cy = wp.clamp(int(wp.floor(x[1] / prm.cell_width)), 0, ny - 1)
+    return wp.vec2i(cx, cy)
+
+
+@wp.kernel
+def save_build_state(
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_hist: wp.array3d(dtype=wp.float64),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    # Data out:
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    nbr_old: wp.array3d(dtype=wp.int32),
+    nbr_hist_old: wp.array3d(dtype=wp.float64),
+    nbr_count_old: wp.array2d(dtype=wp.int32),
+):
+    """Keep the positions at build time and the old lists (for the history carry-over)."""
+    w, i = wp.tid()
+    grain_x_build[w, i] = grain_x[w, i]
+    nbr_count_old[w, i] = nbr_count[w, i]
+    for k in range(MAX_NEIGHBOURS):
+        nbr_old[w, i, k] = nbr[w, i, k]
+        nbr_hist_old[w, i, k] = nbr_hist[w, i, k]
+
+
+@wp.kernel
+def save_node_build_state(
+    # Data in:
+    node_x: wp.array2d(dtype=wp.vec2d),
+    # Data out:
+    node_x_build: wp.array2d(dtype=wp.vec2d),
+):
+    w, i = wp.tid()
+    node_x_build[w, i] = node_x[w, i]
+
+
+@wp.kernel
+def clear_cells(
+    # Data out:
+    cell_count: wp.array3d(dtype=wp.int32),
+):
+    w, cy, cx = wp.tid()
+    cell_count[w, cy, cx] = 0
+
+
+@wp.kernel
+def bin_grains(
+    # Model:
+    params: wp.array(dtype=Params),
+    nx: int,
+    ny: int,
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    # Data out:
+    cell_count: wp.array3d(dtype=wp.int32),
+    cell_items: wp.array4d(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    w, i = wp.tid()
+    c = cell_of(grain_x[w, i], params[w], nx, ny)
+    slot = wp.atomic_add(cell_count, w, c[1], c[0], 1)
+    if slot < CELL_CAPACITY:
+        cell_items[w, c[1], c[0], slot] = i
+    else:
+        wp.atomic_or(overflow, 0, OVERFLOW_CELL)
+
+
+@wp.kernel
+def build_neighbours(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    nx: int,
+    ny: int,
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    cell_count: wp.array3d(dtype=wp.int32),
+    cell_items: wp.array4d(dtype=wp.int32),
+    nbr_old: wp.array3d(dtype=wp.int32),
+    nbr_hist_old: wp.array3d(dtype=wp.float64),
+    nbr_count_old: wp.array2d(dtype=wp.int32),
+    # Data out:
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_hist: wp.array3d(dtype=wp.float64),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping their history."""
+    w, i = wp.tid()
+    prm = params[w]
+    xi = grain_x[w, i]
+    ri = grain_radius[w, i]
+    c = cell_of(xi, prm, nx, ny)
+    found = vec16i()
+    n = int(0)
+    for oy in range(-1, 2):
+        cy = c[1] + oy
+        if cy >= 0 and cy < ny:
+            for ox in range(-1, 2):
+                cx = (c[0] + ox + nx) % nx
+                for q in range(wp.min(cell_count[w, cy, cx], CELL_CAPACITY)):
+                    j = cell_items[w, cy, cx, q]
+                    if j != i:
+                        # canonical separation (lower index minus higher) so both sides agree bitwise
+                        a = wp.min(i, j)
+                        b = wp.max(i, j)
+                        dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
+                        cut = ri + grain_radius[w, j] + prm.skin
+                        if wp.dot(dx, dx) < cut * cut:
+                            if n < MAX_NEIGHBOURS:
+                                # insertion into the sorted list
+                                k = n
+                                while k > 0:
+                                    if found[k - 1] > j:
+                                        found[k] = found[k - 1]
+                                        k -= 1
+                                    else:
+                                        break
+                                found[k] = j
+                                n += 1
+                            else:
+                                wp.atomic_or(overflow, 0, OVERFLOW_NEIGHBOURS)
+    n_old = nbr_count_old[w, i]
+    for k in range(MAX_NEIGHBOURS):
+        j = int(-1)
+        h = ZERO
+        if k < n:
+            j = found[k]
+            for q in range(n_old):
+                if nbr_old[w, i, q] == j:
+                    h = nbr_hist_old[w, i, q]
+        nbr[w, i, k] = j
+        nbr_hist[w, i, k] = h
+    nbr_count[w, i] = n
+
+
+@wp.kernel
+def build_segment_candidates(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    n_seg: int,
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    # Data out:
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """List the fiber segments whose axis lies within r_i + r_f + skin of grain i."""
+    w, i = wp.tid()
+    prm = params[w]
+    xi = grain_x[w, i]
+    cut = grain_radius[w, i] + prm.fiber_radius + prm.skin
+    n = int(0)
+    for s in range(n_seg):
+        p0 = node_x[w, s]
+        p1 = node_x[w, s + 1]
+        t = wp.clamp(segment_param(xi, p0, p1, prm.box_length), ZERO, ONE)
+        d = min_image(xi - (p0 + (p1 - p0) * t), prm.box_length)
+        if wp.dot(d, d) < cut * cut:
+            if n < MAX_SEGMENTS:
+                seg_cand[w, i, n] = s
+                n += 1
+            else:
+                wp.atomic_or(overflow, 0, OVERFLOW_SEGMENTS)
+    seg_count[w, i] = n
+
+
+@wp.kernel
+def clear_flag(
+    # Data out:
+    flag: wp.array(dtype=wp.int32),
+):
+    flag[0] = 0

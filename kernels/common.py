@@ -1,0 +1,178 @@
+"""Shared types and device functions: per-world parameters, periodic geometry, the contact law.
+
+Nothing here is a kernel, so this module is never compiled on its own: its functions are
+inlined into the stage modules (collision, contact, fiber, integrate) that use them.
+Units are the dimensionless ones of SPEC §1 (length d, mass m, time sqrt(d/g)).
+"""
+
+import warp as wp
+
+F64 = wp.float64
+ZERO = wp.constant(wp.float64(0.0))
+HALF = wp.constant(wp.float64(0.5))
+ONE = wp.constant(wp.float64(1.0))
+TWO = wp.constant(wp.float64(2.0))
+
+# Capacities of the fixed-width tables (per grain or per cell). Overflow sets a flag the driver checks.
+MAX_NEIGHBOURS = 16  # grain-grain Verlet candidates per grain
+MAX_SEGMENTS = 12  # fiber-segment Verlet candidates per grain
+MAX_FIBER_CONTACTS = 4  # simultaneous grain-fiber contacts (tangential history slots) per grain
+CELL_CAPACITY = 8  # grains per cell of the binning grid
+
+vec16i = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.int32)
+vec4i = wp.types.vector(length=MAX_FIBER_CONTACTS, dtype=wp.int32)
+vec4d = wp.types.vector(length=MAX_FIBER_CONTACTS, dtype=wp.float64)
+
+# overflow flag bits
+OVERFLOW_CELL = wp.constant(1)
+OVERFLOW_NEIGHBOURS = wp.constant(2)
+OVERFLOW_SEGMENTS = wp.constant(4)
+OVERFLOW_FIBER_CONTACTS = wp.constant(8)
+
+
+@wp.struct
+class Params:
+    """Physical and numerical constants of one world (dimensionless units)."""
+
+    box_length: wp.float64  # L_x, period along x
+    cell_width: wp.float64  # binning cell width = L_x / nx >= 2 r_max + skin
+    skin: wp.float64  # Verlet skin
+    dt: wp.float64  # time step
+    gravity: wp.vec2d  # acceleration of gravity (0, -g) (tests may tilt it)
+    young: wp.float64  # E_c, contact modulus: k_n = 2 E_c r_i r_j / (r_i + r_j)
+    kt_ratio: wp.float64  # k_t / k_n
+    damping_ratio: wp.float64  # zeta: c_n = 2 zeta sqrt(k_n m_eff)
+    gamma: wp.float64  # absolute c_n when >= 0 (overrides damping_ratio)
+    mu_grain: wp.float64  # grain-grain and grain-wall friction
+    mu_fiber: wp.float64  # grain-fiber and fiber-fiber friction
+    local_damping: wp.float64  # Cundall local damping (preparation only, 0 during the drag)
+    fiber_radius: wp.float64  # r_f = d_f / 2 (disk: D / 2)
+    k_axial: wp.float64  # E_f A_f / l_f
+    k_bend: wp.float64  # E_f I_f / l_f
+    rest_length: wp.float64  # l_f
+    top_pressure: wp.float64  # P_top (0 = free surface, no top wall)
+    wall_mass: wp.float64  # mass of the top wall
+
+
+@wp.func
+def min_image(dx: wp.vec2d, box_length: wp.float64):
+    """Minimum-image separation along the periodic x axis."""
+    return wp.vec2d(dx[0] - box_length * wp.round(dx[0] / box_length), dx[1])
+
+
+@wp.func
+def perp(v: wp.vec2d):
+    """v rotated by +90 degrees (z cross v)."""
+    return wp.vec2d(-v[1], v[0])
+
+
+@wp.func
+def cross2(a: wp.vec2d, b: wp.vec2d):
+    """z component of a x b."""
+    return a[0] * b[1] - a[1] * b[0]
+
+
+@wp.func
+def segment_param(p: wp.vec2d, p0: wp.vec2d, p1: wp.vec2d, box_length: wp.float64):
+    """Unclamped parameter of the projection of p on the line p0 + t (p1 - p0); 0 for a point segment."""
+    seg = p1 - p0
+    l2 = wp.dot(seg, seg)
+    t = ZERO
+    if l2 > ZERO:
+        t = wp.dot(min_image(p - p0, box_length), seg) / l2
+    return t
+
+
+@wp.func
+def fiber_owns(
+    nodes: wp.array2d(dtype=wp.vec2d), world: int, s: int, n_seg: int, t: wp.float64, p: wp.vec2d, box_length: wp.float64
+):
+    """Whether segment s owns the contact of point p with the fiber (clamped parameter t).
+
+    A closest point clamped at a junction node also lies on the neighbouring segment, so the
+    contact is kept once: at t = 0 the previous segment owns it; at t = 1 the next segment owns it
+    if p projects inside it (otherwise both clamp at the node and this segment keeps it).
+    """
+    owns = True
+    if t <= ZERO and s > 0:
+        owns = False
+    if t >= ONE and s < n_seg - 1:
+        if segment_param(p, nodes[world, s + 1], nodes[world, s + 2], box_length) > ZERO:
+            owns = False
+    return owns
+
+
+@wp.func
+def normal_damping(prm: Params, kn: wp.float64, m_eff: wp.float64):
+    """Normal dashpot coefficient c_n: absolute gamma, or 2 zeta sqrt(k_n m_eff)."""
+    cn = prm.gamma
+    if cn < ZERO:
+        cn = TWO * prm.damping_ratio * wp.sqrt(kn * m_eff)
+    return cn
+
+
+@wp.func
+def contact_law(
+    delta: wp.float64,
+    vn: wp.float64,
+    vt: wp.float64,
+    kn: wp.float64,
+    cn: wp.float64,
+    kt: wp.float64,
+    mu: wp.float64,
+    hist: wp.float64,
+    dt: wp.float64,
+):
+    """Linear spring-dashpot normal force and Cundall-Strack tangential spring with Coulomb cap.
+
+    delta: overlap (> 0), vn: normal relative velocity (d delta/dt = -vn), vt: tangential
+    relative velocity at the contact point, hist: elastic tangential displacement.
+    Returns (F_n >= 0, F_t, new hist); F_t acts along +t on body a.
+    """
+    fn = wp.max(kn * delta - cn * vn, ZERO)
+    h = hist + vt * dt
+    ft = -kt * h
+    fmax = mu * fn
+    if wp.abs(ft) > fmax:
+        ft = wp.sign(ft) * fmax
+        h = -ft / kt
+    return wp.vec3d(fn, ft, h)
+
+
+@wp.func
+def node_inv_mass_at(inv_mass: wp.array2d(dtype=wp.float64), world: int, s: int, t: wp.float64):
+    """Inverse mass of the fiber at parameter t of segment s (0 where the nodes are kinematic)."""
+    return (ONE - t) * inv_mass[world, s] + t * inv_mass[world, s + 1]
+
+
+@wp.func
+def segment_spin(x0: wp.vec2d, x1: wp.vec2d, v0: wp.vec2d, v1: wp.vec2d):
+    """Angular velocity of the segment x0-x1 (0 for a point segment)."""
+    seg = x1 - x0
+    l2 = wp.dot(seg, seg)
+    w = ZERO
+    if l2 > ZERO:
+        w = cross2(seg, v1 - v0) / l2
+    return w
+
+
+@wp.func
+def scatter_to_segment(
+    forces: wp.array2d(dtype=wp.vec2d),
+    world: int,
+    s: int,
+    t: wp.float64,
+    f: wp.vec2d,
+    moment: wp.float64,
+    x0: wp.vec2d,
+    x1: wp.vec2d,
+):
+    """Add force f at parameter t of segment s to its nodes as (1 - t, t), and a moment about the
+    axis as a couple of forces perpendicular to the segment."""
+    seg = x1 - x0
+    l2 = wp.dot(seg, seg)
+    fc = wp.vec2d(ZERO, ZERO)
+    if l2 > ZERO:
+        fc = perp(seg) * (moment / l2)
+    wp.atomic_add(forces, world, s, f * (ONE - t) - fc)
+    wp.atomic_add(forces, world, s + 1, f * t + fc)

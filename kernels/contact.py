@@ -1,0 +1,329 @@
+"""Contact geometry and contact law: grain-grain, grain-wall, grain-fiber and fiber-fiber.
+
+One thread per grain gathers every force on that grain (no atomics on grains): grain-grain
+pairs are evaluated in canonical order (lower index first) so both copies of a pair and of its
+tangential history stay bitwise equal. Reactions on fiber nodes and on the top wall are
+scattered with atomics; the force from grains on each segment is also summed into a per-step
+accumulator (drag, lift) that the driver averages over an output interval.
+"""
+
+import warp as wp
+
+from .common import (
+    HALF,
+    MAX_FIBER_CONTACTS,
+    OVERFLOW_FIBER_CONTACTS,
+    ONE,
+    TWO,
+    ZERO,
+    Params,
+    contact_law,
+    cross2,
+    fiber_owns,
+    min_image,
+    node_inv_mass_at,
+    normal_damping,
+    perp,
+    scatter_to_segment,
+    segment_param,
+    segment_spin,
+    vec4d,
+    vec4i,
+)
+
+
+@wp.func
+def grain_segment_gap(
+    prm: Params, xi: wp.vec2d, ri: wp.float64, node_x: wp.array2d(dtype=wp.vec2d), w: int, s: int, n_seg: int
+):
+    """(t, overlap, owned) of grain i against segment s; owned = contact counted on this segment."""
+    p0 = node_x[w, s]
+    p1 = node_x[w, s + 1]
+    t = wp.clamp(segment_param(xi, p0, p1, prm.box_length), ZERO, ONE)
+    d = min_image(xi - (p0 + (p1 - p0) * t), prm.box_length)
+    delta = ri + prm.fiber_radius - wp.length(d)
+    owned = int(0)
+    if delta > ZERO:
+        if fiber_owns(node_x, w, s, n_seg, t, xi, prm.box_length):
+            owned = 1
+    return wp.vec3d(t, delta, wp.float64(owned))
+
+
+@wp.kernel
+def grain_contacts(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_seg: int,
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    wall_y: wp.array(dtype=wp.float64),
+    wall_v: wp.array(dtype=wp.float64),
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    # Data in/out (tangential histories):
+    nbr_hist: wp.array3d(dtype=wp.float64),
+    wall_hist: wp.array3d(dtype=wp.float64),
+    fc_seg: wp.array3d(dtype=wp.int32),
+    fc_hist: wp.array3d(dtype=wp.float64),
+    # Data out:
+    grain_f: wp.array2d(dtype=wp.vec2d),
+    grain_t: wp.array2d(dtype=wp.float64),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    wall_f: wp.array(dtype=wp.float64),
+    floor_acc: wp.array(dtype=wp.float64),
+    seg_acc: wp.array2d(dtype=wp.vec2d),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """Total contact force and torque on each grain; reactions on fiber nodes and walls."""
+    w, i = wp.tid()
+    prm = params[w]
+    dt = prm.dt
+    xi = grain_x[w, i]
+    vi = grain_v[w, i]
+    wi = grain_w[w, i]
+    ri = grain_radius[w, i]
+    mi_inv = grain_inv_mass[w, i]
+    f = wp.vec2d(ZERO, ZERO)
+    tau = ZERO
+
+    # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
+    for k in range(nbr_count[w, i]):
+        j = nbr[w, i, k]
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
+        ra = grain_radius[w, a]
+        rb = grain_radius[w, b]
+        dist = wp.length(dx)
+        delta = ra + rb - dist
+        h = ZERO
+        if delta > ZERO:
+            n = dx / dist
+            t = perp(n)
+            la = ra - HALF * delta
+            lb = rb - HALF * delta
+            vrel = grain_v[w, a] - grain_v[w, b]
+            vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
+            kn = TWO * prm.young * ra * rb / (ra + rb)
+            m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
+            law = contact_law(
+                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
+                nbr_hist[w, i, k], dt,
+            )
+            h = law[2]
+            fab = n * law[0] + t * law[1]
+            if i == a:
+                f += fab
+                tau -= la * law[1]
+            else:
+                f -= fab
+                tau -= lb * law[1]
+        nbr_hist[w, i, k] = h
+
+    # bottom wall at y = 0 (normal +y) and top wall at wall_y (normal -y); k_n = 2 E_c r_i
+    kw = TWO * prm.young * ri
+    cw = normal_damping(prm, kw, ONE / mi_inv)
+    kwt = prm.kt_ratio * kw
+    h = ZERO
+    delta = ri - xi[1]
+    if delta > ZERO:
+        li = ri - HALF * delta
+        # n = (0, 1), t = (-1, 0)
+        law = contact_law(delta, vi[1], -vi[0] - wi * li, kw, cw, kwt, prm.mu_grain, wall_hist[w, i, 0], dt)
+        h = law[2]
+        f += wp.vec2d(-law[1], law[0])
+        tau -= li * law[1]
+        wp.atomic_add(floor_acc, w, law[0])
+    wall_hist[w, i, 0] = h
+    h = ZERO
+    if prm.top_pressure > ZERO:
+        delta = xi[1] + ri - wall_y[w]
+        if delta > ZERO:
+            li = ri - HALF * delta
+            # n = (0, -1), t = (1, 0)
+            law = contact_law(
+                delta, -(vi[1] - wall_v[w]), vi[0] - wi * li, kw, cw, kwt, prm.mu_grain, wall_hist[w, i, 1], dt
+            )
+            h = law[2]
+            f += wp.vec2d(law[1], -law[0])
+            tau -= li * law[1]
+            wp.atomic_add(wall_f, w, law[0])
+    wall_hist[w, i, 1] = h
+
+    # grain-fiber: pass 1 marks the owned contacts among the candidate segments
+    nc = seg_count[w, i]
+    if nc > 0:
+        active = int(0)
+        for k in range(nc):
+            g = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_seg)
+            if g[2] > ZERO:
+                active = active | (1 << k)
+        old_seg = vec4i()
+        old_h = vec4d()
+        for q in range(MAX_FIBER_CONTACTS):
+            old_seg[q] = fc_seg[w, i, q]
+            old_h[q] = fc_hist[w, i, q]
+        claimed = int(0)
+        n_new = int(0)
+        # pass 2: forces, with the history found by segment id or handed over by a neighbouring segment
+        for k in range(nc):
+            if ((active >> k) & 1) == 1:
+                s = seg_cand[w, i, k]
+                slot = int(-1)
+                for q in range(MAX_FIBER_CONTACTS):
+                    if old_seg[q] == s:
+                        slot = q
+                if slot < 0:
+                    for q in range(MAX_FIBER_CONTACTS):
+                        so = old_seg[q]
+                        if slot < 0 and so >= 0 and (so == s - 1 or so == s + 1) and ((claimed >> q) & 1) == 0:
+                            still = int(0)
+                            for kk in range(nc):
+                                if seg_cand[w, i, kk] == so and ((active >> kk) & 1) == 1:
+                                    still = 1
+                            if still == 0:
+                                slot = q
+                hist = ZERO
+                if slot >= 0:
+                    hist = old_h[slot]
+                    claimed = claimed | (1 << slot)
+                g = grain_segment_gap(prm, xi, ri, node_x, w, s, n_seg)
+                tp = g[0]
+                delta = g[1]
+                x0 = node_x[w, s]
+                x1 = node_x[w, s + 1]
+                v0 = node_v[w, s]
+                v1 = node_v[w, s + 1]
+                d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
+                n = d / wp.length(d)
+                t = perp(n)
+                li = ri - HALF * delta
+                lf = prm.fiber_radius - HALF * delta
+                vrel = vi - (v0 * (ONE - tp) + v1 * tp)
+                vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
+                kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
+                m_eff = ONE / (mi_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
+                law = contact_law(
+                    delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
+                    hist, dt,
+                )
+                fg = n * law[0] + t * law[1]
+                f += fg
+                tau -= li * law[1]
+                # reaction -fg at the fiber surface: force split on the nodes, tangential moment as a couple
+                scatter_to_segment(node_f, w, s, tp, -fg, -lf * law[1], x0, x1)
+                wp.atomic_add(seg_acc, w, s, -fg)
+                if n_new < MAX_FIBER_CONTACTS:
+                    fc_seg[w, i, n_new] = s
+                    fc_hist[w, i, n_new] = law[2]
+                    n_new += 1
+                else:
+                    wp.atomic_or(overflow, 0, OVERFLOW_FIBER_CONTACTS)
+        for q in range(n_new, MAX_FIBER_CONTACTS):
+            fc_seg[w, i, q] = -1
+            fc_hist[w, i, q] = ZERO
+    else:
+        for q in range(MAX_FIBER_CONTACTS):
+            fc_seg[w, i, q] = -1
+            fc_hist[w, i, q] = ZERO
+
+    grain_f[w, i] = f
+    grain_t[w, i] = tau
+
+
+@wp.func
+def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
+    """Closest-point parameters (t_a, t_b) of two non-crossing 2D segments, from the four
+    endpoint-to-segment projections."""
+    ta = ZERO
+    tb = wp.clamp(segment_param(a0, b0, b1, box_length), ZERO, ONE)
+    dd = min_image(a0 - (b0 + (b1 - b0) * tb), box_length)
+    best = wp.dot(dd, dd)
+    t = wp.clamp(segment_param(a1, b0, b1, box_length), ZERO, ONE)
+    dd = min_image(a1 - (b0 + (b1 - b0) * t), box_length)
+    if wp.dot(dd, dd) < best:
+        best = wp.dot(dd, dd)
+        ta = ONE
+        tb = t
+    t = wp.clamp(segment_param(b0, a0, a1, box_length), ZERO, ONE)
+    dd = min_image(b0 - (a0 + (a1 - a0) * t), box_length)
+    if wp.dot(dd, dd) < best:
+        best = wp.dot(dd, dd)
+        ta = t
+        tb = ZERO
+    t = wp.clamp(segment_param(b1, a0, a1, box_length), ZERO, ONE)
+    dd = min_image(b1 - (a0 + (a1 - a0) * t), box_length)
+    if wp.dot(dd, dd) < best:
+        ta = t
+        tb = ONE
+    return wp.vec2d(ta, tb)
+
+
+@wp.kernel
+def fiber_self_contacts(
+    # Model:
+    params: wp.array(dtype=Params),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_seg: int,
+    # Data in:
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    # Data in/out:
+    self_hist: wp.array3d(dtype=wp.float64),
+    # Data out:
+    node_f: wp.array2d(dtype=wp.vec2d),
+):
+    """Contacts between segments a < b that share no node (the fiber folding on itself)."""
+    w, a = wp.tid()
+    prm = params[w]
+    rf = prm.fiber_radius
+    a0 = node_x[w, a]
+    a1 = node_x[w, a + 1]
+    reach = prm.rest_length + TWO * prm.fiber_radius
+    for b in range(a + 2, n_seg):
+        b0 = node_x[w, b]
+        b1 = node_x[w, b + 1]
+        h = ZERO
+        mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
+        if wp.dot(mid, mid) < reach * reach * TWO:
+            tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
+            pa = a0 + (a1 - a0) * tt[0]
+            pb = b0 + (b1 - b0) * tt[1]
+            dx = min_image(pa - pb, prm.box_length)
+            dist = wp.length(dx)
+            delta = TWO * rf - dist
+            if delta > ZERO:
+                if fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length) and fiber_owns(
+                    node_x, w, b, n_seg, tt[1], pa, prm.box_length
+                ):
+                    n = dx / dist
+                    t = perp(n)
+                    l = rf - HALF * delta
+                    va0 = node_v[w, a]
+                    va1 = node_v[w, a + 1]
+                    vb0 = node_v[w, b]
+                    vb1 = node_v[w, b + 1]
+                    vrel = (va0 * (ONE - tt[0]) + va1 * tt[0]) - (vb0 * (ONE - tt[1]) + vb1 * tt[1])
+                    vt = wp.dot(vrel, t) - (segment_spin(a0, a1, va0, va1) + segment_spin(b0, b1, vb0, vb1)) * l
+                    kn = prm.young * rf
+                    inv = node_inv_mass_at(node_inv_mass, w, a, tt[0]) + node_inv_mass_at(node_inv_mass, w, b, tt[1])
+                    cn = ZERO
+                    if inv > ZERO:
+                        cn = normal_damping(prm, kn, ONE / inv)
+                    law = contact_law(
+                        delta, wp.dot(vrel, n), vt, kn, cn, prm.kt_ratio * kn, prm.mu_fiber, self_hist[w, a, b], prm.dt
+                    )
+                    h = law[2]
+                    fab = n * law[0] + t * law[1]
+                    scatter_to_segment(node_f, w, a, tt[0], fab, -l * law[1], a0, a1)
+                    scatter_to_segment(node_f, w, b, tt[1], -fab, -l * law[1], b0, b1)
+        self_hist[w, a, b] = h

@@ -1,0 +1,43 @@
+"""Passive forces of the fiber: axial springs and bending springs of the node chain.
+
+Axial: F_a = k_a (l - l_f) along each segment, k_a = E_f A_f / l_f.
+Bending: at each interior node j the relative rotation theta_j between segments j-1 and j
+(signed angle from a = x_j - x_{j-1} to b = x_{j+1} - x_j) carries a moment M_b = k_b theta_j,
+k_b = E_f I_f / l_f; the node forces are -dU/dx of U = k_b theta^2 / 2.
+"""
+
+import warp as wp
+
+from .common import ZERO, Params, cross2, perp
+
+
+@wp.kernel
+def fiber_forces(
+    # Model:
+    params: wp.array(dtype=Params),
+    n_nodes: int,
+    # Data in:
+    node_x: wp.array2d(dtype=wp.vec2d),
+    # Data out:
+    node_f: wp.array2d(dtype=wp.vec2d),
+):
+    """Thread j: axial spring of segment j (nodes j, j+1) and bending spring at node j."""
+    w, j = wp.tid()
+    prm = params[w]
+    if j < n_nodes - 1 and prm.k_axial > ZERO:
+        seg = node_x[w, j + 1] - node_x[w, j]
+        l = wp.length(seg)
+        if l > ZERO:
+            fa = seg * (prm.k_axial * (l - prm.rest_length) / l)
+            wp.atomic_add(node_f, w, j, fa)
+            wp.atomic_sub(node_f, w, j + 1, fa)
+    if j > 0 and j < n_nodes - 1 and prm.k_bend > ZERO:
+        a = node_x[w, j] - node_x[w, j - 1]
+        b = node_x[w, j + 1] - node_x[w, j]
+        theta = wp.atan2(cross2(a, b), wp.dot(a, b))
+        m = prm.k_bend * theta
+        ga = perp(a) / wp.dot(a, a)
+        gb = perp(b) / wp.dot(b, b)
+        wp.atomic_sub(node_f, w, j - 1, ga * m)
+        wp.atomic_add(node_f, w, j, (ga + gb) * m)
+        wp.atomic_sub(node_f, w, j + 1, gb * m)

@@ -1,0 +1,97 @@
+"""Integrator: symplectic Euler (leapfrog) with the pseudo-2D constraints and the drive.
+
+Grains: v += (F + m g) / m dt, omega += tau / I dt, x += v dt, x wrapped into [0, L_x).
+Fiber nodes: free nodes likewise (no rotation DOF), plus an optional external load; kinematic nodes (the driven middle node, or
+every node of a rigid fiber or disk) move at the prescribed drive velocity.
+Top wall: M a = (force from grains) - P_top L_x, y only.
+Optional Cundall local damping (preparation only): each force component is reduced by
+alpha |F| sign(v). The step also flags a neighbour-list rebuild once anything has moved more than
+skin / 2 since the last build, and clears the force accumulators it consumed.
+"""
+
+import warp as wp
+
+from .common import HALF, ZERO, Params, min_image
+
+
+@wp.func
+def damped(f: wp.float64, v: wp.float64, alpha: wp.float64):
+    """Cundall local damping of one force component."""
+    return f - alpha * wp.abs(f) * wp.sign(v)
+
+
+@wp.kernel
+def integrate(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    node_kinematic: wp.array2d(dtype=wp.int32),
+    n_grains: int,
+    n_nodes: int,
+    # Data in:
+    grain_f: wp.array2d(dtype=wp.vec2d),
+    grain_t: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    node_x_build: wp.array2d(dtype=wp.vec2d),
+    node_f_ext: wp.array2d(dtype=wp.vec2d),
+    drive_v: wp.array(dtype=wp.vec2d),
+    # Data in/out:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    wall_y: wp.array(dtype=wp.float64),
+    wall_v: wp.array(dtype=wp.float64),
+    wall_f: wp.array(dtype=wp.float64),
+    # Data out:
+    rebuild: wp.array(dtype=wp.int32),
+):
+    """Thread i < n_grains: grain i; then the fiber nodes; the last thread moves the top wall."""
+    w, i = wp.tid()
+    prm = params[w]
+    dt = prm.dt
+    alpha = prm.local_damping
+    half_skin2 = (HALF * prm.skin) * (HALF * prm.skin)
+    if i < n_grains:
+        m_inv = grain_inv_mass[w, i]
+        v = grain_v[w, i]
+        f = grain_f[w, i]
+        if m_inv > ZERO:
+            f = f + prm.gravity / m_inv
+        v = v + wp.vec2d(damped(f[0], v[0], alpha), damped(f[1], v[1], alpha)) * (m_inv * dt)
+        om = grain_w[w, i] + damped(grain_t[w, i], grain_w[w, i], alpha) * (grain_inv_inertia[w, i] * dt)
+        x = grain_x[w, i] + v * dt
+        x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
+        grain_x[w, i] = x
+        grain_v[w, i] = v
+        grain_w[w, i] = om
+        d = min_image(x - grain_x_build[w, i], prm.box_length)
+        if wp.dot(d, d) > half_skin2:
+            rebuild[0] = 1
+    elif i < n_grains + n_nodes:
+        k = i - n_grains
+        v = node_v[w, k]
+        if node_kinematic[w, k] != 0:
+            v = drive_v[w]
+        else:
+            m_inv = node_inv_mass[w, k]
+            f = node_f[w, k] + node_f_ext[w, k] + prm.gravity / m_inv
+            v = v + wp.vec2d(damped(f[0], v[0], alpha), damped(f[1], v[1], alpha)) * (m_inv * dt)
+        x = node_x[w, k] + v * dt
+        node_x[w, k] = x
+        node_v[w, k] = v
+        node_f[w, k] = wp.vec2d(ZERO, ZERO)
+        d = min_image(x - node_x_build[w, k], prm.box_length)
+        if wp.dot(d, d) > half_skin2:
+            rebuild[0] = 1
+    else:
+        if prm.top_pressure > ZERO:
+            fw = wall_f[w] - prm.top_pressure * prm.box_length
+            vw = wall_v[w] + damped(fw, wall_v[w], alpha) * (dt / prm.wall_mass)
+            wall_v[w] = vw
+            wall_y[w] = wall_y[w] + vw * dt
+        wall_f[w] = ZERO

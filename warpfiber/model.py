@@ -1,0 +1,218 @@
+"""Model (constants) and Data (state) of a batch of worlds: plain structs of Warp arrays.
+
+The first axis of every array is the world, so several independent runs (other eta, L_f, h,
+seed) share the same arrays and kernels; kernels are launched with dim=(nworld, n). All worlds
+of a batch have the same numbers of grains and nodes. A `Scene` is the numpy description of one
+world, `Physics` its scalar constants.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import warp as wp
+
+from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
+
+# Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
+STATE_VERSION = 1
+
+
+@dataclasses.dataclass
+class Physics:
+    """Scalar constants of one world (dimensionless units, SPEC §1-2)."""
+
+    dt: float
+    young: float = 5e7
+    kt_ratio: float = 2.0 / 7.0
+    damping_ratio: float = 0.3
+    gamma: float | None = None
+    mu_grain: float = 0.6
+    mu_fiber: float = 0.6
+    gravity: tuple[float, float] = (0.0, -1.0)
+    local_damping: float = 0.0
+    skin: float = 0.2
+    top_pressure: float = 0.0
+
+
+@dataclasses.dataclass
+class Scene:
+    """Numpy description of one world: grains, fiber nodes, top wall, drive."""
+
+    box_length: float
+    grain_x: np.ndarray  # (n, 2) positions, x in [0, L_x)
+    grain_radius: np.ndarray  # (n,)
+    grain_density: float  # rho_g (sphere mass 4/3 pi r^3 rho_g)
+    node_x: np.ndarray  # (n_nodes, 2), not wrapped
+    node_mass: np.ndarray  # (n_nodes,)
+    fiber_radius: float  # r_f (disk: D/2)
+    rest_length: float  # l_f (0 for a disk)
+    k_axial: float  # E_f A_f / l_f (0 for a disk)
+    k_bend: float  # E_f I_f / l_f (0 for a disk)
+    node_kinematic: np.ndarray | None = None  # (n_nodes,) 1 = moves with drive_v
+    drive_v: tuple[float, float] = (0.0, 0.0)
+    grain_v: np.ndarray | None = None
+    grain_w: np.ndarray | None = None
+    node_v: np.ndarray | None = None
+    wall_y: float = math.inf  # top wall height (used when Physics.top_pressure > 0)
+    wall_mass: float = 1.0
+    bed_top: float = 0.0  # highest grain top expected (sizes the binning grid)
+
+    @property
+    def n_grains(self) -> int:
+        return len(self.grain_radius)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_mass)
+
+    def grain_mass(self) -> np.ndarray:
+        return 4.0 / 3.0 * np.pi * self.grain_radius**3 * self.grain_density
+
+
+def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Moment of inertia of a solid sphere, 2/5 m r^2."""
+    return 0.4 * mass * radius**2
+
+
+class Model:
+    """Constants of the batch: sizes, per-world parameters, grain and node masses."""
+
+    def __init__(self, scenes: list[Scene], physics: list[Physics], device):
+        s0 = scenes[0]
+        self.device = device
+        self.nworld = len(scenes)
+        self.n_grains = s0.n_grains
+        self.n_nodes = s0.n_nodes
+        self.n_seg = s0.n_nodes - 1
+        for s in scenes:
+            if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
+                raise ValueError("all worlds of a batch need the same numbers of grains and nodes")
+        r_max = max(float(s.grain_radius.max()) for s in scenes)
+        skin = max(p.skin for p in physics)
+        self.box_lengths = np.array([s.box_length for s in scenes])
+        # cells exactly span L_x (the grid wraps with the box); at least 3 columns
+        self.nx = int(min(np.floor(self.box_lengths / (2.0 * r_max + skin))))
+        if self.nx < 3:
+            raise ValueError(f"bed.length must be at least {3 * (2 * r_max + skin):.2f} d (3 binning cells)")
+        width = self.box_lengths / self.nx
+        top = max(max(s.bed_top, float((s.grain_x[:, 1] + s.grain_radius).max()) if s.n_grains else 0.0) for s in scenes)
+        self.ny = int(np.ceil(1.25 * top / width.min())) + 4
+        self.physics = list(physics)
+        self._scenes = scenes
+        self.cell_width = width
+        self.params = wp.array([self._params(s, p, w) for s, p, w in zip(scenes, physics, width)], dtype=Params, device=device)
+        rad = np.stack([s.grain_radius for s in scenes])
+        mass = np.stack([s.grain_mass() for s in scenes])
+        self.grain_radius = wp.array(rad, dtype=wp.float64, device=device)
+        self.grain_inv_mass = wp.array(1.0 / mass, dtype=wp.float64, device=device)
+        self.grain_inv_inertia = wp.array(1.0 / sphere_inertia(mass, rad), dtype=wp.float64, device=device)
+        self.node_mass = np.stack([s.node_mass for s in scenes])
+        kin = np.stack([np.zeros(self.n_nodes, np.int32) if s.node_kinematic is None else s.node_kinematic for s in scenes])
+        self.node_kinematic = wp.array(kin.astype(np.int32), dtype=wp.int32, device=device)
+        self.node_inv_mass = wp.zeros((self.nworld, self.n_nodes), dtype=wp.float64, device=device)
+        self.set_kinematic(kin)
+
+    def _params(self, s: Scene, p: Physics, width: float) -> Params:
+        q = Params()
+        q.box_length = s.box_length
+        q.cell_width = width
+        q.skin = p.skin
+        q.dt = p.dt
+        q.gravity = wp.vec2d(*p.gravity)
+        q.young = p.young
+        q.kt_ratio = p.kt_ratio
+        q.damping_ratio = p.damping_ratio
+        q.gamma = -1.0 if p.gamma is None else p.gamma
+        q.mu_grain = p.mu_grain
+        q.mu_fiber = p.mu_fiber
+        q.local_damping = p.local_damping
+        q.fiber_radius = s.fiber_radius
+        q.k_axial = s.k_axial
+        q.k_bend = s.k_bend
+        q.rest_length = s.rest_length
+        q.top_pressure = p.top_pressure
+        q.wall_mass = s.wall_mass
+        return q
+
+    def set_physics(self, world: int | None = None, **changes) -> None:
+        """Change scalar constants in place (e.g. dt, local_damping) of one world or of all."""
+        worlds = range(self.nworld) if world is None else [world]
+        for w in worlds:
+            self.physics[w] = dataclasses.replace(self.physics[w], **changes)
+        fresh = [self._params(s, p, c) for s, p, c in zip(self._scenes, self.physics, self.cell_width)]
+        self.params.assign(wp.array(fresh, dtype=Params, device=self.device))
+
+    def set_kinematic(self, kinematic: np.ndarray) -> None:
+        """Mark fiber nodes kinematic (moved with the drive velocity, infinite mass for contacts)."""
+        kin = np.asarray(kinematic, dtype=np.int32).reshape(self.nworld, self.n_nodes)
+        self.node_kinematic.assign(kin)
+        self.node_inv_mass.assign(np.where(kin != 0, 0.0, 1.0 / self.node_mass))
+
+
+class Data:
+    """State of the batch (positions, velocities, histories, lists, accumulators)."""
+
+    # arrays saved in a checkpoint (scratch arrays rebuilt at each list build are left out)
+    STATE = (
+        "grain_x", "grain_v", "grain_w", "node_x", "node_v", "node_f", "node_f_ext", "wall_y", "wall_v", "wall_f", "drive_v",
+        "nbr", "nbr_hist", "nbr_count", "seg_cand", "seg_count", "fc_seg", "fc_hist", "wall_hist", "self_hist",
+        "grain_x_build", "node_x_build", "rebuild", "overflow", "floor_acc", "seg_acc",
+    )
+
+    def __init__(self, m: Model, scenes: list[Scene]):
+        dev = m.device
+        nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
+
+        def arr(values, dtype):
+            return wp.array(np.asarray(values), dtype=dtype, device=dev)
+
+        def zeros(shape, dtype):
+            return wp.zeros(shape, dtype=dtype, device=dev)
+
+        def stack(attr, shape):
+            return np.stack([np.zeros(shape) if getattr(s, attr) is None else getattr(s, attr) for s in scenes])
+
+        self.grain_x = arr(np.stack([s.grain_x for s in scenes]), wp.vec2d)
+        self.grain_v = arr(stack("grain_v", (ng, 2)), wp.vec2d)
+        self.grain_w = arr(stack("grain_w", (ng,)), wp.float64)
+        self.grain_f = zeros((nw, ng), wp.vec2d)
+        self.grain_t = zeros((nw, ng), wp.float64)
+        self.node_x = arr(np.stack([s.node_x for s in scenes]), wp.vec2d)
+        self.node_v = arr(stack("node_v", (nn, 2)), wp.vec2d)
+        self.node_f = zeros((nw, nn), wp.vec2d)
+        self.node_f_ext = zeros((nw, nn), wp.vec2d)  # external load on the nodes (tests, pulling studies)
+        self.wall_y = arr([s.wall_y if math.isfinite(s.wall_y) else 1e30 for s in scenes], wp.float64)
+        self.wall_v = zeros(nw, wp.float64)
+        self.wall_f = zeros(nw, wp.float64)
+        self.drive_v = arr([s.drive_v for s in scenes], wp.vec2d)
+        self.nbr = arr(np.full((nw, ng, MAX_NEIGHBOURS), -1, np.int32), wp.int32)
+        self.nbr_hist = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        self.nbr_count = zeros((nw, ng), wp.int32)
+        self.nbr_old = zeros((nw, ng, MAX_NEIGHBOURS), wp.int32)
+        self.nbr_hist_old = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        self.nbr_count_old = zeros((nw, ng), wp.int32)
+        self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
+        self.seg_count = zeros((nw, ng), wp.int32)
+        self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
+        self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
+        self.wall_hist = zeros((nw, ng, 2), wp.float64)
+        self.self_hist = zeros((nw, ns, ns), wp.float64)
+        self.cell_count = zeros((nw, m.ny, m.nx), wp.int32)
+        self.cell_items = zeros((nw, m.ny, m.nx, CELL_CAPACITY), wp.int32)
+        self.grain_x_build = zeros((nw, ng), wp.vec2d)
+        self.node_x_build = zeros((nw, nn), wp.vec2d)
+        self.rebuild = arr([1], wp.int32)  # build the lists before the first step
+        self.overflow = zeros(1, wp.int32)
+        self.floor_acc = zeros(nw, wp.float64)
+        self.seg_acc = zeros((nw, ns), wp.vec2d)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Every array needed to continue the run exactly (plain numpy, float64 / int32)."""
+        return {k: getattr(self, k).numpy().copy() for k in self.STATE}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        for k in self.STATE:
+            getattr(self, k).assign(arrays[k])

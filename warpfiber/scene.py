@@ -1,0 +1,169 @@
+"""Scene building from a config: grain bed geometry, the fiber (or disk), physical constants and
+the critical time step (SPEC §2)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import Config
+from .model import Physics, Scene
+
+
+def fiber_constants(cfg: Config) -> dict:
+    """Beam constants of the fiber: E_f = eta E_c, A_f = pi d_f^2/4, I_f = pi d_f^4/64,
+    k_a = E_f A_f / l_f, k_b = E_f I_f / l_f, node masses rho_f A_f l_f / 2 per adjacent segment."""
+    f = cfg.fiber
+    rho = cfg.bed.density
+    if f.kind == "disk":
+        r = 0.5 * f.disk_diameter
+        mass = rho * 4.0 / 3.0 * math.pi * r**3
+        return dict(E_f=0.0, n_seg=1, rest_length=0.0, k_axial=0.0, k_bend=0.0, radius=r,
+                    node_mass=np.full(2, 0.5 * mass))
+    e_f = f.eta * cfg.contact.young
+    area = math.pi * f.diameter**2 / 4.0
+    inertia = math.pi * f.diameter**4 / 64.0
+    l_f = f.segment_length
+    n = f.n_segments
+    half = rho * area * l_f / 2.0
+    node_mass = np.full(n + 1, 2.0 * half)
+    node_mass[[0, -1]] = half
+    return dict(E_f=e_f, n_seg=n, rest_length=l_f, k_axial=e_f * area / l_f, k_bend=e_f * inertia / l_f,
+                radius=f.diameter / 2.0, node_mass=node_mass)
+
+
+def fiber_nodes(cfg: Config, centre: tuple[float, float]) -> np.ndarray:
+    """Node positions of the straight fiber at cfg.fiber.angle (degrees from +x) about its centre
+    (the middle node); a disk is two coincident nodes at the centre."""
+    c = np.asarray(centre, np.float64)
+    if cfg.fiber.kind == "disk":
+        return np.stack([c, c])
+    n = cfg.fiber.n_segments
+    a = math.radians(cfg.fiber.angle)
+    s = (np.arange(n + 1) - n / 2.0) * cfg.fiber.segment_length
+    # start at the bottom end for the default vertical fiber (node 0 deepest)
+    direction = np.array([math.cos(a), math.sin(a)])
+    return c + s[:, None] * direction
+
+
+def driven_node(cfg: Config) -> int:
+    """Index of the middle (driven) node."""
+    return 0 if cfg.fiber.kind == "disk" else cfg.fiber.n_segments // 2
+
+
+def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0) -> Physics:
+    c = cfg.contact
+    return Physics(
+        dt=dt, young=c.young, kt_ratio=c.tangential_ratio, damping_ratio=c.damping_ratio, gamma=c.gamma,
+        mu_grain=c.friction, mu_fiber=cfg.fiber.friction, gravity=(0.0, -cfg.gravity.g),
+        local_damping=local_damping, skin=c.skin, top_pressure=cfg.bed.top_pressure,
+    )
+
+
+def grain_radii(n: int, polydispersity: float, rng: np.random.Generator) -> np.ndarray:
+    """Radii with diameters uniform in d (1 +- p)."""
+    return 0.5 * (1.0 + polydispersity * rng.uniform(-1.0, 1.0, n))
+
+
+def lattice_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Loose square lattice of polydisperse grains with random lateral jitter, filling [0, L_x) x
+    [0, height]; unstable under gravity, it collapses into a disordered packing."""
+    rng = np.random.default_rng(cfg.run.seed)
+    r_max = 0.5 * (1.0 + cfg.bed.polydispersity)
+    pitch = 2.0 * r_max + 0.1
+    ncol = int(cfg.bed.length // pitch)
+    nrow = max(1, int((height - r_max) // pitch) + 1)
+    dx = cfg.bed.length / ncol
+    x = (np.arange(ncol) + 0.5) * dx
+    y = r_max + 0.01 + np.arange(nrow) * pitch
+    xx, yy = np.meshgrid(x, y)
+    pos = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    pos[:, 0] += rng.uniform(-0.04, 0.04, len(pos))
+    pos[:, 0] %= cfg.bed.length
+    return pos, grain_radii(len(pos), cfg.bed.polydispersity, rng)
+
+
+def remove_overlapping(x: np.ndarray, r: np.ndarray, nodes: np.ndarray, r_f: float, box_length: float) -> np.ndarray:
+    """Mask of the grains that do not overlap the capsule chain (radius r_f around the polyline)."""
+    keep = np.ones(len(x), bool)
+    segs = [(nodes[k], nodes[k + 1]) for k in range(len(nodes) - 1)]
+    for p0, p1 in segs:
+        seg = p1 - p0
+        l2 = float(seg @ seg)
+        d = x - p0
+        d[:, 0] -= box_length * np.round(d[:, 0] / box_length)
+        t = np.clip(d @ seg / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(x))
+        gap = d - t[:, None] * seg
+        keep &= np.hypot(gap[:, 0], gap[:, 1]) >= r + r_f
+    return keep
+
+
+def make_scene(cfg: Config, grain_x: np.ndarray, grain_r: np.ndarray, node_x: np.ndarray | None = None,
+               kinematic: np.ndarray | None = None, bed_top: float | None = None) -> Scene:
+    """Scene of one world from grain positions/radii and (optionally) fiber node positions. Without
+    a fiber (bed preparation) a single kinematic point node far above the bed is used."""
+    fc = fiber_constants(cfg)
+    top = cfg.bed.height if bed_top is None else bed_top
+    if node_x is None:
+        node_x = np.array([[0.0, 10.0 * top + 100.0], [0.0, 10.0 * top + 100.0]])
+        fc = dict(fc, k_axial=0.0, k_bend=0.0, rest_length=0.0, node_mass=np.ones(2))
+        kinematic = np.ones(2, np.int32)
+    wall_y = math.inf
+    if cfg.bed.top_pressure > 0:
+        wall_y = float((grain_x[:, 1] + grain_r).max())
+    return Scene(
+        box_length=cfg.bed.length, grain_x=grain_x, grain_radius=grain_r, grain_density=cfg.bed.density,
+        node_x=node_x, node_mass=fc["node_mass"], fiber_radius=fc["radius"], rest_length=fc["rest_length"],
+        k_axial=fc["k_axial"], k_bend=fc["k_bend"], node_kinematic=kinematic,
+        wall_y=wall_y, wall_mass=cfg.bed.length * cfg.bed.density * math.pi / 6.0, bed_top=top,
+    )
+
+
+def chain_critical_step(node_mass: np.ndarray, k_axial: float, k_bend: float, rest_length: float) -> float:
+    """Critical step 2/omega_max of the linearised free chain (axial springs; bending springs on
+    the transverse displacements, theta_j ~ (u_{j+1} - 2 u_j + u_{j-1}) / l)."""
+    n = len(node_mass)
+    if n < 2 or (k_axial <= 0 and k_bend <= 0):
+        return math.inf
+    d1 = np.diff(np.eye(n), axis=0)  # (n-1, n): u_{j+1} - u_j
+    k_ax = k_axial * d1.T @ d1
+    d2 = np.diff(np.eye(n), 2, axis=0) / rest_length  # (n-2, n)
+    k_bd = k_bend * d2.T @ d2
+    s = 1.0 / np.sqrt(node_mass)
+    omega2 = max(np.linalg.eigvalsh(s[:, None] * k * s[None, :]).max() for k in (k_ax, k_bd))
+    return 2.0 / math.sqrt(omega2)
+
+
+def critical_steps(cfg: Config) -> dict[str, float]:
+    """Critical time steps 2 sqrt(m_eff / k) of the stiffest springs present (SPEC §2 Time)."""
+    e = cfg.contact.young
+    rho = cfg.bed.density
+    r = 0.5 * (1.0 - cfg.bed.polydispersity)
+    m = rho * 4.0 / 3.0 * math.pi * r**3
+    fc = fiber_constants(cfg)
+    out = {
+        "grain-grain": 2.0 * math.sqrt(0.5 * m / (e * r)),
+        "grain-wall": 2.0 * math.sqrt(m / (2.0 * e * r)),
+    }
+    rf = fc["radius"]
+    k_gf = 2.0 * e * r * rf / (r + rf)
+    m_end = float(fc["node_mass"].min())
+    out["grain-fiber"] = 2.0 * math.sqrt((m * m_end / (m + m_end)) / k_gf)
+    if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
+        out["fiber"] = chain_critical_step(fc["node_mass"], fc["k_axial"], fc["k_bend"], fc["rest_length"])
+        out["fiber-fiber"] = 2.0 * math.sqrt(0.5 * m_end / (e * rf))
+    return out
+
+
+def choose_dt(cfg: Config) -> tuple[float, float]:
+    """(dt, critical): time.dt, or time.safety x the smallest critical step for dt = "auto".
+    Raises ValueError naming time.dt when a fixed dt exceeds the critical step."""
+    crit = min(critical_steps(cfg).values())
+    if cfg.time.dt == "auto":
+        return cfg.time.safety * crit, crit
+    if cfg.time.dt > crit:
+        raise ValueError(
+            f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
+            f"({min(critical_steps(cfg), key=critical_steps(cfg).get)}); use a smaller dt or dt = \"auto\"")
+    return float(cfg.time.dt), crit

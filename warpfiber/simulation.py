@@ -1,0 +1,162 @@
+"""Stepping driver: advances a batch of worlds in chunks and exposes forces and shapes as numpy.
+
+On CUDA a chunk of steps is captured once into a CUDA graph (the list rebuild inside it is a
+conditional node, so there is no host round trip per step) and replayed; on the CPU the recorded
+launches are replayed directly. Nothing is read back from the device between output intervals.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .forward import Pipeline
+from .kernels.common import OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS
+from .model import Data, Model, Physics, Scene
+
+OVERFLOW_MESSAGES = {
+    int(OVERFLOW_CELL): "too many grains in one binning cell (a grain left the bed or grains overlap strongly)",
+    int(OVERFLOW_NEIGHBOURS): "a grain has more neighbour candidates than the list holds (strong overlaps?)",
+    int(OVERFLOW_SEGMENTS): "a grain is near more fiber segments than the list holds",
+    int(OVERFLOW_FIBER_CONTACTS): "a grain touches the fiber at more places than the history table holds",
+}
+
+
+class SimulationError(RuntimeError):
+    """The state became invalid (instability, table overflow); the message names the likely cause."""
+
+
+def resolve_device(name: str | None = "auto") -> str:
+    """'auto' -> 'cuda' when a GPU is available, else 'cpu'; other names pass through (checked)."""
+    if name in (None, "auto"):
+        return "cuda" if wp.is_cuda_available() else "cpu"
+    if name.startswith("cuda") and not wp.is_cuda_available():
+        raise SimulationError(f"run.device = {name!r}: no CUDA device is available here (use 'cpu' or 'auto')")
+    return name
+
+
+class Simulation:
+    """A batch of worlds stepped together. Single-world use: pass one Scene and one Physics."""
+
+    def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
+                 chunk: int = 200):
+        scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
+        physics = [physics] * len(scenes) if isinstance(physics, Physics) else list(physics)
+        self.device = resolve_device(device)
+        with wp.ScopedDevice(self.device):
+            self.m = Model(scenes, physics, self.device)
+            self.d = Data(self.m, scenes)
+            self.pipeline = Pipeline(self.m, self.d)
+        self.chunk = chunk
+        self.step_count = 0
+        self._graph = None
+        self._use_graph = wp.get_device(self.device).is_cuda
+
+    # ---- stepping -------------------------------------------------------------------------
+    def _capture(self) -> None:
+        with wp.ScopedDevice(self.device):
+            self.pipeline.collide()  # load every module and build the lists before capture
+            wp.synchronize_device()
+            with wp.ScopedCapture() as cap:
+                for _ in range(self.chunk):
+                    self.pipeline.step()
+            self._graph = cap.graph
+
+    def step(self, n: int = 1) -> None:
+        """Advance n time steps (graph replays on CUDA, recorded launches on the CPU)."""
+        with wp.ScopedDevice(self.device):
+            left = n
+            if self._use_graph and left >= self.chunk:
+                if self._graph is None:
+                    self._capture()
+                for _ in range(left // self.chunk):
+                    wp.capture_launch(self._graph)
+                left %= self.chunk
+            for _ in range(left):
+                self.pipeline.step()
+        self.step_count += n
+
+    def synchronize(self) -> None:
+        wp.synchronize_device(self.device)
+
+    def check(self) -> None:
+        """Raise SimulationError if a table overflowed or the state holds NaN / escaped grains."""
+        flags = int(self.d.overflow.numpy()[0])
+        if flags:
+            causes = "; ".join(msg for bit, msg in OVERFLOW_MESSAGES.items() if flags & bit)
+            raise SimulationError(f"at step {self.step_count}: {causes}")
+        x = self.d.grain_x.numpy()
+        nodes = self.d.node_x.numpy()
+        if not (np.isfinite(x).all() and np.isfinite(nodes).all()):
+            raise SimulationError(f"at step {self.step_count}: positions are NaN/inf (time step above critical?)")
+        top = self.m.ny * self.m.cell_width.min()
+        if (x[..., 1] < -1.0).any() or (x[..., 1] > top).any():
+            raise SimulationError(
+                f"at step {self.step_count}: a grain left the box (y outside [-1, {top:.1f}]); "
+                "the time step may be above critical or the contacts too soft")
+
+    # ---- parameters -----------------------------------------------------------------------
+    def set_physics(self, world: int | None = None, **changes) -> None:
+        self.m.set_physics(world, **changes)
+
+    def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0)) -> None:
+        """Choose which nodes are kinematic and the velocity they move with (all worlds)."""
+        kin = np.broadcast_to(np.asarray(kinematic, np.int32), (self.m.nworld, self.m.n_nodes))
+        self.m.set_kinematic(kin)
+        self.d.drive_v.assign(np.broadcast_to(np.asarray(drive_v, np.float64), (self.m.nworld, 2)).copy())
+        nv = self.d.node_v.numpy()
+        nv[kin != 0] = np.asarray(drive_v, np.float64)
+        self.d.node_v.assign(nv)
+
+    # ---- read-back (numpy) ----------------------------------------------------------------
+    def grain_positions(self, world: int = 0) -> np.ndarray:
+        return self.d.grain_x.numpy()[world]
+
+    def grain_velocities(self, world: int = 0) -> np.ndarray:
+        return self.d.grain_v.numpy()[world]
+
+    def grain_spins(self, world: int = 0) -> np.ndarray:
+        return self.d.grain_w.numpy()[world]
+
+    def grain_forces(self, world: int = 0) -> np.ndarray:
+        """Contact force on each grain at the last step (gravity excluded), (n, 2)."""
+        return self.d.grain_f.numpy()[world]
+
+    def node_positions(self, world: int = 0) -> np.ndarray:
+        return self.d.node_x.numpy()[world]
+
+    def node_velocities(self, world: int = 0) -> np.ndarray:
+        return self.d.node_v.numpy()[world]
+
+    def take_segment_force_sum(self) -> np.ndarray:
+        """Sum over the steps since the last call of the force from grains on each segment,
+        (nworld, n_seg, 2); the accumulator is cleared."""
+        s = self.d.seg_acc.numpy().copy()
+        self.d.seg_acc.zero_()
+        return s
+
+    def take_floor_force_sum(self) -> np.ndarray:
+        """Sum over the steps since the last call of the floor's normal force, (nworld,)."""
+        s = self.d.floor_acc.numpy().copy()
+        self.d.floor_acc.zero_()
+        return s
+
+    def kinetic_energy(self, world: int = 0) -> float:
+        """Translational + rotational kinetic energy of the grains (m g d)."""
+        m = 1.0 / self.m.grain_inv_mass.numpy()[world]
+        inertia = 1.0 / self.m.grain_inv_inertia.numpy()[world]
+        v = self.grain_velocities(world)
+        w = self.grain_spins(world)
+        return float(0.5 * (m * (v**2).sum(axis=1)).sum() + 0.5 * (inertia * w**2).sum())
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Checkpoint arrays (state, plus the kinematic flags and step count)."""
+        s = self.d.state()
+        s["node_kinematic"] = self.m.node_kinematic.numpy().copy()
+        s["step_count"] = np.array([self.step_count], np.int64)
+        return s
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.d.load_state(arrays)
+        self.m.set_kinematic(arrays["node_kinematic"])
+        self.step_count = int(arrays["step_count"][0])
