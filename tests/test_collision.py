@@ -1,0 +1,90 @@
+"""Verlet lists equal brute force (periodic in x); the run continues bitwise from a saved state."""
+
+import numpy as np
+
+from simkit import make_sim, straight_fiber
+
+
+def random_bed(n, box, height, seed):
+    rng = np.random.default_rng(seed)
+    x = np.stack([rng.uniform(0, box, n), rng.uniform(0.5, height, n)], axis=1)
+    x[:10, 0] = rng.uniform(box - 0.6, box, 10)  # grains at the seam, so pairs cross it
+    x[10:20, 0] = rng.uniform(0, 0.6, 10)
+    return x, 0.5 * (1 + 0.1 * rng.uniform(-1, 1, n))
+
+
+def brute_pairs(x, r, box, skin):
+    d = x[:, None, :] - x[None, :, :]
+    d[..., 0] -= box * np.round(d[..., 0] / box)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    near = dist < r[:, None] + r[None, :] + skin
+    np.fill_diagonal(near, False)
+    return {(i, j) for i, j in zip(*np.nonzero(near))}, (np.abs(d[..., 0]) < dist) & near
+
+
+def test_neighbour_list_equals_brute_force_periodic():
+    box, skin = 12.0, 0.2
+    x, r = random_bed(150, box, 10.0, seed=3)
+    fiber = straight_fiber((11.5, 2.0), (0.3, 1.0), 12, kinematic=np.ones(13))  # crosses the seam
+    sim = make_sim(x, r, fiber=fiber, box_length=box, skin=skin, gravity=(0.0, 0.0))
+    sim.step(1)  # first step builds the lists
+    assert sim.d.overflow.numpy()[0] == 0
+    nbr, cnt = sim.d.nbr.numpy()[0], sim.d.nbr_count.numpy()[0]
+    listed = {(i, int(j)) for i in range(len(r)) for j in nbr[i, : cnt[i]]}
+    expected, _ = brute_pairs(x, r, box, skin)
+    seam = {(i, j) for i, j in expected if abs(x[i, 0] - x[j, 0]) > box / 2}
+    assert len(seam) > 0
+    assert listed == expected
+    # segment candidates: axis within r + r_f + skin, minimum image
+    nodes = fiber["node_x"]
+    cand, ccount = sim.d.seg_cand.numpy()[0], sim.d.seg_count.numpy()[0]
+    for i in range(len(r)):
+        want = set()
+        for s in range(len(nodes) - 1):
+            p0, p1 = nodes[s], nodes[s + 1]
+            seg = p1 - p0
+            dd = x[i] - p0
+            dd[0] -= box * np.round(dd[0] / box)
+            t = np.clip(dd @ seg / (seg @ seg), 0, 1)
+            if np.linalg.norm(dd - t * seg) < r[i] + 0.25 + skin:
+                want.add(s)
+        assert set(cand[i, : ccount[i]].tolist()) == want
+
+
+def test_lists_rebuilt_when_grains_move_half_skin():
+    """Grains falling under gravity trigger rebuilds; the lists stay complete throughout."""
+    box, skin = 12.0, 0.2
+    x, r = random_bed(100, box, 10.0, seed=4)
+    sim = make_sim(x, r, box_length=box, skin=skin, dt=1e-3)
+    for _ in range(10):
+        sim.step(100)
+        xs = sim.grain_positions()
+        nbr, cnt = sim.d.nbr.numpy()[0], sim.d.nbr_count.numpy()[0]
+        listed = {(i, int(j)) for i in range(len(r)) for j in nbr[i, : cnt[i]]}
+        touching, _ = brute_pairs(xs, r, box, 0.0)
+        assert touching <= listed
+    moved = np.abs(sim.grain_positions()[:, 1] - x[:, 1]).max()
+    assert moved > 5 * skin  # several rebuilds happened
+
+
+def bed_with_fiber():
+    x, r = random_bed(120, 12.0, 8.0, seed=5)
+    fiber = straight_fiber((6.0, 3.0), (0.0, 1.0), 8)
+    keep = np.ones(len(r), bool)
+    for p in fiber["node_x"]:
+        keep &= np.hypot(*(x - p).T) > r + 0.3
+    return make_sim(x[keep], r[keep], fiber=fiber, box_length=12.0, dt=2e-4)
+
+
+def test_resume_from_state_is_bitwise_identical():
+    ref = bed_with_fiber()
+    ref.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(0.5, 0.0))
+    ref.step(3000)
+    saved = ref.state()
+    ref.step(3000)
+
+    other = bed_with_fiber()
+    other.load_state(saved)
+    other.step(3000)
+    for k, v in ref.state().items():
+        assert np.array_equal(v, other.state()[k]), k

@@ -1,0 +1,143 @@
+"""Fiber model against beam theory, and the grain-fiber contact at junctions (SPEC §2, §5)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from simkit import make_sim, sphere_mass, straight_fiber
+
+E_F = 1e5  # fiber modulus of these tests
+D_F = 0.5
+I_F = math.pi * D_F**4 / 64
+A_F = math.pi * D_F**2 / 4
+
+
+def clamped_fiber(n_seg, load):
+    """Horizontal fiber clamped at nodes 0 and 1 (kinematic), a static load on the tip node,
+    one grain parked on the floor far away; gravity off, local damping for a quasi-static answer."""
+    kin = np.zeros(n_seg + 1, np.int32)
+    kin[:2] = 1
+    fiber = straight_fiber((2.0, 10.0), (1.0, 0.0), n_seg, eta_young=E_F, kinematic=kin)
+    sim = make_sim([[30.0, 0.5]], [0.5], fiber=fiber, box_length=60.0, dt=5e-4, gravity=(0.0, 0.0),
+                   local_damping=0.8)
+    ext = np.zeros((1, n_seg + 1, 2))
+    ext[0, -1] = load
+    sim.d.node_f_ext.assign(ext)
+    return sim, fiber
+
+
+def run_static(sim, max_steps=200000, tol=1e-8):
+    """Step until the nodes stop moving (max node speed below tol)."""
+    for _ in range(max_steps // 5000):
+        sim.step(5000)
+        if np.abs(sim.node_velocities()).max() < tol:
+            return
+    raise AssertionError("fiber did not reach a static state")
+
+
+def test_cantilever_tip_deflection():
+    """Tip force F on a chain clamped at its first segment: the joint at node j carries
+    M_j = F (x_N - x_j) and turns by M_j / k_b, so the tip moves F l^2 / k_b * sum_{m=1..M} m^2
+    (M free segments) -> F L^3 / (3 E I) as M grows, with relative error (1 + 1/M)(1 + 1/(2M)) - 1."""
+    n_seg = 20
+    m = n_seg - 1
+    l_f = 0.5005
+    k_b = E_F * I_F / l_f
+    force = 1e-3  # tip deflection ~1e-3 L: geometric nonlinearity ~1e-6
+    sim, fiber = clamped_fiber(n_seg, (0.0, -force))
+    run_static(sim)
+    tip = sim.node_positions()[-1] - fiber["node_x"][-1]
+    discrete = force * l_f**2 / k_b * m * (m + 1) * (2 * m + 1) / 6
+    continuum = force * (m * l_f) ** 3 / (3 * E_F * I_F)
+    assert -tip[1] == pytest.approx(discrete, rel=1e-4)
+    assert 1.0 < -tip[1] / continuum < (1 + 1 / m) * (1 + 0.5 / m) + 2e-3
+
+
+def test_axial_stiffness():
+    """Tip force along the axis: each free segment stretches F / k_a, k_a = E_f A_f / l_f."""
+    n_seg = 10
+    l_f = 0.5005
+    force = 1.0
+    sim, fiber = clamped_fiber(n_seg, (force, 0.0))
+    run_static(sim)
+    stretch = sim.node_positions()[-1, 0] - fiber["node_x"][-1, 0]
+    assert stretch == pytest.approx((n_seg - 1) * force / (E_F * A_F / l_f), rel=1e-3)
+
+
+def single_contact_force(grain_x, r, fiber):
+    """Contact force on a grain at rest against a kinematic fiber after one step (no gravity)."""
+    sim = make_sim([grain_x], [r], fiber=fiber, gravity=(0.0, 0.0), mu_fiber=0.6)
+    sim.step(1)
+    return sim, sim.grain_forces()[0]
+
+
+def bent_fiber(angle_deg):
+    """Two kinematic segments meeting at node 1 with a bend of angle_deg."""
+    l_f = 0.5005
+    a = math.radians(angle_deg)
+    p0 = np.array([5.0, 5.0])
+    p1 = p0 + (l_f, 0.0)
+    p2 = p1 + l_f * np.array([math.cos(a), math.sin(a)])
+    f = straight_fiber(p0, (1, 0), 2, kinematic=np.ones(3))
+    f["node_x"] = np.stack([p0, p1, p2])
+    return f
+
+
+def test_junction_contact_counted_once_convex_corner():
+    """A grain on the outside of a bend touches the junction node only: both segments clamp to
+    that node, yet the force must be the one contact k_n delta along the node-grain line."""
+    fiber = bent_fiber(60.0)
+    node = fiber["node_x"][1]
+    u = np.array([0.5, -math.sqrt(0.75)])  # projects beyond segment 0 and before segment 1
+    r, delta, rf = 0.5, 1e-3, 0.25
+    _, f = single_contact_force(node + (r + rf - delta) * u, r, fiber)
+    kn = 2 * 1e5 * r * rf / (r + rf)
+    np.testing.assert_allclose(f, kn * delta * u, rtol=1e-6, atol=1e-12)
+
+
+def test_junction_contact_counted_once_straight():
+    """A grain pressed onto a straight fiber just past a junction projects inside the next
+    segment and onto the end of the previous one: one contact, force k_n delta."""
+    fiber = straight_fiber((5.0, 5.0), (1, 0), 4, kinematic=np.ones(5))
+    node = fiber["node_x"][2]
+    r, delta, rf = 0.5, 1e-3, 0.25
+    sim, f = single_contact_force(node + (1e-4, r + rf - delta), r, fiber)
+    kn = 2 * 1e5 * r * rf / (r + rf)
+    np.testing.assert_allclose(f, (0.0, kn * delta), rtol=1e-6, atol=1e-12)
+    # the reaction on the nodes balances the grain force
+    np.testing.assert_allclose(sim.take_segment_force_sum()[0].sum(axis=0), -f, rtol=1e-12)
+
+
+def test_history_survives_junction_crossing():
+    """A sphere rolls without slip along a static horizontal fiber under gravity tilted by alpha:
+    the tangential spring holds F_t = (2/7) m g sin(alpha), i.e. history h = F_t / k_t, and the
+    contact point moves along the fiber. When it passes onto the next segment the history must be
+    handed over; restarting from zero would drop |h| to |v_t| dt ~ 0 for that step."""
+    mu, r, rf, alpha = 0.5, 0.5, 0.25, 0.2
+    g = (math.sin(alpha), -math.cos(alpha))
+    fiber = straight_fiber((2.0, 5.0), (1, 0), 30, kinematic=np.ones(31))
+    kn = 2 * 1e5 * r * rf / (r + rf)
+    y = 5.0 + r + rf - sphere_mass(r) * math.cos(alpha) / kn
+    sim = make_sim([[3.3, y]], [r], fiber=fiber, box_length=40.0, dt=1e-4, mu_fiber=mu, damping_ratio=0.7,
+                   gravity=g)
+    h_roll = 2 / 7 * sphere_mass(r) * math.sin(alpha) / (2 / 7 * kn)
+    # start in the rolling state (spring already at F_t), so the undamped tangential spring does not ring
+    slots = np.full((1, 1, 4), -1, np.int32)
+    slots[0, 0, 0] = 2
+    sim.d.fc_seg.assign(slots)
+    hist = np.zeros((1, 1, 4))
+    hist[0, 0, 0] = -h_roll
+    sim.d.fc_hist.assign(hist)
+    crossings = 0
+    prev_seg, prev_h = None, None
+    for _ in range(30000):  # 3 time units: the sphere rolls ~0.64 d and crosses a junction
+        sim.step(1)
+        seg = int(sim.d.fc_seg.numpy()[0, 0, 0])
+        h = float(sim.d.fc_hist.numpy()[0, 0, 0])
+        if prev_seg is not None and seg != prev_seg and seg >= 0 and prev_seg >= 0:
+            crossings += 1
+            assert abs(h) > 0.9 * abs(prev_h)
+        prev_seg, prev_h = seg, h
+    assert crossings >= 1
+    assert abs(prev_h) == pytest.approx(h_roll, rel=0.05)
