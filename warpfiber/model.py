@@ -58,7 +58,7 @@ class Scene:
     node_v: np.ndarray | None = None
     wall_y: float = math.inf  # top wall height (used when Physics.top_pressure > 0)
     wall_mass: float = 1.0
-    bed_top: float = 0.0  # highest grain top expected (sizes the binning grid)
+    bed_top: float = 0.0  # height the binning grid must cover (0: the highest grain top)
 
     @property
     def n_grains(self) -> int:
@@ -98,7 +98,8 @@ class Model:
         if self.nx < 3:
             raise ValueError(f"bed.length must be at least {3 * (2 * r_max + skin):.2f} d (3 binning cells)")
         width = self.box_lengths / self.nx
-        top = max(max(s.bed_top, float((s.grain_x[:, 1] + s.grain_radius).max()) if s.n_grains else 0.0) for s in scenes)
+        # grid height: the scene's bed_top when given (fixed for a run, so a resumed run bins alike)
+        top = max(s.bed_top if s.bed_top > 0 else float((s.grain_x[:, 1] + s.grain_radius).max()) for s in scenes)
         self.ny = int(np.ceil(1.25 * top / width.min())) + 4
         self.physics = list(physics)
         self._scenes = scenes

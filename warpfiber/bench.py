@@ -1,0 +1,114 @@
+"""`warpfiber bench`: steps/s of the engine on a reference-size bed with a dragged fiber.
+
+The bed is a triangular lattice of grains of diameter 1 (+1e-6 jitter) at pitch 1, so every
+grain has its six neighbours in contact (overlaps ~1e-6 d, forces of the order of the weight at
+depth 50): a dense, slightly denser than random, contact network. A 41-node fiber (eta = 0.1,
+paper constants) stands across the bed with its middle node dragged at v = 0.5 and the paper's
+dt = 2e-6. Contact search is included: lists are rebuilt whenever the skin test asks for it, and
+the cost of one forced rebuild is timed separately.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import warp as wp
+
+from .config import load_config
+from .scene import driven_node, fiber_nodes, make_scene, physics_from_config, remove_overlapping
+from .simulation import Simulation
+
+
+def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
+    """Triangular lattice of about n_grains unit grains filling a box of width ~aspect x height."""
+    rows = max(4, int(round(math.sqrt(n_grains / aspect / math.sqrt(0.75)))))
+    cols = max(4, int(round(n_grains / rows)))
+    rng = np.random.default_rng(seed)
+    x = np.array([[(i + 0.5 * (j % 2) + 0.25), 0.5 + j * math.sqrt(0.75)] for j in range(rows) for i in range(cols)])
+    r = 0.5 + 1e-6 * rng.uniform(0, 1, len(x))
+    return x, r, float(cols), rows * math.sqrt(0.75)
+
+
+def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> float:
+    """Seconds for `steps` steps in blocks, publishing a viewer frame between blocks when asked
+    (what the drag loop does)."""
+    from .experiment import frame
+
+    seg = np.zeros((sim.m.n_seg, 2))
+    sim.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(steps // block):
+        sim.step(block)
+        if viewer is not None and viewer.wanted():
+            viewer.publish(frame(sim, cfg, seg))
+    sim.synchronize()
+    return time.perf_counter() - t0
+
+
+def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
+          view: bool = False) -> dict:
+    """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up; with view,
+    also time them with a live viewer taking frames at its own rate."""
+    x, r, box, height = lattice_bed(n_grains)
+    depth = min(22.0, 0.45 * height)
+    cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", f"fiber.length={min(fiber_length, 0.8 * height)}",
+                             f"fiber.depth={depth}"])
+    centre = (0.25 * box, height - depth)
+    nodes = fiber_nodes(cfg, centre)
+    keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
+    scene = make_scene(cfg, x[keep], r[keep], nodes)
+    sim = Simulation(scene, physics_from_config(cfg, 2e-6), device=device)
+    kin = np.zeros(scene.n_nodes, np.int32)
+    kin[driven_node(cfg)] = 1
+    sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
+    if steps is None:
+        steps = 20000 if sim.device.startswith("cuda") else 2000
+    sim.step(2 * sim.chunk)  # compile, capture, first list build
+    sim.synchronize()
+    t0 = time.perf_counter()
+    sim.step(steps)
+    sim.synchronize()
+    seconds = time.perf_counter() - t0
+    sim.check()
+    # one forced rebuild of the lists
+    sim.d.rebuild.fill_(1)
+    sim.synchronize()
+    t1 = time.perf_counter()
+    with wp.ScopedDevice(sim.device):
+        sim.pipeline.collide()
+    sim.synchronize()
+    rebuild = time.perf_counter() - t1
+    if view:
+        from .viewer.app import serve_live
+        from .viewer.frames import FrameBuffer
+
+        block = max(sim.chunk, steps // 50)
+        plain = timed_blocks(sim, steps, block)
+        buffer = FrameBuffer()
+        buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, h=depth, L_x=box,
+                           L_y=height, d_f=cfg.fiber.diameter, steady_from=0.0, steady_to=1.0,
+                           n_grains=scene.n_grains, n_nodes=scene.n_nodes)
+        app = serve_live(buffer, host="127.0.0.1", port=0)
+        try:
+            viewed = timed_blocks(sim, steps, block, buffer, cfg)
+        finally:
+            app.stop()
+    out = {
+        "device": sim.device,
+        "device_name": wp.get_device(sim.device).name,
+        "n_grains": int(scene.n_grains),
+        "n_nodes": int(scene.n_nodes),
+        "steps": int(steps),
+        "seconds": seconds,
+        "steps_per_s": steps / seconds,
+        "grain_steps_per_s": steps * scene.n_grains / seconds,
+        "us_per_step": 1e6 * seconds / steps,
+        "rebuild_ms": 1e3 * rebuild,
+        "dt": 2e-6,
+    }
+    if view:
+        out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
+                   view_overhead=viewed / plain - 1.0)
+    return out

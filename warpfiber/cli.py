@@ -1,0 +1,179 @@
+"""The `warpfiber` command line (SPEC §4): run, view, analyze, sweep, report, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _run(args) -> int:
+    from .config import load_config
+    from .experiment import run
+
+    if args.resume:
+        cfg = None
+    else:
+        if not args.config:
+            raise SystemExit("warpfiber run: give a CONFIG file (or --resume FILE)")
+        overrides = list(args.set or [])
+        if args.device:
+            overrides.append(f"run.device={args.device}")
+        cfg = load_config(args.config, overrides)
+    viewer = app = None
+    if args.view:
+        from .viewer.app import serve_live
+        from .viewer.frames import FrameBuffer
+
+        viewer = FrameBuffer()
+        app = serve_live(viewer, host=args.host, port=args.port)
+    try:
+        summary = run(cfg, out=args.out, device=args.device, resume=args.resume, viewer=viewer)
+    finally:
+        if app is not None and not args.keep_open:
+            app.stop()
+    print(format_result(summary))
+    if app is not None and args.keep_open:
+        print(f"run finished; viewer still at {app.url} (Ctrl-C to quit)")
+        _wait_forever()
+    return 0
+
+
+def format_result(summary: dict) -> str:
+    from .analysis import format_summary
+
+    head = (f"steady drag F_d = {summary['drag_mean']:.3f} +- {summary['drag_sem']:.3f}   "
+            f"lift F_l = {summary['lift_mean']:.3f} +- {summary['lift_sem']:.3f}   (m g, "
+            f"window {summary['steady_from']:g}-{summary['steady_to']:g} d)")
+    return head + "\n" + format_summary(summary)
+
+
+def _wait_forever() -> None:
+    import time
+
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+
+
+def _view(args) -> int:
+    from .viewer.app import serve_replay
+
+    serve_replay(args.file, host=args.host, port=args.port, block=True)
+    return 0
+
+
+def _analyze(args) -> int:
+    from .analysis import analyze_file
+
+    summary = analyze_file(args.file, write=not args.no_write, steady_from=args.steady_from,
+                           steady_to=args.steady_to)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_result(summary))
+    if args.plot:
+        from .plots import plot_run
+
+        print(f"figure: {plot_run(args.file, args.plot)}")
+    return 0
+
+
+def _sweep(args) -> int:
+    from .sweep import load_sweep, run_sweep
+
+    results = run_sweep(load_sweep(args.file), dry_run=args.dry_run)
+    return 1 if any(r.get("status") == "failed" for r in results) else 0
+
+
+def _report(args) -> int:
+    from .plots import report
+
+    for path in report(args.directory, args.out or args.directory):
+        print(path)
+    return 0
+
+
+def _bench(args) -> int:
+    from .bench import bench
+
+    result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>18}: {v:.4g}" if isinstance(v, float) else f"{k:>18}: {v}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="warpfiber", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="prepare and drag one run from a TOML config")
+    r.add_argument("config", nargs="?", help="TOML config (see configs/)")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a config key (repeatable)")
+    r.add_argument("--out", help="HDF5 output file (default: run.out or <run.name>.h5)")
+    r.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N" (overrides run.device)')
+    r.add_argument("--resume", metavar="FILE", help="continue a killed run from its last checkpoint")
+    r.add_argument("--view", action="store_true", help="serve the live browser viewer while running")
+    r.add_argument("--host", default="127.0.0.1", help="viewer host (default 127.0.0.1)")
+    r.add_argument("--port", type=int, default=8080, help="viewer port (default 8080, next free if busy)")
+    r.add_argument("--keep-open", action="store_true", help="keep the viewer running after the run ends")
+    r.set_defaults(func=_run)
+
+    v = sub.add_parser("view", help="replay a recorded run in the browser")
+    v.add_argument("file")
+    v.add_argument("--host", default="127.0.0.1")
+    v.add_argument("--port", type=int, default=8080)
+    v.set_defaults(func=_view)
+
+    a = sub.add_parser("analyze", help="steady-state summary of a run file (also stored in /summary)")
+    a.add_argument("file")
+    a.add_argument("--steady-from", type=float, help="window start, d (default: drag.steady_from)")
+    a.add_argument("--steady-to", type=float, help="window end, d (default: drag.distance)")
+    a.add_argument("--no-write", action="store_true", help="do not store the summary in the file")
+    a.add_argument("--json", action="store_true", help="print the summary as JSON")
+    a.add_argument("--plot", metavar="PNG", help="also draw the run's figure (forces, shapes, local forces)")
+    a.set_defaults(func=_analyze)
+
+    s = sub.add_parser("sweep", help="run many configs from a sweep file")
+    s.add_argument("file")
+    s.add_argument("--dry-run", action="store_true", help="list the runs without running them")
+    s.set_defaults(func=_sweep)
+
+    rp = sub.add_parser("report", help="the paper's figures from a directory of runs")
+    rp.add_argument("directory")
+    rp.add_argument("--out", help="output directory (default: the run directory)")
+    rp.set_defaults(func=_report)
+
+    b = sub.add_parser("bench", help="engine speed on a reference-size bed")
+    b.add_argument("--device", default="auto")
+    b.add_argument("--grains", type=int, default=10000)
+    b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
+    b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.set_defaults(func=_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    from .config import ConfigError
+    from .recorder import RecorderError
+    from .simulation import SimulationError
+
+    try:
+        return args.func(args)
+    except (ConfigError, SimulationError, RecorderError, ValueError, FileNotFoundError) as e:
+        print(f"warpfiber {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"warpfiber {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

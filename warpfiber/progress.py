@@ -1,0 +1,50 @@
+"""Progress lines on stderr for long work (preparation, drag): throttled, one line rewritten in
+place on a terminal, plain lines otherwise (logs, CI)."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+class Progress:
+    """Throttled status line: `update` shows at most one line per `every` seconds, `note` always."""
+
+    def __init__(self, stream=None, every: float = 2.0, enabled: bool = True):
+        self.stream = stream or sys.stderr
+        self.every = every
+        self.enabled = enabled
+        self._last = 0.0
+        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._open = False
+
+    def update(self, line: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self._last < self.every):
+            return
+        self._last = now
+        if self._tty:
+            self.stream.write("\r\033[K" + line)
+            self._open = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def note(self, line: str) -> None:
+        if not self.enabled:
+            return
+        if self._open:
+            self.stream.write("\n")
+            self._open = False
+        self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def eta_text(seconds: float) -> str:
+    """Human-readable duration (ETA)."""
+    if seconds != seconds or seconds == float("inf"):
+        return "?"
+    seconds = int(seconds)
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
