@@ -1,0 +1,133 @@
+"""Experiments end to end on the CPU: bed cache, kill and resume, instability, the quick demo."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from warpfiber import prepare
+from warpfiber.config import load_config
+from warpfiber.experiment import run
+from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
+from warpfiber.simulation import Simulation, SimulationError
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "run.name=tiny", "run.device=cpu", "bed.length=16", "bed.height=8", "fiber.length=3.5", "fiber.depth=4",
+    "fiber.eta=0.3", "contact.young=1e5", "drag.distance=1.0", "drag.steady_from=0.5", "time.dt=auto",
+    "output.sample_every=0.05", "output.snapshot_every=0.25", "output.checkpoint_every=0.25",
+]
+
+
+@pytest.fixture(autouse=True)
+def bed_cache(tmp_path_factory, monkeypatch):
+    """One bed cache for the whole module (the tiny bed is prepared once)."""
+    cache = tmp_path_factory.getbasetemp() / "beds"
+    monkeypatch.setenv("WARPFIBER_CACHE", str(cache))
+    return cache
+
+
+def series(path):
+    with h5py.File(path, "r") as f:
+        return {k: f[k][()] for k in ("series/drag", "series/lift", "series/displacement", "fiber/nodes",
+                                      "fiber/segment_force", "bed/positions")}
+
+
+def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
+    cfg = load_config(None, TINY)
+    run(cfg, out=str(tmp_path / "a.h5"), progress=False)
+    calls = []
+    real = prepare.relax
+    monkeypatch.setattr(prepare, "relax", lambda sim, cfg, label, *a, **k: calls.append(label) or real(sim, cfg, label, *a, **k))
+    bed = prepare.prepare_bed(cfg.replace(**{"fiber.eta": 1.0}), "cpu")
+    assert bed.cached and calls == []
+    assert 0.7 < bed.phi < 0.9
+    # another bed section is a cache miss
+    assert not (prepare.cache_dir() / f"bed-{cfg.replace(**{'bed.height': 9.0}).bed_key()}.npz").exists()
+
+
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
+    cfg = load_config(None, TINY)
+    ref = tmp_path / "ref.h5"
+    run(cfg, out=str(ref), progress=False)  # also prepares the bed the child will load from the cache
+    killed = tmp_path / "killed.h5"
+    code = ("import sys; from warpfiber.config import load_config; from warpfiber.experiment import run; "
+            f"run(load_config(None, {TINY!r}), out={str(killed)!r}, progress=False)")
+    child = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            arrays, scalars = read_checkpoint(killed)
+            if scalars["sample"] >= 5:
+                break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    # the killed file is readable and holds the rows written so far
+    with h5py.File(killed, "r", libver="latest", swmr=True) as f:
+        assert 0 < f["series/drag"].shape[0] <= f["fiber/nodes"].shape[0] + 1
+    assert read_status(killed)[0] != STATUS_FINISHED
+    run(None, resume=str(killed), progress=False)
+    assert read_status(killed)[0] == STATUS_FINISHED
+    a, b = series(ref), series(killed)
+    for k in a:
+        assert a[k].shape == b[k].shape, k
+        assert np.array_equal(a[k], b[k]), k  # bitwise on the CPU
+
+
+def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):
+    """A NaN appearing in the drag stops the run with a message naming step, displacement and
+    time step; the file is marked failed and keeps every sample so far."""
+    import warpfiber.experiment as experiment
+
+    cfg = load_config(None, TINY)
+    out = tmp_path / "bad.h5"
+    drag_checks = {"n": -1}  # counting starts once preparation is done
+    real_prepare, real_check = experiment.prepare_run, Simulation.check
+
+    def prepared(*a, **k):
+        p = real_prepare(*a, **k)
+        drag_checks["n"] = 0
+        return p
+
+    def check(self):
+        if drag_checks["n"] >= 0:
+            drag_checks["n"] += 1
+            if drag_checks["n"] == 5:
+                x = self.d.grain_x.numpy().copy()
+                x[0, 0, 0] = np.nan
+                self.d.grain_x.assign(x)
+        real_check(self)
+
+    monkeypatch.setattr(experiment, "prepare_run", prepared)
+    monkeypatch.setattr(Simulation, "check", check)
+    with pytest.raises(SimulationError, match=r"NaN.*displacement .* d; dt = .*critical step"):
+        run(cfg, out=str(out), progress=False)
+    status, message = read_status(out)
+    assert status == STATUS_FAILED and "NaN" in message
+    with h5py.File(out, "r") as f:
+        assert f["series/drag"].shape[0] == 4
+
+
+def test_dt_above_critical_is_refused():
+    cfg = load_config(None, TINY + ["time.dt=0.01"])
+    with pytest.raises(ValueError, match=r"time\.dt: 0\.01 is above the critical time step"):
+        run(cfg, out="never.h5", progress=False)
+    assert not Path("never.h5").exists()
+
+
+def test_quick_demo_drag_and_lift_positive(tmp_path):
+    """The README demo: steady drag and lift are positive beyond two standard errors."""
+    cfg = load_config(ROOT / "configs" / "quick.toml")
+    s = run(cfg, out=str(tmp_path / "quick.h5"), progress=False)
+    assert s["drag_mean"] > 2 * s["drag_sem"] > 0
+    assert s["lift_mean"] > 2 * s["lift_sem"] > 0
+    assert s["n_samples"] >= 80
