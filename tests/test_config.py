@@ -150,8 +150,8 @@ def test_bed_key():
     assert len(k) == 16 and int(k, 16) >= 0
     assert c.replace(**{"bed.height": 60}).bed_key() != k
     assert c.replace(**{"run.seed": 1}).bed_key() != k
-    assert c.replace(**{"time.dt": "auto"}).bed_key() != k
-    for change in [{"fiber.eta": 1.0}, {"drag.velocity": 1.0}, {"run.name": "other"},
+    assert c.replace(**{"time.safety": 0.2}).bed_key() != k  # the preparation step is safety x critical
+    for change in [{"time.dt": "auto"}, {"time.dt": 2e-5}, {"fiber.eta": 1.0}, {"drag.velocity": 1.0}, {"run.name": "other"},
                    {"output.sample_every": 0.1}, {"run.device": "cpu"}]:
         assert c.replace(**change).bed_key() == k
 

@@ -399,7 +399,7 @@ class Config:
         d = self._explicit()
         payload = {"version": BED_KEY_VERSION, "bed": d["bed"], "contact": d["contact"],
                    "gravity": d["gravity"], "prep": d["prep"], "seed": self.run.seed,
-                   "dt": self.time.dt, "safety": self.time.safety}
+                   "safety": self.time.safety}  # preparation steps at safety x the grain critical step
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
