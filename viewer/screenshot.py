@@ -1,0 +1,44 @@
+"""Screenshot of a running viewer in headless Chromium (Playwright), for tests and docs."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+CHROMIUM = os.environ.get("WARPFIBER_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+# software WebGL makes viser show a notice; keep it out of the pictures
+HIDE_NOTICES = ".mantine-Notifications-root { display: none !important; }"
+
+
+def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, height: int = 900) -> dict:
+    """Open `url`, wait for the 3D canvas and then `wait_s` seconds, save a PNG of the page.
+
+    Returns {"text": visible page text, "canvas": (x, y, w, h) of the 3D canvas in the PNG}.
+    Raises RuntimeError when Chromium or Playwright is missing.
+    """
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as e:
+        raise RuntimeError("screenshot needs Playwright: pip install playwright") from e
+    if not Path(CHROMIUM).exists():
+        raise RuntimeError(f"no Chromium at {CHROMIUM}: apt-get install -y chromium (or set WARPFIBER_CHROMIUM)")
+    Path(out_png).parent.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(url)
+            canvas = page.wait_for_selector("canvas[data-engine]", timeout=30_000)
+            page.add_style_tag(content=HIDE_NOTICES)
+            time.sleep(wait_s)
+            box = canvas.bounding_box()
+            page.screenshot(path=str(out_png))
+            text = page.inner_text("body")
+        finally:
+            browser.close()
+    return {"text": text, "canvas": (box["x"], box["y"], box["width"], box["height"])}
