@@ -18,15 +18,15 @@ pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA devi
 def dragged_bed(device):
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
-    x[:, 0] += rng.uniform(-0.02, 0.02, len(x))  # break the lattice symmetry: varied contacts
-    r = 0.48 + 0.02 * rng.uniform(0, 1, len(x))
-    cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", "fiber.length=10.5", "fiber.depth=8",
+    x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
+    r = 0.5 + 1e-4 * rng.uniform(0, 1, len(x))
+    cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", "fiber.length=10.5", "fiber.depth=8", "fiber.angle=60",
                              "contact.young=1e6"])
     nodes = fiber_nodes(cfg, (0.3 * box, height - 8))
-    keep = remove_overlapping(x, r, nodes, 0.25, box)
+    keep = remove_overlapping(x, r, nodes, 0.24, box)  # leave grains pressed 0.01 d into the fiber
     sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes), physics_from_config(cfg, 2e-5), device=device,
                      chunk=100)
-    sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(0.5, 0.0))
+    sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
 
@@ -45,6 +45,7 @@ def test_cpu_and_cuda_agree_on_a_short_run():
     fc, fg = cpu.grain_forces(), gpu.grain_forces()
     scale = np.abs(fc).max()
     assert np.abs(fc - fg).max() < 1e-6 * scale
+    assert (cpu.d.fc_seg.numpy() >= 0).sum() > 5  # grains touch the fiber
     sc, sg = cpu.take_segment_force_sum(), gpu.take_segment_force_sum()
     assert np.abs(sc - sg).max() < 1e-6 * np.abs(sc).max()
     assert cpu.step_count == gpu.step_count == 2000

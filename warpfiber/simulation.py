@@ -11,6 +11,7 @@ import numpy as np
 import warp as wp
 
 from .forward import Pipeline
+from .kernels import collision, contact, fiber, integrate
 from .kernels.common import OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS
 from .model import Data, Model, Physics, Scene
 
@@ -55,8 +56,8 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
         with wp.ScopedDevice(self.device):
-            self.pipeline.collide()  # load every module and build the lists before capture
-            wp.synchronize_device()
+            for module in (collision, contact, fiber, integrate):
+                wp.load_module(module, device=self.device)
             with wp.ScopedCapture() as cap:
                 for _ in range(self.chunk):
                     self.pipeline.step()
