@@ -1,0 +1,359 @@
+"""Tests for warpfiber.sweep with a fake runner (h5py only, no Warp)."""
+import csv
+import glob
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpfiber.config import ConfigError, load_config
+from warpfiber.recorder import (STATUS_FINISHED, STATUS_RUNNING, Recorder, read_status,
+                                write_summary)
+from warpfiber import sweep as sweep_mod
+from warpfiber.sweep import SweepError, exit_code, load_sweep, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- fake runner
+def _create(path, cfg):
+    return Recorder.create(path, attrs={"config": cfg.to_toml(), "device": "cpu", "dt": 1e-3,
+                                        "phi": 0.8, "rho": 1.5, "chi": 1.0},
+                           radii=np.full(4, 0.5), n_nodes=3, n_segments=2,
+                           checkpoint_template={"x": ((2,), np.float64)},
+                           checkpoint_scalars=["step"])
+
+
+def _sample(rec, i):
+    rec.append_sample(0.1 * i, 0.05 * i, 1.0, 0.5, np.zeros((3, 2)), np.zeros((2, 2)))
+
+
+def write_unfinished(path, cfg):
+    """A run file as a killed run leaves it: a checkpoint, status running."""
+    with _create(path, cfg) as rec:
+        _sample(rec, 0)
+        rec.write_checkpoint({"x": np.zeros(2)}, {"step": 1.0})
+
+
+def fake_summary(cfg):
+    return {"drag_mean": 10 * cfg.fiber.eta, "drag_sem": 0.1, "lift_mean": cfg.fiber.length,
+            "lift_sem": 0.2, "lambda": 1.5, "Rg": 2.5, "chi": cfg.fiber.eta, "Cd": 3.8,
+            "Cl": 2.0, "drag_std": 1.0}
+
+
+def fake_run(cfg, *, out=None, device=None, resume=None, progress=True, viewer=None):
+    """Stands in for warpfiber.experiment.run. Behaviour by fiber.eta: 7 fails, 9 kills the
+    process, 3 cannot resume. Env FAKE_PREP / FAKE_DRAG: seconds to "prepare" a bed missing from
+    $WARPFIBER_CACHE (then written there) and to "drag". Appends a JSON line to <out>.log."""
+    path = Path(resume or out or cfg.out_path)
+    t0 = time.time()
+    bed = Path(os.environ["WARPFIBER_CACHE"]) / f"bed-{cfg.bed_key()}.npz"
+    prepared = not bed.exists()
+    if prepared:
+        time.sleep(float(os.environ.get("FAKE_PREP", 0)))
+        bed.write_bytes(b"bed")
+    t_bed = time.time()
+    time.sleep(float(os.environ.get("FAKE_DRAG", 0)))
+    with open(path.with_suffix(".log"), "a") as fh:
+        fh.write(json.dumps({"mode": "resume" if resume else "fresh", "device": device,
+                             "cfg_device": cfg.run.device, "pid": os.getpid(),
+                             "cache": os.environ.get("WARP_CACHE_PATH"), "prepared": prepared,
+                             "t0": t0, "t_bed": t_bed, "t1": time.time()}) + "\n")
+    eta = cfg.fiber.eta
+    if eta == 9.0:
+        os._exit(3)
+    if eta == 7.0:
+        raise RuntimeError("boom")
+    if resume and eta == 3.0:
+        raise RuntimeError("no checkpoint")
+    rec = Recorder.resume(path)[0] if resume else _create(path, cfg)
+    with rec:
+        _sample(rec, rec.n_samples)
+        rec.mark_finished()
+    summary = fake_summary(cfg)
+    write_summary(path, summary)
+    return summary
+
+
+def calls(path):
+    p = Path(path).with_suffix(".log")
+    return [json.loads(line) for line in p.read_text().splitlines()] if p.exists() else []
+
+
+def sweep_file(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "beds"))
+    (tmp_path / "beds").mkdir()
+    return tmp_path
+
+
+# ----------------------------------------------------------------------------- loading
+def test_grid_and_cases_expansion_and_naming(in_tmp):
+    (in_tmp / "base.toml").write_text('[drag]\nvelocity = 0.25\n')
+    p = sweep_file(in_tmp, '''
+[sweep]
+name = "demo"
+base = "base.toml"
+out_dir = "runs/demo"
+[set.drag]
+distance = 50
+[grid]
+"fiber.eta" = [1e-3, 0.1]
+"fiber.length" = [7.5, 20.5]
+[[case]]
+"fiber.kind" = "disk"
+"fiber.disk_diameter" = [2, 4]
+[[case]]
+"fiber.eta" = 1e-3
+"drag.distance" = 45
+''')
+    s = load_sweep(p)
+    names = [n for n, _, _ in s.runs]
+    assert names == ["eta=0.001,length=7.5", "eta=0.001,length=20.5", "eta=0.1,length=7.5",
+                     "eta=0.1,length=20.5", "kind=disk,disk_diameter=2",
+                     "kind=disk,disk_diameter=4", "eta=0.001,distance=45"]
+    assert s.varied == ["fiber.eta", "fiber.length", "fiber.kind", "fiber.disk_diameter",
+                        "drag.distance"]
+    assert s.out_dir == Path("runs/demo") and s.workers == 1 and s.devices is None
+    for name, cfg, out in s.runs:
+        assert out == Path("runs/demo") / f"{name}.h5"
+        assert cfg.run.name == name and cfg.run.out == str(out)
+        assert cfg.drag.velocity == 0.25                       # from base, relative to file
+    cfgs = [c for _, c, _ in s.runs]
+    assert [c.drag.distance for c in cfgs] == [50.0] * 6 + [45.0]   # a case overrides [set]
+    assert (cfgs[2].fiber.eta, cfgs[2].fiber.length) == (0.1, 7.5)
+    assert cfgs[5].fiber.kind == "disk" and cfgs[5].fiber.disk_diameter == 4.0
+
+
+def test_name_collisions_and_defaults(in_tmp):
+    p = sweep_file(in_tmp, '''
+[[case]]
+"contact.friction" = 0.2
+"fiber.friction" = 0.2
+[[case]]
+"contact.friction" = 0.2
+"fiber.friction" = 0.2
+[[case]]
+''', name="fric.toml")
+    s = load_sweep(p)
+    assert [n for n, _, _ in s.runs] == ["contact.friction=0.2,fiber.friction=0.2",
+                                         "contact.friction=0.2,fiber.friction=0.2-2", "base"]
+    assert s.name == "fric" and s.out_dir == Path("runs/fric")
+    single = load_sweep(sweep_file(in_tmp, '[sweep]\nname = "one"\n[set]\n"fiber.eta" = 1\n'))
+    assert [(n, c.fiber.eta) for n, c, _ in single.runs] == [("one", 1.0)]
+
+
+@pytest.mark.parametrize("text, where, key", [
+    ('[grid]\n"fiber.eta" = [0.1]\n"fiber.etaa" = [1, 2]\n', "[grid]", "fiber.etaa"),
+    ('[[case]]\n"fiber.eta" = 0.1\n[[case]]\n"fiber.eta" = -1\n', "[[case]] 2", "fiber.eta"),
+    ('[grid]\n"fiber.length" = [20.5, 60.5]\n', "[grid] (fiber.length=60.5)", "fiber.depth"),
+    ('[set]\n"drag.velocity" = "fast"\n', "[set]", "drag.velocity"),
+    ('[set]\n"run.out" = "x.h5"\n', "[set]", "run.out"),
+    ('[grid]\n"fiber.eta" = 0.1\n', "[grid]", "fiber.eta"),
+    ('[grid]\n"fiber.eta" = []\n', "[grid]", "fiber.eta"),
+    ('[sweep]\nworkers = 0\n', "", "sweep.workers"),
+    ('[sweep]\nworker = 2\n', "", "sweep.worker"),
+    ('[sweep]\ndevices = ["gpu"]\n', "", "sweep.devices"),
+    ('[sweep]\nscheduler = "tcp://x:1"\n', "", "sweep.scheduler"),
+    ('[cases]\n', "", "cases"),
+])
+def test_validation_names_file_case_and_key(in_tmp, text, where, key):
+    p = sweep_file(in_tmp, text)
+    with pytest.raises(SweepError) as e:
+        load_sweep(p)
+    assert isinstance(e.value, ConfigError) and e.value.key == key
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: {where}") and f": {key}: " in msg, msg
+
+
+def test_bad_base_and_toml(in_tmp):
+    (in_tmp / "bad.toml").write_text('[fiber]\neta = "x"\n')
+    with pytest.raises(SweepError, match=r"base bad.toml: .*fiber\.eta"):
+        load_sweep(sweep_file(in_tmp, '[sweep]\nbase = "bad.toml"\n'))
+    with pytest.raises(SweepError, match="cannot read sweep file"):
+        load_sweep(sweep_file(in_tmp, "[sweep\n"))
+
+
+# ----------------------------------------------------------------------------- running
+def test_skip_resume_fallback_and_failure(in_tmp, capsys):
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nname = "r"\n[grid]\n'
+                                      '"fiber.eta" = [0.1, 1.0, 3.0, 7.0, 2.0]\n'))
+    runs = {n: (c, o) for n, c, o in s.runs}
+    s.out_dir.mkdir(parents=True)
+    fake_run(runs["eta=0.1"][0], out=str(runs["eta=0.1"][1]))          # finished before
+    write_unfinished(runs["eta=1"][1], runs["eta=1"][0])               # killed before
+    write_unfinished(runs["eta=3"][1], runs["eta=3"][0])
+    res = run_sweep(s, runner=fake_run)
+    by = {r["name"]: r for r in res}
+    assert [r["name"] for r in res] == [n for n, _, _ in s.runs]
+    assert by["eta=0.1"]["status"] == "skipped" and by["eta=0.1"]["summary"]["drag_mean"] == 1.0
+    assert [c["mode"] for c in calls(runs["eta=0.1"][1])] == ["fresh"]   # not run again
+    assert by["eta=1"]["status"] == "resumed"
+    assert [c["mode"] for c in calls(runs["eta=1"][1])] == ["resume"]
+    assert by["eta=3"]["status"] == "finished" and "resume failed" in by["eta=3"]["note"]
+    assert [c["mode"] for c in calls(runs["eta=3"][1])] == ["resume", "fresh"]
+    assert by["eta=7"]["status"] == "failed" and by["eta=7"]["error"] == "RuntimeError: boom"
+    assert by["eta=2"]["status"] == "finished"                          # ran after the failure
+    assert by["eta=2"]["summary"]["drag_mean"] == 20.0
+    for n in ("eta=0.1", "eta=1", "eta=3", "eta=2"):
+        assert read_status(runs[n][1])[0] == STATUS_FINISHED
+    assert exit_code(res) == 1
+    out = capsys.readouterr().out
+    assert "[5/5]" in out and "ETA" in out and "FAILED eta=7: RuntimeError: boom" in out
+
+    rows = list(csv.DictReader(open(s.out_dir / "sweep.csv")))
+    assert [r["name"] for r in rows] == [r["name"] for r in res]
+    assert list(rows[0])[:3] == ["name", "fiber.eta", "status"]
+    assert {"drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", "Rg", "chi", "Cd",
+            "Cl", "out", "error"} <= set(rows[0])
+    row = {r["name"]: r for r in rows}
+    assert row["eta=2"]["fiber.eta"] == "2" and float(row["eta=2"]["drag_mean"]) == 20.0
+    assert float(row["eta=2"]["Cl"]) == 2.0 and row["eta=2"]["status"] == "finished"
+    assert row["eta=7"]["drag_mean"] == "" and row["eta=7"]["error"] == "RuntimeError: boom"
+
+    res2 = run_sweep(s, runner=fake_run, progress=False)               # rerun: only eta=7 again
+    assert [r["status"] for r in res2] == ["skipped"] * 3 + ["failed", "skipped"]
+    assert exit_code([r for r in res2 if r["name"] != "eta=7"]) == 0
+
+
+def test_existing_file_with_other_config_is_not_touched(in_tmp):
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1]\n'))
+    name, cfg, out = s.runs[0]
+    out.parent.mkdir(parents=True)
+    fake_run(cfg.replace(**{"drag.velocity": 0.3}), out=str(out))
+    before = out.read_bytes()
+    res = run_sweep(s, runner=fake_run, progress=False)
+    assert res[0]["status"] == "failed" and "drag.velocity" in res[0]["error"]
+    assert out.read_bytes() == before and len(calls(out)) == 1
+
+
+def test_dry_run_runs_nothing(in_tmp, capsys):
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0]\n'))
+    res = run_sweep(s, dry_run=True, runner=fake_run)
+    assert [r["status"] for r in res] == ["new", "new"] and not s.out_dir.exists()
+    out = capsys.readouterr().out
+    assert all(str(o) in out for _, _, o in s.runs)
+    s.out_dir.mkdir(parents=True)
+    fake_run(s.runs[0][1], out=str(s.runs[0][2]))
+    write_unfinished(s.runs[1][2], s.runs[1][1])
+    res = run_sweep(s, dry_run=True, runner=fake_run)
+    assert [r["status"] for r in res] == ["skip", "resume"]
+    assert read_status(s.runs[1][2])[0] == STATUS_RUNNING and not calls(s.runs[1][2])
+    assert not (s.out_dir / "sweep.csv").exists()
+
+
+def test_spawned_workers(in_tmp):
+    s = load_sweep(sweep_file(in_tmp, '''
+[sweep]
+workers = 2
+devices = ["cpu", "cuda:0"]
+[grid]
+"fiber.eta" = [0.1, 1.0, 2.0, 7.0, 9.0]
+'''))
+    res = run_sweep(s, runner=fake_run, progress=False)
+    by = {r["name"]: r for r in res}
+    for n in ("eta=0.1", "eta=1", "eta=2"):
+        assert by[n]["status"] == "finished" and by[n]["summary"]["chi"] == float(n[4:])
+    assert by["eta=7"]["status"] == "failed" and "boom" in by["eta=7"]["error"]
+    assert by["eta=9"]["status"] == "failed" and "died" in by["eta=9"]["error"]
+    log = [c for _, _, o in s.runs for c in calls(o)]
+    assert len(log) == 5 and all(c["pid"] != os.getpid() for c in log)
+    for c in log:                       # each worker: its own cache and device
+        k = {"cpu": 0, "cuda:0": 1}[c["device"]]
+        assert c["cfg_device"] == c["device"]
+        assert c["cache"] == str(in_tmp / "cache" / "warpfiber" / f"warp-worker-{k}")
+    assert {c["device"] for c in log} == {"cpu", "cuda:0"}
+    assert "WARP_CACHE_PATH" not in os.environ or os.environ["WARP_CACHE_PATH"] not in \
+        {c["cache"] for c in log}
+    assert len(list(csv.DictReader(open(s.out_dir / "sweep.csv")))) == 5
+
+
+def test_workers_prepare_each_bed_once(in_tmp, monkeypatch):
+    monkeypatch.setenv("FAKE_PREP", "0.3")
+    monkeypatch.setenv("FAKE_DRAG", "1.5")
+    monkeypatch.setattr(sweep_mod, "POLL_SECONDS", 0.05)
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nworkers = 2\n[grid]\n"fiber.eta" = [0.1, 1, 2]\n'))
+    res = run_sweep(s, runner=fake_run, progress=False)
+    assert [r["status"] for r in res] == ["finished"] * 3
+    a, b, c = (calls(o)[0] for _, _, o in s.runs)
+    assert [a["prepared"], b["prepared"], c["prepared"]] == [True, False, False]
+    assert b["t0"] >= a["t_bed"] and b["t0"] < a["t1"]    # waited for the bed, then in parallel
+    monkeypatch.setenv("FAKE_PREP", "1.5")
+    monkeypatch.setenv("FAKE_DRAG", "0")
+    s2 = load_sweep(sweep_file(in_tmp, '[sweep]\nworkers = 2\n[grid]\n"run.seed" = [1, 2]\n'))
+    a, b = (calls(o)[0] for o in [r["out"] for r in run_sweep(s2, runner=fake_run,
+                                                                 progress=False)])
+    assert a["prepared"] and b["prepared"] and b["t0"] < a["t1"]   # two beds: no waiting
+
+
+def test_dask_missing_is_a_clear_error(in_tmp, monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask", None)
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nscheduler = "dask://localhost:8786"\n'))
+    assert run_sweep(s, dry_run=True, runner=fake_run, progress=False)[0]["status"] == "new"
+    with pytest.raises(SweepError, match="dask.distributed"):
+        run_sweep(s, runner=fake_run, progress=False)
+    assert not calls(s.runs[0][2])
+
+
+def test_dask_scheduler(in_tmp):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, processes=False, protocol="tcp",
+                                   dashboard_address=None) as cl:
+        addr = cl.scheduler_address.replace("tcp://", "dask://")
+        s = load_sweep(sweep_file(in_tmp, f'[sweep]\nscheduler = "{addr}"\n'
+                                          f'[grid]\n"fiber.eta" = [0.1, 7.0]\n'))
+        res = run_sweep(s, runner=fake_run, progress=False)
+    assert [r["status"] for r in res] == ["finished", "failed"]
+    assert Path(res[0]["out"]).is_absolute() and read_status(res[0]["out"])[0] == STATUS_FINISHED
+
+
+# ----------------------------------------------------------------------------- shipped files
+CONFIGS = sorted(glob.glob(str(ROOT / "configs" / "*.toml")))
+SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: Path(p).name)
+def test_config_files_load(path):
+    load_config(path)
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: Path(p).name)
+def test_sweep_files_load(path):
+    s = load_sweep(path)
+    assert s.runs and len({o for _, _, o in s.runs}) == len(s.runs)
+
+
+def test_paper_sweeps_cover_the_experiments():
+    assert len(CONFIGS) >= 9 and len(SWEEPS) >= 6
+    sw = {Path(p).stem: load_sweep(p) for p in SWEEPS}
+    main = [c for _, c, _ in sw["fig2_fig4_eta_length"].runs]
+    assert {c.fiber.eta for c in main} == {1e-3, 1e-2, 1e-1, 1.0, 10.0}
+    assert min(c.fiber.length for c in main) == 7.5 and max(c.fiber.length for c in main) == 30.5
+    angles = [c.fiber.angle for _, c, _ in sw["figA1_rigid_angle"].runs]
+    assert angles == [float(a) for a in range(0, 181, 15)]
+    assert all(c.fiber.rigid for _, c, _ in sw["figA1_rigid_angle"].runs)
+    rl = [c for _, c, _ in sw["figA2_rigid_length"].runs]
+    assert all(c.fiber.rigid and c.fiber.angle == 0 for c in rl)
+    assert any(c.fiber.friction == 0 for c in rl) and any(c.fiber.friction == 0.6 for c in rl)
+    assert {c.contact.friction for _, c, _ in sw["fig2b_friction"].runs} == {0.1, 0.2, 0.4, 0.6}
+    assert all(c.fiber.kind == "disk" for _, c, _ in sw["fig2b_disks"].runs)
+    ins = [c for _, c, _ in sw["fig2_insets"].runs]
+    p_top = sorted(c.bed.top_pressure for c in ins if c.bed.top_pressure > 0)
+    assert p_top[0] == pytest.approx(30 * 0.81 * 6 / np.pi, abs=0.01)
+    assert p_top[-1] == pytest.approx(75 * 0.81 * 6 / np.pi, abs=0.01)
+    assert any(c.fiber.depth == 47 and c.bed.height == 75 for c in ins)
+    assert any(c.gravity.g == 2 for c in ins)
+    assert {c.drag.velocity for c in ins} >= {0.1, 1.0}

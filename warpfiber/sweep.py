@@ -1,0 +1,577 @@
+"""Parameter sweeps: many runs from one sweep file (``warpfiber sweep SWEEP.toml``).
+
+A sweep file names a base config, fixed overrides, a grid and explicit cases::
+
+    [sweep]
+    name = "fig4-lambda-chi"
+    base = "reference.toml"        # relative to the sweep file; optional (default: paper reference)
+    out_dir = "runs/fig4"          # relative to the current directory (default: runs/<name>)
+    workers = 1                    # local worker processes (spawned, one fresh process per run)
+    devices = ["cuda:0", "cuda:1"] # cycled over the workers; optional (default: each run's run.device)
+    scheduler = ""                 # "" = local; "dask://HOST:PORT" = a dask.distributed scheduler
+
+    [set]                          # overrides for every run
+    "drag.distance" = 60
+
+    [grid]                         # cartesian product of the listed values
+    "fiber.eta" = [1e-3, 1e-2, 1e-1, 1, 10]
+    "fiber.length" = [7.5, 20.5, 30.5]
+
+    [[case]]                       # explicit cases, appended after the grid
+    "fiber.kind" = "disk"
+    "fiber.disk_diameter" = [2, 4, 8]   # a list inside a case expands that case (product)
+
+Keys are ``"section.key"`` (quoted) or nested tables (``[set.drag]``). A case's keys override
+``[set]``. ``run.name`` and ``run.out`` are set by the sweep: each run is named from its varied
+values (``eta=0.001,length=7.5``) and writes ``<out_dir>/<name>.h5``. Every run's Config is
+built and validated by :func:`load_sweep`, before anything runs.
+
+:func:`run_sweep` skips runs whose file is finished, resumes unfinished ones (a fresh run if
+the resume fails), records a failing run and goes on, prints a progress line per run, and
+writes ``<out_dir>/sweep.csv``. A file that exists with a different config is never touched
+(the run fails with a message). Each local worker process gets its own Warp kernel cache
+(``WARP_CACHE_PATH`` = ``~/.cache/warpfiber/warp-worker-<k>``). Runs that share a prepared bed
+that is not cached yet wait until the first of them has prepared it, so each bed is prepared
+once. With dask, the out paths (made absolute) and the bed cache (``$WARPFIBER_CACHE``) must be
+on a file system that the dask workers share.
+"""
+from __future__ import annotations
+
+import csv
+import importlib
+import itertools
+import math
+import multiprocessing as mp
+import multiprocessing.connection
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .config import Config, ConfigError, load_config, tomllib
+
+__all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
+           "CSV_SUMMARY_KEYS"]
+
+CSV_SUMMARY_KEYS = ("drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", "Rg", "chi",
+                    "Cd", "Cl")
+_SWEEP_KEYS = ("name", "base", "out_dir", "workers", "devices", "scheduler")
+_TABLES = ("sweep", "set", "grid", "case")
+_RESERVED = ("run.name", "run.out")
+POLL_SECONDS = 2.0   # how often a run held back for its bed checks the bed cache
+
+
+class SweepError(ConfigError):
+    """Invalid sweep file; str() names the file, the part (``[grid]``, ``[[case]] 2``) and the key."""
+
+
+def _err(path, where: str, key: str, message: str) -> SweepError:
+    return SweepError(key, message, label=f"{path}: {where}: {key}" if where else f"{path}: {key}")
+
+
+@dataclass
+class Sweep:
+    """A loaded sweep. ``runs``: list of (name, Config, out_path), all validated."""
+
+    path: Path
+    name: str
+    out_dir: Path
+    workers: int = 1
+    devices: list[str] | None = None
+    scheduler: str = ""
+    varied: list[str] = field(default_factory=list)   # "section.key" of every varied key
+    runs: list[tuple[str, Config, Path]] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- loading
+def _flat(table: Any, where: str, path) -> dict[str, Any]:
+    """``{"fiber": {"eta": 1}}`` or ``{"fiber.eta": 1}`` -> ``{"fiber.eta": 1}``."""
+    if not isinstance(table, dict):
+        raise _err(path, "", where, "must be a table")
+    out = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{kk}": vv for kk, vv in _flat(v, where, path).items()})
+        else:
+            out[k] = v
+    return out
+
+
+def _expand(point: dict[str, Any], where: str, path) -> list[dict[str, Any]]:
+    """Cartesian product over the list-valued keys of ``point`` (scalars kept)."""
+    for k, v in point.items():
+        if isinstance(v, list) and not v:
+            raise _err(path, where, k, "empty list of values")
+    keys = list(point)
+    values = [v if isinstance(v, list) else [v] for v in point.values()]
+    return [dict(zip(keys, combo)) for combo in itertools.product(*values)]
+
+
+def _apply(cfg: Config, overrides: dict[str, Any], where: str, path) -> Config:
+    try:
+        return cfg.replace(**overrides)
+    except ConfigError as e:
+        raise _err(path, where, e.key, e.message) from None
+
+
+def _value_text(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _safe(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "._=,+-" else "_" for c in text)
+
+
+def load_sweep(path) -> Sweep:
+    """Read and validate a sweep file; builds every run's Config (errors name file, case, key)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise SweepError(str(path), f"cannot read sweep file: {e}") from None
+    for k in data:
+        if k not in _TABLES:
+            raise _err(path, "", k, "unknown table; allowed: [sweep], [set], [grid], [[case]]")
+    meta = data.get("sweep", {})
+    if not isinstance(meta, dict):
+        raise _err(path, "", "sweep", "must be a table [sweep]")
+    for k in meta:
+        if k not in _SWEEP_KEYS:
+            raise _err(path, "", f"sweep.{k}", "unknown key; allowed: " + ", ".join(_SWEEP_KEYS))
+
+    def get(key, default, ok, allowed):
+        v = meta.get(key, default)
+        if not ok(v):
+            raise _err(path, "", f"sweep.{key}", f"must be {allowed}, got {v!r}")
+        return v
+
+    name = get("name", path.stem, lambda v: isinstance(v, str) and v, "a non-empty string")
+    base = get("base", "", lambda v: isinstance(v, str), "a path (string)")
+    out_dir = get("out_dir", f"runs/{name}", lambda v: isinstance(v, str) and v, "a path (string)")
+    workers = get("workers", 1, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                  "an integer >= 1")
+    devices = get("devices", None, lambda v: v is None or (isinstance(v, list) and v and all(
+        isinstance(d, str) for d in v)), 'a non-empty list of device strings ("cuda:0", ...)')
+    scheduler = get("scheduler", "", lambda v: isinstance(v, str) and (
+        v == "" or (v.startswith("dask://") and len(v) > 7)), '"" or "dask://HOST:PORT"')
+    for d in devices or []:
+        try:
+            Config().replace(**{"run.device": d})
+        except ConfigError as e:
+            raise _err(path, "", "sweep.devices", e.message) from None
+
+    try:
+        cfg0 = load_config(path.parent / base if base else None)
+    except ConfigError as e:
+        raise SweepError(e.key, e.message, label=f"{path}: base {base}: {e.label}") from None
+    fixed = _flat(data.get("set", {}), "set", path)
+    grid = _flat(data.get("grid", {}), "grid", path)
+    for k, v in grid.items():
+        if not isinstance(v, list):
+            raise _err(path, "[grid]", k, f"must be a list of values, got {v!r}")
+    cases = data.get("case", [])
+    if not isinstance(cases, list):
+        raise _err(path, "", "case", "must be an array of tables [[case]]")
+    points: list[tuple[str, dict]] = []
+    if grid:
+        points += [("[grid]", p) for p in _expand(grid, "[grid]", path)]
+    for i, case in enumerate(cases, 1):
+        where = f"[[case]] {i}"
+        points += [(where, p) for p in _expand(_flat(case, where, path), where, path)]
+    for where, p in [("[set]", fixed)] + points:
+        for k in p:
+            if k in _RESERVED:
+                raise _err(path, where, k, "is set by the sweep (from out_dir and the varied "
+                           "values); remove it")
+    cfg0 = _apply(cfg0, fixed, "[set]", path)
+    if not points:
+        points = [("[set]", {})]
+
+    varied = list(dict.fromkeys(k for _, p in points for k in p))
+    shorts = [k.rpartition(".")[2] for k in varied]
+    label = {k: (s if shorts.count(s) == 1 else k) for k, s in zip(varied, shorts)}
+    sweep = Sweep(path=path, name=name, out_dir=Path(out_dir), workers=workers, devices=devices,
+                  scheduler=scheduler, varied=varied)
+    used: set[str] = set()
+    for where, p in points:
+        run_name = _safe(",".join(f"{label[k]}={_value_text(v)}" for k, v in p.items())) \
+            or (name if len(points) == 1 else "base")
+        unique, n = run_name, 1
+        while unique in used:
+            n += 1
+            unique = f"{run_name}-{n}"
+        used.add(unique)
+        out = sweep.out_dir / f"{unique}.h5"
+        desc = where + (" (" + ", ".join(f"{k}={_value_text(v)}" for k, v in p.items()) + ")"
+                        if p else "")
+        cfg = _apply(cfg0, {**p, "run.name": unique, "run.out": str(out)}, desc, path)
+        sweep.runs.append((unique, cfg, out))
+    return sweep
+
+
+# ----------------------------------------------------------------------------- one run
+def _cache_root() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "warpfiber"
+
+
+def _flat_cfg(cfg: Config) -> dict[str, Any]:
+    return {f"{s}.{k}": v for s, d in cfg.to_dict().items() for k, v in d.items()}
+
+
+def _stored_mismatch(path: Path, cfg: Config) -> list[str]:
+    """Keys (outside [run]) where the config stored in ``path`` differs from ``cfg``."""
+    from .config import load_config_text
+    from .recorder import open_for_reading
+    try:
+        with open_for_reading(path) as f:
+            text = f.attrs["config"]
+        stored = load_config_text(text.decode() if isinstance(text, bytes) else str(text))
+    except Exception:
+        return []
+    a, b = _flat_cfg(stored), _flat_cfg(cfg)
+    return [k for k in b if not k.startswith("run.") and a.get(k) != b[k]]
+
+
+def _plan(cfg: Config, out: Path) -> tuple[str, str]:
+    """("new" | "resume" | "skip" | "conflict", message) for one run's output file."""
+    from .recorder import STATUS_FINISHED, read_status
+    if not out.exists():
+        return "new", ""
+    diff = _stored_mismatch(out, cfg)
+    if diff:
+        return "conflict", (f"{out} exists with a different config ({', '.join(diff)}); delete "
+                            f"it or use another out_dir")
+    try:
+        status, _ = read_status(out)
+    except Exception:
+        return "resume", ""
+    return ("skip", "") if status == STATUS_FINISHED else ("resume", "")
+
+
+def _read_summary(out: Path) -> dict:
+    """The /summary attrs of a finished file (computed if absent; {} if unreadable)."""
+    from .recorder import open_for_reading
+    try:
+        with open_for_reading(out) as f:
+            s = {k: (v.item() if hasattr(v, "item") else v) for k, v in f["summary"].attrs.items()}
+        if "drag_mean" not in s:
+            from .analysis import analyze_file
+            s = analyze_file(out, write=False)
+        return dict(s)
+    except Exception:
+        return {}
+
+
+def _runner_spec(runner) -> str | None:
+    """A runner as "module:function" text (what a spawned process can import)."""
+    if runner is None or isinstance(runner, str):
+        return runner
+    mod, qual = getattr(runner, "__module__", None), getattr(runner, "__qualname__", "")
+    if not mod or "<" in qual:
+        raise ValueError(f"runner {runner!r} must be a module-level function")
+    return f"{mod}:{qual}"
+
+
+def _load_runner(spec: str | None) -> Callable[..., dict]:
+    if spec is None:
+        from .experiment import run
+        return run
+    mod, _, attr = spec.partition(":")
+    obj = importlib.import_module(mod)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _error_text(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"
+
+
+def _execute(task: dict) -> dict:
+    """Run (or resume) one run; never raises for an ordinary exception. Returns the result dict."""
+    if task.get("dask") and "warp" not in sys.modules:
+        os.environ.setdefault("WARP_CACHE_PATH", str(_cache_root() / f"warp-dask-{os.getpid()}"))
+    t0 = time.time()
+    res = {"name": task["name"], "out": task["out"], "status": "failed", "summary": {},
+           "error": "", "note": "", "device": task["device"] or "", "seconds": 0.0}
+    cfg, out, dev, prog = task["cfg"], task["out"], task["device"], task["progress"]
+    try:
+        run = _load_runner(task["runner"])
+        if dev:
+            cfg = cfg.replace(**{"run.device": dev})
+        summary, status = None, "finished"
+        if task["plan"] == "resume":
+            try:
+                summary, status = run(cfg, resume=out, device=dev, progress=prog), "resumed"
+            except Exception as e:
+                res["note"] = f"resume failed ({_error_text(e)}); ran from the start"
+                print(f"warpfiber sweep: {task['name']}: {res['note']}", file=sys.stderr)
+        if summary is None:
+            summary = run(cfg, out=out, device=dev, progress=prog)
+        res.update(status=status, summary=dict(summary or {}))
+    except Exception as e:
+        traceback.print_exc()
+        res["error"] = _error_text(e)
+    res["seconds"] = time.time() - t0
+    return res
+
+
+def _child(task: dict, conn) -> None:
+    """Entry point of a spawned worker process: one run, result sent back through ``conn``."""
+    conn.send(_execute(task))
+    conn.close()
+
+
+# ----------------------------------------------------------------------------- executors
+def _failure(task: dict, error: str, seconds: float = 0.0) -> dict:
+    return {"name": task["name"], "out": task["out"], "status": "failed", "summary": {},
+            "error": error, "note": "", "device": task["device"] or "", "seconds": seconds}
+
+
+def _bed_cached(task: dict) -> bool:
+    """Whether the run's prepared bed is in the bed cache (as warpfiber.prepare.cache_dir())."""
+    root = os.environ.get("WARPFIBER_CACHE") or Path.home() / ".cache" / "warpfiber" / "beds"
+    return (Path(root) / f"bed-{task['bed']}.npz").exists()
+
+
+def _next_task(queue: list[dict], running: list[dict]) -> int | None:
+    """Index of the first queued run that may start: its bed is cached, or no running run
+    shares its bed (so parallel workers prepare each bed once)."""
+    busy = {t["bed"] for t in running}
+    for i, t in enumerate(queue):
+        if t["bed"] not in busy or _bed_cached(t):
+            return i
+    return None
+
+
+def _run_local(tasks, workers, devices, done) -> None:
+    """Run tasks in up to ``workers`` spawned processes (a fresh one per run)."""
+    ctx = mp.get_context("spawn")
+    queue, free, running = list(tasks), list(range(workers)), {}
+    try:
+        while queue or running:
+            while free and (i := _next_task(queue, [r[1] for r in running.values()])) is not None:
+                slot, task = free.pop(0), queue.pop(i)
+                task["device"] = devices[slot % len(devices)] if devices else None
+                cache = _cache_root() / f"warp-worker-{slot}"
+                cache.mkdir(parents=True, exist_ok=True)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_child, args=(task, send), daemon=True,
+                                   name=f"warpfiber-sweep-{slot}")
+                old = os.environ.get("WARP_CACHE_PATH")
+                os.environ["WARP_CACHE_PATH"] = str(cache)   # inherited by the spawned child
+                try:
+                    proc.start()
+                finally:
+                    if old is None:
+                        os.environ.pop("WARP_CACHE_PATH", None)
+                    else:
+                        os.environ["WARP_CACHE_PATH"] = old
+                send.close()
+                running[recv] = (proc, task, slot, time.time())
+            held = bool(queue and free)                      # waiting for a bed: poll the cache
+            for recv in mp.connection.wait(list(running), timeout=POLL_SECONDS if held else None):
+                proc, task, slot, t0 = running.pop(recv)
+                try:
+                    res = recv.recv()
+                except (EOFError, OSError):
+                    res = None
+                recv.close()
+                proc.join()
+                free.append(slot)
+                done(res or _failure(task, f"worker process died (exit code {proc.exitcode})",
+                                     time.time() - t0))
+    finally:
+        for proc, *_ in running.values():
+            proc.terminate()
+            proc.join()
+
+
+def _dask_client(scheduler: str):
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise SweepError("sweep.scheduler", f"{scheduler!r} needs dask.distributed, which is not "
+                         "installed (pip install 'dask[distributed]')") from None
+    return Client("tcp://" + scheduler[len("dask://"):])
+
+
+def _run_dask(tasks, client, devices, done) -> None:
+    """Submit tasks to a dask cluster (runs sharing an unprepared bed wait for the first)."""
+    from dask.distributed import wait
+    for i, task in enumerate(tasks):
+        task.update(dask=True, device=devices[i % len(devices)] if devices else None)
+    queue, pending = list(tasks), {}
+    while queue or pending:
+        while (i := _next_task(queue, list(pending.values()))) is not None:
+            task = queue.pop(i)
+            pending[client.submit(_execute, task, pure=False)] = task
+        try:
+            finished = wait(list(pending), timeout=POLL_SECONDS if queue else None,
+                            return_when="FIRST_COMPLETED").done
+        except TimeoutError:
+            finished = []
+        for fut in finished:
+            task = pending.pop(fut)
+            try:
+                res = fut.result()
+            except Exception as e:
+                res = _failure(task, _error_text(e))
+            done(res)
+
+
+# ----------------------------------------------------------------------------- sweep
+def _duration(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    if s < 60:
+        return f"{s:.1f}s"
+    m, sec = divmod(int(s), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{sec:02d}s"
+
+
+def _params(sweep: Sweep, cfg: Config) -> dict[str, Any]:
+    flat = _flat_cfg(cfg)
+    return {k: flat.get(k) for k in sweep.varied}
+
+
+def write_csv(sweep: Sweep, results: list[dict], path=None) -> Path:
+    """Write ``<out_dir>/sweep.csv``: name, varied keys, status, summary values, out, error."""
+    path = Path(path) if path else sweep.out_dir / "sweep.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["name", *sweep.varied, "status", *CSV_SUMMARY_KEYS, "out", "error"])
+        for r in results:
+            s = r["summary"]
+            w.writerow([r["name"], *(_value_text(r["params"][k]) for k in sweep.varied),
+                        r["status"], *(s.get(k, "") for k in CSV_SUMMARY_KEYS), r["out"],
+                        r["error"]])
+    return path
+
+
+def _table(results: list[dict]) -> str:
+    width = max([4] + [len(r["name"]) for r in results])
+    head = (f"{'name':<{width}}  {'status':<8} {'F_d':>10} {'±':>8} {'F_l':>10} {'±':>8} "
+            f"{'lambda':>8} {'chi':>9} {'C_d':>7}")
+    lines = [head, "-" * len(head)]
+
+    def num(s, k, w, fmt=".4g"):
+        v = s.get(k)
+        return f"{v:>{w}{fmt}}" if isinstance(v, (int, float)) else f"{'':>{w}}"
+
+    for r in results:
+        s = r["summary"]
+        lines.append(f"{r['name']:<{width}}  {r['status']:<8} {num(s, 'drag_mean', 10)} "
+                     f"{num(s, 'drag_sem', 8, '.2g')} {num(s, 'lift_mean', 10)} "
+                     f"{num(s, 'lift_sem', 8, '.2g')} {num(s, 'lambda', 8)} {num(s, 'chi', 9)} "
+                     f"{num(s, 'Cd', 7, '.3g')}".rstrip())
+    return "\n".join(lines)
+
+
+def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
+              runner: Callable[..., dict] | str | None = None) -> list[dict]:
+    """Run every run of ``sweep``; return one dict per run (in sweep order).
+
+    Each dict: name, out, params (varied key -> value), status ("finished", "resumed",
+    "skipped", "failed"; with dry_run "new", "resume", "skip" or "failed"), summary (the
+    /summary values, {} if none), error ("" if none), note (e.g. a resume that fell back to a
+    fresh run), device, seconds. ``runner`` replaces
+    :func:`warpfiber.experiment.run` (a module-level function or "module:function").
+    """
+    say = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
+    runner = _runner_spec(runner)
+    results: list[dict | None] = [None] * len(sweep.runs)
+    tasks = []
+    for i, (name, cfg, out) in enumerate(sweep.runs):
+        plan, msg = _plan(cfg, out)
+        base = {"name": name, "out": str(out), "params": _params(sweep, cfg), "summary": {},
+                "error": "", "note": "", "device": "", "seconds": 0.0}
+        if plan == "conflict":
+            results[i] = {**base, "status": "failed", "error": msg}
+        elif plan == "skip":
+            results[i] = {**base, "status": "skip" if dry_run else "skipped",
+                          "summary": _read_summary(out)}
+        elif dry_run:
+            results[i] = {**base, "status": plan}
+        else:
+            tasks.append({"index": i, "name": name, "cfg": cfg, "out": str(out), "plan": plan,
+                          "runner": runner, "device": None, "progress": False,
+                          "bed": cfg.bed_key()})
+    n = len(sweep.runs)
+    where = sweep.scheduler or f"{sweep.workers} local worker(s)"
+    if dry_run:
+        say(f"sweep {sweep.name}: {n} run(s) -> {sweep.out_dir} ({where}, devices "
+            f"{sweep.devices or 'from each config'})")
+        for r in results:
+            say(f"  {r['status']:<7} {r['out']}" + (f"  ({r['error']})" if r["error"] else ""))
+        return results  # type: ignore[return-value]
+
+    client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
+    say(f"sweep {sweep.name}: {n} run(s), {len(tasks)} to run, {where} -> {sweep.out_dir}")
+    t_start = time.time()
+    count = {"done": 0, "ran": 0, "run_seconds": 0.0}
+    parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
+    index_of = {t["name"]: t["index"] for t in tasks}
+
+    def report(r: dict) -> None:
+        count["done"] += 1
+        if r["status"] != "skipped":
+            count["ran"] += 1
+            count["run_seconds"] += r["seconds"]
+        left = n - count["done"]
+        mean = count["run_seconds"] / count["ran"] if count["ran"] else math.nan
+        eta = mean * math.ceil(left / parallel) if left else 0.0
+        extra = "".join(f" ({r[k]})" for k in ("note", "error") if r.get(k))
+        say(f"[{count['done']}/{n}] {r['name']}: {r['status']} in {_duration(r['seconds'])}; "
+            f"elapsed {_duration(time.time() - t_start)}, ETA {_duration(eta)}{extra}")
+
+    for r in results:
+        if r is not None:
+            report(r)
+
+    def done(res: dict) -> None:
+        i = index_of[res["name"]]
+        results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
+        report(results[i])
+
+    if tasks:
+        sweep.out_dir.mkdir(parents=True, exist_ok=True)
+    if client is not None:
+        for t in tasks:
+            t["out"] = str(Path(t["out"]).resolve())
+            t["cfg"] = t["cfg"].replace(**{"run.out": t["out"]})
+        with client:
+            _run_dask(tasks, client, sweep.devices, done)
+    elif sweep.workers > 1 and len(tasks) > 1:
+        _run_local(tasks, sweep.workers, sweep.devices, done)
+    else:
+        for t in tasks:
+            t["device"] = sweep.devices[0] if sweep.devices else None
+            t["progress"] = progress
+            done(_execute(t))
+
+    final: list[dict] = results  # type: ignore[assignment]
+    csv_path = write_csv(sweep, final)
+    say("")
+    say(_table(final))
+    failed = [r for r in final if r["status"] == "failed"]
+    for r in failed:
+        say(f"FAILED {r['name']}: {r['error']}")
+    say(f"{n - len(failed)}/{n} run(s) ok in {_duration(time.time() - t_start)}; wrote {csv_path}")
+    return final
+
+
+def exit_code(results: list[dict]) -> int:
+    """Process exit status for a sweep: 1 if any run failed, else 0."""
+    return 1 if any(r["status"] == "failed" for r in results) else 0
