@@ -338,9 +338,10 @@ class ViewerApp:
         info = self.info
         scale = 2.0 / (info.get("rho", RHO_DEFAULT) * info["h"] * info["d_f"]) * self._arrow_scale.value
         mid = 0.5 * (nodes[:-1] + nodes[1:])
-        for handle, axis in ((self._drag_arrows, 0), (self._lift_arrows, 1)):
+        # segment_force holds (f_d, f_l): f_d opposes the drag (+x), so its arrow points along -x
+        for handle, axis, sign in ((self._drag_arrows, 0, -1.0), (self._lift_arrows, 1, 1.0)):
             end = mid.copy()
-            end[:, axis] += force[:, axis] * scale
+            end[:, axis] += sign * force[:, axis] * scale
             points = _xyz(np.stack([mid, end], axis=1), Z_ARROWS)
             points[np.abs(force[:, axis] * scale) < 1e-6] = (0.0, 0.0, -5e3)  # no force: out of sight
             handle.points = points

@@ -15,8 +15,10 @@ CHROMIUM_ARGS = [
 HIDE_NOTICES = ".mantine-Notifications-root { display: none !important; }"
 
 
-def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, height: int = 900) -> dict:
-    """Open `url`, wait for the 3D canvas and then `wait_s` seconds, save a PNG of the page.
+def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, height: int = 900,
+               click: str | None = None) -> dict:
+    """Open `url`, wait for the 3D canvas (then click the button labelled `click`, if given) and
+    `wait_s` seconds, save a PNG of the page.
 
     Returns {"text": visible page text, "canvas": (x, y, w, h) of the 3D canvas in the PNG}.
     Raises RuntimeError when Chromium or Playwright is missing.
@@ -35,6 +37,8 @@ def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, h
             page.goto(url)
             canvas = page.wait_for_selector("canvas[data-engine]", timeout=30_000)
             page.add_style_tag(content=HIDE_NOTICES)
+            if click:
+                page.get_by_role("button", name=click, exact=True).click()
             time.sleep(wait_s)
             box = canvas.bounding_box()
             page.screenshot(path=str(out_png))

@@ -20,22 +20,25 @@ def _run(args) -> int:
         if args.device:
             overrides.append(f"run.device={args.device}")
         cfg = load_config(args.config, overrides)
-    viewer = app = None
+    viewer, apps = None, []
     if args.view:
         from .viewer.app import serve_live
         from .viewer.frames import FrameBuffer
 
         viewer = FrameBuffer()
-        app = serve_live(viewer, host=args.host, port=args.port)
+
+        def start(buffer):
+            apps.append(serve_live(buffer, host=args.host, port=args.port))
     try:
-        summary = run(cfg, out=args.out, device=args.device, resume=args.resume, viewer=viewer)
+        summary = run(cfg, out=args.out, device=args.device, resume=args.resume, viewer=viewer,
+                      on_start=start if args.view else None)
+        print(format_result(summary))
+        if apps and args.keep_open:
+            print(f"run finished; viewer still at {apps[0].url} (Ctrl-C to quit)")
+            _wait_forever()
     finally:
-        if app is not None and not args.keep_open:
+        for app in apps:
             app.stop()
-    print(format_result(summary))
-    if app is not None and args.keep_open:
-        print(f"run finished; viewer still at {app.url} (Ctrl-C to quit)")
-        _wait_forever()
     return 0
 
 
@@ -82,10 +85,9 @@ def _analyze(args) -> int:
 
 
 def _sweep(args) -> int:
-    from .sweep import load_sweep, run_sweep
+    from .sweep import exit_code, load_sweep, run_sweep
 
-    results = run_sweep(load_sweep(args.file), dry_run=args.dry_run)
-    return 1 if any(r.get("status") == "failed" for r in results) else 0
+    return exit_code(run_sweep(load_sweep(args.file), dry_run=args.dry_run))
 
 
 def _report(args) -> int:

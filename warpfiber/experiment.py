@@ -44,6 +44,7 @@ class Drag:
         self.viewer = viewer
         self.progress = progress
         self.block = min(self.steps_per_sample, max(sim.chunk, self.steps_per_sample // 10))
+        self.origin_step = sim.step_count - start_sample * self.steps_per_sample  # step count at displacement 0
 
     def displacement(self, sample: int) -> float:
         return sample * self.sample_disp
@@ -55,7 +56,8 @@ class Drag:
             self.sim.step(k)
             n -= k
             if self.viewer is not None and self.viewer.wanted():
-                self.viewer.publish(frame(self.sim, self.cfg, self._last_seg))
+                disp = (self.sim.step_count - self.origin_step) * self.cfg.drag.velocity * self.dt
+                self.viewer.publish(frame(self.sim, self.cfg, self._last_seg, disp, disp / self.cfg.drag.velocity))
 
     def run(self) -> None:
         sim, rec = self.sim, self.rec
@@ -99,13 +101,13 @@ class Drag:
             "displacement": self.displacement(self.sample), "state_version": STATE_VERSION})
 
 
-def frame(sim: Simulation, cfg: Config, seg: np.ndarray):
+def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0.0, t: float = 0.0):
     """Viewer frame of the current state (plain numpy)."""
     from .viewer.frames import Frame
 
     f = sim.grain_forces()
     return Frame(
-        step=sim.step_count, time=0.0, displacement=0.0, grain_pos=sim.grain_positions().copy(),
+        step=sim.step_count, time=t, displacement=displacement, grain_pos=sim.grain_positions().copy(),
         grain_radius=sim.m.grain_radius.numpy()[0].copy(), grain_speed=np.hypot(*sim.grain_velocities().T),
         grain_force=np.hypot(*f.T), nodes=sim.node_positions().copy(), segment_force=np.asarray(seg).copy(),
         driven_node=driven_node(cfg), top_wall=float(sim.d.wall_y.numpy()[0]) if cfg.bed.top_pressure > 0 else None,
@@ -168,8 +170,11 @@ def _resume(path: Path, device: str | None, progress: Progress | None):
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,
-        progress: bool = True, viewer=None) -> dict:
-    """Prepare (or resume) and drag; write the HDF5 file; return the steady-state summary."""
+        progress: bool = True, viewer=None, on_start=None) -> dict:
+    """Prepare (or resume) and drag; write the HDF5 file; return the steady-state summary.
+
+    viewer: a warpfiber.viewer.frames.FrameBuffer that receives frames and the force series;
+    on_start(viewer) is called once its run info is set, before the drag (e.g. to serve it)."""
     prog = Progress(enabled=progress)
     if resume:
         path = Path(resume)
@@ -181,6 +186,8 @@ def run(cfg: Config | None = None, *, out: str | None = None, device: str | None
         sim, rec, dt, critical, start = _start(cfg, dev, path, prog)
     if viewer is not None:
         viewer.info.update(run_info(cfg, path))
+        if on_start is not None:
+            on_start(viewer)
     drag = Drag(cfg, sim, rec, dt, critical, start, viewer, prog)
     with rec:
         try:
@@ -203,4 +210,5 @@ def run_info(cfg: Config, path: Path) -> dict:
         a = dict(f.attrs)
     return dict(name=cfg.run.name, L_f=a["fiber_length"], eta=cfg.fiber.eta, chi=a["chi"], h=a["depth_effective"],
                 L_x=cfg.bed.length, L_y=cfg.bed.height, d_f=a["fiber_diameter"], steady_from=cfg.drag.steady_from,
-                steady_to=cfg.drag.distance, n_grains=int(a["n_grains"]), n_nodes=int(a["n_nodes"]))
+                steady_to=cfg.drag.distance, n_grains=int(a["n_grains"]), n_nodes=int(a["n_nodes"]), rho=a["rho"],
+                distance=cfg.drag.distance)

@@ -116,7 +116,7 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
     wall_y = float(sim.d.wall_y.numpy()[0])
     bed = Bed(x, r, solid_fraction(x, r, cfg.bed.length, cfg.bed.height), wall_y, key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # per process: concurrent runs never clash
     np.savez(tmp, x=bed.x, r=bed.r, phi=bed.phi, wall_y=bed.wall_y, config=cfg.to_toml())
     os.replace(tmp, path)
     return bed
