@@ -290,3 +290,21 @@ def test_plot_run(tmp_path):
     assert (tmp_path / "n.png").exists() is False
     plots.plot_run(q, tmp_path / "n.png")
     assert (tmp_path / "n.png").stat().st_size > 0
+
+
+def test_floor_slip_of_a_sliding_bottom_layer(tmp_path):
+    """Bottom-layer grains (y < 1) moving at 0.2 v across the periodic seam give floor_slip 0.2;
+    grains above do not count."""
+    box, v = 10.0, 0.5
+    t = np.arange(0.0, 130.0, 2.0)  # snapshots every 1 d of displacement
+    x0 = np.array([[9.9, 0.5], [3.0, 0.6], [5.0, 3.0]])
+    pos = np.repeat(x0[None], len(t), axis=0)
+    pos[:, :2, 0] = (x0[:2, 0] + 0.2 * v * t[:, None]) % box
+    pos[:, 2, 0] = (x0[2, 0] + 0.9 * v * t) % box
+    with h5py.File(tmp_path / "r.h5", "w") as f:
+        f.attrs["config"] = f"[bed]\nlength = {box}\n[drag]\nvelocity = {v}\n"
+        f["bed/positions"] = pos
+        f["bed/snapshot_time"] = t
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        assert an.floor_slip(f, 40.0, 60.0) == pytest.approx(0.2, rel=1e-12)
+        assert math.isnan(an.floor_slip(f, 200.0, 300.0))

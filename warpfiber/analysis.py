@@ -173,14 +173,36 @@ def analyze_file(path, write=True, steady_from=None, steady_to=None):
         ser = f["series"]
         x, fd, fl = (ser[k][()] for k in ("displacement", "drag", "lift"))
         nodes = f["fiber/nodes"][()]
-    s0 = s0 if steady_from is None else float(steady_from)
-    s1 = s1 if steady_to is None else float(steady_to)
-    summary = summarize(x, fd, fl, nodes, d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h,
-                        steady_from=s0, steady_to=s1)
+        s0 = s0 if steady_from is None else float(steady_from)
+        s1 = s1 if steady_to is None else float(steady_to)
+        summary = summarize(x, fd, fl, nodes, d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h,
+                            steady_from=s0, steady_to=s1)
+        summary["floor_slip"] = floor_slip(f, s0, s1)
     if write:
         from warpfiber.recorder import write_summary
         write_summary(path, summary)
     return summary
+
+
+def floor_slip(f, steady_from, steady_to):
+    """Mean x velocity of the bottom layer of grains (centres below 1 d) over the steady window,
+    in units of the drag velocity, from the bed snapshots (minimum image across the period).
+    Near 0 when the flat floor holds the bed; a bed that slides along with the fiber makes the
+    drag measurement meaningless. nan if fewer than two snapshots fall in the window."""
+    if "bed/positions" not in f or "bed/snapshot_time" not in f:
+        return float("nan")
+    t = f["bed/snapshot_time"][()]
+    n = min(len(t), f["bed/positions"].shape[0])
+    cfg = read_config(f)
+    v, box = cfg["drag"]["velocity"], cfg["bed"]["length"]
+    rows = np.nonzero((t[:n] * v >= steady_from - 1e-9) & (t[:n] * v <= steady_to + 1e-9))[0]
+    if len(rows) < 2:
+        return float("nan")
+    pos = f["bed/positions"][rows[0]:rows[-1] + 1]
+    bottom = pos[0, :, 1] < 1.0
+    dx = np.diff(pos[:, bottom, 0], axis=0)
+    dx -= box * np.round(dx / box)
+    return float(dx.sum(axis=0).mean() / (t[rows[-1]] - t[rows[0]]) / v)
 
 
 def format_summary(summary, reference=None):

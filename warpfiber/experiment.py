@@ -201,6 +201,9 @@ def run(cfg: Config | None = None, *, out: str | None = None, device: str | None
         rec.mark_finished()
     summary = analyze_file(path, write=True)
     prog.note(f"wrote {path}")
+    if abs(summary.get("floor_slip", 0.0)) > 0.05:
+        prog.note(f"warning: the bottom layer of grains slides at {summary['floor_slip']:.2f} v in the steady window: "
+                  "the flat floor does not hold the bed; use a longer or deeper bed (bed.length, bed.height)")
     return summary
 
 
