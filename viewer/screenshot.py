@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -46,3 +47,21 @@ def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, h
         finally:
             browser.close()
     return {"text": text, "canvas": (box["x"], box["y"], box["width"], box["height"])}
+
+
+@contextlib.contextmanager
+def browser_client(url: str, width: int = 1600, height: int = 900):
+    """A headless Chromium tab showing `url` for the duration of the block (a real viewer client,
+    e.g. to measure what serving frames costs the run)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(url)
+            page.wait_for_selector("canvas[data-engine]", timeout=30_000)
+            time.sleep(2.0)  # first frames and scene set-up
+            yield page
+        finally:
+            browser.close()

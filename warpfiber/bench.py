@@ -31,20 +31,22 @@ def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
     return x, r, float(cols), rows * math.sqrt(0.75)
 
 
-def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> float:
-    """Seconds for `steps` steps in blocks, publishing a viewer frame between blocks when asked
-    (what the drag loop does)."""
+def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> tuple[float, int]:
+    """(seconds, frames published) for `steps` steps in blocks, publishing a viewer frame between
+    blocks when asked (what the drag loop does)."""
     from .experiment import frame
 
     seg = np.zeros((sim.m.n_seg, 2))
+    frames = 0
     sim.synchronize()
     t0 = time.perf_counter()
     for _ in range(steps // block):
         sim.step(block)
         if viewer is not None and viewer.wanted():
             viewer.publish(frame(sim, cfg, seg))
+            frames += 1
     sim.synchronize()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, frames
 
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
@@ -85,14 +87,17 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         from .viewer.frames import FrameBuffer
 
         block = max(sim.chunk, steps // 50)
-        plain = timed_blocks(sim, steps, block)
+        plain, _ = timed_blocks(sim, steps, block)
         buffer = FrameBuffer()
         buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, h=depth, L_x=box,
                            L_y=height, d_f=cfg.fiber.diameter, steady_from=0.0, steady_to=1.0,
                            n_grains=scene.n_grains, n_nodes=scene.n_nodes)
         app = serve_live(buffer, host="127.0.0.1", port=0)
         try:
-            viewed = timed_blocks(sim, steps, block, buffer, cfg)
+            from .viewer.screenshot import browser_client
+
+            with browser_client(app.url):  # the viewer only asks for frames while a browser is connected
+                viewed, frames = timed_blocks(sim, steps, block, buffer, cfg)
         finally:
             app.stop()
     out = {
@@ -110,5 +115,5 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     }
     if view:
         out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
-                   view_overhead=viewed / plain - 1.0)
+                   view_overhead=viewed / plain - 1.0, view_frames=frames, view_frames_per_s=frames / viewed)
     return out
