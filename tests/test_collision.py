@@ -88,3 +88,29 @@ def test_resume_from_state_is_bitwise_identical():
     other.step(3000)
     for k, v in ref.state().items():
         assert np.array_equal(v, other.state()[k]), k
+
+
+def test_two_worlds_in_one_batch_equal_two_separate_runs():
+    """Worlds share arrays and kernels (first axis = world) without interacting: a batch of two
+    different worlds steps bitwise like two single-world simulations."""
+    from warpfiber.model import Physics, Scene
+    from warpfiber.simulation import Simulation
+
+    def world(seed, eta_young):
+        x, r = random_bed(80, 12.0, 8.0, seed=seed)
+        fiber = straight_fiber((6.0, 3.0), (0.2, 1.0), 8, eta_young=eta_young)
+        keep = np.ones(len(r), bool)
+        for p in fiber["node_x"]:
+            keep &= np.hypot(*(x - p).T) > r + 0.3
+        x, r = x[keep][:60], r[keep][:60]  # same grain count in both worlds
+        return Scene(box_length=12.0, grain_x=x, grain_radius=r, grain_density=6 / np.pi, bed_top=20.0, **fiber)
+
+    scenes = [world(6, 1e5), world(7, 3e4)]
+    physics = [Physics(dt=2e-4, young=1e5), Physics(dt=2e-4, young=1e5, mu_grain=0.3)]
+    batch = Simulation(scenes, physics, device="cpu")
+    single = [Simulation(s, p, device="cpu") for s, p in zip(scenes, physics)]
+    for sim in [batch] + single:
+        sim.step(2000)
+    for w in range(2):
+        assert np.array_equal(batch.grain_positions(w), single[w].grain_positions())
+        assert np.array_equal(batch.node_positions(w), single[w].node_positions())
