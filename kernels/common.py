@@ -28,6 +28,13 @@ OVERFLOW_CELL = wp.constant(1)
 OVERFLOW_NEIGHBOURS = wp.constant(2)
 OVERFLOW_SEGMENTS = wp.constant(4)
 OVERFLOW_FIBER_CONTACTS = wp.constant(8)
+OVERFLOW_STALE = wp.constant(16)
+
+# The lists are checked for a rebuild every REBUILD_CHECK_EVERY steps; a rebuild is due once
+# something moved REBUILD_FRACTION x skin since the last build (skin / 2 would make a list miss a
+# contact: far out of reach in a few steps, and detected anyway).
+REBUILD_CHECK_EVERY = 5
+REBUILD_FRACTION = wp.constant(wp.float64(0.4))
 
 
 @wp.struct

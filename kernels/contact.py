@@ -268,23 +268,20 @@ def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, 
     return wp.vec2d(ta, tb)
 
 
-@wp.kernel
-def fiber_self_contacts(
-    # Model:
-    params: wp.array(dtype=Params),
+@wp.func
+def self_contacts(
+    prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_seg: int,
-    # Data in:
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
-    # Data in/out:
     self_hist: wp.array3d(dtype=wp.float64),
-    # Data out:
     node_f: wp.array2d(dtype=wp.vec2d),
+    w: int,
+    a: int,
 ):
-    """Contacts between segments a < b that share no node (the fiber folding on itself)."""
-    w, a = wp.tid()
-    prm = params[w]
+    """Contacts of segment a with the segments b > a + 1 (sharing no node): the fiber folding on
+    itself. History self_hist[w, a, b]; forces scattered to the four nodes."""
     rf = prm.fiber_radius
     a0 = node_x[w, a]
     a1 = node_x[w, a + 1]

@@ -1,4 +1,5 @@
-"""Passive forces of the fiber: axial springs and bending springs of the node chain.
+"""Passive forces of the fiber: axial springs and bending springs of the node chain (and, in the
+same launch, the fiber's contacts with itself, whose law lives in contact.py).
 
 Axial: F_a = k_a (l - l_f) along each segment, k_a = E_f A_f / l_f.
 Bending: at each interior node j the relative rotation theta_j between segments j-1 and j
@@ -9,21 +10,29 @@ k_b = E_f I_f / l_f; the node forces are -dU/dx of U = k_b theta^2 / 2.
 import warp as wp
 
 from .common import ZERO, Params, cross2, perp
+from .contact import self_contacts
 
 
 @wp.kernel
 def fiber_forces(
     # Model:
     params: wp.array(dtype=Params),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
     n_nodes: int,
     # Data in:
     node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    # Data in/out:
+    self_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     node_f: wp.array2d(dtype=wp.vec2d),
 ):
-    """Thread j: axial spring of segment j (nodes j, j+1) and bending spring at node j."""
+    """Thread j: axial spring of segment j (nodes j, j+1), bending spring at node j, and the
+    self-contacts of segment j (one kernel: the fiber is small, launches are what cost)."""
     w, j = wp.tid()
     prm = params[w]
+    if j < n_nodes - 1:
+        self_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, self_hist, node_f, w, j)
     if j < n_nodes - 1 and prm.k_axial > ZERO:
         seg = node_x[w, j + 1] - node_x[w, j]
         l = wp.length(seg)

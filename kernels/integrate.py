@@ -6,18 +6,29 @@ every node of a rigid fiber or disk) move at the prescribed drive velocity.
 Top wall: M a = (force from grains) - P_top L_x, y only.
 Optional Cundall local damping (preparation only): each force component is reduced by
 alpha |F| sign(v). The step also flags a neighbour-list rebuild once anything has moved more than
-skin / 2 since the last build, and clears the force accumulators it consumed.
+0.4 skin since the last build, and clears the force accumulators it consumed.
 """
 
 import warp as wp
 
-from .common import HALF, ZERO, Params, min_image
+from .common import HALF, OVERFLOW_STALE, REBUILD_FRACTION, ZERO, Params, min_image
 
 
 @wp.func
 def damped(f: wp.float64, v: wp.float64, alpha: wp.float64):
     """Cundall local damping of one force component."""
     return f - alpha * wp.abs(f) * wp.sign(v)
+
+
+@wp.func
+def moved(d: wp.vec2d, trigger2: wp.float64, stale2: wp.float64, rebuild: wp.array(dtype=wp.int32),
+          overflow: wp.array(dtype=wp.int32)):
+    """Flag a list rebuild (and a stale list) from the displacement d since the last build."""
+    d2 = wp.dot(d, d)
+    if d2 > trigger2:
+        rebuild[0] = 1
+        if d2 > stale2:
+            wp.atomic_or(overflow, 0, OVERFLOW_STALE)
 
 
 @wp.kernel
@@ -49,13 +60,17 @@ def integrate(
     wall_f: wp.array(dtype=wp.float64),
     # Data out:
     rebuild: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
 ):
     """Thread i < n_grains: grain i; then the fiber nodes; the last thread moves the top wall."""
     w, i = wp.tid()
     prm = params[w]
     dt = prm.dt
     alpha = prm.local_damping
-    half_skin2 = (HALF * prm.skin) * (HALF * prm.skin)
+    # lists are checked every few steps: rebuild once something moved 0.4 skin; beyond skin / 2
+    # (a list may miss a contact) the stale bit stops the run at the next check
+    trigger2 = (REBUILD_FRACTION * prm.skin) * (REBUILD_FRACTION * prm.skin)
+    stale2 = (HALF * prm.skin) * (HALF * prm.skin)
     if i < n_grains:
         m_inv = grain_inv_mass[w, i]
         v = grain_v[w, i]
@@ -69,9 +84,7 @@ def integrate(
         grain_x[w, i] = x
         grain_v[w, i] = v
         grain_w[w, i] = om
-        d = min_image(x - grain_x_build[w, i], prm.box_length)
-        if wp.dot(d, d) > half_skin2:
-            rebuild[0] = 1
+        moved(min_image(x - grain_x_build[w, i], prm.box_length), trigger2, stale2, rebuild, overflow)
     elif i < n_grains + n_nodes:
         k = i - n_grains
         v = node_v[w, k]
@@ -85,9 +98,7 @@ def integrate(
         node_x[w, k] = x
         node_v[w, k] = v
         node_f[w, k] = wp.vec2d(ZERO, ZERO)
-        d = min_image(x - node_x_build[w, k], prm.box_length)
-        if wp.dot(d, d) > half_skin2:
-            rebuild[0] = 1
+        moved(min_image(x - node_x_build[w, k], prm.box_length), trigger2, stale2, rebuild, overflow)
     else:
         if prm.top_pressure > ZERO:
             fw = wall_f[w] - prm.top_pressure * prm.box_length

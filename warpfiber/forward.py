@@ -1,5 +1,6 @@
 """One time step, in the order of YADE's engine list: collider (only when the Verlet lists are
-stale, decided on the device), contact geometry + contact law, fiber internal forces, integrator.
+due, decided on the device and checked every few steps), contact geometry + contact law, fiber
+internal forces, integrator.
 
 `Pipeline` records every kernel launch once (`wp.launch(..., record_cmd=True)`), so a step costs
 no argument packing in Python; on CUDA the driver captures many steps into one graph.
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .kernels import collision, contact, fiber, integrate
+from .kernels import collision, contact, fiber, integrate  # noqa: F401 (contact: grain_contacts)
 from .model import Data, Model
 
 
@@ -44,14 +45,12 @@ class Pipeline:
                  d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
                  d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist,
                  d.grain_f, d.grain_t, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.overflow]),
-            rec(contact.fiber_self_contacts, (nw, ns),
-                [m.params, m.node_inv_mass, ns, d.node_x, d.node_v, d.self_hist, d.node_f]),
-            rec(fiber.fiber_forces, (nw, nn), [m.params, nn, d.node_x, d.node_f]),
+            rec(fiber.fiber_forces, (nw, nn), [m.params, m.node_inv_mass, nn, d.node_x, d.node_v, d.self_hist, d.node_f]),
             rec(integrate.integrate, (nw, ng + nn + 1),
                 [m.params, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic, ng, nn,
                  d.grain_f, d.grain_t, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v,
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f,
-                 d.rebuild]),
+                 d.rebuild, d.overflow]),
         ]
 
     def collide(self) -> None:
@@ -59,8 +58,9 @@ class Pipeline:
         for launch in self.collide_launches:
             launch.launch()
 
-    def step(self) -> None:
-        """Advance every world by one time step."""
-        wp.capture_if(self.d.rebuild, self.collide)
+    def step(self, check: bool = True) -> None:
+        """Advance every world by one time step; with check, first rebuild the lists if flagged."""
+        if check:
+            wp.capture_if(self.d.rebuild, self.collide)
         for launch in self.step_launches:
             launch.launch()

@@ -12,7 +12,9 @@ import warp as wp
 
 from .forward import Pipeline
 from .kernels import collision, contact, fiber, integrate
-from .kernels.common import OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS
+from .kernels.common import (
+    OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, REBUILD_CHECK_EVERY,
+)
 from .model import Data, Model, Physics, Scene
 
 OVERFLOW_MESSAGES = {
@@ -20,6 +22,8 @@ OVERFLOW_MESSAGES = {
     int(OVERFLOW_NEIGHBOURS): "a grain has more neighbour candidates than the list holds (strong overlaps?)",
     int(OVERFLOW_SEGMENTS): "a grain is near more fiber segments than the list holds",
     int(OVERFLOW_FIBER_CONTACTS): "a grain touches the fiber at more places than the history table holds",
+    int(OVERFLOW_STALE): (f"something moved more than skin / 2 within {REBUILD_CHECK_EVERY} steps "
+                          "(velocities far above physical: the run is unstable)"),
 }
 
 
@@ -59,8 +63,8 @@ class Simulation:
             for module in (collision, contact, fiber, integrate):
                 wp.load_module(module, device=self.device)
             with wp.ScopedCapture() as cap:
-                for _ in range(self.chunk):
-                    self.pipeline.step()
+                for s in range(self.chunk):
+                    self.pipeline.step(check=s % REBUILD_CHECK_EVERY == 0)
             self._graph = cap.graph
 
     def step(self, n: int = 1) -> None:
@@ -73,8 +77,9 @@ class Simulation:
                 for _ in range(left // self.chunk):
                     wp.capture_launch(self._graph)
                 left %= self.chunk
-            for _ in range(left):
-                self.pipeline.step()
+            done = n - left
+            for s in range(left):
+                self.pipeline.step(check=(self.step_count + done + s) % REBUILD_CHECK_EVERY == 0)
         self.step_count += n
 
     def synchronize(self) -> None:
