@@ -12,7 +12,7 @@ export WARPFIBER_CACHE=/root/runs/beds PYTHONUNBUFFERED=1
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
-py=python3
+py="python3 -P"  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
 $py -c "import matplotlib, h5py; print('matplotlib', matplotlib.__version__, 'h5py', h5py.__version__)" | tee "$out/env.txt"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu.txt"
 $py -c "import warp; warp.init(); print(warp.get_device('cuda'))" >>"$out/gpu.txt" 2>&1
