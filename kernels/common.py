@@ -7,6 +7,8 @@ Units are the dimensionless ones of SPEC §1 (length d, mass m, time sqrt(d/g)).
 
 import warp as wp
 
+wp.config.quiet = True  # no init banner or module-load lines on the terminal of a run
+
 F64 = wp.float64
 ZERO = wp.constant(wp.float64(0.0))
 HALF = wp.constant(wp.float64(0.5))
