@@ -131,3 +131,23 @@ def test_quick_demo_drag_and_lift_positive(tmp_path):
     assert s["drag_mean"] > 2 * s["drag_sem"] > 0
     assert s["lift_mean"] > 2 * s["lift_sem"] > 0
     assert s["n_samples"] >= 80
+
+
+@pytest.mark.parametrize("variant", [
+    ["fiber.kind=disk", "fiber.disk_diameter=2.0"],
+    ["fiber.rigid=true", "fiber.angle=45"],
+    ["fiber.friction=0.0", "fiber.rigid=true", "fiber.angle=0"],
+    ["bed.top_pressure=10.0"],
+])
+def test_paper_variants_run(tmp_path, variant):
+    """Disk, rigid fiber at an angle, frictionless rigid fiber along the drag, top pressure wall:
+    each runs to the end and the grains resist the drag (F_d > 0)."""
+    cfg = load_config(None, TINY + variant)
+    s = run(cfg, out=str(tmp_path / "v.h5"), progress=False)
+    assert s["drag_mean"] > 0
+    with h5py.File(tmp_path / "v.h5", "r") as f:
+        nodes = f["fiber/nodes"][()]
+    if cfg.fiber.rigid or cfg.fiber.kind == "disk":  # rigid: the shape only translates
+        shift = nodes - nodes[:1]
+        assert np.allclose(shift[..., 1], 0.0, atol=1e-12)
+        assert np.allclose(shift[..., 0], shift[:, :1, 0], atol=1e-9)
