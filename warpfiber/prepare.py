@@ -38,10 +38,11 @@ def cache_dir() -> Path:
 
 
 def prep_dt(cfg: Config) -> float:
-    """Preparation time step: time.safety x the smallest critical step of the grain contacts
-    (the fiber is rigid during preparation, so its springs do not count)."""
+    """Preparation time step: time.safety x the smallest critical step of the grain contacts.
+    The fiber is held rigid (kinematic, infinite mass) during preparation, so neither its springs
+    nor its light end nodes count: a grain against it is softer than against another grain."""
     crit = critical_steps(cfg)
-    return cfg.time.safety * min(crit["grain-grain"], crit["grain-wall"], crit["grain-fiber"])
+    return cfg.time.safety * min(crit["grain-grain"], crit["grain-wall"])
 
 
 @dataclasses.dataclass
