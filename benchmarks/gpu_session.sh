@@ -16,12 +16,16 @@ py="python3 -P"  # -P: never import the source tree (its warpfiber/ lacks the ke
 $py -c "import matplotlib, h5py; print('matplotlib', matplotlib.__version__, 'h5py', h5py.__version__)" | tee "$out/env.txt"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu.txt"
 $py -c "import warp; warp.init(); print(warp.get_device('cuda'))" >>"$out/gpu.txt" 2>&1
-$py -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -15 | tee "$out/test_gpu.txt"
+# the CPU side of the comparison comes from here (`python tests/test_gpu.py .whl/cpu_reference.npz`):
+# the GPU kit has no CPU compiler
+WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz $py -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -15 | tee "$out/test_gpu.txt"
 for grains in 10000 40000; do
   $py -m warpfiber.cli bench --device cuda --grains $grains --json 2>/dev/null | tail -1 | tee -a "$out/bench.jsonl"
 done
-/usr/bin/time -v -o "$out/ref_dt2e-5.time" $py -m warpfiber.cli run configs/reference.toml --device cuda \
+start=$(date +%s)
+$py -m warpfiber.cli run configs/reference.toml --device cuda \
   --set time.dt=2e-5 --set run.name=reference_dt2e-5 --out /root/runs/reference_dt2e-5.h5 >"$out/ref_dt2e-5.log" 2>&1
+echo "wall $(( $(date +%s) - start )) s" | tee "$out/ref_dt2e-5.time"
 cp /root/runs/reference_dt2e-5.h5 "$out/" 2>/dev/null
 $py -m warpfiber.cli analyze /root/runs/reference_dt2e-5.h5 --plot "$out/reference_dt2e-5.png" >>"$out/ref_dt2e-5.log" 2>&1
 [ "$ref_seconds" -gt 0 ] && timeout "$ref_seconds" $py -m warpfiber.cli run configs/reference.toml --device cuda \

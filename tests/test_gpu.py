@@ -1,6 +1,7 @@
 """CPU and CUDA agree on a short run (SPEC §5; runs only where a CUDA device exists)."""
 
-import math
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -30,22 +31,36 @@ def dragged_bed(device):
     return sim
 
 
+def advance(sim):
+    for _ in range(5):
+        sim.step(400)  # on CUDA: 2 graph launches of 200 steps
+    return {"grain_x": sim.grain_positions(), "node_x": sim.node_positions(), "grain_f": sim.grain_forces(),
+            "seg_acc": sim.take_segment_force_sum(), "step_count": np.array(sim.step_count),
+            **{k: getattr(sim.d, k).numpy() for k in ("nbr", "nbr_count", "seg_count", "fc_seg")}}
+
+
+def cpu_result():
+    """The CPU side: computed here, or read from $WARPFIBER_CPU_REFERENCE (written by
+    `python tests/test_gpu.py FILE.npz` on a machine with Warp's CPU compiler; the GPU kit has none)."""
+    path = os.environ.get("WARPFIBER_CPU_REFERENCE")
+    if path:
+        return dict(np.load(path))
+    return advance(dragged_bed("cpu"))
+
+
 def test_cpu_and_cuda_agree_on_a_short_run():
     """Same lists and contacts; positions and forces equal within round-off growth (float64
     atomics on the GPU sum the node forces in another order, so bitwise equality is not expected)."""
-    cpu, gpu = dragged_bed("cpu"), dragged_bed("cuda")
-    for _ in range(5):
-        cpu.step(400)
-        gpu.step(400)  # 4 graph launches of 100 steps
+    cpu, gpu = cpu_result(), advance(dragged_bed("cuda"))
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
-        assert np.array_equal(getattr(cpu.d, name).numpy(), getattr(gpu.d, name).numpy()), name
-    xc, xg = cpu.grain_positions(), gpu.grain_positions()
-    assert np.abs(xc - xg).max() < 1e-9
-    assert np.abs(cpu.node_positions() - gpu.node_positions()).max() < 1e-9
-    fc, fg = cpu.grain_forces(), gpu.grain_forces()
-    scale = np.abs(fc).max()
-    assert np.abs(fc - fg).max() < 1e-6 * scale
-    assert (cpu.d.fc_seg.numpy() >= 0).sum() > 0  # grains touch the fiber
-    sc, sg = cpu.take_segment_force_sum(), gpu.take_segment_force_sum()
-    assert np.abs(sc - sg).max() < 1e-6 * np.abs(sc).max()
-    assert cpu.step_count == gpu.step_count == 2000
+        assert np.array_equal(cpu[name], gpu[name]), name
+    assert np.abs(cpu["grain_x"] - gpu["grain_x"]).max() < 1e-9
+    assert np.abs(cpu["node_x"] - gpu["node_x"]).max() < 1e-9
+    assert np.abs(cpu["grain_f"] - gpu["grain_f"]).max() < 1e-6 * np.abs(cpu["grain_f"]).max()
+    assert (cpu["fc_seg"] >= 0).sum() > 0  # grains touch the fiber
+    assert np.abs(cpu["seg_acc"] - gpu["seg_acc"]).max() < 1e-6 * np.abs(cpu["seg_acc"]).max()
+    assert int(cpu["step_count"]) == int(gpu["step_count"]) == 2000
+
+
+if __name__ == "__main__":
+    np.savez(sys.argv[1], **advance(dragged_bed("cpu")))
