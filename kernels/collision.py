@@ -18,10 +18,9 @@ from .common import (
     OVERFLOW_NEIGHBOURS,
     OVERFLOW_SEGMENTS,
     ZERO,
-    ONE,
     Params,
+    closest_on_segment,
     min_image,
-    segment_param,
     vec16i,
 )
 
@@ -190,11 +189,7 @@ def build_segment_candidates(
     cut = grain_radius[w, i] + prm.fiber_radius + prm.skin
     n = int(0)
     for s in range(n_seg):
-        p0 = node_x[w, s]
-        p1 = node_x[w, s + 1]
-        t = wp.clamp(segment_param(xi, p0, p1, prm.box_length), ZERO, ONE)
-        d = min_image(xi - (p0 + (p1 - p0) * t), prm.box_length)
-        if wp.dot(d, d) < cut * cut:
+        if closest_on_segment(xi, node_x[w, s], node_x[w, s + 1], prm.box_length)[1] < cut * cut:
             if n < MAX_SEGMENTS:
                 seg_cand[w, i, n] = s
                 n += 1

@@ -93,6 +93,14 @@ def segment_param(p: wp.vec2d, p0: wp.vec2d, p1: wp.vec2d, box_length: wp.float6
 
 
 @wp.func
+def closest_on_segment(p: wp.vec2d, p0: wp.vec2d, p1: wp.vec2d, box_length: wp.float64):
+    """(t in [0, 1], squared distance) of the point of segment p0-p1 closest to p (minimum image)."""
+    t = wp.clamp(segment_param(p, p0, p1, box_length), ZERO, ONE)
+    d = min_image(p - (p0 + (p1 - p0) * t), box_length)
+    return wp.vec2d(t, wp.dot(d, d))
+
+
+@wp.func
 def fiber_owns(
     nodes: wp.array2d(dtype=wp.vec2d), world: int, s: int, n_seg: int, t: wp.float64, p: wp.vec2d, box_length: wp.float64
 ):

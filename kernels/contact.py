@@ -18,14 +18,13 @@ from .common import (
     ZERO,
     Params,
     contact_law,
-    cross2,
+    closest_on_segment,
     fiber_owns,
     min_image,
     node_inv_mass_at,
     normal_damping,
     perp,
     scatter_to_segment,
-    segment_param,
     segment_spin,
     vec4d,
     vec4i,
@@ -37,16 +36,13 @@ def grain_segment_gap(
     prm: Params, xi: wp.vec2d, ri: wp.float64, node_x: wp.array2d(dtype=wp.vec2d), w: int, s: int, n_seg: int
 ):
     """(t, overlap, owned) of grain i against segment s; owned = contact counted on this segment."""
-    p0 = node_x[w, s]
-    p1 = node_x[w, s + 1]
-    t = wp.clamp(segment_param(xi, p0, p1, prm.box_length), ZERO, ONE)
-    d = min_image(xi - (p0 + (p1 - p0) * t), prm.box_length)
-    delta = ri + prm.fiber_radius - wp.length(d)
+    q = closest_on_segment(xi, node_x[w, s], node_x[w, s + 1], prm.box_length)
+    delta = ri + prm.fiber_radius - wp.sqrt(q[1])
     owned = int(0)
     if delta > ZERO:
-        if fiber_owns(node_x, w, s, n_seg, t, xi, prm.box_length):
+        if fiber_owns(node_x, w, s, n_seg, q[0], xi, prm.box_length):
             owned = 1
-    return wp.vec3d(t, delta, wp.float64(owned))
+    return wp.vec3d(q[0], delta, wp.float64(owned))
 
 
 @wp.kernel
@@ -244,26 +240,23 @@ def grain_contacts(
 def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
     """Closest-point parameters (t_a, t_b) of two non-crossing 2D segments, from the four
     endpoint-to-segment projections."""
+    q = closest_on_segment(a0, b0, b1, box_length)
     ta = ZERO
-    tb = wp.clamp(segment_param(a0, b0, b1, box_length), ZERO, ONE)
-    dd = min_image(a0 - (b0 + (b1 - b0) * tb), box_length)
-    best = wp.dot(dd, dd)
-    t = wp.clamp(segment_param(a1, b0, b1, box_length), ZERO, ONE)
-    dd = min_image(a1 - (b0 + (b1 - b0) * t), box_length)
-    if wp.dot(dd, dd) < best:
-        best = wp.dot(dd, dd)
+    tb = q[0]
+    best = q[1]
+    q = closest_on_segment(a1, b0, b1, box_length)
+    if q[1] < best:
+        best = q[1]
         ta = ONE
-        tb = t
-    t = wp.clamp(segment_param(b0, a0, a1, box_length), ZERO, ONE)
-    dd = min_image(b0 - (a0 + (a1 - a0) * t), box_length)
-    if wp.dot(dd, dd) < best:
-        best = wp.dot(dd, dd)
-        ta = t
+        tb = q[0]
+    q = closest_on_segment(b0, a0, a1, box_length)
+    if q[1] < best:
+        best = q[1]
+        ta = q[0]
         tb = ZERO
-    t = wp.clamp(segment_param(b1, a0, a1, box_length), ZERO, ONE)
-    dd = min_image(b1 - (a0 + (a1 - a0) * t), box_length)
-    if wp.dot(dd, dd) < best:
-        ta = t
+    q = closest_on_segment(b1, a0, a1, box_length)
+    if q[1] < best:
+        ta = q[0]
         tb = ONE
     return wp.vec2d(ta, tb)
 
