@@ -28,10 +28,9 @@ fi
 [ "$part" = checks ] && exit 0
 start=$(date +%s)
 $py -m warpfiber.cli run configs/reference.toml --device cuda \
-  --set time.dt=2e-5 --set run.name=reference_dt2e-5 --out /root/runs/reference_dt2e-5.h5 >"$out/ref_dt2e-5.log" 2>&1
+  --set time.dt=2e-5 --set run.name=reference_dt2e-5 --out "$out/reference_dt2e-5.h5" >"$out/ref_dt2e-5.log" 2>&1
 echo "wall $(( $(date +%s) - start )) s" | tee "$out/ref_dt2e-5.time"
-cp /root/runs/reference_dt2e-5.h5 "$out/" 2>/dev/null
-$py -m warpfiber.cli analyze /root/runs/reference_dt2e-5.h5 --plot "$out/reference_dt2e-5.png" >>"$out/ref_dt2e-5.log" 2>&1
+$py -m warpfiber.cli analyze "$out/reference_dt2e-5.h5" --plot "$out/reference_dt2e-5.png" >>"$out/ref_dt2e-5.log" 2>&1
 [ "$ref_seconds" -gt 0 ] && timeout "$ref_seconds" $py -m warpfiber.cli run configs/reference.toml --device cuda \
   --out /root/runs/reference_dt2e-6.h5 >"$out/ref_dt2e-6.log" 2>&1
 tail -3 "$out/ref_dt2e-6.log"
