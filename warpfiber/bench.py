@@ -49,8 +49,24 @@ def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None)
     return time.perf_counter() - t0, frames
 
 
+def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
+    """Mean wall time (µs) of each kernel of a step, each launched alone `repeats` times and
+    synchronised (so on a GPU it includes one launch latency: what a step pays per kernel)."""
+    times = {}
+    with wp.ScopedDevice(sim.device):
+        for launch in sim.pipeline.step_launches:
+            launch.launch()
+            sim.synchronize()
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                launch.launch()
+            sim.synchronize()
+            times[launch.kernel.key] = 1e6 * (time.perf_counter() - t0) / repeats
+    return times
+
+
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
-          view: bool = False) -> dict:
+          view: bool = False, profile: bool = False) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up; with view,
     also time them with a live viewer taking frames at its own rate."""
     x, r, box, height = lattice_bed(n_grains)
@@ -113,6 +129,8 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "rebuild_ms": 1e3 * rebuild,
         "dt": 2e-6,
     }
+    if profile:
+        out["kernel_us"] = kernel_times(sim)
     if view:
         out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
                    view_overhead=viewed / plain - 1.0, view_frames=frames, view_frames_per_s=frames / viewed)
