@@ -141,3 +141,22 @@ def test_history_survives_junction_crossing():
         prev_seg, prev_h = seg, h
     assert crossings >= 1
     assert abs(prev_h) == pytest.approx(h_roll, rel=0.05)
+
+
+def test_fiber_self_contact_between_segments_sharing_no_node():
+    """A fiber folded so that segment 2 lies parallel over segment 0 at 2 r_f - delta (segment 1,
+    adjacent to both, is excluded): one contact of stiffness k_n = E_c r_f pushes them apart,
+    and momentum is exchanged between the touching nodes only (no springs, no gravity, at rest)."""
+    rf, delta, dt = 0.25, 1e-3, 1e-5
+    gap = 2 * rf - delta
+    nodes = np.array([[5.0, 5.0], [5.5, 5.0], [5.5, 5.0 + gap], [5.0, 5.0 + gap]])
+    fiber = straight_fiber((5.0, 5.0), (1, 0), 3)
+    fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[15.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), dt=dt)
+    sim.step(1)
+    v = sim.node_velocities()
+    m = fiber["node_mass"]
+    impulse = 1e5 * rf * delta * dt
+    np.testing.assert_allclose(v[0], (0.0, -impulse / m[0]), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(v[3], (0.0, impulse / m[3]), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(v[1:3], 0.0, atol=1e-15)
