@@ -75,7 +75,7 @@ def grain_contacts(
     grain_t: wp.array2d(dtype=wp.float64),
     node_f: wp.array2d(dtype=wp.vec2d),
     wall_f: wp.array(dtype=wp.float64),
-    floor_acc: wp.array(dtype=wp.float64),
+    floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
 ):
@@ -138,7 +138,7 @@ def grain_contacts(
         h = law[2]
         f += wp.vec2d(-law[1], law[0])
         tau -= li * law[1]
-        wp.atomic_add(floor_acc, w, law[0])
+        floor_acc[w, i] = floor_acc[w, i] + law[0]  # per grain: no atomics on one shared address
     wall_hist[w, i, 0] = h
     h = ZERO
     if prm.top_pressure > ZERO:
@@ -262,7 +262,7 @@ def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, 
 
 
 @wp.func
-def self_contacts(
+def self_contact(
     prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_seg: int,
@@ -272,48 +272,48 @@ def self_contacts(
     node_f: wp.array2d(dtype=wp.vec2d),
     w: int,
     a: int,
+    b: int,
 ):
-    """Contacts of segment a with the segments b > a + 1 (sharing no node): the fiber folding on
+    """Contact of segment a with segment b > a + 1 (they share no node): the fiber folding on
     itself. History self_hist[w, a, b]; forces scattered to the four nodes."""
     rf = prm.fiber_radius
     a0 = node_x[w, a]
     a1 = node_x[w, a + 1]
     reach = prm.rest_length + TWO * prm.fiber_radius
-    for b in range(a + 2, n_seg):
-        b0 = node_x[w, b]
-        b1 = node_x[w, b + 1]
-        h = ZERO
-        mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
-        if wp.dot(mid, mid) < reach * reach * TWO:
-            tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
-            pa = a0 + (a1 - a0) * tt[0]
-            pb = b0 + (b1 - b0) * tt[1]
-            dx = min_image(pa - pb, prm.box_length)
-            dist = wp.length(dx)
-            delta = TWO * rf - dist
-            if delta > ZERO:
-                if fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length) and fiber_owns(
-                    node_x, w, b, n_seg, tt[1], pa, prm.box_length
-                ):
-                    n = dx / dist
-                    t = perp(n)
-                    l = rf - HALF * delta
-                    va0 = node_v[w, a]
-                    va1 = node_v[w, a + 1]
-                    vb0 = node_v[w, b]
-                    vb1 = node_v[w, b + 1]
-                    vrel = (va0 * (ONE - tt[0]) + va1 * tt[0]) - (vb0 * (ONE - tt[1]) + vb1 * tt[1])
-                    vt = wp.dot(vrel, t) - (segment_spin(a0, a1, va0, va1) + segment_spin(b0, b1, vb0, vb1)) * l
-                    kn = prm.young * rf
-                    inv = node_inv_mass_at(node_inv_mass, w, a, tt[0]) + node_inv_mass_at(node_inv_mass, w, b, tt[1])
-                    cn = ZERO
-                    if inv > ZERO:
-                        cn = normal_damping(prm, kn, ONE / inv)
-                    law = contact_law(
-                        delta, wp.dot(vrel, n), vt, kn, cn, prm.kt_ratio * kn, prm.mu_fiber, self_hist[w, a, b], prm.dt
-                    )
-                    h = law[2]
-                    fab = n * law[0] + t * law[1]
-                    scatter_to_segment(node_f, w, a, tt[0], fab, -l * law[1], a0, a1)
-                    scatter_to_segment(node_f, w, b, tt[1], -fab, -l * law[1], b0, b1)
-        self_hist[w, a, b] = h
+    b0 = node_x[w, b]
+    b1 = node_x[w, b + 1]
+    h = ZERO
+    mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
+    if wp.dot(mid, mid) < reach * reach * TWO:
+        tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
+        pa = a0 + (a1 - a0) * tt[0]
+        pb = b0 + (b1 - b0) * tt[1]
+        dx = min_image(pa - pb, prm.box_length)
+        dist = wp.length(dx)
+        delta = TWO * rf - dist
+        if delta > ZERO:
+            if fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length) and fiber_owns(
+                node_x, w, b, n_seg, tt[1], pa, prm.box_length
+            ):
+                n = dx / dist
+                t = perp(n)
+                l = rf - HALF * delta
+                va0 = node_v[w, a]
+                va1 = node_v[w, a + 1]
+                vb0 = node_v[w, b]
+                vb1 = node_v[w, b + 1]
+                vrel = (va0 * (ONE - tt[0]) + va1 * tt[0]) - (vb0 * (ONE - tt[1]) + vb1 * tt[1])
+                vt = wp.dot(vrel, t) - (segment_spin(a0, a1, va0, va1) + segment_spin(b0, b1, vb0, vb1)) * l
+                kn = prm.young * rf
+                inv = node_inv_mass_at(node_inv_mass, w, a, tt[0]) + node_inv_mass_at(node_inv_mass, w, b, tt[1])
+                cn = ZERO
+                if inv > ZERO:
+                    cn = normal_damping(prm, kn, ONE / inv)
+                law = contact_law(
+                    delta, wp.dot(vrel, n), vt, kn, cn, prm.kt_ratio * kn, prm.mu_fiber, self_hist[w, a, b], prm.dt
+                )
+                h = law[2]
+                fab = n * law[0] + t * law[1]
+                scatter_to_segment(node_f, w, a, tt[0], fab, -l * law[1], a0, a1)
+                scatter_to_segment(node_f, w, b, tt[1], -fab, -l * law[1], b0, b1)
+    self_hist[w, a, b] = h

@@ -10,7 +10,7 @@ k_b = E_f I_f / l_f; the node forces are -dU/dx of U = k_b theta^2 / 2.
 import warp as wp
 
 from .common import ZERO, Params, cross2, perp
-from .contact import self_contacts
+from .contact import self_contact
 
 
 @wp.kernel
@@ -27,12 +27,17 @@ def fiber_forces(
     # Data out:
     node_f: wp.array2d(dtype=wp.vec2d),
 ):
-    """Thread j: axial spring of segment j (nodes j, j+1), bending spring at node j, and the
-    self-contacts of segment j (one kernel: the fiber is small, launches are what cost)."""
+    """Launched over max(n_nodes, n_seg^2) threads. Thread j: the self-contact of the segment
+    pair (j // n_seg, j % n_seg) if they share no node; for j < n_nodes also the axial spring of
+    segment j (nodes j, j+1) and the bending spring at node j. One kernel, short threads: the
+    fiber is small, so launches and serial loops are what cost."""
     w, j = wp.tid()
     prm = params[w]
-    if j < n_nodes - 1:
-        self_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, self_hist, node_f, w, j)
+    n_seg = n_nodes - 1
+    sa = j // n_seg
+    sb = j - sa * n_seg
+    if sa < n_seg and sb > sa + 1:
+        self_contact(prm, node_inv_mass, n_seg, node_x, node_v, self_hist, node_f, w, sa, sb)
     if j < n_nodes - 1 and prm.k_axial > ZERO:
         seg = node_x[w, j + 1] - node_x[w, j]
         l = wp.length(seg)

@@ -17,7 +17,7 @@ import warp as wp
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
 @dataclasses.dataclass
@@ -207,7 +207,7 @@ class Data:
         self.node_x_build = zeros((nw, nn), wp.vec2d)
         self.rebuild = arr([1], wp.int32)  # build the lists before the first step
         self.overflow = zeros(1, wp.int32)
-        self.floor_acc = zeros(nw, wp.float64)
+        self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
         self.seg_acc = zeros((nw, ns), wp.vec2d)
 
     def state(self) -> dict[str, np.ndarray]:

@@ -143,7 +143,7 @@ class Simulation:
 
     def take_floor_force_sum(self) -> np.ndarray:
         """Sum over the steps since the last call of the floor's normal force, (nworld,)."""
-        s = self.d.floor_acc.numpy().copy()
+        s = self.d.floor_acc.numpy().sum(axis=1)
         self.d.floor_acc.zero_()
         return s
 
