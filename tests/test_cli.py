@@ -1,0 +1,37 @@
+"""The command line contract (SPEC §4): exit codes, error messages naming the key, JSON output."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from warpfiber.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bad_override_exits_2_naming_the_key(capsys):
+    assert main(["run", str(ROOT / "configs" / "quick.toml"), "--set", "fiber.eta=-1"]) == 2
+    err = capsys.readouterr().err
+    assert "fiber.eta" in err and "> 0" in err
+
+
+def test_unknown_key_in_file_exits_2(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[bed]\nlenght = 10\n")
+    assert main(["run", str(cfg)]) == 2
+    assert "bed.lenght" in capsys.readouterr().err
+
+
+def test_missing_file_exits_2(capsys):
+    assert main(["analyze", "no-such-run.h5"]) == 2
+    assert "no-such-run.h5" in capsys.readouterr().err
+
+
+def test_bench_json_has_the_contract_keys(capsys):
+    assert main(["bench", "--device", "cpu", "--grains", "400", "--steps", "200", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("device", "n_grains", "n_nodes", "steps", "seconds", "steps_per_s", "grain_steps_per_s"):
+        assert key in out, key
+    assert out["device"] == "cpu" and out["steps"] == 200 and out["n_nodes"] > 2
+    assert out["grain_steps_per_s"] == pytest.approx(out["steps_per_s"] * out["n_grains"])
