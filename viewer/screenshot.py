@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -49,10 +51,9 @@ def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, h
     return {"text": text, "canvas": (box["x"], box["y"], box["width"], box["height"])}
 
 
-@contextlib.contextmanager
-def browser_client(url: str, width: int = 1600, height: int = 900):
-    """A headless Chromium tab showing `url` for the duration of the block (a real viewer client,
-    e.g. to measure what serving frames costs the run)."""
+def hold(url: str, width: int = 1600, height: int = 900) -> None:
+    """Keep a headless Chromium tab on `url` until stdin closes; print "ready" once the scene
+    is up (used by `browser_client` in a child process)."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -62,6 +63,33 @@ def browser_client(url: str, width: int = 1600, height: int = 900):
             page.goto(url)
             page.wait_for_selector("canvas[data-engine]", timeout=30_000)
             time.sleep(2.0)  # first frames and scene set-up
-            yield page
+            print("ready", flush=True)
+            sys.stdin.read()
         finally:
             browser.close()
+
+
+@contextlib.contextmanager
+def browser_client(url: str):
+    """A headless Chromium tab showing `url` for the duration of the block (a real viewer client,
+    e.g. to measure what serving frames costs the run). It runs in a child process (Playwright's
+    driver and the browser with it), pinned to the CPUs listed in $WARPFIBER_CLIENT_CPUS (e.g.
+    "1") if set, so that a measurement can keep it off the simulation's cores."""
+    cpus = os.environ.get("WARPFIBER_CLIENT_CPUS")
+    pin = (lambda: os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})) if cpus else None
+    child = subprocess.Popen([sys.executable, "-m", "warpfiber.viewer.screenshot", url], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, preexec_fn=pin)
+    try:
+        if child.stdout.readline().strip() != "ready":
+            raise RuntimeError(f"the browser client for {url} did not start (exit {child.poll()})")
+        yield child
+    finally:
+        child.stdin.close()
+        try:
+            child.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            child.kill()
+
+
+if __name__ == "__main__":
+    hold(sys.argv[1])
