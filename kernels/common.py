@@ -7,7 +7,7 @@ Units are the dimensionless ones of SPEC §1 (length d, mass m, time sqrt(d/g)).
 
 import warp as wp
 
-wp.config.quiet = True  # no init banner or module-load lines on the terminal of a run
+wp.config.log_level = wp.LOG_WARNING  # no init banner or module-load lines on the terminal of a run
 
 F64 = wp.float64
 ZERO = wp.constant(wp.float64(0.0))
