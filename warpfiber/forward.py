@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .kernels import collision, contact, fiber, integrate  # noqa: F401 (contact: grain_contacts)
+from .kernels import collision, contact, fiber, integrate
 from .model import Data, Model
 
 
