@@ -22,7 +22,7 @@ $py -c "import warp; warp.init(); print(warp.get_device('cuda'))" >>"$out/gpu.tx
 # the GPU kit has no CPU compiler
 WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz $py -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -15 | tee "$out/test_gpu.txt"
 for grains in 10000 40000; do
-  $py -m warpfiber.cli bench --device cuda --grains $grains --json 2>/dev/null | tail -1 | tee -a "$out/bench.jsonl"
+  $py -m warpfiber.cli bench --device cuda --grains $grains --profile --json 2>/dev/null | tail -1 | tee -a "$out/bench.jsonl"
 done
 fi
 [ "$part" = checks ] && exit 0
