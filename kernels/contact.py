@@ -28,6 +28,7 @@ from .common import (
     segment_spin,
     vec4d,
     vec4i,
+    vec12d,
 )
 
 
@@ -159,8 +160,12 @@ def grain_contacts(
     nc = seg_count[w, i]
     if nc > 0:
         active = int(0)
+        gap_t = vec12d()  # (t, overlap) of each candidate, reused by pass 2
+        gap_d = vec12d()
         for k in range(nc):
             g = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_seg)
+            gap_t[k] = g[0]
+            gap_d[k] = g[1]
             if g[2] > ZERO:
                 active = active | (1 << k)
         old_seg = vec4i()
@@ -192,9 +197,8 @@ def grain_contacts(
                 if slot >= 0:
                     hist = old_h[slot]
                     claimed = claimed | (1 << slot)
-                g = grain_segment_gap(prm, xi, ri, node_x, w, s, n_seg)
-                tp = g[0]
-                delta = g[1]
+                tp = gap_t[k]
+                delta = gap_d[k]
                 x0 = node_x[w, s]
                 x1 = node_x[w, s + 1]
                 v0 = node_v[w, s]
