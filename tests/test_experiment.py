@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from warpfiber import prepare
-from warpfiber.config import load_config
+from warpfiber.config import bed_cache_path, load_config
 from warpfiber.experiment import run
 from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
 from warpfiber.simulation import Simulation, SimulationError
@@ -49,7 +49,7 @@ def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
     assert bed.cached and calls == []
     assert 0.7 < bed.phi < 0.9
     # another bed section is a cache miss
-    assert not (prepare.cache_dir() / f"bed-{cfg.replace(**{'bed.height': 9.0}).bed_key()}.npz").exists()
+    assert not bed_cache_path(cfg.replace(**{"bed.height": 9.0}).bed_key()).exists()
 
 
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):

@@ -404,6 +404,13 @@ class Config:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def bed_cache_path(key: str) -> Path:
+    """File of the prepared bed with this Config.bed_key(): in $WARPFIBER_CACHE, else
+    ~/.cache/warpfiber/beds."""
+    root = os.environ.get("WARPFIBER_CACHE") or Path.home() / ".cache" / "warpfiber" / "beds"
+    return Path(root) / f"bed-{key}.npz"
+
+
 # ----------------------------------------------------------------------------- loading
 def _resolve(base: dict, items: Sequence[tuple[str, str, Any, str]], where: str) -> Config:
     """Apply (section, key, value, origin) items over a nested dict and build a Config.

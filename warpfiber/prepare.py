@@ -13,11 +13,10 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .config import Config
+from .config import Config, bed_cache_path
 from .progress import Progress
 from .scene import (
     critical_steps,
@@ -29,12 +28,6 @@ from .scene import (
     remove_overlapping,
 )
 from .simulation import Simulation, SimulationError
-
-
-def cache_dir() -> Path:
-    """Directory of prepared beds: $WARPFIBER_CACHE, else ~/.cache/warpfiber/beds."""
-    root = os.environ.get("WARPFIBER_CACHE") or Path.home() / ".cache" / "warpfiber" / "beds"
-    return Path(root)
 
 
 def prep_dt(cfg: Config) -> float:
@@ -95,7 +88,7 @@ def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = 
 def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> Bed:
     """Deposited, trimmed and relaxed bed for cfg (from the cache when present)."""
     key = cfg.bed_key()
-    path = cache_dir() / f"bed-{key}.npz"
+    path = bed_cache_path(key)
     if path.exists():
         z = np.load(path)
         return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)

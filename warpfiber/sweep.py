@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import Config, ConfigError, load_config, tomllib
+from .config import Config, ConfigError, bed_cache_path, load_config, tomllib
 
 __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
            "CSV_SUMMARY_KEYS"]
@@ -338,9 +338,8 @@ def _failure(task: dict, error: str, seconds: float = 0.0) -> dict:
 
 
 def _bed_cached(task: dict) -> bool:
-    """Whether the run's prepared bed is in the bed cache (as warpfiber.prepare.cache_dir())."""
-    root = os.environ.get("WARPFIBER_CACHE") or Path.home() / ".cache" / "warpfiber" / "beds"
-    return (Path(root) / f"bed-{task['bed']}.npz").exists()
+    """Whether the run's prepared bed is in the bed cache."""
+    return bed_cache_path(task["bed"]).exists()
 
 
 def _next_task(queue: list[dict], running: list[dict]) -> int | None:
