@@ -159,11 +159,13 @@ def critical_steps(cfg: Config) -> dict[str, float]:
 def choose_dt(cfg: Config) -> tuple[float, float]:
     """(dt, critical): time.dt, or time.safety x the smallest critical step for dt = "auto".
     Raises ValueError naming time.dt when a fixed dt exceeds the critical step."""
-    crit = min(critical_steps(cfg).values())
+    steps = critical_steps(cfg)
+    stiffest = min(steps, key=steps.get)
+    crit = steps[stiffest]
     if cfg.time.dt == "auto":
         return cfg.time.safety * crit, crit
     if cfg.time.dt > crit:
         raise ValueError(
             f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
-            f"({min(critical_steps(cfg), key=critical_steps(cfg).get)}); use a smaller dt or dt = \"auto\"")
+            f"({stiffest}); use a smaller dt or dt = \"auto\"")
     return float(cfg.time.dt), crit
