@@ -21,7 +21,7 @@ import pytest
 from warpfiber.viewer.app import serve_live, serve_replay
 from warpfiber.viewer.frames import Frame, FrameBuffer
 from warpfiber.viewer.replay import ReplaySource
-from warpfiber.viewer.screenshot import CHROMIUM, screenshot
+from warpfiber.viewer.screenshot import CHROMIUM, screenshot, viewer_client
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
@@ -199,6 +199,32 @@ def test_server_serves_page():
         assert "<html" in html.lower() and "<script" in html.lower()
     finally:
         app.stop()
+
+
+def test_socket_client_makes_the_run_publish_frames():
+    """Without a client the run is never asked for frames; a websocket client (no browser) gets the
+    scene streamed like a browser would, so the viewer asks for and draws frames."""
+    bed = make_bed()
+    buffer = FrameBuffer(dict(INFO, n_grains=len(bed[0])))
+    stop = threading.Event()
+    app = serve_live(buffer, port=0)
+    published = []
+    try:
+        time.sleep(0.5)
+        buffer.publish(make_frame(1, 0.05, bed))  # as the run does once at its start
+        time.sleep(0.5)
+        assert not buffer.wanted()  # nobody is watching
+        sim = threading.Thread(target=feed, args=(buffer, stop), daemon=True)
+        with viewer_client(app.url, "socket"):
+            sim.start()
+            time.sleep(2.0)
+            published.append(app._frame.step)
+            time.sleep(1.0)
+            published.append(app._frame.step)
+    finally:
+        stop.set()
+        app.stop()
+    assert published[1] > published[0] > 1  # new frames drawn while the client is connected
 
 
 def test_live_in_browser():

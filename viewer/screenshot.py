@@ -53,7 +53,7 @@ def screenshot(url: str, out_png: str, wait_s: float = 5.0, width: int = 1600, h
 
 def hold(url: str, width: int = 1600, height: int = 900) -> None:
     """Keep a headless Chromium tab on `url` until stdin closes; print "ready" once the scene
-    is up (used by `browser_client` in a child process)."""
+    is up (used by `viewer_client` in a child process)."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -69,19 +69,50 @@ def hold(url: str, width: int = 1600, height: int = 900) -> None:
             browser.close()
 
 
+def drain(url: str) -> None:
+    """Connect to the viser server at `url` as a websocket client that receives and discards every
+    message (what a browser costs the server: encoding, compressing, sending) until stdin closes;
+    print "ready" after the first message. For machines without a browser (the GPU box)."""
+    import threading
+
+    import msgspec
+    import viser
+    from websockets.sync.client import connect
+
+    # viser counts a client as connected once it has reported its camera, as the browser does first
+    camera = dict(type="ViewerCameraMessage", wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 10.0), fov=1.0,
+                  near=0.01, far=1000.0, image_height=900, image_width=1600, look_at=(0.0, 0.0, 0.0),
+                  up_direction=(0.0, 1.0, 0.0))
+    with connect(url.replace("http", "ws", 1), subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
+        ws.send(msgspec.msgpack.encode(camera))
+        ws.recv()
+        print("ready", flush=True)
+
+        def receive():
+            try:
+                while True:
+                    ws.recv()
+            except Exception:  # the connection closed
+                pass
+
+        threading.Thread(target=receive, daemon=True).start()
+        sys.stdin.read()
+
+
 @contextlib.contextmanager
-def browser_client(url: str):
-    """A headless Chromium tab showing `url` for the duration of the block (a real viewer client,
-    e.g. to measure what serving frames costs the run). It runs in a child process (Playwright's
-    driver and the browser with it), pinned to the CPUs listed in $WARPFIBER_CLIENT_CPUS (e.g.
-    "1") if set, so that a measurement can keep it off the simulation's cores."""
+def viewer_client(url: str, kind: str = "browser"):
+    """A viewer client of `url` for the duration of the block, e.g. to measure what serving frames
+    costs the run: kind "browser" is a headless Chromium tab, "socket" a websocket client that
+    drains the messages (`drain`). It runs in a child process, pinned to the CPUs listed in
+    $WARPFIBER_CLIENT_CPUS (e.g. "1") if set, so that a measurement can keep it off the
+    simulation's cores."""
     cpus = os.environ.get("WARPFIBER_CLIENT_CPUS")
     pin = (lambda: os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})) if cpus else None
-    child = subprocess.Popen([sys.executable, "-m", "warpfiber.viewer.screenshot", url], stdin=subprocess.PIPE,
+    child = subprocess.Popen([sys.executable, "-m", "warpfiber.viewer.screenshot", kind, url], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True, preexec_fn=pin)
     try:
         if child.stdout.readline().strip() != "ready":
-            raise RuntimeError(f"the browser client for {url} did not start (exit {child.poll()})")
+            raise RuntimeError(f"the {kind} client for {url} did not start (exit {child.poll()})")
         yield child
     finally:
         child.stdin.close()
@@ -92,4 +123,4 @@ def browser_client(url: str):
 
 
 if __name__ == "__main__":
-    hold(sys.argv[1])
+    {"browser": hold, "socket": drain}[sys.argv[1]](sys.argv[2])

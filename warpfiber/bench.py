@@ -66,9 +66,10 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
 
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
-          view: bool = False, profile: bool = False) -> dict:
+          view: bool = False, profile: bool = False, view_client: str = "browser") -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up; with view,
-    also time them with a live viewer taking frames at its own rate."""
+    also time them with a live viewer taking frames at its own rate for a connected client
+    (view_client "browser": headless Chromium; "socket": a websocket client draining the messages)."""
     x, r, box, height = lattice_bed(n_grains)
     depth = min(22.0, 0.45 * height)
     cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", f"fiber.length={min(fiber_length, 0.8 * height)}",
@@ -110,9 +111,9 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
                            n_grains=scene.n_grains, n_nodes=scene.n_nodes)
         app = serve_live(buffer, host="127.0.0.1", port=0)
         try:
-            from .viewer.screenshot import browser_client
+            from .viewer.screenshot import viewer_client
 
-            with browser_client(app.url):  # the viewer only asks for frames while a browser is connected
+            with viewer_client(app.url, view_client):  # the viewer only asks for frames while a client is connected
                 viewed, frames = timed_blocks(sim, steps, block, buffer, cfg)
         finally:
             app.stop()
@@ -133,5 +134,5 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         out["kernel_us"] = kernel_times(sim)
     if view:
         out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
-                   view_overhead=viewed / plain - 1.0, view_frames=frames, view_frames_per_s=frames / viewed)
+                   view_overhead=viewed / plain - 1.0, view_client=view_client, view_frames=frames, view_frames_per_s=frames / viewed)
     return out

@@ -101,7 +101,8 @@ def _report(args) -> int:
 def _bench(args) -> int:
     from .bench import bench
 
-    result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile)
+    result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
+                   view_client=args.view_client)
     if args.json:
         print(json.dumps(result))
     else:
@@ -156,6 +157,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--grains", type=int, default=10000)
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
+    b.add_argument("--view-client", choices=("browser", "socket"), default="browser",
+                   help="client of --view: headless Chromium, or a websocket client without a browser")
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
