@@ -24,7 +24,6 @@ CELL_CAPACITY = 8  # grains per cell of the binning grid
 vec16i = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.int32)
 vec4i = wp.types.vector(length=MAX_FIBER_CONTACTS, dtype=wp.int32)
 vec4d = wp.types.vector(length=MAX_FIBER_CONTACTS, dtype=wp.float64)
-vec12d = wp.types.vector(length=MAX_SEGMENTS, dtype=wp.float64)
 
 # overflow flag bits
 OVERFLOW_CELL = wp.constant(1)

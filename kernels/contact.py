@@ -1,9 +1,10 @@
 """Contact geometry and contact law: grain-grain, grain-wall, grain-fiber and fiber-fiber.
 
-One thread per grain gathers every force on that grain (no atomics on grains): grain-grain
+Every force on a grain is gathered by that grain's threads (no atomics on grains): grain-grain
 pairs are evaluated in canonical order (lower index first) so both copies of a pair and of its
-tangential history stay bitwise equal. Reactions on fiber nodes and on the top wall are
-scattered with atomics; the force from grains on each segment is also summed into a per-step
+tangential history stay bitwise equal, one thread per list slot (`slot_contacts`), then summed in
+slot order with the wall and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on
+the top wall are scattered with atomics; the force from grains on each segment is also summed into a per-step
 accumulator (drag, lift) that the driver averages over an output interval.
 """
 
@@ -12,6 +13,8 @@ import warp as wp
 from .common import (
     HALF,
     MAX_FIBER_CONTACTS,
+    MAX_NEIGHBOURS,
+    MAX_SEGMENTS,
     OVERFLOW_FIBER_CONTACTS,
     ONE,
     TWO,
@@ -28,7 +31,6 @@ from .common import (
     segment_spin,
     vec4d,
     vec4i,
-    vec12d,
 )
 
 
@@ -47,6 +49,84 @@ def grain_segment_gap(
 
 
 @wp.kernel
+def slot_contacts(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    n_seg: int,
+    slot_threads: int,
+    # Data in:
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    # Data in/out (tangential histories):
+    nbr_hist: wp.array3d(dtype=wp.float64),
+    # Data out:
+    pair_f: wp.array3d(dtype=wp.vec2d),
+    pair_t: wp.array3d(dtype=wp.float64),
+    seg_gap: wp.array3d(dtype=wp.vec3d),
+):
+    """The contacts of grain i that need no history hand-over, thread g of slot_threads per grain
+    taking list slots k = g, g + slot_threads, ...: the grain-grain force and torque on i from
+    neighbour slot k (zero in an empty slot), and the geometry (t, overlap, owned) of candidate
+    segment slot k. Many short threads instead of one long one per grain: on a GPU the step is
+    bound by the latency of the longest thread."""
+    w, i, g = wp.tid()
+    prm = params[w]
+    dt = prm.dt
+    count = nbr_count[w, i]
+    # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
+    for k in range(g, MAX_NEIGHBOURS, slot_threads):
+        f = wp.vec2d(ZERO, ZERO)
+        tau = ZERO
+        if k < count:
+            j = nbr[w, i, k]
+            a = wp.min(i, j)
+            b = wp.max(i, j)
+            dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
+            ra = grain_radius[w, a]
+            rb = grain_radius[w, b]
+            dist = wp.length(dx)
+            delta = ra + rb - dist
+            h = ZERO
+            if delta > ZERO:
+                n = dx / dist
+                t = perp(n)
+                la = ra - HALF * delta
+                lb = rb - HALF * delta
+                vrel = grain_v[w, a] - grain_v[w, b]
+                vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
+                kn = TWO * prm.young * ra * rb / (ra + rb)
+                m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
+                law = contact_law(
+                    delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
+                    nbr_hist[w, i, k], dt,
+                )
+                h = law[2]
+                fab = n * law[0] + t * law[1]
+                if i == a:
+                    f = fab
+                    tau = -(la * law[1])
+                else:
+                    f = -fab
+                    tau = -(lb * law[1])
+            nbr_hist[w, i, k] = h
+        pair_f[w, i, k] = f
+        pair_t[w, i, k] = tau
+    # grain-fiber geometry of each candidate segment
+    xi = grain_x[w, i]
+    ri = grain_radius[w, i]
+    for k in range(g, seg_count[w, i], slot_threads):
+        seg_gap[w, i, k] = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_seg)
+
+
+@wp.kernel
 def grain_contacts(
     # Model:
     params: wp.array(dtype=Params),
@@ -62,12 +142,12 @@ def grain_contacts(
     node_v: wp.array2d(dtype=wp.vec2d),
     wall_y: wp.array(dtype=wp.float64),
     wall_v: wp.array(dtype=wp.float64),
-    nbr: wp.array3d(dtype=wp.int32),
-    nbr_count: wp.array2d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
+    pair_f: wp.array3d(dtype=wp.vec2d),
+    pair_t: wp.array3d(dtype=wp.float64),
+    seg_gap: wp.array3d(dtype=wp.vec3d),
     # Data in/out (tangential histories):
-    nbr_hist: wp.array3d(dtype=wp.float64),
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
@@ -80,7 +160,8 @@ def grain_contacts(
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """Total contact force and torque on each grain; reactions on fiber nodes and walls."""
+    """Total contact force and torque on each grain (grain-grain from slot_contacts, walls, fiber);
+    reactions on fiber nodes and walls."""
     w, i = wp.tid()
     prm = params[w]
     dt = prm.dt
@@ -92,39 +173,10 @@ def grain_contacts(
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
 
-    # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
-    for k in range(nbr_count[w, i]):
-        j = nbr[w, i, k]
-        a = wp.min(i, j)
-        b = wp.max(i, j)
-        dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
-        ra = grain_radius[w, a]
-        rb = grain_radius[w, b]
-        dist = wp.length(dx)
-        delta = ra + rb - dist
-        h = ZERO
-        if delta > ZERO:
-            n = dx / dist
-            t = perp(n)
-            la = ra - HALF * delta
-            lb = rb - HALF * delta
-            vrel = grain_v[w, a] - grain_v[w, b]
-            vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
-            kn = TWO * prm.young * ra * rb / (ra + rb)
-            m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
-            law = contact_law(
-                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
-                nbr_hist[w, i, k], dt,
-            )
-            h = law[2]
-            fab = n * law[0] + t * law[1]
-            if i == a:
-                f += fab
-                tau -= la * law[1]
-            else:
-                f -= fab
-                tau -= lb * law[1]
-        nbr_hist[w, i, k] = h
+    # grain-grain forces of the list slots (zero in empty slots), in slot order
+    for k in range(MAX_NEIGHBOURS):
+        f += pair_f[w, i, k]
+        tau += pair_t[w, i, k]
 
     # bottom wall at y = 0 (normal +y) and top wall at wall_y (normal -y); k_n = 2 E_c r_i
     kw = TWO * prm.young * ri
@@ -156,17 +208,12 @@ def grain_contacts(
             wp.atomic_add(wall_f, w, law[0])
     wall_hist[w, i, 1] = h
 
-    # grain-fiber: pass 1 marks the owned contacts among the candidate segments
+    # grain-fiber: the owned contacts among the candidate segments (geometry from slot_contacts)
     nc = seg_count[w, i]
     if nc > 0:
         active = int(0)
-        gap_t = vec12d()  # (t, overlap) of each candidate, reused by pass 2
-        gap_d = vec12d()
-        for k in range(nc):
-            g = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_seg)
-            gap_t[k] = g[0]
-            gap_d[k] = g[1]
-            if g[2] > ZERO:
+        for k in range(MAX_SEGMENTS):
+            if k < nc and seg_gap[w, i, k][2] > ZERO:
                 active = active | (1 << k)
         old_seg = vec4i()
         old_h = vec4d()
@@ -175,7 +222,7 @@ def grain_contacts(
             old_h[q] = fc_hist[w, i, q]
         claimed = int(0)
         n_new = int(0)
-        # pass 2: forces, with the history found by segment id or handed over by a neighbouring segment
+        # forces, with the history found by segment id or handed over by a neighbouring segment
         for k in range(nc):
             if ((active >> k) & 1) == 1:
                 s = seg_cand[w, i, k]
@@ -197,8 +244,9 @@ def grain_contacts(
                 if slot >= 0:
                     hist = old_h[slot]
                     claimed = claimed | (1 << slot)
-                tp = gap_t[k]
-                delta = gap_d[k]
+                gap = seg_gap[w, i, k]
+                tp = gap[0]
+                delta = gap[1]
                 x0 = node_x[w, s]
                 x1 = node_x[w, s + 1]
                 v0 = node_v[w, s]

@@ -114,3 +114,37 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
     for w in range(2):
         assert np.array_equal(batch.grain_positions(w), single[w].grain_positions())
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
+
+
+def test_one_thread_per_slot_equals_one_thread_per_grain():
+    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16) gives
+    bitwise the CPU layout's result (one thread per grain): same contacts, same sums in slot order.
+    A resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
+    (with history hand-over between segments) are all exercised."""
+    from warpfiber.bench import lattice_bed
+    from warpfiber.forward import Pipeline
+    from warpfiber.kernels.common import MAX_NEIGHBOURS
+
+    def dragged():
+        x, r, box, _ = lattice_bed(400)
+        fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), 8)
+        keep = np.ones(len(r), bool)
+        for p in fiber["node_x"]:
+            keep &= np.hypot(*(x - p).T) > r + 0.3
+        sim = make_sim(x[keep], r[keep], fiber=fiber, box_length=box, dt=2e-4)
+        sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
+        return sim
+
+    serial, per_slot = dragged(), dragged()
+    per_slot.m.slot_threads = MAX_NEIGHBOURS
+    per_slot.pipeline = Pipeline(per_slot.m, per_slot.d)
+    assert serial.m.slot_threads == 1
+    touching = 0
+    for _ in range(4):
+        for sim in (serial, per_slot):
+            sim.step(500)
+        touching += (serial.state()["fc_seg"] >= 0).sum()
+    state = serial.state()
+    assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
+    for k, v in state.items():
+        assert np.array_equal(v, per_slot.state()[k]), k

@@ -39,11 +39,15 @@ class Pipeline:
             rec(collision.clear_flag, 1, [d.rebuild]),
         ]
         self.step_launches = [
+            rec(contact.slot_contacts, (nw, ng, m.slot_threads),
+                [m.params, m.grain_radius, m.grain_inv_mass, ns, m.slot_threads,
+                 d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
+                 d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
             rec(contact.grain_contacts, (nw, ng),
                 [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, ns,
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.wall_y, d.wall_v,
-                 d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
-                 d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist,
+                 d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
+                 d.wall_hist, d.fc_seg, d.fc_hist,
                  d.grain_f, d.grain_t, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.overflow]),
             rec(fiber.fiber_forces, (nw, max(nn, ns * ns)),
                 [m.params, m.node_inv_mass, nn, d.node_x, d.node_v, d.self_hist, d.node_f]),

@@ -87,6 +87,8 @@ class Model:
         self.n_grains = s0.n_grains
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
+        # threads per grain of the contact slots: one per slot on a GPU (short threads), one on the CPU
+        self.slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
         for s in scenes:
             if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
                 raise ValueError("all worlds of a batch need the same numbers of grains and nodes")
@@ -197,6 +199,10 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
+        # per list slot, rewritten every step: force and torque on the grain, segment (t, overlap, owned)
+        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
+        self.pair_t = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        self.seg_gap = zeros((nw, ng, MAX_SEGMENTS), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)
