@@ -50,18 +50,25 @@ def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None)
 
 
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
-    """Mean wall time (µs) of each kernel of a step, each launched alone `repeats` times and
-    synchronised (so on a GPU it includes one launch latency: what a step pays per kernel)."""
+    """Mean time (µs) of each kernel of a step, each launched alone `repeats` times: on CUDA the
+    kernel's execution on the device (Warp's activity timing, launch overhead excluded), on the CPU
+    the wall time."""
     times = {}
+    cuda = sim.device.startswith("cuda")
     with wp.ScopedDevice(sim.device):
         for launch in sim.pipeline.step_launches:
             launch.launch()
             sim.synchronize()
+            if cuda:
+                wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
             t0 = time.perf_counter()
             for _ in range(repeats):
                 launch.launch()
             sim.synchronize()
-            times[launch.kernel.key] = 1e6 * (time.perf_counter() - t0) / repeats
+            wall = time.perf_counter() - t0
+            if cuda:
+                wall = sum(r.elapsed for r in wp.timing_end()) * 1e-3
+            times[launch.kernel.key] = 1e6 * wall / repeats
     return times
 
 
