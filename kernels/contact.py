@@ -2,10 +2,10 @@
 
 Every force on a grain is gathered by that grain's threads (no atomics on grains): grain-grain
 pairs are evaluated in canonical order (lower index first) so both copies of a pair and of its
-tangential history stay bitwise equal, one thread per list slot (`slot_contacts`), then summed in
-slot order with the wall and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on
-the top wall are scattered with atomics; the force from grains on each segment is also summed into a per-step
-accumulator (drag, lift) that the driver averages over an output interval.
+tangential history stay bitwise equal (`slot_contacts`), then summed in slot order with the wall
+and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on the top wall are scattered
+with atomics; the force from grains on each segment is also summed into a per-step accumulator
+(drag, lift) that the driver averages over an output interval.
 """
 
 import warp as wp
@@ -13,7 +13,6 @@ import warp as wp
 from .common import (
     HALF,
     MAX_FIBER_CONTACTS,
-    MAX_NEIGHBOURS,
     MAX_SEGMENTS,
     OVERFLOW_FIBER_CONTACTS,
     ONE,
@@ -72,53 +71,51 @@ def slot_contacts(
     pair_t: wp.array3d(dtype=wp.float64),
     seg_gap: wp.array3d(dtype=wp.vec3d),
 ):
-    """The contacts of grain i that need no history hand-over, thread g of slot_threads per grain
-    taking list slots k = g, g + slot_threads, ...: the grain-grain force and torque on i from
-    neighbour slot k (zero in an empty slot), and the geometry (t, overlap, owned) of candidate
-    segment slot k. Many short threads instead of one long one per grain: on a GPU the step is
-    bound by the latency of the longest thread."""
+    """The contacts of grain i that need no history hand-over, split over slot_threads threads per
+    grain, thread g taking list slots k = g, g + slot_threads, ...: the sum over its neighbour
+    slots of the grain-grain force and torque on i (pair_f, pair_t[w, i, g]), and the geometry
+    (t, overlap, owned) of each of its candidate segment slots. One thread per slot on a GPU, where
+    the step is bound by the latency of the longest thread; one thread per grain on the CPU."""
     w, i, g = wp.tid()
     prm = params[w]
     dt = prm.dt
-    count = nbr_count[w, i]
     # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
-    for k in range(g, MAX_NEIGHBOURS, slot_threads):
-        f = wp.vec2d(ZERO, ZERO)
-        tau = ZERO
-        if k < count:
-            j = nbr[w, i, k]
-            a = wp.min(i, j)
-            b = wp.max(i, j)
-            dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
-            ra = grain_radius[w, a]
-            rb = grain_radius[w, b]
-            dist = wp.length(dx)
-            delta = ra + rb - dist
-            h = ZERO
-            if delta > ZERO:
-                n = dx / dist
-                t = perp(n)
-                la = ra - HALF * delta
-                lb = rb - HALF * delta
-                vrel = grain_v[w, a] - grain_v[w, b]
-                vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
-                kn = TWO * prm.young * ra * rb / (ra + rb)
-                m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
-                law = contact_law(
-                    delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
-                    nbr_hist[w, i, k], dt,
-                )
-                h = law[2]
-                fab = n * law[0] + t * law[1]
-                if i == a:
-                    f = fab
-                    tau = -(la * law[1])
-                else:
-                    f = -fab
-                    tau = -(lb * law[1])
-            nbr_hist[w, i, k] = h
-        pair_f[w, i, k] = f
-        pair_t[w, i, k] = tau
+    f = wp.vec2d(ZERO, ZERO)
+    tau = ZERO
+    for k in range(g, nbr_count[w, i], slot_threads):
+        j = nbr[w, i, k]
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
+        ra = grain_radius[w, a]
+        rb = grain_radius[w, b]
+        dist = wp.length(dx)
+        delta = ra + rb - dist
+        h = ZERO
+        if delta > ZERO:
+            n = dx / dist
+            t = perp(n)
+            la = ra - HALF * delta
+            lb = rb - HALF * delta
+            vrel = grain_v[w, a] - grain_v[w, b]
+            vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
+            kn = TWO * prm.young * ra * rb / (ra + rb)
+            m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
+            law = contact_law(
+                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
+                nbr_hist[w, i, k], dt,
+            )
+            h = law[2]
+            fab = n * law[0] + t * law[1]
+            if i == a:
+                f += fab
+                tau -= la * law[1]
+            else:
+                f -= fab
+                tau -= lb * law[1]
+        nbr_hist[w, i, k] = h
+    pair_f[w, i, g] = f
+    pair_t[w, i, g] = tau
     # grain-fiber geometry of each candidate segment
     xi = grain_x[w, i]
     ri = grain_radius[w, i]
@@ -134,6 +131,7 @@ def grain_contacts(
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_seg: int,
+    slot_threads: int,
     # Data in:
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
@@ -173,10 +171,10 @@ def grain_contacts(
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
 
-    # grain-grain forces of the list slots (zero in empty slots), in slot order
-    for k in range(MAX_NEIGHBOURS):
-        f += pair_f[w, i, k]
-        tau += pair_t[w, i, k]
+    # grain-grain forces: the partial sums of the slot threads, in slot order
+    for g in range(slot_threads):
+        f += pair_f[w, i, g]
+        tau += pair_t[w, i, g]
 
     # bottom wall at y = 0 (normal +y) and top wall at wall_y (normal -y); k_n = 2 E_c r_i
     kw = TWO * prm.young * ri
@@ -279,7 +277,7 @@ def grain_contacts(
         for q in range(n_new, MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO
-    else:
+    elif fc_seg[w, i, 0] >= 0:  # no candidate left: forget the contacts (packed from slot 0)
         for q in range(MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO

@@ -122,23 +122,24 @@ def test_one_thread_per_slot_equals_one_thread_per_grain():
     A resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
     (with history hand-over between segments) are all exercised."""
     from warpfiber.bench import lattice_bed
-    from warpfiber.forward import Pipeline
     from warpfiber.kernels.common import MAX_NEIGHBOURS
+    from warpfiber.model import Physics, Scene
+    from warpfiber.simulation import Simulation
 
-    def dragged():
+    def dragged(slot_threads):
         x, r, box, _ = lattice_bed(400)
         fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), 8)
         keep = np.ones(len(r), bool)
         for p in fiber["node_x"]:
             keep &= np.hypot(*(x - p).T) > r + 0.3
-        sim = make_sim(x[keep], r[keep], fiber=fiber, box_length=box, dt=2e-4)
+        scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
+                      **fiber)
+        sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads)
         sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
         return sim
 
-    serial, per_slot = dragged(), dragged()
-    per_slot.m.slot_threads = MAX_NEIGHBOURS
-    per_slot.pipeline = Pipeline(per_slot.m, per_slot.d)
-    assert serial.m.slot_threads == 1
+    serial, per_slot = dragged(None), dragged(MAX_NEIGHBOURS)
+    assert serial.m.slot_threads == 1  # the CPU default
     touching = 0
     for _ in range(4):
         for sim in (serial, per_slot):

@@ -80,15 +80,20 @@ def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
 class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
-    def __init__(self, scenes: list[Scene], physics: list[Physics], device):
+    def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None):
         s0 = scenes[0]
         self.device = device
         self.nworld = len(scenes)
         self.n_grains = s0.n_grains
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
-        # threads per grain of the contact slots: one per slot on a GPU (short threads), one on the CPU
-        self.slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
+        # threads per grain of the contact slots: by default one per slot on a GPU (short threads),
+        # one on the CPU; the results are bitwise the same with 1 or MAX_NEIGHBOURS
+        if slot_threads is None:
+            slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
+        if slot_threads not in (1, MAX_NEIGHBOURS):
+            raise ValueError(f"slot_threads must be 1 or {MAX_NEIGHBOURS}")
+        self.slot_threads = slot_threads
         for s in scenes:
             if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
                 raise ValueError("all worlds of a batch need the same numbers of grains and nodes")
@@ -199,9 +204,10 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # per list slot, rewritten every step: force and torque on the grain, segment (t, overlap, owned)
-        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
-        self.pair_t = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        # rewritten every step: grain-grain force and torque on the grain per slot thread, and
+        # (t, overlap, owned) per candidate segment slot
+        self.pair_f = zeros((nw, ng, m.slot_threads), wp.vec2d)
+        self.pair_t = zeros((nw, ng, m.slot_threads), wp.float64)
         self.seg_gap = zeros((nw, ng, MAX_SEGMENTS), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)

@@ -1,5 +1,6 @@
-"""Preparation (paper, Methodology; SPEC §2): deposit, trim to L_y, relax; insert the fiber at
-depth h, remove the grains it overlaps, relax with the fiber held rigid.
+"""Preparation (paper, Methodology; SPEC §2): deposit (geometric drop-and-roll, then dynamic
+relaxation at full stiffness), trim to L_y, relax; insert the fiber at depth h, remove the grains
+it overlaps, relax with the fiber held rigid.
 
 "Relaxed" means static: the supports (floor, plus the fiber once inserted, minus the top wall's
 push) carry the weight within prep.weight_tolerance and the mean kinetic energy per grain is below
@@ -22,7 +23,7 @@ from .scene import (
     critical_steps,
     driven_node,
     fiber_nodes,
-    lattice_deposit,
+    geometric_deposit,
     make_scene,
     physics_from_config,
     remove_overlapping,
@@ -94,9 +95,9 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
         return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
     dt = prep_dt(cfg)
     physics = physics_from_config(cfg, dt, local_damping=cfg.prep.local_damping)
-    # loose lattice 1.75 x taller than the bed: it collapses to ~0.8 solid fraction
-    x, r = lattice_deposit(cfg, 1.75 * cfg.bed.height + 2.0)
-    sim = Simulation(make_scene(cfg, x, r, bed_top=1.8 * cfg.bed.height + 4.0), physics, device=device)
+    # geometric deposit with its surface a grain diameter above L_y everywhere, then dynamics
+    x, r = geometric_deposit(cfg, cfg.bed.height + 1.0 + cfg.bed.polydispersity)
+    sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), physics, device=device)
     relax(sim, cfg, f"deposit ({len(r)} grains)", progress)
     x = sim.grain_positions()
     keep = x[:, 1] + r <= cfg.bed.height

@@ -66,22 +66,130 @@ def grain_radii(n: int, polydispersity: float, rng: np.random.Generator) -> np.n
     return 0.5 * (1.0 + polydispersity * rng.uniform(-1.0, 1.0, n))
 
 
-def lattice_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """Loose square lattice of polydisperse grains with random lateral jitter, filling [0, L_x) x
-    [0, height]; unstable under gravity, it collapses into a disordered packing."""
+def _periodic(dx: np.ndarray | float, box_length: float):
+    return dx - box_length * np.round(dx / box_length)
+
+
+class _Deposit:
+    """Grains placed so far, in columns of width >= one grain diameter (periodic in x)."""
+
+    def __init__(self, box_length: float, r_max: float, capacity: int):
+        self.L = box_length
+        self.ncol = max(3, int(box_length // (2.0 * r_max)))
+        self.cols: list[list[int]] = [[] for _ in range(self.ncol)]
+        self.top = np.zeros(self.ncol)  # highest grain top of each column
+        self.x = np.empty((capacity, 2))
+        self.r = np.empty(capacity)
+        self.n = 0
+
+    def col(self, x: float) -> int:
+        return int(x % self.L / self.L * self.ncol) % self.ncol
+
+    def near(self, x: float, span: int) -> np.ndarray:
+        c = self.col(x)
+        cols = {(c + k) % self.ncol for k in range(-span, span + 1)}
+        return np.array([i for k in cols for i in self.cols[k]], dtype=np.int64)
+
+    def add(self, p: np.ndarray, r: float) -> None:
+        if self.n == len(self.r):
+            self.x = np.concatenate([self.x, np.empty_like(self.x)])
+            self.r = np.concatenate([self.r, np.empty_like(self.r)])
+        p = np.array([p[0] % self.L, p[1]])
+        self.x[self.n], self.r[self.n] = p, r
+        c = self.col(p[0])
+        self.cols[c].append(self.n)
+        self.top[c] = max(self.top[c], p[1] + r)
+        self.n += 1
+
+    def fall(self, p: np.ndarray, r: float, skip: int) -> tuple[np.ndarray, int]:
+        """Straight down from p to the first grain met (its index) or the floor (-1)."""
+        idx = self.near(p[0], 1)
+        idx = idx[idx != skip]
+        dx = _periodic(self.x[idx, 0] - p[0], self.L)
+        reach = r + self.r[idx]
+        hit = np.abs(dx) < reach
+        y_hit = self.x[idx[hit], 1] + np.sqrt(reach[hit] ** 2 - dx[hit] ** 2)
+        below = y_hit <= p[1] + 1e-9
+        if below.any():
+            k = int(np.argmax(np.where(below, y_hit, -np.inf)))
+            if y_hit[k] > r:
+                return np.array([p[0], y_hit[k]]), int(idx[hit][k])
+        return np.array([p[0], r]), -1
+
+    def roll(self, p: np.ndarray, r: float, s: int) -> tuple[np.ndarray, int, bool]:
+        """Roll downhill over grain s from p until touching another grain (its index), the floor
+        (-1), or reaching the height of s's centre (then False: the grain falls off)."""
+        cs = self.x[s]
+        big_r = r + self.r[s]
+        rel = np.array([_periodic(p[0] - cs[0], self.L), p[1] - cs[1]])
+        side = 1.0 if rel[0] >= 0 else -1.0
+        phi0 = math.atan2(side * rel[0], rel[1])  # angle from the vertical, towards `side`
+        best, hit = math.pi / 2, None
+        if cs[1] - big_r < r:  # the floor is met before the side
+            phi_floor = math.acos(np.clip((r - cs[1]) / big_r, -1.0, 1.0))
+            if phi0 < phi_floor < best:
+                best, hit = phi_floor, -1
+        idx = self.near(cs[0], 2)
+        idx = idx[idx != s]
+        d = np.stack([_periodic(self.x[idx, 0] - cs[0], self.L), self.x[idx, 1] - cs[1]], axis=1)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        reach = r + self.r[idx]
+        ok = (dist < big_r + reach) & (dist > np.abs(big_r - reach)) & (dist > 0)
+        if ok.any():
+            d, dist, reach, idx = d[ok], dist[ok], reach[ok], idx[ok]
+            a = (big_r**2 - reach**2 + dist**2) / (2 * dist)
+            h = np.sqrt(np.maximum(big_r**2 - a**2, 0.0))
+            u = d / dist[:, None]
+            for sign in (1.0, -1.0):  # the two points at distance big_r from s and reach from k
+                q = a[:, None] * u + sign * h[:, None] * np.stack([-u[:, 1], u[:, 0]], axis=1)
+                phi = np.arctan2(side * q[:, 0], q[:, 1])
+                phi = np.where(phi > phi0 + 1e-9, phi, np.inf)
+                k = int(np.argmin(phi))
+                if phi[k] < best:
+                    best, hit = float(phi[k]), int(idx[k])
+        q = cs + big_r * np.array([side * math.sin(best), math.cos(best)])
+        return q, (-1 if hit is None else hit), hit is not None
+
+    def supported(self, p: np.ndarray, s: int, k: int) -> bool:
+        """Frictionless static test: gravity balanced by pushes (>= 0) from s and k."""
+        n = []
+        for j in (s, k):
+            v = np.array([_periodic(p[0] - self.x[j, 0], self.L), p[1] - self.x[j, 1]])
+            n.append(v / np.hypot(*v))
+        det = n[0][0] * n[1][1] - n[1][0] * n[0][1]
+        if abs(det) < 1e-12:
+            return False
+        a = -n[1][0] / det  # solve a n_s + b n_k = (0, 1)
+        b = n[0][0] / det
+        return a >= 0.0 and b >= 0.0
+
+
+def geometric_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Drop-and-roll deposit (Visscher & Bolsterli 1972) of polydisperse grains, periodic in x:
+    each grain falls straight down from a random x, then rolls downhill over the grains it meets
+    until two of them (or one and the floor) hold it against gravity. Grains are added until the
+    surface is above `height` everywhere. Dense and nearly static: the dynamic relaxation that
+    follows only has to load the contacts."""
     rng = np.random.default_rng(cfg.run.seed)
-    r_max = 0.5 * (1.0 + cfg.bed.polydispersity)
-    pitch = 2.0 * r_max + 0.1
-    ncol = int(cfg.bed.length // pitch)
-    nrow = max(1, int((height - r_max) // pitch) + 1)
-    dx = cfg.bed.length / ncol
-    x = (np.arange(ncol) + 0.5) * dx
-    y = r_max + 0.01 + np.arange(nrow) * pitch
-    xx, yy = np.meshgrid(x, y)
-    pos = np.stack([xx.ravel(), yy.ravel()], axis=1)
-    pos[:, 0] += rng.uniform(-0.04, 0.04, len(pos))
-    pos[:, 0] %= cfg.bed.length
-    return pos, grain_radii(len(pos), cfg.bed.polydispersity, rng)
+    L, p = cfg.bed.length, cfg.bed.polydispersity
+    r_max = 0.5 * (1.0 + p)
+    dep = _Deposit(L, r_max, int(1.2 * L * height / (math.pi * 0.25)) + 16)
+    while dep.top.min() < height:
+        r = float(grain_radii(1, p, rng)[0])
+        pos, s = dep.fall(np.array([rng.uniform(0.0, L), np.inf]), r, skip=-1)
+        for _ in range(100):  # a few rolls each; the cap only guards against a cycle
+            if s < 0:
+                break
+            q, k, touched = dep.roll(pos, r, s)
+            if not touched:
+                pos, s = dep.fall(q, r, skip=s)
+                continue
+            pos = q
+            if k < 0 or dep.supported(pos, s, k):
+                break
+            s = k
+        dep.add(pos, r)
+    return dep.x[:dep.n].copy(), dep.r[:dep.n].copy()
 
 
 def remove_overlapping(x: np.ndarray, r: np.ndarray, nodes: np.ndarray, r_f: float, box_length: float) -> np.ndarray:
