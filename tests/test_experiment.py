@@ -39,6 +39,39 @@ def series(path):
                                       "fiber/segment_force", "bed/positions")}
 
 
+def test_geometric_deposit_is_a_static_packing():
+    """Drop-and-roll: no two grains overlap, each rests on the floor or on two grains whose
+    (frictionless) pushes can balance gravity, the surface is above the asked height everywhere,
+    and the bulk solid fraction is that of random 2D sequential deposition (~0.81-0.83)."""
+    from warpfiber.scene import geometric_deposit
+
+    cfg = load_config(None, ["bed.length=40", "bed.height=20", "fiber.length=4.5", "fiber.depth=10"])
+    x, r = geometric_deposit(cfg, 20.0)
+    L = cfg.bed.length
+    d = x[:, None] - x[None]
+    d[..., 0] -= L * np.round(d[..., 0] / L)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    gap = dist - (r[:, None] + r[None])
+    assert gap.min() > -1e-9 and (x[:, 1] - r).min() > -1e-9
+    touching = gap < 1e-7
+
+    def held(i):  # gravity balanced by pushes a, b >= 0 along the normals of two contacts
+        n = d[i, touching[i]] / dist[i, touching[i]][:, None]
+        for na in n:
+            for nb in n:
+                det = na[0] * nb[1] - nb[0] * na[1]
+                if abs(det) > 1e-12 and -nb[0] / det >= 0 and na[0] / det >= 0:
+                    return True
+        return False
+
+    unheld = [i for i in range(len(r)) if x[i, 1] - r[i] > 1e-7 and not held(i)]
+    assert not unheld, f"grains not held: {unheld[:10]}"
+    cols = np.floor(x[:, 0] / 2.0).astype(int)
+    assert min((x[cols == c, 1] + r[cols == c]).max() for c in range(int(L // 2))) >= 20.0 - 1.0
+    assert 0.80 < prepare.solid_fraction(x, r, L, 20.0) < 0.85
+
+
 def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
     cfg = load_config(None, TINY)
     run(cfg, out=str(tmp_path / "a.h5"), progress=False)
