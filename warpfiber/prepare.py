@@ -76,10 +76,13 @@ def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = 
             support -= sim.take_segment_force_sum()[0, :, 1].sum() / n
         ke = sim.kinetic_energy() / sim.m.n_grains
         err = abs(support - weight) / weight
-        if progress:
-            progress.update(f"{label}: t = {t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}")
+        line = f"{label}: t = {t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"
         if ke < cfg.prep.ke_threshold and err < cfg.prep.weight_tolerance:
+            if progress:
+                progress.update(line + "  relaxed", force=True)
             return t
+        if progress:
+            progress.update(line)
         if t >= t_max:
             raise SimulationError(
                 f"{label}: not relaxed after prep.max_time = {t_max:g} (KE/grain = {ke:.2e}, "
