@@ -8,7 +8,7 @@
 # reference: the reference config at dt = 2e-5 for at most SECONDS (default 540), interrupted
 #   cleanly (SIGINT) so that `resume FILE` (the h5 file carried back) continues it in a later call.
 # Output and the bed cache (WARPFIBER_CACHE) live in OUT_DIR, so a call cut short still returns
-# them; a bed prepared elsewhere can be put in OUT_DIR/beds first.
+# them; prepared beds carried in .beds/ (e.g. from a CPU preparation) are used from the cache.
 # Here, before: `rm -rf .whl && pip wheel --no-deps . -w .whl && python tests/test_gpu.py
 # .whl/cpu_reference.npz` (the GPU kit has no CPU compiler, so the CPU side of the agreement test
 # is computed here).
@@ -18,6 +18,7 @@ part=${2:-all}
 arg=${3:-}
 mkdir -p "$out" /root/runs
 export WARPFIBER_CACHE=$out/beds PYTHONUNBUFFERED=1
+mkdir -p "$out/beds" && { [ -d .beds ] && cp .beds/*.npz "$out/beds/" 2>/dev/null; true; }
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
