@@ -65,10 +65,10 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
             for _ in range(repeats):
                 launch.launch()
             sim.synchronize()
-            wall = time.perf_counter() - t0
+            seconds = time.perf_counter() - t0
             if cuda:
-                wall = sum(r.elapsed for r in wp.timing_end()) * 1e-3
-            times[launch.kernel.key] = 1e6 * wall / repeats
+                seconds = sum(r.elapsed for r in wp.timing_end()) * 1e-3
+            times[launch.kernel.key] = 1e6 * seconds / repeats
     return times
 
 

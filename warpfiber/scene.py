@@ -67,6 +67,7 @@ def grain_radii(n: int, polydispersity: float, rng: np.random.Generator) -> np.n
 
 
 def _periodic(dx: np.ndarray | float, box_length: float):
+    """Minimum image of an x offset in the periodic box."""
     return dx - box_length * np.round(dx / box_length)
 
 
@@ -200,7 +201,7 @@ def remove_overlapping(x: np.ndarray, r: np.ndarray, nodes: np.ndarray, r_f: flo
         seg = p1 - p0
         l2 = float(seg @ seg)
         d = x - p0
-        d[:, 0] -= box_length * np.round(d[:, 0] / box_length)
+        d[:, 0] = _periodic(d[:, 0], box_length)
         t = np.clip(d @ seg / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(x))
         gap = d - t[:, None] * seg
         keep &= np.hypot(gap[:, 0], gap[:, 1]) >= r + r_f
