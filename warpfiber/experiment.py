@@ -43,7 +43,9 @@ class Drag:
         self.sample = start_sample
         self.viewer = viewer
         self.progress = progress
-        self.block = min(self.steps_per_sample, max(sim.chunk, self.steps_per_sample // 10))
+        # with a viewer, a frame can be handed over after every chunk of steps (one CUDA graph):
+        # 10-30 frames/s at the viewer's request; without one, a sample's steps go in one call
+        self.block = min(self.steps_per_sample, sim.chunk) if viewer is not None else self.steps_per_sample
         self.origin_step = sim.step_count - start_sample * self.steps_per_sample  # step count at displacement 0
 
     def displacement(self, sample: int) -> float:
