@@ -1,4 +1,5 @@
-"""CPU and CUDA agree on a short run (SPEC §5; runs only where a CUDA device exists)."""
+"""The kernels compile for CUDA (everywhere: Warp's bundled NVRTC needs no GPU); CPU and CUDA
+agree on a short run (SPEC §5; only where a CUDA device exists)."""
 
 import os
 import sys
@@ -13,7 +14,19 @@ from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
 
-pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
+needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
+
+
+def test_kernels_compile_for_cuda(tmp_path):
+    """Every kernel module builds for sm_90 (H100/H200), so CUDA-only compile errors show up on a
+    CPU-only machine before any GPU time is spent."""
+    from warpfiber.kernels import collision, contact, fiber, integrate
+
+    for module in (collision, contact, fiber, integrate):
+        out = tmp_path / module.__name__.rsplit(".", 1)[-1]
+        wp.compile_aot_module(module, arch=90, module_dir=str(out), use_ptx=True)
+        ptx = list(out.glob("*.sm90.ptx"))
+        assert len(ptx) == 1 and ".entry" in ptx[0].read_text(errors="replace"), module.__name__
 
 
 def dragged_bed(device):
@@ -48,6 +61,7 @@ def cpu_result():
     return advance(dragged_bed("cpu"))
 
 
+@needs_cuda
 def test_cpu_and_cuda_agree_on_a_short_run():
     """Same lists and contacts; positions and forces equal within round-off growth (float64
     atomics on the GPU sum the node forces in another order, so bitwise equality is not expected)."""
