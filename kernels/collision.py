@@ -24,6 +24,8 @@ from .common import (
     vec16i,
 )
 
+wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
 
 @wp.func
 def cell_of(x: wp.vec2d, prm: Params, nx: int, ny: int):

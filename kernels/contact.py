@@ -32,6 +32,8 @@ from .common import (
     vec4i,
 )
 
+wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
 
 @wp.func
 def grain_segment_gap(

@@ -12,6 +12,8 @@ import warp as wp
 from .common import ZERO, Params, cross2, perp
 from .contact import self_contact
 
+wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
 
 @wp.kernel
 def fiber_forces(

@@ -13,6 +13,8 @@ import warp as wp
 
 from .common import HALF, OVERFLOW_STALE, REBUILD_FRACTION, ZERO, Params, min_image
 
+wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
 
 @wp.func
 def damped(f: wp.float64, v: wp.float64, alpha: wp.float64):
