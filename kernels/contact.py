@@ -132,7 +132,6 @@ def grain_contacts(
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_seg: int,
     slot_threads: int,
     # Data in:
     grain_x: wp.array2d(dtype=wp.vec2d),

@@ -44,7 +44,7 @@ class Pipeline:
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
                  d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
             rec(contact.grain_contacts, (nw, ng),
-                [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, ns, m.slot_threads,
+                [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, m.slot_threads,
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.wall_y, d.wall_v,
                  d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
                  d.wall_hist, d.fc_seg, d.fc_hist,
