@@ -33,18 +33,13 @@ def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
 
 def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> tuple[float, int]:
     """(seconds, frames published) for `steps` steps in blocks, publishing a viewer frame between
-    blocks when asked (what the drag loop does)."""
-    from .experiment import frame
+    blocks when asked (the drag loop's `advance`)."""
+    from .experiment import advance, frame
 
     seg = np.zeros((sim.m.n_seg, 2))
-    frames = 0
     sim.synchronize()
     t0 = time.perf_counter()
-    for _ in range(steps // block):
-        sim.step(block)
-        if viewer is not None and viewer.wanted():
-            viewer.publish(frame(sim, cfg, seg))
-            frames += 1
+    frames = advance(sim, steps // block * block, block, viewer, lambda: frame(sim, cfg, seg))
     sim.synchronize()
     return time.perf_counter() - t0, frames
 

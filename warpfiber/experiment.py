@@ -27,6 +27,20 @@ from .simulation import Simulation, SimulationError, resolve_device
 SCALARS = ["sample", "step", "time", "displacement", "state_version"]
 
 
+def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None) -> int:
+    """Advance n steps in blocks of `block`; between blocks, publish make_frame() when the viewer
+    asks for a frame (it never waits for one). Returns the number of frames published."""
+    frames = 0
+    while n > 0:
+        k = min(n, block)
+        sim.step(k)
+        n -= k
+        if viewer is not None and viewer.wanted():
+            viewer.publish(make_frame())
+            frames += 1
+    return frames
+
+
 class Drag:
     """The drag phase of one run: steps the simulation, averages the forces over each output
     interval and writes samples, snapshots and checkpoints."""
@@ -51,15 +65,9 @@ class Drag:
     def displacement(self, sample: int) -> float:
         return sample * self.sample_disp
 
-    def _advance(self, n: int) -> None:
-        """n steps in blocks, publishing a viewer frame between blocks when one is asked for."""
-        while n > 0:
-            k = min(n, self.block)
-            self.sim.step(k)
-            n -= k
-            if self.viewer is not None and self.viewer.wanted():
-                disp = (self.sim.step_count - self.origin_step) * self.cfg.drag.velocity * self.dt
-                self.viewer.publish(frame(self.sim, self.cfg, self._last_seg, disp, disp / self.cfg.drag.velocity))
+    def _frame(self):
+        disp = (self.sim.step_count - self.origin_step) * self.cfg.drag.velocity * self.dt
+        return frame(self.sim, self.cfg, self._last_seg, disp, disp / self.cfg.drag.velocity)
 
     def run(self) -> None:
         sim, rec = self.sim, self.rec
@@ -68,7 +76,7 @@ class Drag:
             rec.append_snapshot(0.0, sim.grain_positions())
         t0, s0 = time.perf_counter(), self.sample
         while self.sample < self.n_samples:
-            self._advance(self.steps_per_sample)
+            advance(sim, self.steps_per_sample, self.block, self.viewer, self._frame)
             # local (f_d, f_l): force from grains opposing the drag (-x) and lifting (+y), per segment
             seg = sim.take_segment_force_sum()[0] / self.steps_per_sample * (-1.0, 1.0)
             self.sample += 1
