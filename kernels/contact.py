@@ -31,6 +31,7 @@ from .common import (
     vec4d,
     vec4i,
 )
+from .fiber import fiber_passive
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
@@ -55,31 +56,42 @@ def slot_contacts(
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
-    n_seg: int,
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_grains: int,
+    n_nodes: int,
     slot_threads: int,
     # Data in:
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
     node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
     nbr: wp.array3d(dtype=wp.int32),
     nbr_count: wp.array2d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
     # Data in/out (tangential histories):
     nbr_hist: wp.array3d(dtype=wp.float64),
+    self_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     pair_f: wp.array3d(dtype=wp.vec2d),
     pair_t: wp.array3d(dtype=wp.float64),
     seg_gap: wp.array3d(dtype=wp.vec3d),
+    node_f: wp.array2d(dtype=wp.vec2d),
 ):
     """The contacts of grain i that need no history hand-over, split over slot_threads threads per
     grain, thread g taking list slots k = g, g + slot_threads, ...: the sum over its neighbour
     slots of the grain-grain force and torque on i (pair_f, pair_t[w, i, g]), and the geometry
     (t, overlap, owned) of each of its candidate segment slots. One thread per slot on a GPU, where
-    the step is bound by the latency of the longest thread; one thread per grain on the CPU."""
+    the step is bound by the latency of the longest thread; one thread per grain on the CPU.
+    Rows i >= n_grains carry the fiber's passive forces instead (item (i - n_grains) slot_threads
+    + g of `fiber.fiber_passive`), so they cost no launch of their own."""
     w, i, g = wp.tid()
     prm = params[w]
+    if i >= n_grains:
+        fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w,
+                      (i - n_grains) * slot_threads + g)
+        return
     dt = prm.dt
     # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
     f = wp.vec2d(ZERO, ZERO)
@@ -122,7 +134,7 @@ def slot_contacts(
     xi = grain_x[w, i]
     ri = grain_radius[w, i]
     for k in range(g, seg_count[w, i], slot_threads):
-        seg_gap[w, i, k] = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_seg)
+        seg_gap[w, i, k] = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_nodes - 1)
 
 
 @wp.kernel
@@ -285,86 +297,3 @@ def grain_contacts(
 
     grain_f[w, i] = f
     grain_t[w, i] = tau
-
-
-@wp.func
-def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
-    """Closest-point parameters (t_a, t_b) of two non-crossing 2D segments, from the four
-    endpoint-to-segment projections."""
-    q = closest_on_segment(a0, b0, b1, box_length)
-    ta = ZERO
-    tb = q[0]
-    best = q[1]
-    q = closest_on_segment(a1, b0, b1, box_length)
-    if q[1] < best:
-        best = q[1]
-        ta = ONE
-        tb = q[0]
-    q = closest_on_segment(b0, a0, a1, box_length)
-    if q[1] < best:
-        best = q[1]
-        ta = q[0]
-        tb = ZERO
-    q = closest_on_segment(b1, a0, a1, box_length)
-    if q[1] < best:
-        ta = q[0]
-        tb = ONE
-    return wp.vec2d(ta, tb)
-
-
-@wp.func
-def self_contact(
-    prm: Params,
-    node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_seg: int,
-    node_x: wp.array2d(dtype=wp.vec2d),
-    node_v: wp.array2d(dtype=wp.vec2d),
-    self_hist: wp.array3d(dtype=wp.float64),
-    node_f: wp.array2d(dtype=wp.vec2d),
-    w: int,
-    a: int,
-    b: int,
-):
-    """Contact of segment a with segment b > a + 1 (they share no node): the fiber folding on
-    itself. History self_hist[w, a, b]; forces scattered to the four nodes."""
-    rf = prm.fiber_radius
-    a0 = node_x[w, a]
-    a1 = node_x[w, a + 1]
-    reach = prm.rest_length + TWO * prm.fiber_radius
-    b0 = node_x[w, b]
-    b1 = node_x[w, b + 1]
-    h = ZERO
-    mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
-    if wp.dot(mid, mid) < reach * reach * TWO:
-        tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
-        pa = a0 + (a1 - a0) * tt[0]
-        pb = b0 + (b1 - b0) * tt[1]
-        dx = min_image(pa - pb, prm.box_length)
-        dist = wp.length(dx)
-        delta = TWO * rf - dist
-        if delta > ZERO:
-            if fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length) and fiber_owns(
-                node_x, w, b, n_seg, tt[1], pa, prm.box_length
-            ):
-                n = dx / dist
-                t = perp(n)
-                l = rf - HALF * delta
-                va0 = node_v[w, a]
-                va1 = node_v[w, a + 1]
-                vb0 = node_v[w, b]
-                vb1 = node_v[w, b + 1]
-                vrel = (va0 * (ONE - tt[0]) + va1 * tt[0]) - (vb0 * (ONE - tt[1]) + vb1 * tt[1])
-                vt = wp.dot(vrel, t) - (segment_spin(a0, a1, va0, va1) + segment_spin(b0, b1, vb0, vb1)) * l
-                kn = prm.young * rf
-                inv = node_inv_mass_at(node_inv_mass, w, a, tt[0]) + node_inv_mass_at(node_inv_mass, w, b, tt[1])
-                cn = ZERO
-                if inv > ZERO:
-                    cn = normal_damping(prm, kn, ONE / inv)
-                law = contact_law(
-                    delta, wp.dot(vrel, n), vt, kn, cn, prm.kt_ratio * kn, prm.mu_fiber, self_hist[w, a, b], prm.dt
-                )
-                h = law[2]
-                fab = n * law[0] + t * law[1]
-                scatter_to_segment(node_f, w, a, tt[0], fab, -l * law[1], a0, a1)
-                scatter_to_segment(node_f, w, b, tt[1], -fab, -l * law[1], b0, b1)
-    self_hist[w, a, b] = h

@@ -1,5 +1,6 @@
-"""Passive forces of the fiber: axial springs and bending springs of the node chain (and, in the
-same launch, the fiber's contacts with itself, whose law lives in contact.py).
+"""Passive forces of the fiber: axial springs and bending springs of the node chain, and the
+fiber's contacts with itself. Functions only: extra threads of `contact.slot_contacts` evaluate
+them, so the fiber costs no launch of its own.
 
 Axial: F_a = k_a (l - l_f) along each segment, k_a = E_f A_f / l_f.
 Bending: at each interior node j the relative rotation theta_j between segments j-1 and j
@@ -9,32 +10,124 @@ k_b = E_f I_f / l_f; the node forces are -dU/dx of U = k_b theta^2 / 2.
 
 import warp as wp
 
-from .common import ZERO, Params, cross2, perp
-from .contact import self_contact
+from .common import (
+    HALF,
+    ONE,
+    TWO,
+    ZERO,
+    Params,
+    closest_on_segment,
+    contact_law,
+    cross2,
+    fiber_owns,
+    min_image,
+    node_inv_mass_at,
+    normal_damping,
+    perp,
+    scatter_to_segment,
+    segment_spin,
+)
 
-wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
+@wp.func
+def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
+    """Closest-point parameters (t_a, t_b) of two non-crossing 2D segments, from the four
+    endpoint-to-segment projections."""
+    q = closest_on_segment(a0, b0, b1, box_length)
+    ta = ZERO
+    tb = q[0]
+    best = q[1]
+    q = closest_on_segment(a1, b0, b1, box_length)
+    if q[1] < best:
+        best = q[1]
+        ta = ONE
+        tb = q[0]
+    q = closest_on_segment(b0, a0, a1, box_length)
+    if q[1] < best:
+        best = q[1]
+        ta = q[0]
+        tb = ZERO
+    q = closest_on_segment(b1, a0, a1, box_length)
+    if q[1] < best:
+        ta = q[0]
+        tb = ONE
+    return wp.vec2d(ta, tb)
 
 
-@wp.kernel
-def fiber_forces(
-    # Model:
-    params: wp.array(dtype=Params),
+@wp.func
+def self_contact(
+    prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_nodes: int,
-    # Data in:
+    n_seg: int,
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
-    # Data in/out:
     self_hist: wp.array3d(dtype=wp.float64),
-    # Data out:
     node_f: wp.array2d(dtype=wp.vec2d),
+    w: int,
+    a: int,
+    b: int,
 ):
-    """Launched over max(n_nodes, n_seg^2) threads. Thread j: the self-contact of the segment
-    pair (j // n_seg, j % n_seg) if they share no node; for j < n_nodes also the axial spring of
-    segment j (nodes j, j+1) and the bending spring at node j. One kernel, short threads: the
-    fiber is small, so launches and serial loops are what cost."""
-    w, j = wp.tid()
-    prm = params[w]
+    """Contact of segment a with segment b > a + 1 (they share no node): the fiber folding on
+    itself. History self_hist[w, a, b]; forces scattered to the four nodes."""
+    rf = prm.fiber_radius
+    a0 = node_x[w, a]
+    a1 = node_x[w, a + 1]
+    reach = prm.rest_length + TWO * prm.fiber_radius
+    b0 = node_x[w, b]
+    b1 = node_x[w, b + 1]
+    h = ZERO
+    mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
+    if wp.dot(mid, mid) < reach * reach * TWO:
+        tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
+        pa = a0 + (a1 - a0) * tt[0]
+        pb = b0 + (b1 - b0) * tt[1]
+        dx = min_image(pa - pb, prm.box_length)
+        dist = wp.length(dx)
+        delta = TWO * rf - dist
+        if delta > ZERO:
+            if fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length) and fiber_owns(
+                node_x, w, b, n_seg, tt[1], pa, prm.box_length
+            ):
+                n = dx / dist
+                t = perp(n)
+                l = rf - HALF * delta
+                va0 = node_v[w, a]
+                va1 = node_v[w, a + 1]
+                vb0 = node_v[w, b]
+                vb1 = node_v[w, b + 1]
+                vrel = (va0 * (ONE - tt[0]) + va1 * tt[0]) - (vb0 * (ONE - tt[1]) + vb1 * tt[1])
+                vt = wp.dot(vrel, t) - (segment_spin(a0, a1, va0, va1) + segment_spin(b0, b1, vb0, vb1)) * l
+                kn = prm.young * rf
+                inv = node_inv_mass_at(node_inv_mass, w, a, tt[0]) + node_inv_mass_at(node_inv_mass, w, b, tt[1])
+                cn = ZERO
+                if inv > ZERO:
+                    cn = normal_damping(prm, kn, ONE / inv)
+                law = contact_law(
+                    delta, wp.dot(vrel, n), vt, kn, cn, prm.kt_ratio * kn, prm.mu_fiber, self_hist[w, a, b], prm.dt
+                )
+                h = law[2]
+                fab = n * law[0] + t * law[1]
+                scatter_to_segment(node_f, w, a, tt[0], fab, -l * law[1], a0, a1)
+                scatter_to_segment(node_f, w, b, tt[1], -fab, -l * law[1], b0, b1)
+    self_hist[w, a, b] = h
+
+
+@wp.func
+def fiber_passive(
+    prm: Params,
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_nodes: int,
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    self_hist: wp.array3d(dtype=wp.float64),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    w: int,
+    j: int,
+):
+    """Fiber work item j of world w, for j < max(n_nodes, n_seg^2): the self-contact of the
+    segment pair (j // n_seg, j % n_seg) if they share no node; for j < n_nodes also the axial
+    spring of segment j (nodes j, j+1) and the bending spring at node j. Short items, many
+    threads: the fiber is small, so serial loops are what would cost."""
     n_seg = n_nodes - 1
     sa = j // n_seg
     sb = j - sa * n_seg

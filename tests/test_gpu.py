@@ -20,9 +20,9 @@ needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA devi
 def test_kernels_compile_for_cuda(tmp_path):
     """Every kernel module builds for sm_90 (H100/H200), so CUDA-only compile errors show up on a
     CPU-only machine before any GPU time is spent."""
-    from warpfiber.kernels import collision, contact, fiber, integrate
+    from warpfiber.kernels import collision, contact, integrate
 
-    for module in (collision, contact, fiber, integrate):
+    for module in (collision, contact, integrate):
         out = tmp_path / module.__name__.rsplit(".", 1)[-1]
         wp.compile_aot_module(module, arch=90, module_dir=str(out), use_ptx=True)
         ptx = list(out.glob("*.sm90.ptx"))

@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from .forward import Pipeline
-from .kernels import collision, contact, fiber, integrate
+from .kernels import collision, contact, integrate
 from .kernels.common import (
     OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, REBUILD_CHECK_EVERY,
 )
@@ -60,7 +60,7 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
         with wp.ScopedDevice(self.device):
-            for module in (collision, contact, fiber, integrate):
+            for module in (collision, contact, integrate):
                 wp.load_module(module, device=self.device)
             with wp.ScopedCapture() as cap:
                 for s in range(self.chunk):
