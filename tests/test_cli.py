@@ -35,3 +35,12 @@ def test_bench_json_has_the_contract_keys(capsys):
         assert key in out, key
     assert out["device"] == "cpu" and out["steps"] == 200 and out["n_nodes"] > 2
     assert out["grain_steps_per_s"] == pytest.approx(out["steps_per_s"] * out["n_grains"])
+
+
+def test_bench_counts_the_grain_steps_of_every_world(capsys):
+    assert main(["bench", "--device", "cpu", "--grains", "400", "--steps", "200", "--worlds", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["n_worlds"] == 2
+    assert out["grain_steps_per_s"] == pytest.approx(2 * out["steps_per_s"] * out["n_grains"])
+    assert main(["bench", "--device", "cpu", "--worlds", "0"]) == 2
+    assert "--worlds" in capsys.readouterr().err

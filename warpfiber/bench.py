@@ -68,8 +68,9 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
 
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
-          view: bool = False, profile: bool = False, view_client: str = "browser") -> dict:
-    """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up; with view,
+          view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1) -> dict:
+    """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
+    copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages)."""
     x, r, box, height = lattice_bed(n_grains)
@@ -80,7 +81,9 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     nodes = fiber_nodes(cfg, centre)
     keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
     scene = make_scene(cfg, x[keep], r[keep], nodes)
-    sim = Simulation(scene, physics_from_config(cfg, 2e-6), device=device)
+    if worlds < 1:
+        raise ValueError(f"--worlds: {worlds} must be at least 1")
+    sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device)
     kin = np.zeros(scene.n_nodes, np.int32)
     kin[driven_node(cfg)] = 1
     sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
@@ -124,10 +127,11 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "device_name": wp.get_device(sim.device).name,
         "n_grains": int(scene.n_grains),
         "n_nodes": int(scene.n_nodes),
+        "n_worlds": worlds,
         "steps": int(steps),
         "seconds": seconds,
         "steps_per_s": steps / seconds,
-        "grain_steps_per_s": steps * scene.n_grains / seconds,
+        "grain_steps_per_s": steps * scene.n_grains * worlds / seconds,
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
         "dt": 2e-6,

@@ -102,7 +102,7 @@ def _bench(args) -> int:
     from .bench import bench
 
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
-                   view_client=args.view_client)
+                   view_client=args.view_client, worlds=args.worlds)
     if args.json:
         print(json.dumps(result))
     else:
@@ -156,6 +156,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--device", default="auto")
     b.add_argument("--grains", type=int, default=10000)
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
+    b.add_argument("--worlds", type=int, default=1, help="copies of the bed stepped together in one batch (default 1)")
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
     b.add_argument("--view-client", choices=("browser", "socket"), default="browser",
                    help="client of --view: headless Chromium, or a websocket client without a browser")
