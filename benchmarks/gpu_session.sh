@@ -10,61 +10,73 @@
 # reference: the reference config at dt = 2e-5 for at most SECONDS (default 540), interrupted
 #   cleanly (SIGINT) so that `resume [FILE]` continues it in a later call (FILE: the h5 file carried
 #   back; by default the copy left in /root/runs of a machine still warm).
-# Output and the bed cache (WARPFIBER_CACHE) live in OUT_DIR, so a call cut short still returns
-# them; prepared beds carried in .beds/ (e.g. from a CPU preparation) are used from the cache.
+# Output (at most 8 files come back from OUT_DIR): results.txt (environment, agreement test, wall
+# times, summary), stderr.log, bench.jsonl (one labelled JSON object per bench), ref.log, the
+# reference plot and its HDF5 file split into 15 MiB parts (reassemble with `cat F.part* > F`).
+# Beds are cached in /root/runs/beds; prepared beds carried in .beds/ (e.g. from a CPU
+# preparation) are used from there, and a bed prepared here comes back in OUT_DIR.
 # Here, before: `rm -rf .whl && pip wheel --no-deps . -w .whl && python tests/test_gpu.py
 # .whl/cpu_reference.npz` (the GPU kit has no CPU compiler, so the CPU side of the agreement test
 # is computed here).
 set -u
 out=${1:?OUT_DIR}
-part=${2:-all}
+part=${2:-checks}
 arg=${3:-}
-mkdir -p "$out" /root/runs
-export WARPFIBER_CACHE=$out/beds PYTHONUNBUFFERED=1
-mkdir -p "$out/beds" && { [ -d .beds ] && cp .beds/*.npz "$out/beds/" 2>/dev/null; true; }
+log=$out/results.txt
+err=$out/stderr.log
+mkdir -p "$out" /root/runs/beds
+export WARPFIBER_CACHE=/root/runs/beds PYTHONUNBUFFERED=1
+[ -d .beds ] && cp -n .beds/*.npz /root/runs/beds/ 2>/dev/null
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 py="python3 -P"  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
-$py -c "import matplotlib, h5py; print('matplotlib', matplotlib.__version__, 'h5py', h5py.__version__)" | tee "$out/env.txt"
+bench() {  # bench LABEL ARGS...: one JSON line with a "label" key into bench.jsonl
+  local label=$1; shift
+  $py -m warpfiber.cli bench --device cuda --json "$@" 2>>"$err" | python3 -c '
+import json, sys
+lines = sys.stdin.read().strip().splitlines()
+d = json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {"error": "no result (see stderr.log)"}
+d["label"] = sys.argv[1]
+print(json.dumps(d))' "$label" | tee -a "$out/bench.jsonl"
+}
+echo "== $part $(date -u +%FT%TZ)" >>"$log"
 if [ "$part" = checks ]; then
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu.txt"
-$py -c "import warp; warp.init(); print(warp.get_device('cuda'))" >>"$out/gpu.txt" 2>&1
-# the CPU side of the comparison comes from here (`python tests/test_gpu.py .whl/cpu_reference.npz`):
-# the GPU kit has no CPU compiler
-WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz $py -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -15 | tee "$out/test_gpu.txt"
-for grains in 10000 40000; do
-  $py -m warpfiber.cli bench --device cuda --grains $grains --profile --json 2>/dev/null | tail -1 | tee -a "$out/bench.jsonl"
-done
-for worlds in 4 16; do  # batched runs: several 10k-grain worlds in one launch
-  $py -m warpfiber.cli bench --device cuda --worlds $worlds --json 2>/dev/null | tail -1 | tee -a "$out/bench.jsonl"
-done
-# A/B on the same GPU: a wheel of an earlier commit in .whl/before/ (optional), then this one again
-if ls .whl/before/warpfiber-*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf_before .whl/before/warpfiber-*.whl
-  for wheel in /tmp/wf_before /tmp/wf; do
-    PYTHONPATH=$wheel:$PYTHONPATH $py -m warpfiber.cli bench --device cuda --profile --json 2>/dev/null | tail -1 | tee -a "$out/bench_ab.jsonl"
-  done
-fi
-fi
-[ "$part" = checks ] && exit 0
-if [ "$part" = view ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/vw .vwh/*.whl || exit 1
-  PYTHONPATH=$PYTHONPATH:/tmp/vw $py -m warpfiber.cli bench --device cuda --steps 100000 --view --view-client socket \
-    --json 2>"$out/view.err" | tail -1 | tee -a "$out/bench_view.jsonl"
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee -a "$log"
+  $py -c "import warp; warp.init(); print(warp.get_device('cuda'))" >>"$log" 2>&1
+  # the CPU side of the comparison comes from here (`python tests/test_gpu.py .whl/cpu_reference.npz`)
+  WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz $py -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -15 | tee -a "$log"
+  bench "10k grains" --profile
+  bench "40k grains" --grains 40000 --profile
+  bench "4 worlds of 10k" --worlds 4
+  bench "16 worlds of 10k" --worlds 16
+  # A/B on the same GPU: a wheel of an earlier commit in .whl/before/ (optional), then this one again
+  if ls .whl/before/warpfiber-*.whl >/dev/null 2>&1; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf_before .whl/before/warpfiber-*.whl
+    PYTHONPATH=/tmp/wf_before:$PYTHONPATH bench "10k grains, .whl/before" --profile
+    bench "10k grains, again" --profile
+  fi
   exit 0
 fi
-ref=$out/reference_dt2e-5.h5
+if [ "$part" = view ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/vw .vwh/*.whl || exit 1
+  PYTHONPATH=$PYTHONPATH:/tmp/vw bench "viewer, socket client" --steps 100000 --view --view-client socket
+  exit 0
+fi
+name=reference_dt2e-5
+ref=/root/runs/$name.h5
 start=$(date +%s)
 if [ "$part" = reference ]; then
+  rm -f "$ref"
   timeout -s INT "${arg:-540}" $py -m warpfiber.cli run configs/reference.toml --device cuda \
-    --set time.dt=2e-5 --set run.name=reference_dt2e-5 --out "$ref" >"$out/ref.log" 2>&1
-else  # resume: continue FILE (carried back, or the copy a previous call left in /root/runs)
-  cp "${arg:-/root/runs/reference_dt2e-5.h5}" "$ref" || exit 1
+    --set time.dt=2e-5 --set run.name=$name --out "$ref" >"$out/ref.log" 2>&1
+else  # resume: continue FILE (reassembled here and carried), by default the copy in /root/runs
+  [ -n "$arg" ] && { cp "$arg" "$ref" || exit 1; }
   timeout -s INT "${4:-540}" $py -m warpfiber.cli run --resume "$ref" --device cuda >"$out/ref.log" 2>&1
 fi
-echo "wall $(( $(date +%s) - start )) s" | tee -a "$out/ref.time"
-cp "$ref" /root/runs/  # for a `resume` call on the same warm machine
+echo "$part: wall $(( $(date +%s) - start )) s" | tee -a "$log"
 tail -4 "$out/ref.log"
-$py -m warpfiber.cli analyze "$ref" --plot "$out/reference_dt2e-5.png" 2>&1 | tail -20
+$py -m warpfiber.cli analyze "$ref" --plot "$out/$name.png" 2>&1 | tail -20 | tee -a "$log"
+split -b 15m -d "$ref" "$out/$name.h5.part"
+for f in /root/runs/beds/*.npz; do [ -e ".beds/${f##*/}" ] || cp "$f" "$out/"; done
 echo done
