@@ -73,6 +73,8 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages)."""
+    if worlds < 1:
+        raise ValueError(f"--worlds: {worlds} must be at least 1")
     x, r, box, height = lattice_bed(n_grains)
     depth = min(22.0, 0.45 * height)
     cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", f"fiber.length={min(fiber_length, 0.8 * height)}",
@@ -81,8 +83,6 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     nodes = fiber_nodes(cfg, centre)
     keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
     scene = make_scene(cfg, x[keep], r[keep], nodes)
-    if worlds < 1:
-        raise ValueError(f"--worlds: {worlds} must be at least 1")
     sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device)
     kin = np.zeros(scene.n_nodes, np.int32)
     kin[driven_node(cfg)] = 1
