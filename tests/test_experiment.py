@@ -114,6 +114,11 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     for k in a:
         assert a[k].shape == b[k].shape, k
         assert np.array_equal(a[k], b[k]), k  # bitwise on the CPU
+    with h5py.File(killed, "r") as f:  # the file says where it was continued, and on what device
+        log = f.attrs["resume_log"].splitlines()
+        n_resumed = int(log[0].split("resumed at sample ")[1].split()[0])
+    assert len(log) == 1 and log[0].endswith(" on cpu")
+    assert 5 <= n_resumed < len(a["series/drag"])  # the checkpoint the wait above saw, or a later one
 
 
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):

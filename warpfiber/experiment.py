@@ -167,12 +167,12 @@ def _resume(path: Path, device: str | None, progress: Progress | None):
         cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
         radii = f["bed/radii"][()]
         dt, critical = float(f.attrs["dt"]), float(f.attrs["critical_dt"])
-        stored_device = str(f.attrs["device"])
-    rec, arrays, scalars = Recorder.resume(path)
+        device = resolve_device(device or str(f.attrs["device"]))
+    rec, arrays, scalars = Recorder.resume(path, device)
     if int(scalars["state_version"]) != STATE_VERSION:
         raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])} != {STATE_VERSION}")
     scene = make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0], kinematic=arrays["node_kinematic"][0])
-    sim = Simulation(scene, physics_from_config(cfg, dt), device=device or stored_device)
+    sim = Simulation(scene, physics_from_config(cfg, dt), device=device)
     sim.load_state(arrays)
     if progress:
         progress.note(f"resuming {path} at displacement {scalars['displacement']:.3f} d (step {int(scalars['step'])})")

@@ -75,9 +75,9 @@ def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = 
         if fiber:
             support -= sim.take_segment_force_sum()[0, :, 1].sum() / n
         ke = sim.kinetic_energy() / sim.m.n_grains
-        err = abs(support - weight) / weight
+        err = support / weight - 1.0  # > 0: the supports carry more than the weight (still decelerating)
         line = f"{label}: t = {t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"
-        if ke < cfg.prep.ke_threshold and err < cfg.prep.weight_tolerance:
+        if ke < cfg.prep.ke_threshold and abs(err) < cfg.prep.weight_tolerance:
             if progress:
                 progress.update(line + "  relaxed", force=True)
             return t

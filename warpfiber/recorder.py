@@ -8,6 +8,8 @@ the other intact.
 """
 from __future__ import annotations
 
+from datetime import datetime, timezone
+
 import h5py
 import numpy as np
 
@@ -270,12 +272,13 @@ class Recorder:
         return cls(f, 0, 0)
 
     @classmethod
-    def resume(cls, path) -> tuple["Recorder", dict, dict]:
+    def resume(cls, path, device: str = "") -> tuple["Recorder", dict, dict]:
         """Reopen for appending at the latest valid checkpoint.
 
         Truncates series/fiber rows to the checkpoint's n_samples and bed snapshots to its
-        n_snapshots, sets status back to running, switches SWMR on, and returns
-        ``(recorder, arrays, scalars)``. The previous writer must be dead.
+        n_snapshots, sets status back to running, adds a line (UTC time, sample, device) to the
+        root attribute `resume_log`, switches SWMR on, and returns ``(recorder, arrays, scalars)``.
+        The previous writer must be dead.
         """
         f = _open_rw(path)
         try:
@@ -291,6 +294,9 @@ class Recorder:
                     ds.resize(n, axis=0)
             f["status"][()] = STATUS_RUNNING
             f["status_message"][()] = b""
+            when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+            f.attrs["resume_log"] = (f.attrs.get("resume_log", "")
+                                     + f"{when} resumed at sample {n_samples} on {device or '?'}\n")
             f.flush()
             f.swmr_mode = True
         except BaseException:
