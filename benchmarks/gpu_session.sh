@@ -72,11 +72,11 @@ ref=/root/runs/$name.h5
 start=$(date +%s)
 if [ "$part" = reference ]; then
   rm -f "$ref"
-  timeout -s INT "${arg:-540}" $py -m warpfiber.cli run configs/reference.toml --device cuda \
+  timeout -s TERM "${arg:-540}" $py -m warpfiber.cli run configs/reference.toml --device cuda \
     --set time.dt=2e-5 --set run.name=$name --out "$ref" >"$out/ref.log" 2>&1
 else  # resume: continue FILE (reassembled here and carried), by default the copy in /root/runs
   [ -n "$arg" ] && { cp "$arg" "$ref" || exit 1; }
-  timeout -s INT "${4:-540}" $py -m warpfiber.cli run --resume "$ref" --device cuda >"$out/ref.log" 2>&1
+  timeout -s TERM "${4:-540}" $py -m warpfiber.cli run --resume "$ref" --device cuda >"$out/ref.log" 2>&1
 fi
 echo "$part: wall $(( $(date +%s) - start )) s" | tee -a "$log"
 tail -4 "$out/ref.log"

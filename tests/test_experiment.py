@@ -121,6 +121,38 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert 5 <= n_resumed < len(a["series/drag"])  # the checkpoint the wait above saw, or a later one
 
 
+def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed_cache):
+    """SIGTERM (a scheduler's time limit) ends `warpfiber run` like Ctrl-C: exit code 130, the file
+    closed and marked failed with a message that says how to continue, and `--resume` finishes it
+    to bitwise the uninterrupted result."""
+    ref = tmp_path / "ref.h5"
+    run(load_config(None, TINY), out=str(ref), progress=False)
+    out = tmp_path / "term.h5"
+    cmd = [sys.executable, "-m", "warpfiber.cli", "run", str(ROOT / "configs" / "quick.toml"), "--out", str(out)]
+    for kv in TINY:
+        cmd += ["--set", kv]
+    child = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=dict(os.environ, WARPFIBER_CACHE=str(bed_cache)))
+    deadline = time.time() + 120
+    while time.time() < deadline and child.poll() is None:
+        try:
+            if read_checkpoint(out)[1]["sample"] >= 5:
+                break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=60)
+    assert child.returncode == 130, err
+    assert "interrupted" in err
+    status, message = read_status(out)
+    assert status == STATUS_FAILED and "--resume" in message
+    run(None, resume=str(out), progress=False)
+    assert read_status(out)[0] == STATUS_FINISHED
+    a, b = series(ref), series(out)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):
     """A NaN appearing in the drag stops the run with a message naming step, displacement and
     time step; the file is marked failed and keeps every sample so far."""

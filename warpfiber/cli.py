@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 
@@ -166,12 +167,19 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _terminate(signum, frame):
+    """SIGTERM (a batch scheduler's time limit, `kill`, `timeout`) stops a run like Ctrl-C: the
+    file is closed and marked interrupted, ready for `--resume`."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from .config import ConfigError
     from .recorder import RecorderError
     from .simulation import SimulationError
 
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except (ConfigError, SimulationError, RecorderError, ValueError, FileNotFoundError) as e:
@@ -180,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"warpfiber {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
