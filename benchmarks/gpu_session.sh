@@ -9,7 +9,7 @@
 #   .vwh/, downloaded here with `pip download viser==1.1.1 --python-version 3.12 --only-binary=:all:
 #   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 -d .vwh` (then drop numpy).
 # reference: the reference config at dt = 2e-5 for at most SECONDS (default 540), interrupted
-#   cleanly (SIGINT) so that `resume [FILE]` continues it in a later call (FILE: the h5 file carried
+#   cleanly (SIGTERM) so that `resume [FILE]` continues it in a later call (FILE: the h5 file carried
 #   back; by default the copy left in /root/runs of a machine still warm).
 # Output (at most 8 files come back from OUT_DIR): results.txt (environment, agreement test, wall
 # times, summary), stderr.log, bench.jsonl (one labelled JSON object per bench), ref.log, the
