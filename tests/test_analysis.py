@@ -292,6 +292,20 @@ def test_plot_run(tmp_path):
     assert (tmp_path / "n.png").stat().st_size > 0
 
 
+def test_local_force_profiles_average_covered_intervals_only():
+    """Fig. 7's 10 d intervals: each profile is the mean over its interval's samples; a run that
+    stopped at 25 d gives 0-10, 10-20 and a 20-25 d profile, and one stopped at 10 d none past 10."""
+    x = np.arange(0.0, 25.0 + 1e-9, 0.05)
+    segf = np.zeros((len(x), 3, 2))
+    segf[:, :, 0] = x[:, None]  # f_d grows with displacement: the mean tells the interval
+    got = plots.profile_intervals(x, segf)
+    assert [label for label, _ in got] == ["0-10 d", "10-20 d", "20-25 d"]
+    for (_, fmean), lo in zip(got, (0.0, 10.0, 20.0)):
+        sel = (x >= lo) & (x < lo + 10.0)
+        assert fmean[:, 0] == pytest.approx(np.full(3, x[sel].mean()))
+    assert [label for label, _ in plots.profile_intervals(x[x <= 10.0], segf[x <= 10.0])] == ["0-10 d"]
+
+
 def test_floor_slip_of_a_sliding_bottom_layer(tmp_path):
     """Bottom-layer grains (y < 1) moving at 0.2 v across the periodic seam give floor_slip 0.2;
     grains above do not count."""

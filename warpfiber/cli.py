@@ -81,7 +81,7 @@ def _analyze(args) -> int:
     if args.plot:
         from .plots import plot_run
 
-        print(f"figure: {plot_run(args.file, args.plot)}")
+        print(f"figure: {plot_run(args.file, args.plot, summary['steady_from'], summary['steady_to'])}")
     return 0
 
 

@@ -17,12 +17,29 @@ from . import analysis as an  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- one run
-def plot_run(path, out_png):
+def profile_intervals(x, segf, width=10.0):
+    """Fig. 7's local forces: [(label, mean segment force (n_seg, 2))] over successive `width` d
+    intervals of displacement x, each interval the samples have covered at least half of (the
+    label says where a partly covered last one ends)."""
+    out = []
+    x_end = float(x.max()) if len(x) else 0.0
+    for a in np.arange(0.0, x_end, width):
+        b = a + width
+        sel = (x >= a) & (x < b)
+        if sel.any() and x[sel].max() - a >= 0.5 * width:
+            out.append((f"{a:g}-{b if b <= x_end + 1e-9 else x_end:.4g} d", segf[sel].mean(axis=0)))
+    return out
+
+
+def plot_run(path, out_png, steady_from=None, steady_to=None):
     """Fig. 1a (F_d, F_l vs displacement, window shaded, steady means dashed, shapes every
     2.5 d on top), Fig. 1b (superposed steady shapes) and Fig. 7b,c (local f_d, f_l vs arc
-    length, averaged over 10 d displacement intervals) of one run file. Returns out_png."""
+    length, averaged over 10 d displacement intervals) of one run file. The steady window is the
+    run's unless steady_from/steady_to (d) are given. Returns out_png."""
     with an._open(path) as f:
         d_f, L_f, E_f, rho, g, h, s0, s1 = an.run_parameters(f)
+        s0 = s0 if steady_from is None else float(steady_from)
+        s1 = s1 if steady_to is None else float(steady_to)
         ser = f["series"]
         x, fd, fl = (ser[k][()] for k in ("displacement", "drag", "lift"))
         nodes = f["fiber/nodes"][()]
@@ -90,13 +107,9 @@ def plot_run(path, out_png):
         seg_len = np.linalg.norm(np.diff(nodes[0], axis=0), axis=1)
         s_nodes = np.concatenate([[0.0], np.cumsum(seg_len)])
         s_seg = 0.5 * (s_nodes[1:] + s_nodes[:-1]) - s_nodes[mid]
-        edges = np.arange(0.0, xmax + 10.0, 10.0)
-        for a, b in zip(edges[:-1], edges[1:]):
-            sel = (x[:m] >= a) & (x[:m] < b)
-            if sel.any():
-                fmean = segf[:m][sel].mean(axis=0)
-                ax_d.plot(s_seg, fmean[:, 0], marker=".", lw=1, label=f"{a:g}-{b:g} d")
-                ax_l.plot(s_seg, fmean[:, 1], marker=".", lw=1, label=f"{a:g}-{b:g} d")
+        for label, fmean in profile_intervals(x[:m], segf[:m]):
+            ax_d.plot(s_seg, fmean[:, 0], marker=".", lw=1, label=label)
+            ax_l.plot(s_seg, fmean[:, 1], marker=".", lw=1, label=label)
         ax_d.legend(fontsize=7)
     else:
         for ax in (ax_d, ax_l):
