@@ -85,6 +85,25 @@ def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
     assert not bed_cache_path(cfg.replace(**{"bed.height": 9.0}).bed_key()).exists()
 
 
+def wait_for_checkpoint(child, path, sample=5, timeout=120.0):
+    """Wait (at most timeout s) until the file of a running child holds a checkpoint at >= sample."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and child.poll() is None:
+        try:
+            if read_checkpoint(path)[1]["sample"] >= sample:
+                return
+        except Exception:
+            pass
+        time.sleep(0.05)
+
+
+def assert_same_series(a_path, b_path):
+    a, b = series(a_path), series(b_path)
+    for k in a:
+        assert a[k].shape == b[k].shape, k
+        assert np.array_equal(a[k], b[k]), k  # bitwise on the CPU
+
+
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     cfg = load_config(None, TINY)
     ref = tmp_path / "ref.h5"
@@ -93,15 +112,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     code = ("import sys; from warpfiber.config import load_config; from warpfiber.experiment import run; "
             f"run(load_config(None, {TINY!r}), out={str(killed)!r}, progress=False)")
     child = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        try:
-            arrays, scalars = read_checkpoint(killed)
-            if scalars["sample"] >= 5:
-                break
-        except Exception:
-            pass
-        time.sleep(0.05)
+    wait_for_checkpoint(child, killed)
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
     # the killed file is readable and holds the rows written so far
@@ -110,15 +121,12 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert read_status(killed)[0] != STATUS_FINISHED
     run(None, resume=str(killed), progress=False)
     assert read_status(killed)[0] == STATUS_FINISHED
-    a, b = series(ref), series(killed)
-    for k in a:
-        assert a[k].shape == b[k].shape, k
-        assert np.array_equal(a[k], b[k]), k  # bitwise on the CPU
+    assert_same_series(ref, killed)
     with h5py.File(killed, "r") as f:  # the file says where it was continued, and on what device
         log = f.attrs["resume_log"].splitlines()
         n_resumed = int(log[0].split("resumed at sample ")[1].split()[0])
     assert len(log) == 1 and log[0].endswith(" on cpu")
-    assert 5 <= n_resumed < len(a["series/drag"])  # the checkpoint the wait above saw, or a later one
+    assert 5 <= n_resumed < len(series(ref)["series/drag"])  # the checkpoint the wait above saw, or a later one
 
 
 def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed_cache):
@@ -131,26 +139,20 @@ def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed
     cmd = [sys.executable, "-m", "warpfiber.cli", "run", str(ROOT / "configs" / "quick.toml"), "--out", str(out)]
     for kv in TINY:
         cmd += ["--set", kv]
-    child = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=dict(os.environ, WARPFIBER_CACHE=str(bed_cache)))
-    deadline = time.time() + 120
-    while time.time() < deadline and child.poll() is None:
-        try:
-            if read_checkpoint(out)[1]["sample"] >= 5:
-                break
-        except Exception:
-            pass
-        time.sleep(0.05)
-    child.send_signal(signal.SIGTERM)
-    _, err = child.communicate(timeout=60)
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:  # a file, not a pipe: the child's progress can never block it
+        child = subprocess.Popen(cmd, stderr=stderr, env=dict(os.environ, WARPFIBER_CACHE=str(bed_cache)))
+        wait_for_checkpoint(child, out)
+        child.send_signal(signal.SIGTERM)
+        child.wait(timeout=60)
+    err = log.read_text()
     assert child.returncode == 130, err
     assert "interrupted" in err
     status, message = read_status(out)
     assert status == STATUS_FAILED and "--resume" in message
     run(None, resume=str(out), progress=False)
     assert read_status(out)[0] == STATUS_FINISHED
-    a, b = series(ref), series(out)
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
+    assert_same_series(ref, out)
 
 
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):
