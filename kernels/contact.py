@@ -56,8 +56,6 @@ def slot_contacts(
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
-    node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_grains: int,
     n_nodes: int,
     slot_threads: int,
     # Data in:
@@ -65,33 +63,24 @@ def slot_contacts(
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
     node_x: wp.array2d(dtype=wp.vec2d),
-    node_v: wp.array2d(dtype=wp.vec2d),
     nbr: wp.array3d(dtype=wp.int32),
     nbr_count: wp.array2d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
     # Data in/out (tangential histories):
     nbr_hist: wp.array3d(dtype=wp.float64),
-    self_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     pair_f: wp.array3d(dtype=wp.vec2d),
     pair_t: wp.array3d(dtype=wp.float64),
     seg_gap: wp.array3d(dtype=wp.vec3d),
-    node_f: wp.array2d(dtype=wp.vec2d),
 ):
     """The contacts of grain i that need no history hand-over, split over slot_threads threads per
     grain, thread g taking list slots k = g, g + slot_threads, ...: the sum over its neighbour
     slots of the grain-grain force and torque on i (pair_f, pair_t[w, i, g]), and the geometry
     (t, overlap, owned) of each of its candidate segment slots. One thread per slot on a GPU, where
-    the step is bound by the latency of the longest thread; one thread per grain on the CPU.
-    Rows i >= n_grains carry the fiber's passive forces instead (item (i - n_grains) slot_threads
-    + g of `fiber.fiber_passive`), so they cost no launch of their own."""
+    the step is bound by the latency of the longest thread; one thread per grain on the CPU."""
     w, i, g = wp.tid()
     prm = params[w]
-    if i >= n_grains:
-        fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w,
-                      (i - n_grains) * slot_threads + g)
-        return
     dt = prm.dt
     # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
     f = wp.vec2d(ZERO, ZERO)
@@ -144,6 +133,8 @@ def grain_contacts(
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_grains: int,
+    n_nodes: int,
     slot_threads: int,
     # Data in:
     grain_x: wp.array2d(dtype=wp.vec2d),
@@ -162,6 +153,7 @@ def grain_contacts(
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
+    self_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     grain_f: wp.array2d(dtype=wp.vec2d),
     grain_t: wp.array2d(dtype=wp.float64),
@@ -172,9 +164,13 @@ def grain_contacts(
     overflow: wp.array(dtype=wp.int32),
 ):
     """Total contact force and torque on each grain (grain-grain from slot_contacts, walls, fiber);
-    reactions on fiber nodes and walls."""
+    reactions on fiber nodes and walls. Threads i >= n_grains carry the fiber's passive forces
+    instead (item i - n_grains of `fiber.fiber_passive`), so they cost no launch of their own."""
     w, i = wp.tid()
     prm = params[w]
+    if i >= n_grains:
+        fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
+        return
     dt = prm.dt
     xi = grain_x[w, i]
     vi = grain_v[w, i]

@@ -13,9 +13,10 @@ import pytest
 
 from warpfiber import prepare
 from warpfiber.config import bed_cache_path, load_config
-from warpfiber.experiment import run
+from warpfiber.experiment import advance, frame, run
 from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
 from warpfiber.simulation import Simulation, SimulationError
+from simkit import make_sim
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -223,3 +224,34 @@ def test_paper_variants_run(tmp_path, variant):
         shift = nodes - nodes[:1]
         assert np.allclose(shift[..., 1], 0.0, atol=1e-12)
         assert np.allclose(shift[..., 0], shift[:, :1, 0], atol=1e-9)
+
+
+def test_viewer_frame_holds_the_state_it_was_asked_at():
+    """advance() starts a frame when the viewer asks and publishes it only after the next block is
+    launched (the device never waits for the viewer): each frame must still hold the state of the
+    step it was asked at. Three grains fall freely, so every step changes the positions."""
+    falling = dict(grain_x=[[2.0, 10.0], [5.0, 12.0], [8.0, 14.0]], grain_r=[0.5, 0.4, 0.5], grain_v=[[0.1, 0.0]] * 3)
+    sim, twin = make_sim(**falling), make_sim(**falling)
+    expected = {}
+    for _ in range(3):
+        twin.step(10)
+        expected[twin.step_count] = (twin.grain_positions().copy(), twin.node_positions().copy())
+
+    class Viewer:  # asks for a frame after every block
+        def __init__(self):
+            self.frames = []
+
+        def wanted(self):
+            return True
+
+        def publish(self, f):
+            self.frames.append(f)
+
+    viewer, cfg = Viewer(), load_config(None, [])
+    seg = np.zeros((sim.m.n_seg, 2))
+    assert advance(sim, 30, 10, viewer, lambda: frame(sim, cfg, seg)) == 3
+    assert [f.step for f in viewer.frames] == [10, 20, 30]
+    for f in viewer.frames:
+        np.testing.assert_array_equal(f.grain_pos, expected[f.step][0])
+        np.testing.assert_array_equal(f.nodes, expected[f.step][1])
+    assert viewer.frames[0].grain_pos[0, 1] > viewer.frames[2].grain_pos[0, 1]  # they did fall

@@ -108,7 +108,9 @@ def viewer_client(url: str, kind: str = "browser"):
     simulation's cores."""
     cpus = os.environ.get("WARPFIBER_CLIENT_CPUS")
     pin = (lambda: os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})) if cpus else None
-    child = subprocess.Popen([sys.executable, "-m", "warpfiber.viewer.screenshot", kind, url], stdin=subprocess.PIPE,
+    # -P as the parent when it has it: the source tree's warpfiber/ must not shadow the installed package
+    python = [sys.executable, "-P"] if sys.flags.safe_path else [sys.executable]
+    child = subprocess.Popen([*python, "-m", "warpfiber.viewer.screenshot", kind, url], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True, preexec_fn=pin)
     try:
         if child.stdout.readline().strip() != "ready":

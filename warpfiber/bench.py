@@ -45,34 +45,41 @@ def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None)
 
 
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
-    """Mean time (µs) of each kernel of a step, each launched alone `repeats` times: on CUDA the
-    kernel's execution on the device (Warp's activity timing, launch overhead excluded), on the CPU
-    the wall time."""
+    """Mean time (µs) of each kernel of a step, launched alone `repeats` times in a row: on CUDA
+    replayed as one CUDA graph (the kernel's device time plus a graph node's cost, what it costs
+    inside a step), on the CPU the wall time. Repeating a step's kernel alone changes the state:
+    call it last."""
     times = {}
-    cuda = sim.device.startswith("cuda")
     with wp.ScopedDevice(sim.device):
         for launch in sim.pipeline.step_launches:
-            launch.launch()
-            sim.synchronize()
-            if cuda:
-                wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-            t0 = time.perf_counter()
-            for _ in range(repeats):
-                launch.launch()
-            sim.synchronize()
-            seconds = time.perf_counter() - t0
-            if cuda:
-                seconds = sum(r.elapsed for r in wp.timing_end()) * 1e-3
-            times[launch.kernel.key] = 1e6 * seconds / repeats
+            graph = None
+            if sim.device.startswith("cuda"):
+                with wp.ScopedCapture() as cap:
+                    for _ in range(repeats):
+                        launch.launch()
+                graph = cap.graph
+            for _ in range(2):  # a warm-up pass, then the timed one
+                sim.synchronize()
+                t0 = time.perf_counter()
+                if graph is not None:
+                    wp.capture_launch(graph)
+                else:
+                    for _ in range(repeats):
+                        launch.launch()
+                sim.synchronize()
+            times[launch.kernel.key] = 1e6 * (time.perf_counter() - t0) / repeats
     return times
 
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
-          view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1) -> dict:
+          view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
+          slot_threads: int | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
-    (view_client "browser": headless Chromium; "socket": a websocket client draining the messages)."""
+    (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
+    in blocks of one chunk of steps as in the drag loop. slot_threads: see `Model` (None: the
+    device's default)."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     x, r, box, height = lattice_bed(n_grains)
@@ -83,7 +90,8 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     nodes = fiber_nodes(cfg, centre)
     keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
     scene = make_scene(cfg, x[keep], r[keep], nodes)
-    sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device)
+    sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device,
+                     slot_threads=slot_threads)
     kin = np.zeros(scene.n_nodes, np.int32)
     kin[driven_node(cfg)] = 1
     sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
@@ -108,7 +116,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         from .viewer.app import serve_live
         from .viewer.frames import FrameBuffer
 
-        block = max(sim.chunk, steps // 50)
+        block = sim.chunk  # as `Drag` steps with a viewer: a frame can follow every chunk
         plain, _ = timed_blocks(sim, steps, block)
         buffer = FrameBuffer()
         buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, h=depth, L_x=box,
@@ -135,9 +143,12 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
         "dt": 2e-6,
+        "slot_threads": sim.m.slot_threads,
     }
     if profile:
         out["kernel_us"] = kernel_times(sim)
+        if sim.device.startswith("cuda"):  # what the kernels alone leave of a step: list checks and rebuilds
+            out["other_us"] = out["us_per_step"] - sum(out["kernel_us"].values())
     if view:
         out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
                    view_overhead=viewed / plain - 1.0, view_client=view_client, view_frames=frames, view_frames_per_s=frames / viewed)

@@ -28,16 +28,24 @@ SCALARS = ["sample", "step", "time", "displacement", "state_version"]
 
 
 def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None) -> int:
-    """Advance n steps in blocks of `block`; between blocks, publish make_frame() when the viewer
-    asks for a frame (it never waits for one). Returns the number of frames published."""
+    """Advance n steps in blocks of `block`; when the viewer asks for a frame, start one
+    (make_frame() returns the function that finishes it) and publish it after the next block is
+    launched, so the device never waits for it. Returns the number of frames published."""
     frames = 0
+    pending = None
     while n > 0:
         k = min(n, block)
         sim.step(k)
         n -= k
-        if viewer is not None and viewer.wanted():
-            viewer.publish(make_frame())
+        if pending is not None:
+            viewer.publish(pending())
             frames += 1
+            pending = None
+        if viewer is not None and viewer.wanted():
+            pending = make_frame()
+    if pending is not None:
+        viewer.publish(pending())
+        frames += 1
     return frames
 
 
@@ -112,16 +120,23 @@ class Drag:
 
 
 def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0.0, t: float = 0.0):
-    """Viewer frame of the current state (plain numpy)."""
+    """Start a viewer frame of the current state (`Simulation.snapshot`); returns the function that
+    finishes it as a Frame of plain numpy arrays."""
     from .viewer.frames import Frame
 
-    f = sim.grain_forces()
-    return Frame(
-        step=sim.step_count, time=t, displacement=displacement, grain_pos=sim.grain_positions().copy(),
-        grain_radius=sim.m.grain_radius.numpy()[0].copy(), grain_speed=np.hypot(*sim.grain_velocities().T),
-        grain_force=np.hypot(*f.T), nodes=sim.node_positions().copy(), segment_force=np.asarray(seg).copy(),
-        driven_node=driven_node(cfg), top_wall=float(sim.d.wall_y.numpy()[0]) if cfg.bed.top_pressure > 0 else None,
-    )
+    done = sim.snapshot()
+    step, seg = sim.step_count, np.asarray(seg).copy()
+
+    def finish() -> Frame:
+        s = done()
+        return Frame(
+            step=step, time=t, displacement=displacement, grain_pos=s["grain_x"], grain_radius=s["grain_radius"],
+            grain_speed=np.hypot(*s["grain_v"].T), grain_force=np.hypot(*s["grain_f"].T), nodes=s["node_x"],
+            segment_force=seg, driven_node=driven_node(cfg),
+            top_wall=float(s["wall_y"]) if cfg.bed.top_pressure > 0 else None,
+        )
+
+    return finish
 
 
 def run_attrs(cfg: Config, prepared: Prepared | None, sim: Simulation, dt: float, critical: float, phi: float) -> dict:

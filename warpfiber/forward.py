@@ -1,6 +1,6 @@
 """One time step, in the order of YADE's engine list: collider (only when the Verlet lists are
 due, decided on the device and checked every few steps), contact geometry + contact law (with the
-fiber's internal forces on extra threads of the first launch), integrator.
+fiber's internal forces on extra threads of the second launch), integrator.
 
 `Pipeline` records every kernel launch once (`wp.launch(..., record_cmd=True)`), so a step costs
 no argument packing in Python; on CUDA the driver captures many steps into one graph.
@@ -21,8 +21,7 @@ class Pipeline:
         self.m, self.d = m, d
         dev = m.device
         nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
-        # rows of slot_threads threads after the grains' rows: the fiber's max(n_nodes, n_seg^2) items
-        fiber_rows = -(-max(nn, ns * ns) // m.slot_threads)
+        fiber_items = max(nn, ns * ns)  # threads after the grains' in grain_contacts: axial, bending, self-contact
 
         def rec(kernel, dim, inputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True)
@@ -41,15 +40,15 @@ class Pipeline:
             rec(collision.clear_flag, 1, [d.rebuild]),
         ]
         self.step_launches = [
-            rec(contact.slot_contacts, (nw, ng + fiber_rows, m.slot_threads),
+            rec(contact.slot_contacts, (nw, ng, m.slot_threads),
+                [m.params, m.grain_radius, m.grain_inv_mass, nn, m.slot_threads,
+                 d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
+                 d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
+            rec(contact.grain_contacts, (nw, ng + fiber_items),
                 [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, ng, nn, m.slot_threads,
-                 d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
-                 d.nbr_hist, d.self_hist, d.pair_f, d.pair_t, d.seg_gap, d.node_f]),
-            rec(contact.grain_contacts, (nw, ng),
-                [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, m.slot_threads,
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.wall_y, d.wall_v,
                  d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
-                 d.wall_hist, d.fc_seg, d.fc_hist,
+                 d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist,
                  d.grain_f, d.grain_t, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.overflow]),
             rec(integrate.integrate, (nw, ng + nn + 1),
                 [m.params, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic, ng, nn,

@@ -88,11 +88,12 @@ class Model:
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
         # threads per grain of the contact slots: by default one per slot on a GPU (short threads),
-        # one on the CPU; the results are bitwise the same with 1 or MAX_NEIGHBOURS
+        # one on the CPU; the results are bitwise the same with 1 or MAX_NEIGHBOURS (the same
+        # summation order), other counts differ by round-off
         if slot_threads is None:
             slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
-        if slot_threads not in (1, MAX_NEIGHBOURS):
-            raise ValueError(f"slot_threads must be 1 or {MAX_NEIGHBOURS}")
+        if not 1 <= slot_threads <= MAX_NEIGHBOURS:
+            raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
         for s in scenes:
             if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:

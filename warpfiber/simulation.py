@@ -56,6 +56,7 @@ class Simulation:
         self.step_count = 0
         self._graph = None
         self._use_graph = wp.get_device(self.device).is_cuda
+        self._host = None  # host buffers of `snapshot`
 
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
@@ -133,6 +134,30 @@ class Simulation:
 
     def node_velocities(self, world: int = 0) -> np.ndarray:
         return self.d.node_v.numpy()[world]
+
+    def snapshot(self, world: int = 0):
+        """Start copying one world's grain positions, velocities, contact forces and radii, fiber
+        nodes and top wall to host memory without waiting for the device (pinned buffers, queued
+        behind the steps launched so far); returns a function that waits for that copy and gives
+        the arrays as a dict of numpy copies. Steps launched in between keep the device busy, so a
+        viewer frame costs the run no stall. Finish one snapshot before starting the next."""
+        names = ("grain_x", "grain_v", "grain_f", "node_x", "wall_y")
+        cuda = wp.get_device(self.device).is_cuda
+        with wp.ScopedDevice(self.device):
+            if self._host is None:
+                self._host = {n: wp.empty_like(getattr(self.d, n), device="cpu", pinned=cuda) for n in names}
+                self._host["grain_radius"] = self.m.grain_radius.numpy()
+            for n in names:
+                wp.copy(self._host[n], getattr(self.d, n))
+            event = wp.record_event() if cuda else None
+
+        def finish() -> dict[str, np.ndarray]:
+            if event is not None:
+                wp.synchronize_event(event)
+            h = self._host
+            return {n: np.array(h[n] if n == "grain_radius" else h[n].numpy())[world] for n in (*names, "grain_radius")}
+
+        return finish
 
     def take_segment_force_sum(self) -> np.ndarray:
         """Sum over the steps since the last call of the force from grains on each segment,
