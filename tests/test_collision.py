@@ -1,6 +1,7 @@
 """Verlet lists equal brute force (periodic in x); the run continues bitwise from a saved state."""
 
 import numpy as np
+import pytest
 
 from simkit import make_sim, straight_fiber
 
@@ -116,29 +117,32 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
 
 
+def dragged_lattice(slot_threads):
+    """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it (CPU)."""
+    from warpfiber.bench import lattice_bed
+    from warpfiber.model import Physics, Scene
+    from warpfiber.simulation import Simulation
+
+    x, r, box, _ = lattice_bed(400)
+    fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), 8)
+    keep = np.ones(len(r), bool)
+    for p in fiber["node_x"]:
+        keep &= np.hypot(*(x - p).T) > r + 0.3
+    scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
+                  **fiber)
+    sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads)
+    sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
+    return sim
+
+
 def test_one_thread_per_slot_equals_one_thread_per_grain():
     """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16) gives
     bitwise the CPU layout's result (one thread per grain): same contacts, same sums in slot order.
     A resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
     (with history hand-over between segments) are all exercised."""
-    from warpfiber.bench import lattice_bed
     from warpfiber.kernels.common import MAX_NEIGHBOURS
-    from warpfiber.model import Physics, Scene
-    from warpfiber.simulation import Simulation
 
-    def dragged(slot_threads):
-        x, r, box, _ = lattice_bed(400)
-        fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), 8)
-        keep = np.ones(len(r), bool)
-        for p in fiber["node_x"]:
-            keep &= np.hypot(*(x - p).T) > r + 0.3
-        scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
-                      **fiber)
-        sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads)
-        sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
-        return sim
-
-    serial, per_slot = dragged(None), dragged(MAX_NEIGHBOURS)
+    serial, per_slot = dragged_lattice(None), dragged_lattice(MAX_NEIGHBOURS)
     assert serial.m.slot_threads == 1  # the CPU default
     touching = 0
     for _ in range(4):
@@ -149,3 +153,22 @@ def test_one_thread_per_slot_equals_one_thread_per_grain():
     assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
     for k, v in state.items():
         assert np.array_equal(v, per_slot.state()[k]), k
+
+
+def test_other_slot_thread_counts_differ_by_round_off_only():
+    """With 4 threads per grain each thread sums two to four slots, so the grain's sum runs in
+    another order: the same contacts, forces equal to round-off (after 20 steps, before the
+    granular chaos amplifies it: 1e-9 relative). 0 or 17 threads are refused."""
+    from warpfiber.kernels.common import MAX_NEIGHBOURS
+
+    serial, four = dragged_lattice(None), dragged_lattice(4)
+    for sim in (serial, four):
+        sim.step(20)
+    a, b = serial.state(), four.state()
+    assert np.array_equal(a["nbr"], b["nbr"]) and np.array_equal(a["fc_seg"], b["fc_seg"])
+    f1, f4 = serial.grain_forces(), four.grain_forces()
+    assert np.abs(f1 - f4).max() <= 1e-9 * np.abs(f1).max()
+    assert np.abs(serial.grain_positions() - four.grain_positions()).max() < 1e-12
+    for bad in (0, MAX_NEIGHBOURS + 1):
+        with pytest.raises(ValueError, match=f"slot_threads = {bad}"):
+            dragged_lattice(bad)
