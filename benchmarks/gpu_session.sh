@@ -72,7 +72,7 @@ esac
 case $part in checks|agree|bench|tune|more) exit 0; esac
 if [ "$part" = view ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/vw .vwh/*.whl || exit 1
-  PYTHONPATH=$PYTHONPATH:/tmp/vw bench "viewer, socket client" --steps 100000 --view --view-client socket
+  for run in 1 2; do PYTHONPATH=$PYTHONPATH:/tmp/vw bench "viewer, socket client ($run)" --steps 100000 --view --view-client socket; done
   exit 0
 fi
 name=reference_dt2e-5
