@@ -3,7 +3,8 @@
 #   bash benchmarks/gpu_session.sh OUT_DIR [checks|agree|bench|tune|more|view|reference [SECONDS]|resume [FILE [SECONDS]]]
 # checks = agree + bench + tune + more, the parts in order of importance (run them apart when device
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
-#   times; tune: 10k grains with 4 and 8 threads per grain's contact slots, and the wheels of other
+#   times; tune: 10k grains with 32, 128 and 256 CUDA threads per block (default 64), with 4 and 8
+#   threads per grain's contact slots (default 16), and the wheels of other
 #   versions in .whl/ab/NAME/ (e.g. `pip wheel --no-deps DIR -w .whl/ab/NAME` of a worktree), each
 #   alternated with this one; more: 40k grains, 4 and 16 worlds of 10k grains in one batch.
 # view: the cost of a live viewer with a websocket client; viser and its dependencies come from
@@ -52,6 +53,7 @@ case $part in checks|agree)
 esac
 case $part in checks|bench) bench "10k grains" --profile; esac
 case $part in checks|tune)
+  for b in 32 128 256; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
   bench "10k grains, 4 slot threads" --slot-threads 4
   bench "10k grains, 8 slot threads" --slot-threads 8
   # A/B on the same GPU: the wheel of each other version in .whl/ab/NAME/, then this one again

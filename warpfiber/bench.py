@@ -73,13 +73,13 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
-          slot_threads: int | None = None) -> dict:
+          slot_threads: int | None = None, block_dim: int | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
-    in blocks of one chunk of steps as in the drag loop. slot_threads: see `Model` (None: the
-    device's default)."""
+    in blocks of one chunk of steps as in the drag loop. slot_threads, block_dim: see `Model` (None:
+    the device's default)."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     x, r, box, height = lattice_bed(n_grains)
@@ -91,7 +91,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
     scene = make_scene(cfg, x[keep], r[keep], nodes)
     sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device,
-                     slot_threads=slot_threads)
+                     slot_threads=slot_threads, block_dim=block_dim)
     kin = np.zeros(scene.n_nodes, np.int32)
     kin[driven_node(cfg)] = 1
     sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
@@ -144,6 +144,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "rebuild_ms": 1e3 * rebuild,
         "dt": 2e-6,
         "slot_threads": sim.m.slot_threads,
+        "block_dim": sim.m.block_dim,
     }
     if profile:
         out["kernel_us"] = kernel_times(sim)

@@ -103,7 +103,8 @@ def _bench(args) -> int:
     from .bench import bench
 
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
-                   view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads)
+                   view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
+                   block_dim=args.block_dim)
     if args.json:
         print(json.dumps(result))
     else:
@@ -164,6 +165,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--slot-threads", type=int,
                    help="threads per grain of the contact slots, 1-16 (default 16 on CUDA, 1 on the CPU)")
+    b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 64)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
     return p

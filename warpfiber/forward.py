@@ -24,7 +24,7 @@ class Pipeline:
         fiber_items = max(nn, ns * ns)  # threads after the grains' in grain_contacts: axial, bending, self-contact
 
         def rec(kernel, dim, inputs):
-            return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True)
+            return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
 
         self.collide_launches = [
             rec(collision.save_build_state, (nw, ng),

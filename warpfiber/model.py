@@ -16,6 +16,8 @@ import warp as wp
 
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
+BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
+
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
 STATE_VERSION = 2
 
@@ -80,7 +82,8 @@ def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
 class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
-    def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None):
+    def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
+                 block_dim: int | None = None):
         s0 = scenes[0]
         self.device = device
         self.nworld = len(scenes)
@@ -95,6 +98,14 @@ class Model:
         if not 1 <= slot_threads <= MAX_NEIGHBOURS:
             raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
+        # CUDA threads per block of every launch: 64 by default, so that a launch of one thread per
+        # grain (10k) spreads over all SMs of an H100 (132) instead of 40 blocks of Warp's default 256;
+        # None (Warp's default) on the CPU, where it means nothing
+        if block_dim is None and wp.get_device(device).is_cuda:
+            block_dim = BLOCK_DIM
+        if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= 1024):
+            raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to 1024")
+        self.block_dim = block_dim
         for s in scenes:
             if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
                 raise ValueError("all worlds of a batch need the same numbers of grains and nodes")

@@ -44,12 +44,12 @@ class Simulation:
     """A batch of worlds stepped together. Single-world use: pass one Scene and one Physics."""
 
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
-                 chunk: int = 200, slot_threads: int | None = None):
+                 chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None):
         scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
         physics = [physics] * len(scenes) if isinstance(physics, Physics) else list(physics)
         self.device = resolve_device(device)
         with wp.ScopedDevice(self.device):
-            self.m = Model(scenes, physics, self.device, slot_threads)
+            self.m = Model(scenes, physics, self.device, slot_threads, block_dim)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
         self.chunk = chunk
@@ -61,9 +61,9 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
         with wp.ScopedDevice(self.device):
-            for module in (collision, contact, integrate):
-                wp.load_module(module, device=self.device)
-            with wp.ScopedCapture() as cap:
+            for module in (collision, contact, integrate):  # the variant of the launches' block size only
+                wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
+            with wp.ScopedCapture(force_module_load=False) as cap:
                 for s in range(self.chunk):
                     self.pipeline.step(check=s % REBUILD_CHECK_EVERY == 0)
             self._graph = cap.graph
