@@ -24,6 +24,9 @@ TINY = [
     "fiber.eta=0.3", "contact.young=1e5", "drag.distance=1.0", "drag.steady_from=0.5", "time.dt=auto",
     "output.sample_every=0.05", "output.snapshot_every=0.25", "output.checkpoint_every=0.25",
 ]
+# the kill tests' runs: long enough that the child is still dragging when the test has seen its
+# first checkpoint (0.25 d) and signals it (a 1 d drag ends ~0.3 s after that checkpoint)
+LONGER = [kv for kv in TINY if not kv.startswith("drag.distance=")] + ["drag.distance=4.0"]
 
 
 @pytest.fixture(autouse=True)
@@ -106,12 +109,12 @@ def assert_same_series(a_path, b_path):
 
 
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
-    cfg = load_config(None, TINY)
+    cfg = load_config(None, LONGER)
     ref = tmp_path / "ref.h5"
     run(cfg, out=str(ref), progress=False)  # also prepares the bed the child will load from the cache
     killed = tmp_path / "killed.h5"
     code = ("import sys; from warpfiber.config import load_config; from warpfiber.experiment import run; "
-            f"run(load_config(None, {TINY!r}), out={str(killed)!r}, progress=False)")
+            f"run(load_config(None, {LONGER!r}), out={str(killed)!r}, progress=False)")
     child = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ))
     wait_for_checkpoint(child, killed)
     os.kill(child.pid, signal.SIGKILL)
@@ -135,10 +138,10 @@ def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed
     closed and marked failed with a message that says how to continue, and `--resume` finishes it
     to bitwise the uninterrupted result."""
     ref = tmp_path / "ref.h5"
-    run(load_config(None, TINY), out=str(ref), progress=False)
+    run(load_config(None, LONGER), out=str(ref), progress=False)
     out = tmp_path / "term.h5"
     cmd = [sys.executable, "-m", "warpfiber.cli", "run", str(ROOT / "configs" / "quick.toml"), "--out", str(out)]
-    for kv in TINY:
+    for kv in LONGER:
         cmd += ["--set", kv]
     log = tmp_path / "stderr.txt"
     with open(log, "w") as stderr:  # a file, not a pipe: the child's progress can never block it
