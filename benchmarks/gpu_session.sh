@@ -53,9 +53,9 @@ case $part in checks|agree)
 esac
 case $part in checks|bench) bench "10k grains" --profile; esac
 case $part in checks|tune)
-  for b in 32 128 256; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
-  bench "10k grains, 4 slot threads" --slot-threads 4
+  for b in 256 128 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
   bench "10k grains, 8 slot threads" --slot-threads 8
+  bench "10k grains, 4 slot threads" --slot-threads 4
   # A/B on the same GPU: the wheel of each other version in .whl/ab/NAME/, then this one again
   for dir in .whl/ab/*/; do
     ls "$dir"warpfiber-*.whl >/dev/null 2>&1 || continue
