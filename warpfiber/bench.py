@@ -54,7 +54,7 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
         for launch in sim.pipeline.step_launches:
             graph = None
             if sim.device.startswith("cuda"):
-                with wp.ScopedCapture() as cap:
+                with wp.ScopedCapture(force_module_load=False) as cap:  # loaded: no other block size built
                     for _ in range(repeats):
                         launch.launch()
                 graph = cap.graph
