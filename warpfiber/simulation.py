@@ -57,6 +57,7 @@ class Simulation:
         self._graph = None
         self._use_graph = wp.get_device(self.device).is_cuda
         self._host = None  # host buffers of `snapshot`
+        self._host_radius = None  # grain radii (constant), read once by `snapshot`
 
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
@@ -146,7 +147,7 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             if self._host is None:
                 self._host = {n: wp.empty_like(getattr(self.d, n), device="cpu", pinned=cuda) for n in names}
-                self._host["grain_radius"] = self.m.grain_radius.numpy()
+                self._host_radius = self.m.grain_radius.numpy()
             for n in names:
                 wp.copy(self._host[n], getattr(self.d, n))
             event = wp.record_event() if cuda else None
@@ -154,8 +155,9 @@ class Simulation:
         def finish() -> dict[str, np.ndarray]:
             if event is not None:
                 wp.synchronize_event(event)
-            h = self._host
-            return {n: np.array(h[n] if n == "grain_radius" else h[n].numpy())[world] for n in (*names, "grain_radius")}
+            out = {n: self._host[n].numpy()[world].copy() for n in names}
+            out["grain_radius"] = self._host_radius[world].copy()
+            return out
 
         return finish
 
