@@ -32,6 +32,7 @@ from .common import (
     vec4i,
 )
 from .fiber import fiber_passive
+from .integrate import advance_grain
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
@@ -132,14 +133,13 @@ def grain_contacts(
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_grains: int,
     n_nodes: int,
     slot_threads: int,
     # Data in:
-    grain_x: wp.array2d(dtype=wp.vec2d),
-    grain_v: wp.array2d(dtype=wp.vec2d),
-    grain_w: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     wall_y: wp.array(dtype=wp.float64),
@@ -149,21 +149,25 @@ def grain_contacts(
     pair_f: wp.array3d(dtype=wp.vec2d),
     pair_t: wp.array3d(dtype=wp.float64),
     seg_gap: wp.array3d(dtype=wp.vec3d),
-    # Data in/out (tangential histories):
+    # Data in/out (grain state, tangential histories):
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
     self_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     grain_f: wp.array2d(dtype=wp.vec2d),
-    grain_t: wp.array2d(dtype=wp.float64),
     node_f: wp.array2d(dtype=wp.vec2d),
     wall_f: wp.array(dtype=wp.float64),
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
+    rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """Total contact force and torque on each grain (grain-grain from slot_contacts, walls, fiber);
+    """Total contact force (kept in grain_f) and torque on each grain (grain-grain from
+    slot_contacts, walls, fiber), then the grain's time step (`integrate.advance_grain`);
     reactions on fiber nodes and walls. Threads i >= n_grains carry the fiber's passive forces
     instead (item i - n_grains of `fiber.fiber_passive`), so they cost no launch of their own."""
     w, i = wp.tid()
@@ -292,4 +296,5 @@ def grain_contacts(
             fc_hist[w, i, q] = ZERO
 
     grain_f[w, i] = f
-    grain_t[w, i] = tau
+    advance_grain(prm, grain_inv_mass, grain_inv_inertia, grain_x_build, grain_x, grain_v, grain_w, rebuild, overflow,
+                  w, i, f, tau)

@@ -7,6 +7,9 @@ Top wall: M a = (force from grains) - P_top L_x, y only.
 Optional Cundall local damping (preparation only): each force component is reduced by
 alpha |F| sign(v). The step also flags a neighbour-list rebuild once anything has moved more than
 0.4 skin since the last build, and clears the force accumulators it consumed.
+A grain is advanced by the thread of `contact.grain_contacts` that summed its forces
+(`advance_grain`); the `integrate` launch moves the fiber nodes and the wall, whose forces come
+from many grains.
 """
 
 import warp as wp
@@ -23,37 +26,64 @@ def damped(f: wp.float64, v: wp.float64, alpha: wp.float64):
 
 
 @wp.func
-def moved(d: wp.vec2d, trigger2: wp.float64, stale2: wp.float64, rebuild: wp.array(dtype=wp.int32),
-          overflow: wp.array(dtype=wp.int32)):
-    """Flag a list rebuild (and a stale list) from the displacement d since the last build."""
+def moved(d: wp.vec2d, prm: Params, rebuild: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    """Flag a list rebuild from the displacement d since the last build: lists are checked every
+    few steps and rebuilt once something moved 0.4 skin; beyond skin / 2 (a list may miss a
+    contact) the stale bit stops the run at the next check."""
     d2 = wp.dot(d, d)
-    if d2 > trigger2:
+    trigger = REBUILD_FRACTION * prm.skin
+    if d2 > trigger * trigger:
         rebuild[0] = 1
-        if d2 > stale2:
+        if d2 > (HALF * prm.skin) * (HALF * prm.skin):
             wp.atomic_or(overflow, 0, OVERFLOW_STALE)
+
+
+@wp.func
+def advance_grain(
+    prm: Params,
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    rebuild: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    w: int,
+    i: int,
+    f: wp.vec2d,
+    tau: wp.float64,
+):
+    """Grain i under the contact force f and torque tau; called by the thread that summed them
+    (`contact.grain_contacts`), since a grain's update needs nothing of any other grain."""
+    dt = prm.dt
+    alpha = prm.local_damping
+    m_inv = grain_inv_mass[w, i]
+    v = grain_v[w, i]
+    if m_inv > ZERO:
+        f = f + prm.gravity / m_inv
+    v = v + wp.vec2d(damped(f[0], v[0], alpha), damped(f[1], v[1], alpha)) * (m_inv * dt)
+    om = grain_w[w, i] + damped(tau, grain_w[w, i], alpha) * (grain_inv_inertia[w, i] * dt)
+    x = grain_x[w, i] + v * dt
+    x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
+    grain_x[w, i] = x
+    grain_v[w, i] = v
+    grain_w[w, i] = om
+    moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow)
 
 
 @wp.kernel
 def integrate(
     # Model:
     params: wp.array(dtype=Params),
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
-    grain_inv_inertia: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     node_kinematic: wp.array2d(dtype=wp.int32),
-    n_grains: int,
     n_nodes: int,
     # Data in:
-    grain_f: wp.array2d(dtype=wp.vec2d),
-    grain_t: wp.array2d(dtype=wp.float64),
-    grain_x_build: wp.array2d(dtype=wp.vec2d),
     node_x_build: wp.array2d(dtype=wp.vec2d),
     node_f_ext: wp.array2d(dtype=wp.vec2d),
     drive_v: wp.array(dtype=wp.vec2d),
     # Data in/out:
-    grain_x: wp.array2d(dtype=wp.vec2d),
-    grain_v: wp.array2d(dtype=wp.vec2d),
-    grain_w: wp.array2d(dtype=wp.float64),
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     node_f: wp.array2d(dtype=wp.vec2d),
@@ -64,31 +94,13 @@ def integrate(
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """Thread i < n_grains: grain i; then the fiber nodes; the last thread moves the top wall."""
-    w, i = wp.tid()
+    """Thread k < n_nodes: fiber node k; the last thread moves the top wall (the grains were moved
+    by `contact.grain_contacts`)."""
+    w, k = wp.tid()
     prm = params[w]
     dt = prm.dt
     alpha = prm.local_damping
-    # lists are checked every few steps: rebuild once something moved 0.4 skin; beyond skin / 2
-    # (a list may miss a contact) the stale bit stops the run at the next check
-    trigger2 = (REBUILD_FRACTION * prm.skin) * (REBUILD_FRACTION * prm.skin)
-    stale2 = (HALF * prm.skin) * (HALF * prm.skin)
-    if i < n_grains:
-        m_inv = grain_inv_mass[w, i]
-        v = grain_v[w, i]
-        f = grain_f[w, i]
-        if m_inv > ZERO:
-            f = f + prm.gravity / m_inv
-        v = v + wp.vec2d(damped(f[0], v[0], alpha), damped(f[1], v[1], alpha)) * (m_inv * dt)
-        om = grain_w[w, i] + damped(grain_t[w, i], grain_w[w, i], alpha) * (grain_inv_inertia[w, i] * dt)
-        x = grain_x[w, i] + v * dt
-        x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
-        grain_x[w, i] = x
-        grain_v[w, i] = v
-        grain_w[w, i] = om
-        moved(min_image(x - grain_x_build[w, i], prm.box_length), trigger2, stale2, rebuild, overflow)
-    elif i < n_grains + n_nodes:
-        k = i - n_grains
+    if k < n_nodes:
         v = node_v[w, k]
         if node_kinematic[w, k] != 0:
             v = drive_v[w]
@@ -100,7 +112,7 @@ def integrate(
         node_x[w, k] = x
         node_v[w, k] = v
         node_f[w, k] = wp.vec2d(ZERO, ZERO)
-        moved(min_image(x - node_x_build[w, k], prm.box_length), trigger2, stale2, rebuild, overflow)
+        moved(min_image(x - node_x_build[w, k], prm.box_length), prm, rebuild, overflow)
     else:
         if prm.top_pressure > ZERO:
             fw = wall_f[w] - prm.top_pressure * prm.box_length

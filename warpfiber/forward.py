@@ -1,6 +1,7 @@
 """One time step, in the order of YADE's engine list: collider (only when the Verlet lists are
 due, decided on the device and checked every few steps), contact geometry + contact law (with the
-fiber's internal forces on extra threads of the second launch), integrator.
+fiber's internal forces on extra threads of the second launch, whose grain threads also advance
+their grains), integrator (fiber nodes and wall).
 
 `Pipeline` records every kernel launch once (`wp.launch(..., record_cmd=True)`), so a step costs
 no argument packing in Python; on CUDA the driver captures many steps into one graph.
@@ -45,16 +46,15 @@ class Pipeline:
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
                  d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
             rec(contact.grain_contacts, (nw, ng + fiber_items),
-                [m.params, m.grain_radius, m.grain_inv_mass, m.node_inv_mass, ng, nn, m.slot_threads,
-                 d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.wall_y, d.wall_v,
+                [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, ng, nn, m.slot_threads,
+                 d.grain_x_build, d.node_x, d.node_v, d.wall_y, d.wall_v,
                  d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
-                 d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist,
-                 d.grain_f, d.grain_t, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.overflow]),
-            rec(integrate.integrate, (nw, ng + nn + 1),
-                [m.params, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic, ng, nn,
-                 d.grain_f, d.grain_t, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v,
-                 d.grain_x, d.grain_v, d.grain_w, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f,
-                 d.rebuild, d.overflow]),
+                 d.grain_x, d.grain_v, d.grain_w, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist,
+                 d.grain_f, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.rebuild, d.overflow]),
+            rec(integrate.integrate, (nw, nn + 1),
+                [m.params, m.node_inv_mass, m.node_kinematic, nn,
+                 d.node_x_build, d.node_f_ext, d.drive_v,
+                 d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.rebuild, d.overflow]),
         ]
 
     def collide(self) -> None:

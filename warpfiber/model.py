@@ -199,7 +199,6 @@ class Data:
         self.grain_v = arr(stack("grain_v", (ng, 2)), wp.vec2d)
         self.grain_w = arr(stack("grain_w", (ng,)), wp.float64)
         self.grain_f = zeros((nw, ng), wp.vec2d)
-        self.grain_t = zeros((nw, ng), wp.float64)
         self.node_x = arr(np.stack([s.node_x for s in scenes]), wp.vec2d)
         self.node_v = arr(stack("node_v", (nn, 2)), wp.vec2d)
         self.node_f = zeros((nw, nn), wp.vec2d)
