@@ -1,9 +1,9 @@
 """Contact geometry and contact law: grain-grain, grain-wall, grain-fiber and fiber-fiber.
 
-Every force on a grain is gathered by that grain's threads (no atomics on grains): grain-grain
-pairs are evaluated in canonical order (lower index first) so both copies of a pair and of its
-tangential history stay bitwise equal (`slot_contacts`), then summed in slot order with the wall
-and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on the top wall are scattered
+Every force on a grain is gathered by that grain's thread (no atomics on grains): each grain-grain
+pair is evaluated once, in the list slot of its lower-index grain, which holds its tangential
+history (`slot_contacts`); both grains then sum their pairs in slot order, the higher-index one
+reading the pair through its mirror slot, with the wall and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on the top wall are scattered
 with atomics; the force from grains on each segment is also summed into a per-step accumulator
 (drag, lift) that the driver averages over an output interval.
 """
@@ -72,54 +72,50 @@ def slot_contacts(
     nbr_hist: wp.array3d(dtype=wp.float64),
     # Data out:
     pair_f: wp.array3d(dtype=wp.vec2d),
-    pair_t: wp.array3d(dtype=wp.float64),
+    pair_t: wp.array3d(dtype=wp.vec2d),
     seg_gap: wp.array3d(dtype=wp.vec3d),
 ):
     """The contacts of grain i that need no history hand-over, split over slot_threads threads per
-    grain, thread g taking list slots k = g, g + slot_threads, ...: the sum over its neighbour
-    slots of the grain-grain force and torque on i (pair_f, pair_t[w, i, g]), and the geometry
-    (t, overlap, owned) of each of its candidate segment slots. One thread per slot on a GPU, where
-    the step is bound by the latency of the longest thread; one thread per grain on the CPU."""
+    grain, thread g taking list slots k = g, g + slot_threads, ...: for each listed partner j > i,
+    the force of the pair on i (pair_f[w, i, k]; -pair_f on j) and the torques on i and on j
+    (pair_t[w, i, k]), and the geometry (t, overlap, owned) of each candidate segment slot. One
+    thread per slot on a GPU, where the step is bound by the latency of the longest thread; one
+    thread per grain on the CPU."""
     w, i, g = wp.tid()
     prm = params[w]
     dt = prm.dt
-    # grain-grain: canonical pair (a = lower index), normal n from b to a, tangent t = perp(n)
-    f = wp.vec2d(ZERO, ZERO)
-    tau = ZERO
+    # grain-grain: pair (a, b) = (i, j > i), normal n from b to a, tangent t = perp(n)
+    a = i
+    ra = grain_radius[w, a]
     for k in range(g, nbr_count[w, i], slot_threads):
-        j = nbr[w, i, k]
-        a = wp.min(i, j)
-        b = wp.max(i, j)
-        dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
-        ra = grain_radius[w, a]
-        rb = grain_radius[w, b]
-        dist = wp.length(dx)
-        delta = ra + rb - dist
-        h = ZERO
-        if delta > ZERO:
-            n = dx / dist
-            t = perp(n)
-            la = ra - HALF * delta
-            lb = rb - HALF * delta
-            vrel = grain_v[w, a] - grain_v[w, b]
-            vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
-            kn = TWO * prm.young * ra * rb / (ra + rb)
-            m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
-            law = contact_law(
-                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
-                nbr_hist[w, i, k], dt,
-            )
-            h = law[2]
-            fab = n * law[0] + t * law[1]
-            if i == a:
-                f += fab
-                tau -= la * law[1]
-            else:
-                f -= fab
-                tau -= lb * law[1]
-        nbr_hist[w, i, k] = h
-    pair_f[w, i, g] = f
-    pair_t[w, i, g] = tau
+        b = nbr[w, i, k]
+        if b > a:
+            dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
+            rb = grain_radius[w, b]
+            dist = wp.length(dx)
+            delta = ra + rb - dist
+            f = wp.vec2d(ZERO, ZERO)
+            tau = wp.vec2d(ZERO, ZERO)
+            h = ZERO
+            if delta > ZERO:
+                n = dx / dist
+                t = perp(n)
+                la = ra - HALF * delta
+                lb = rb - HALF * delta
+                vrel = grain_v[w, a] - grain_v[w, b]
+                vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
+                kn = TWO * prm.young * ra * rb / (ra + rb)
+                m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
+                law = contact_law(
+                    delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
+                    nbr_hist[w, i, k], dt,
+                )
+                h = law[2]
+                f = n * law[0] + t * law[1]
+                tau = wp.vec2d(-(la * law[1]), -(lb * law[1]))
+            nbr_hist[w, i, k] = h
+            pair_f[w, i, k] = f
+            pair_t[w, i, k] = tau
     # grain-fiber geometry of each candidate segment
     xi = grain_x[w, i]
     ri = grain_radius[w, i]
@@ -137,17 +133,19 @@ def grain_contacts(
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_grains: int,
     n_nodes: int,
-    slot_threads: int,
     # Data in:
     grain_x_build: wp.array2d(dtype=wp.vec2d),
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     wall_y: wp.array(dtype=wp.float64),
     wall_v: wp.array(dtype=wp.float64),
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    nbr_mirror: wp.array3d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
     pair_f: wp.array3d(dtype=wp.vec2d),
-    pair_t: wp.array3d(dtype=wp.float64),
+    pair_t: wp.array3d(dtype=wp.vec2d),
     seg_gap: wp.array3d(dtype=wp.vec3d),
     # Data in/out (grain state, tangential histories):
     grain_x: wp.array2d(dtype=wp.vec2d),
@@ -184,10 +182,17 @@ def grain_contacts(
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
 
-    # grain-grain forces: the partial sums of the slot threads, in slot order
-    for g in range(slot_threads):
-        f += pair_f[w, i, g]
-        tau += pair_t[w, i, g]
+    # grain-grain forces, in slot order: pairs held by i (j > i) as stored, the others mirrored
+    for k in range(nbr_count[w, i]):
+        j = nbr[w, i, k]
+        if j > i:
+            f += pair_f[w, i, k]
+            tau += pair_t[w, i, k][0]
+        else:
+            mirror = nbr_mirror[w, i, k]
+            if mirror >= 0:
+                f -= pair_f[w, j, mirror]
+                tau += pair_t[w, j, mirror][1]
 
     # bottom wall at y = 0 (normal +y) and top wall at wall_y (normal -y); k_n = 2 E_c r_i
     kw = TWO * prm.young * ri

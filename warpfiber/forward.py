@@ -27,6 +27,8 @@ class Pipeline:
         def rec(kernel, dim, inputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
 
+        # the mirror slots follow from the lists alone (rebuilt, not saved, with a checkpoint)
+        self.link_mirrors = rec(collision.link_mirrors, (nw, ng), [d.nbr, d.nbr_count, d.nbr_mirror])
         self.collide_launches = [
             rec(collision.save_build_state, (nw, ng),
                 [d.grain_x, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old, d.nbr_hist_old, d.nbr_count_old]),
@@ -36,6 +38,7 @@ class Pipeline:
             rec(collision.build_neighbours, (nw, ng),
                 [m.params, m.grain_radius, m.nx, m.ny, d.grain_x, d.cell_count, d.cell_items, d.nbr_old, d.nbr_hist_old,
                  d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count, d.overflow]),
+            self.link_mirrors,
             rec(collision.build_segment_candidates, (nw, ng),
                 [m.params, m.grain_radius, ns, d.grain_x, d.node_x, d.seg_cand, d.seg_count, d.overflow]),
             rec(collision.clear_flag, 1, [d.rebuild]),
@@ -46,8 +49,8 @@ class Pipeline:
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
                  d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
             rec(contact.grain_contacts, (nw, ng + fiber_items),
-                [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, ng, nn, m.slot_threads,
-                 d.grain_x_build, d.node_x, d.node_v, d.wall_y, d.wall_v,
+                [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, ng, nn,
+                 d.grain_x_build, d.node_x, d.node_v, d.wall_y, d.wall_v, d.nbr, d.nbr_count, d.nbr_mirror,
                  d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
                  d.grain_x, d.grain_v, d.grain_w, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist,
                  d.grain_f, d.node_f, d.wall_f, d.floor_acc, d.seg_acc, d.rebuild, d.overflow]),

@@ -215,10 +215,11 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # rewritten every step: grain-grain force and torque on the grain per slot thread, and
-        # (t, overlap, owned) per candidate segment slot
-        self.pair_f = zeros((nw, ng, m.slot_threads), wp.vec2d)
-        self.pair_t = zeros((nw, ng, m.slot_threads), wp.float64)
+        self.nbr_mirror = zeros((nw, ng, MAX_NEIGHBOURS), wp.int32)  # slot of i in j's list (j < i), from nbr
+        # rewritten every step: per list slot of a pair (i, j > i), its force on i and torques on
+        # (i, j); (t, overlap, owned) per candidate segment slot
+        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
+        self.pair_t = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
         self.seg_gap = zeros((nw, ng, MAX_SEGMENTS), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
