@@ -36,6 +36,13 @@ def test_neighbour_list_equals_brute_force_periodic():
     seam = {(i, j) for i, j in expected if abs(x[i, 0] - x[j, 0]) > box / 2}
     assert len(seam) > 0
     assert listed == expected
+    # a pair (j < i) is evaluated in j's list: i's mirror slot points at i there
+    mirror = sim.d.nbr_mirror.numpy()[0]
+    for i in range(len(r)):
+        for k in range(cnt[i]):
+            j = nbr[i, k]
+            if j < i:
+                assert nbr[j, mirror[i, k]] == i
     # segment candidates: axis within r + r_f + skin, minimum image
     nodes = fiber["node_x"]
     cand, ccount = sim.d.seg_cand.numpy()[0], sim.d.seg_count.numpy()[0]
@@ -135,40 +142,26 @@ def dragged_lattice(slot_threads):
     return sim
 
 
-def test_one_thread_per_slot_equals_one_thread_per_grain():
-    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16) gives
-    bitwise the CPU layout's result (one thread per grain): same contacts, same sums in slot order.
-    A resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
-    (with history hand-over between segments) are all exercised."""
+def test_threads_per_grain_do_not_change_the_result():
+    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16) and 4
+    threads per grain (each taking every 4th slot) give bitwise the CPU layout's result (one thread
+    per grain): each pair is stored per slot and every grain sums its slots in slot order. A
+    resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
+    (with history hand-over between segments) are all exercised. 0 or 17 threads are refused."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
 
-    serial, per_slot = dragged_lattice(None), dragged_lattice(MAX_NEIGHBOURS)
+    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4), dragged_lattice(MAX_NEIGHBOURS)
     assert serial.m.slot_threads == 1  # the CPU default
     touching = 0
     for _ in range(4):
-        for sim in (serial, per_slot):
+        for sim in (serial, four, per_slot):
             sim.step(500)
         touching += (serial.state()["fc_seg"] >= 0).sum()
     state = serial.state()
     assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
-    for k, v in state.items():
-        assert np.array_equal(v, per_slot.state()[k]), k
-
-
-def test_other_slot_thread_counts_differ_by_round_off_only():
-    """With 4 threads per grain each thread sums two to four slots, so the grain's sum runs in
-    another order: the same contacts, forces equal to round-off (after 20 steps, before the
-    granular chaos amplifies it: 1e-9 relative). 0 or 17 threads are refused."""
-    from warpfiber.kernels.common import MAX_NEIGHBOURS
-
-    serial, four = dragged_lattice(None), dragged_lattice(4)
-    for sim in (serial, four):
-        sim.step(20)
-    a, b = serial.state(), four.state()
-    assert np.array_equal(a["nbr"], b["nbr"]) and np.array_equal(a["fc_seg"], b["fc_seg"])
-    f1, f4 = serial.grain_forces(), four.grain_forces()
-    assert np.abs(f1 - f4).max() <= 1e-9 * np.abs(f1).max()
-    assert np.abs(serial.grain_positions() - four.grain_positions()).max() < 1e-12
+    for other in (four, per_slot):
+        for k, v in state.items():
+            assert np.array_equal(v, other.state()[k]), (other.m.slot_threads, k)
     for bad in (0, MAX_NEIGHBOURS + 1):
         with pytest.raises(ValueError, match=f"slot_threads = {bad}"):
             dragged_lattice(bad)
