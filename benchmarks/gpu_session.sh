@@ -3,10 +3,11 @@
 #   bash benchmarks/gpu_session.sh OUT_DIR [checks|agree|bench|tune|more|view|reference [SECONDS]|resume [FILE [SECONDS]]]
 # checks = agree + bench + tune + more, the parts in order of importance (run them apart when device
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
-#   times; tune: 10k grains with 32, 128 and 256 CUDA threads per block (default 64), with 4 and 8
-#   threads per grain's contact slots (default 16), and the wheels of other
-#   versions in .whl/ab/NAME/ (e.g. `pip wheel --no-deps DIR -w .whl/ab/NAME` of a worktree), each
-#   alternated with this one; more: 40k grains, 4 and 16 worlds of 10k grains in one batch.
+#   times; tune: 10k grains with the wheels of other versions in .whl/ab/NAME/ (e.g. `pip wheel
+#   --no-deps DIR -w .whl/ab/NAME` of a worktree; in name order, each alternated with this one),
+#   with 4 and 8 threads per grain's contact slots (default 16), and with 128, 256 and 32 CUDA
+#   threads per block (default 64; each block size compiles the modules anew); more: 40k grains,
+#   4 and 16 worlds of 10k grains in one batch.
 # view: the cost of a live viewer with a websocket client; viser and its dependencies come from
 #   .vwh/, downloaded here with `pip download viser==1.1.1 --python-version 3.12 --only-binary=:all:
 #   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 -d .vwh` (then drop numpy).
@@ -53,10 +54,7 @@ case $part in checks|agree)
 esac
 case $part in checks|bench) bench "10k grains" --profile; esac
 case $part in checks|tune)
-  for b in 256 128 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
-  bench "10k grains, 8 slot threads" --slot-threads 8
-  bench "10k grains, 4 slot threads" --slot-threads 4
-  # A/B on the same GPU: the wheel of each other version in .whl/ab/NAME/, then this one again
+  # A/B on the same GPU: the wheel of each other version in .whl/ab/NAME/ (in name order), then this one again
   for dir in .whl/ab/*/; do
     ls "$dir"warpfiber-*.whl >/dev/null 2>&1 || continue
     name=$(basename "$dir")
@@ -65,6 +63,9 @@ case $part in checks|tune)
     PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile
     bench "10k grains, this version again" --profile
   done
+  bench "10k grains, 8 slot threads" --slot-threads 8
+  bench "10k grains, 4 slot threads" --slot-threads 4
+  for b in 128 256 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
 esac
 case $part in checks|more)
   bench "40k grains" --grains 40000 --profile
