@@ -3,9 +3,10 @@
 Every force on a grain is gathered by that grain's thread (no atomics on grains): each grain-grain
 pair is evaluated once, in the list slot of its lower-index grain, which holds its tangential
 history (`slot_contacts`); both grains then sum their pairs in slot order, the higher-index one
-reading the pair through its mirror slot, with the wall and fiber contacts (`grain_contacts`). Reactions on fiber nodes and on the top wall are scattered
-with atomics; the force from grains on each segment is also summed into a per-step accumulator
-(drag, lift) that the driver averages over an output interval.
+reading the pair through its mirror slot, with the wall and fiber contacts (`grain_contacts`).
+Reactions on fiber nodes and on the top wall are scattered with atomics; the force from grains on
+each segment is also summed into a per-step accumulator (drag, lift) that the driver averages
+over an output interval.
 """
 
 import warp as wp
