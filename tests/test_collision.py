@@ -124,7 +124,7 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
 
 
-def dragged_lattice(slot_threads):
+def dragged_lattice(slot_threads, items_per_thread=None):
     """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it (CPU)."""
     from warpfiber.bench import lattice_bed
     from warpfiber.model import Physics, Scene
@@ -137,21 +137,23 @@ def dragged_lattice(slot_threads):
         keep &= np.hypot(*(x - p).T) > r + 0.3
     scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
                   **fiber)
-    sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads)
+    sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads,
+                     items_per_thread=items_per_thread)
     sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
     return sim
 
 
 def test_threads_per_grain_do_not_change_the_result():
-    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16) and 4
-    threads per grain (each taking every 4th slot) give bitwise the CPU layout's result (one thread
-    per grain): each pair is stored per slot and every grain sums its slots in slot order. A
-    resting lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts
-    (with history hand-over between segments) are all exercised. 0 or 17 threads are refused."""
+    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16, one grain
+    per thread) and 4 threads per grain (each taking every 4th slot) give bitwise the CPU layout's
+    result (one thread per 16 grains, each grain's slots in turn): each pair is stored per slot and
+    every grain sums its slots in slot order. A resting lattice bed with a fiber dragged through
+    it, so grain-grain and grain-fiber contacts (with history hand-over between segments) are all
+    exercised. 0 or 17 threads are refused."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
 
-    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4), dragged_lattice(MAX_NEIGHBOURS)
-    assert serial.m.slot_threads == 1  # the CPU default
+    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4), dragged_lattice(MAX_NEIGHBOURS, 1)
+    assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
     touching = 0
     for _ in range(4):
         for sim in (serial, four, per_slot):
@@ -165,3 +167,5 @@ def test_threads_per_grain_do_not_change_the_result():
     for bad in (0, MAX_NEIGHBOURS + 1):
         with pytest.raises(ValueError, match=f"slot_threads = {bad}"):
             dragged_lattice(bad)
+    with pytest.raises(ValueError, match="items_per_thread = 0"):
+        dragged_lattice(1, 0)

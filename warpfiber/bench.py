@@ -145,6 +145,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "dt": 2e-6,
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
+        "items_per_thread": sim.m.items_per_thread,
     }
     if profile:
         out["kernel_us"] = kernel_times(sim)

@@ -22,7 +22,11 @@ class Pipeline:
         self.m, self.d = m, d
         dev = m.device
         nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
-        fiber_items = max(nn, ns * ns)  # threads after the grains' in grain_contacts: axial, bending, self-contact
+        fiber_items = max(nn, ns * ns)  # items after the grains' in grain_contacts: axial, bending, self-contact
+        per = m.items_per_thread
+
+        def blocks(n):
+            return (n + per - 1) // per
 
         def rec(kernel, dim, inputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
@@ -44,12 +48,12 @@ class Pipeline:
             rec(collision.clear_flag, 1, [d.rebuild]),
         ]
         self.step_launches = [
-            rec(contact.slot_contacts, (nw, ng, m.slot_threads),
-                [m.params, m.grain_radius, m.grain_inv_mass, nn, m.slot_threads,
+            rec(contact.slot_contacts, (nw, blocks(ng), m.slot_threads),
+                [m.params, m.grain_radius, m.grain_inv_mass, ng, nn, m.slot_threads, per,
                  d.grain_x, d.grain_v, d.grain_w, d.node_x, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
                  d.nbr_hist, d.pair_f, d.pair_t, d.seg_gap]),
-            rec(contact.grain_contacts, (nw, ng + fiber_items),
-                [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, ng, nn,
+            rec(contact.grain_contacts, (nw, blocks(ng + fiber_items)),
+                [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, ng, nn, fiber_items, per,
                  d.grain_x_build, d.node_x, d.node_v, d.wall_y, d.wall_v, d.nbr, d.nbr_count, d.nbr_mirror,
                  d.seg_cand, d.seg_count, d.pair_f, d.pair_t, d.seg_gap,
                  d.grain_x, d.grain_v, d.grain_w, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist,

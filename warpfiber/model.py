@@ -17,6 +17,7 @@ import warp as wp
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
+CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
 STATE_VERSION = 2
@@ -83,7 +84,7 @@ class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
-                 block_dim: int | None = None):
+                 block_dim: int | None = None, items_per_thread: int | None = None):
         s0 = scenes[0]
         self.device = device
         self.nworld = len(scenes)
@@ -91,13 +92,21 @@ class Model:
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
         # threads per grain of the contact slots: by default one per slot on a GPU (short threads),
-        # one on the CPU; the results are bitwise the same with 1 or MAX_NEIGHBOURS (the same
-        # summation order), other counts differ by round-off
+        # one on the CPU; every count gives bitwise the same result (pairs stored per slot, summed
+        # in slot order)
         if slot_threads is None:
             slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
         if not 1 <= slot_threads <= MAX_NEIGHBOURS:
             raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
+        # consecutive grains per thread of the contact kernels: 1 on a GPU; CPU_ITEMS_PER_THREAD on
+        # the CPU, where each call of a large kernel costs ~45 ns before any work (its ~900 locals
+        # are zeroed) and threads run one after the other anyway; bitwise the same result
+        if items_per_thread is None:
+            items_per_thread = 1 if wp.get_device(device).is_cuda else CPU_ITEMS_PER_THREAD
+        if items_per_thread < 1:
+            raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
+        self.items_per_thread = items_per_thread
         # CUDA threads per block of every launch: 64 by default, so that a launch of one thread per
         # grain (10k) spreads over all SMs of an H100 (132) instead of 40 blocks of Warp's default 256;
         # None (Warp's default) on the CPU, where it means nothing

@@ -44,12 +44,13 @@ class Simulation:
     """A batch of worlds stepped together. Single-world use: pass one Scene and one Physics."""
 
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
-                 chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None):
+                 chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None,
+                 items_per_thread: int | None = None):
         scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
         physics = [physics] * len(scenes) if isinstance(physics, Physics) else list(physics)
         self.device = resolve_device(device)
         with wp.ScopedDevice(self.device):
-            self.m = Model(scenes, physics, self.device, slot_threads, block_dim)
+            self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
         self.chunk = chunk
