@@ -100,8 +100,9 @@ class Model:
             raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
         # consecutive grains per thread of the contact kernels: 1 on a GPU; CPU_ITEMS_PER_THREAD on
-        # the CPU, where each call of a large kernel costs ~45 ns before any work (its ~900 locals
-        # are zeroed) and threads run one after the other anyway; bitwise the same result
+        # the CPU, where each call of a large kernel costs ~45 ns before any work (the generated C++
+        # zero-initialises its vector locals at entry) and threads run one after the other anyway;
+        # bitwise the same result
         if items_per_thread is None:
             items_per_thread = 1 if wp.get_device(device).is_cuda else CPU_ITEMS_PER_THREAD
         if items_per_thread < 1:
