@@ -88,41 +88,41 @@ def slot_contacts(
     prm = params[w]
     dt = prm.dt
     for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains)):
-        # grain-grain: pair (a, b) = (i, j > i), normal n from b to a, tangent t = perp(n)
-        a = i
-        ra = grain_radius[w, a]
+        xi = grain_x[w, i]
+        vi = grain_v[w, i]
+        wi = grain_w[w, i]
+        ri = grain_radius[w, i]
+        # grain-grain: pair (i, j > i), normal n from j to i, tangent t = perp(n)
         for k in range(g, nbr_count[w, i], slot_threads):
-            b = nbr[w, i, k]
-            if b > a:
-                dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
-                rb = grain_radius[w, b]
+            j = nbr[w, i, k]
+            if j > i:
+                dx = min_image(xi - grain_x[w, j], prm.box_length)
+                rj = grain_radius[w, j]
                 dist = wp.length(dx)
-                delta = ra + rb - dist
+                delta = ri + rj - dist
                 f = wp.vec2d(ZERO, ZERO)
                 tau = wp.vec2d(ZERO, ZERO)
                 h = ZERO
                 if delta > ZERO:
                     n = dx / dist
                     t = perp(n)
-                    la = ra - HALF * delta
-                    lb = rb - HALF * delta
-                    vrel = grain_v[w, a] - grain_v[w, b]
-                    vt = wp.dot(vrel, t) - (grain_w[w, a] * la + grain_w[w, b] * lb)
-                    kn = TWO * prm.young * ra * rb / (ra + rb)
-                    m_eff = ONE / (grain_inv_mass[w, a] + grain_inv_mass[w, b])
+                    li = ri - HALF * delta
+                    lj = rj - HALF * delta
+                    vrel = vi - grain_v[w, j]
+                    vt = wp.dot(vrel, t) - (wi * li + grain_w[w, j] * lj)
+                    kn = TWO * prm.young * ri * rj / (ri + rj)
+                    m_eff = ONE / (grain_inv_mass[w, i] + grain_inv_mass[w, j])
                     law = contact_law(
                         delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
                         nbr_hist[w, i, k], dt,
                     )
                     h = law[2]
                     f = n * law[0] + t * law[1]
-                    tau = wp.vec2d(-(la * law[1]), -(lb * law[1]))
+                    tau = wp.vec2d(-(li * law[1]), -(lj * law[1]))
                 nbr_hist[w, i, k] = h
                 pair_f[w, i, k] = f
                 pair_t[w, i, k] = tau
         # grain-fiber geometry of each candidate segment
-        xi = grain_x[w, i]
-        ri = grain_radius[w, i]
         for k in range(g, seg_count[w, i], slot_threads):
             seg_gap[w, i, k] = grain_segment_gap(prm, xi, ri, node_x, w, seg_cand[w, i, k], n_nodes - 1)
 

@@ -91,11 +91,12 @@ class Model:
         self.n_grains = s0.n_grains
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
+        cuda = wp.get_device(device).is_cuda
         # threads per grain of the contact slots: by default one per slot on a GPU (short threads),
         # one on the CPU; every count gives bitwise the same result (pairs stored per slot, summed
         # in slot order)
         if slot_threads is None:
-            slot_threads = MAX_NEIGHBOURS if wp.get_device(device).is_cuda else 1
+            slot_threads = MAX_NEIGHBOURS if cuda else 1
         if not 1 <= slot_threads <= MAX_NEIGHBOURS:
             raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
@@ -104,14 +105,14 @@ class Model:
         # zero-initialises its vector locals at entry) and threads run one after the other anyway;
         # bitwise the same result
         if items_per_thread is None:
-            items_per_thread = 1 if wp.get_device(device).is_cuda else CPU_ITEMS_PER_THREAD
+            items_per_thread = 1 if cuda else CPU_ITEMS_PER_THREAD
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
         # CUDA threads per block of every launch: 64 by default, so that a launch of one thread per
         # grain (10k) spreads over all SMs of an H100 (132) instead of 40 blocks of Warp's default 256;
         # None (Warp's default) on the CPU, where it means nothing
-        if block_dim is None and wp.get_device(device).is_cuda:
+        if block_dim is None and cuda:
             block_dim = BLOCK_DIM
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= 1024):
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to 1024")
