@@ -5,7 +5,7 @@
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
 #   times; tune: 10k grains with the wheels of other versions in .whl/ab/NAME/ (e.g. `pip wheel
 #   --no-deps DIR -w .whl/ab/NAME` of a worktree; in name order, each alternated with this one),
-#   with 4 and 8 threads per grain's contact slots (default 16), and with 128, 256 and 32 CUDA
+#   with 2, 8 and 16 threads per grain's contact slots (default 4), and with 128, 256 and 32 CUDA
 #   threads per block (default 64; each block size compiles the modules anew); more: 40k grains,
 #   4 and 16 worlds of 10k grains in one batch.
 # view: the cost of a live viewer with a websocket client; viser and its dependencies come from
@@ -64,8 +64,7 @@ case $part in checks|tune)
     PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile
     bench "10k grains, this version again" --profile
   done
-  bench "10k grains, 8 slot threads" --slot-threads 8
-  bench "10k grains, 4 slot threads" --slot-threads 4
+  for s in 2 8 16; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
   for b in 128 256 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
 esac
 case $part in checks|more)

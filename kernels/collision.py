@@ -4,9 +4,8 @@ Grains are binned into cells of width >= 2 r_max + skin (nx cells exactly spanni
 grid wraps with the box). Each grain lists the grains within r_i + r_j + skin (sorted by index,
 so the list does not depend on the binning order) and the fiber segments within r_i + r_f +
 skin. The lists are rebuilt only when some grain or node has moved more than skin / 2 since the
-last build (flag set on the device by the integrator). A grain pair's tangential history lives
-in the list of its lower-index grain and is carried across a rebuild by partner id; the other
-grain finds the pair through its mirror slot.
+last build (flag set on the device by the integrator). Each grain keeps its own copy of the
+tangential history of each of its pairs, carried across a rebuild by partner id.
 """
 
 import warp as wp
@@ -122,8 +121,8 @@ def build_neighbours(
     nbr_count: wp.array2d(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping the history of
-    the pairs grain i holds (j > i)."""
+    """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping grain i's
+    history of each pair that was listed before."""
     w, i = wp.tid()
     prm = params[w]
     xi = grain_x[w, i]
@@ -164,34 +163,12 @@ def build_neighbours(
         h = ZERO
         if k < n:
             j = found[k]
-            if j > i:
-                for q in range(n_old):
-                    if nbr_old[w, i, q] == j:
-                        h = nbr_hist_old[w, i, q]
+            for q in range(n_old):
+                if nbr_old[w, i, q] == j:
+                    h = nbr_hist_old[w, i, q]
         nbr[w, i, k] = j
         nbr_hist[w, i, k] = h
     nbr_count[w, i] = n
-
-
-@wp.kernel
-def link_mirrors(
-    # Data in:
-    nbr: wp.array3d(dtype=wp.int32),
-    nbr_count: wp.array2d(dtype=wp.int32),
-    # Data out:
-    nbr_mirror: wp.array3d(dtype=wp.int32),
-):
-    """For each partner j < i in grain i's list, the slot of i in j's list, where the pair is
-    evaluated (-1 where j's list overflowed without it; the overflow stops the run)."""
-    w, i = wp.tid()
-    for k in range(nbr_count[w, i]):
-        j = nbr[w, i, k]
-        mirror = int(-1)
-        if j < i:
-            for q in range(nbr_count[w, j]):
-                if nbr[w, j, q] == i:
-                    mirror = q
-        nbr_mirror[w, i, k] = mirror
 
 
 @wp.kernel

@@ -36,13 +36,6 @@ def test_neighbour_list_equals_brute_force_periodic():
     seam = {(i, j) for i, j in expected if abs(x[i, 0] - x[j, 0]) > box / 2}
     assert len(seam) > 0
     assert listed == expected
-    # a pair (j < i) is evaluated in j's list: i's mirror slot points at i there
-    mirror = sim.d.nbr_mirror.numpy()[0]
-    for i in range(len(r)):
-        for k in range(cnt[i]):
-            j = nbr[i, k]
-            if j < i:
-                assert nbr[j, mirror[i, k]] == i
     # segment candidates: axis within r + r_f + skin, minimum image
     nodes = fiber["node_x"]
     cand, ccount = sim.d.seg_cand.numpy()[0], sim.d.seg_count.numpy()[0]
@@ -144,15 +137,15 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 
 def test_threads_per_grain_do_not_change_the_result():
-    """The GPU layout of the contact kernels (a thread per list slot, m.slot_threads = 16, one grain
-    per thread) and 4 threads per grain (each taking every 4th slot) give bitwise the CPU layout's
-    result (one thread per 16 grains, each grain's slots in turn): each pair is stored per slot and
-    every grain sums its slots in slot order. A resting lattice bed with a fiber dragged through
-    it, so grain-grain and grain-fiber contacts (with history hand-over between segments) are all
-    exercised. 0 or 17 threads are refused."""
+    """The GPU layout of the contact launch (4 threads per grain, each taking every 4th list slot,
+    one grain per thread) and one thread per slot (16 grains per thread) give bitwise the CPU
+    layout's result (one thread per 16 grains, each grain's slots in turn): each pair's force is
+    stored in the grain's list slot and every grain sums its slots in slot order. A resting
+    lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts (with
+    history hand-over between segments) are all exercised. 0 or 17 threads are refused."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
 
-    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4), dragged_lattice(MAX_NEIGHBOURS, 1)
+    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4, 1), dragged_lattice(MAX_NEIGHBOURS)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
     touching = 0
     for _ in range(4):
@@ -161,6 +154,16 @@ def test_threads_per_grain_do_not_change_the_result():
         touching += (serial.state()["fc_seg"] >= 0).sum()
     state = serial.state()
     assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
+    # both grains of a pair evaluate it: equal histories and exactly opposite forces (Newton's third law)
+    nbr, cnt, hist = state["nbr"][0], state["nbr_count"][0], state["nbr_hist"][0]
+    pair_f = serial.d.pair_f.numpy()[0]
+    slot = {(i, int(nbr[i, k])): k for i in range(len(cnt)) for k in range(cnt[i])}
+    sliding = 0
+    for (i, j), k in slot.items():
+        q = slot[j, i]
+        assert hist[i, k] == hist[j, q] and np.array_equal(pair_f[i, k, :2], -pair_f[j, q, :2]), (i, j)
+        sliding += hist[i, k] != 0.0
+    assert sliding > 100
     for other in (four, per_slot):
         for k, v in state.items():
             assert np.array_equal(v, other.state()[k]), (other.m.slot_threads, k)

@@ -76,7 +76,13 @@ def test_resting_bed_floor_carries_weight():
                   for j in range(ny) for i in range(nx)])
     r = 0.5 * (1 + 0.1 * rng.uniform(-1, 1, len(x)))
     sim = make_sim(x, r, box_length=nx * pitch, dt=2e-4, local_damping=0.3)
-    sim.step(40000)  # 8 time units of damped settling
+    # damped settling until static: the lattice collapses, and a grain left rolling on the surface
+    # (no rolling resistance) can take several time units to find its hole
+    for _ in range(30):
+        sim.step(5000)
+        if sim.kinetic_energy() / len(r) < 1e-10:
+            break
+    assert sim.kinetic_energy() / len(r) < 1e-10, "the bed did not settle in 30 time units"
     sim.set_physics(local_damping=0.0)
     sim.take_floor_force_sum()
     n = 2000

@@ -185,7 +185,8 @@ def _resume(path: Path, device: str | None, progress: Progress | None):
         device = resolve_device(device or str(f.attrs["device"]))
     rec, arrays, scalars = Recorder.resume(path, device)
     if int(scalars["state_version"]) != STATE_VERSION:
-        raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])} != {STATE_VERSION}")
+        raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads layout "
+                              f"{STATE_VERSION}: resume it with the warpfiber version that wrote it")
     scene = make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0], kinematic=arrays["node_kinematic"][0])
     sim = Simulation(scene, physics_from_config(cfg, dt), device=device)
     sim.load_state(arrays)

@@ -17,10 +17,11 @@ import warp as wp
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
+CUDA_SLOT_THREADS = 4  # threads per grain of the contact launch on a GPU (see Model)
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
-STATE_VERSION = 2
+STATE_VERSION = 3
 
 
 @dataclasses.dataclass
@@ -92,11 +93,11 @@ class Model:
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
-        # threads per grain of the contact slots: by default one per slot on a GPU (short threads),
-        # one on the CPU; every count gives bitwise the same result (pairs stored per slot, summed
-        # in slot order)
+        # threads per grain of the contact launch, each taking every slot_threads-th list slot: 4 on
+        # a GPU (measured on an H100, 10k grains: 4 beat 1, 2, 8 and 16), 1 on the CPU; every count
+        # gives bitwise the same result (pair forces stored per slot, summed in slot order)
         if slot_threads is None:
-            slot_threads = MAX_NEIGHBOURS if cuda else 1
+            slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if not 1 <= slot_threads <= MAX_NEIGHBOURS:
             raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
         self.slot_threads = slot_threads
@@ -226,12 +227,10 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        self.nbr_mirror = zeros((nw, ng, MAX_NEIGHBOURS), wp.int32)  # slot of i in j's list (j < i), from nbr
-        # rewritten every step: per list slot of a pair (i, j > i), its force on i and torques on
-        # (i, j); (t, overlap, owned) per candidate segment slot
-        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
-        self.pair_t = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec2d)
-        self.seg_gap = zeros((nw, ng, MAX_SEGMENTS), wp.vec3d)
+        # rewritten every step: (F_x, F_y, torque) on grain i from the pair of each list slot, and
+        # from the walls [0] and the fiber [1]
+        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec3d)
+        self.wall_fiber_f = zeros((nw, ng, 2), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)

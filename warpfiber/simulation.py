@@ -192,7 +192,5 @@ class Simulation:
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
         self.d.load_state(arrays)
-        with wp.ScopedDevice(self.device):
-            self.pipeline.link_mirrors.launch()
         self.m.set_kinematic(arrays["node_kinematic"])
         self.step_count = int(arrays["step_count"][0])
