@@ -61,7 +61,7 @@ case $part in checks|tune)
     name=$(basename "$dir")
     rm -rf "/tmp/wf_$name"
     python3 -m pip install -q --no-index --no-deps --no-compile --target "/tmp/wf_$name" "$dir"warpfiber-*.whl
-    PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile
+    PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile ${AB_ARGS:-}  # AB_ARGS: e.g. --slot-threads 4
     bench "10k grains, this version again" --profile
   done
   for s in 2 8 16; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done

@@ -230,17 +230,18 @@ def test_paper_variants_run(tmp_path, variant):
 
 
 def test_viewer_frame_holds_the_state_it_was_asked_at():
-    """advance() starts a frame when the viewer asks and publishes it only after the next block is
-    launched (the device never waits for the viewer): each frame must still hold the state of the
-    step it was asked at. Three grains fall freely, so every step changes the positions."""
+    """advance() starts a frame when the viewer asks and publishes it only after one or more
+    further blocks are launched (the device never waits for the viewer): each frame must still
+    hold the state of the step it was asked at. Three grains fall freely, so every step changes
+    the positions."""
     falling = dict(grain_x=[[2.0, 10.0], [5.0, 12.0], [8.0, 14.0]], grain_r=[0.5, 0.4, 0.5], grain_v=[[0.1, 0.0]] * 3)
-    sim, twin = make_sim(**falling), make_sim(**falling)
+    twin = make_sim(**falling)
     expected = {}
-    for _ in range(3):
+    for _ in range(6):
         twin.step(10)
         expected[twin.step_count] = (twin.grain_positions().copy(), twin.node_positions().copy())
 
-    class Viewer:  # asks for a frame after every block
+    class Viewer:  # asks for a frame whenever none is pending
         def __init__(self):
             self.frames = []
 
@@ -250,11 +251,13 @@ def test_viewer_frame_holds_the_state_it_was_asked_at():
         def publish(self, f):
             self.frames.append(f)
 
-    viewer, cfg = Viewer(), load_config(None, [])
-    seg = np.zeros((sim.m.n_seg, 2))
-    assert advance(sim, 30, 10, viewer, lambda: frame(sim, cfg, seg)) == 3
-    assert [f.step for f in viewer.frames] == [10, 20, 30]
-    for f in viewer.frames:
-        np.testing.assert_array_equal(f.grain_pos, expected[f.step][0])
-        np.testing.assert_array_equal(f.nodes, expected[f.step][1])
-    assert viewer.frames[0].grain_pos[0, 1] > viewer.frames[2].grain_pos[0, 1]  # they did fall
+    cfg = load_config(None, [])
+    for lag, steps in ((None, [10, 20, 30, 40, 50, 60]), (3, [10, 40])):  # None: sim.frame_lag, 1 on the CPU
+        sim, viewer = make_sim(**falling), Viewer()
+        seg = np.zeros((sim.m.n_seg, 2))
+        assert advance(sim, 60, 10, viewer, lambda: frame(sim, cfg, seg), lag) == len(steps)
+        assert [f.step for f in viewer.frames] == steps
+        for f in viewer.frames:
+            np.testing.assert_array_equal(f.grain_pos, expected[f.step][0])
+            np.testing.assert_array_equal(f.nodes, expected[f.step][1])
+    assert viewer.frames[0].grain_pos[0, 1] > viewer.frames[1].grain_pos[0, 1]  # they did fall

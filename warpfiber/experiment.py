@@ -27,22 +27,26 @@ from .simulation import Simulation, SimulationError, resolve_device
 SCALARS = ["sample", "step", "time", "displacement", "state_version"]
 
 
-def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None) -> int:
+def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None, lag: int | None = None) -> int:
     """Advance n steps in blocks of `block`; when the viewer asks for a frame, start one
-    (make_frame() returns the function that finishes it) and publish it after the next block is
-    launched, so the device never waits for it. Returns the number of frames published."""
+    (make_frame() returns the function that finishes it) and publish it after `lag` more blocks are
+    launched (default `sim.frame_lag`), so the device never waits for it. Returns the number of
+    frames published."""
+    lag = sim.frame_lag if lag is None else lag
     frames = 0
-    pending = None
+    pending, due = None, 0
     while n > 0:
         k = min(n, block)
         sim.step(k)
         n -= k
         if pending is not None:
-            viewer.publish(pending())
-            frames += 1
-            pending = None
-        if viewer is not None and viewer.wanted():
-            pending = make_frame()
+            due -= 1
+            if due == 0:
+                viewer.publish(pending())
+                frames += 1
+                pending = None
+        if pending is None and viewer is not None and viewer.wanted():
+            pending, due = make_frame(), lag
     if pending is not None:
         viewer.publish(pending())
         frames += 1

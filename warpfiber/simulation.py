@@ -40,6 +40,9 @@ def resolve_device(name: str | None = "auto") -> str:
     return name
 
 
+FRAME_LAG_BLOCKS = 8
+
+
 class Simulation:
     """A batch of worlds stepped together. Single-world use: pass one Scene and one Physics."""
 
@@ -57,6 +60,10 @@ class Simulation:
         self.step_count = 0
         self._graph = None
         self._use_graph = wp.get_device(self.device).is_cuda
+        # blocks of steps launched between starting a snapshot and waiting for it (`snapshot`): on
+        # a GPU, enough queued work (8 x 200 steps, ~20 ms) that the device stays busy while the
+        # host finishes a frame and a viewer thread holds the GIL; the CPU steps synchronously
+        self.frame_lag = FRAME_LAG_BLOCKS if self._use_graph else 1
         self._host = None  # host buffers of `snapshot`
         self._host_radius = None  # grain radii (constant), read once by `snapshot`
 
