@@ -5,6 +5,7 @@ Screenshots go to test-artifacts/; with WARPFIBER_UPDATE_DOCS=1 they also replac
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -147,11 +148,8 @@ def browser_available() -> None:
     reason = None
     if not Path(CHROMIUM).exists():
         reason = f"Chromium missing at {CHROMIUM} (apt-get install -y chromium)"
-    else:
-        try:
-            import playwright.sync_api  # noqa: F401
-        except ImportError:
-            reason = "playwright (python) is not installed"
+    elif importlib.util.find_spec("playwright") is None:
+        reason = "playwright (python) is not installed"
     if reason:
         if os.environ.get("CI"):
             pytest.fail(f"browser test cannot run in CI: {reason}")
