@@ -94,7 +94,8 @@ class Model:
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the contact launch, each taking every slot_threads-th list slot: 4 on
-        # a GPU (measured on an H100, 10k grains: 4 beat 1, 2, 8 and 16), 1 on the CPU; every count
+        # a GPU (H100, 10k grains, the three-launch code of 1fdd049 and 359b23d: 4 beat 1, 2, 8 and
+        # 16; `gpu_session.sh OUT tune` times 2, 8, 16 for the current code), 1 on the CPU; every count
         # gives bitwise the same result (pair forces stored per slot, summed in slot order)
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
