@@ -152,6 +152,6 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         if sim.device.startswith("cuda"):  # what the kernels alone leave of a step: list checks and rebuilds
             out["other_us"] = out["us_per_step"] - sum(out["kernel_us"].values())
     if view:
-        out.update(view_block_steps=block, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
+        out.update(view_block_steps=block, view_frame_lag=sim.frame_lag, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
                    view_overhead=viewed / plain - 1.0, view_client=view_client, view_frames=frames, view_frames_per_s=frames / viewed)
     return out
