@@ -39,6 +39,14 @@ wp.set_module_options({"enable_backward": False})  # no autodiff: less than half
 
 
 @wp.func
+def segment_gap(prm: Params, xi: wp.vec2d, ri: wp.float64, x0: wp.vec2d, x1: wp.vec2d):
+    """(t, overlap) of the grain at xi (radius ri) with the segment x0-x1: parameter of the closest
+    point of the axis and r_i + r_f - distance (> 0 in contact)."""
+    c = closest_on_segment(xi, x0, x1, prm.box_length)
+    return wp.vec2d(c[0], ri + prm.fiber_radius - wp.sqrt(c[1]))
+
+
+@wp.func
 def grain_pair(
     prm: Params,
     grain_radius: wp.array2d(dtype=wp.float64),
@@ -171,9 +179,9 @@ def fiber_contacts(
         for k in range(MAX_SEGMENTS):
             if k < nc:
                 s = seg_cand[w, i, k]
-                c = closest_on_segment(xi, node_x[w, s], node_x[w, s + 1], prm.box_length)
-                if ri + prm.fiber_radius - wp.sqrt(c[1]) > ZERO:
-                    if fiber_owns(node_x, w, s, n_seg, c[0], xi, prm.box_length):
+                gap = segment_gap(prm, xi, ri, node_x[w, s], node_x[w, s + 1])
+                if gap[1] > ZERO:
+                    if fiber_owns(node_x, w, s, n_seg, gap[0], xi, prm.box_length):
                         active = active | (1 << k)
         old_seg = vec4i()
         old_h = vec4d()
@@ -207,9 +215,9 @@ def fiber_contacts(
                 x1 = node_x[w, s + 1]
                 v0 = node_v[w, s]
                 v1 = node_v[w, s + 1]
-                c = closest_on_segment(xi, x0, x1, prm.box_length)
-                tp = c[0]
-                delta = ri + prm.fiber_radius - wp.sqrt(c[1])
+                gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from the mask loop
+                tp = gap[0]
+                delta = gap[1]
                 d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
                 n = d / wp.length(d)
                 t = perp(n)

@@ -17,6 +17,8 @@ from .kernels.common import (
 )
 from .model import Data, Model, Physics, Scene
 
+FRAME_LAG_BLOCKS = 8  # blocks of steps launched on a GPU before a viewer frame's copy is waited for (see Simulation)
+
 OVERFLOW_MESSAGES = {
     int(OVERFLOW_CELL): "too many grains in one binning cell (a grain left the bed or grains overlap strongly)",
     int(OVERFLOW_NEIGHBOURS): "a grain has more neighbour candidates than the list holds (strong overlaps?)",
@@ -38,9 +40,6 @@ def resolve_device(name: str | None = "auto") -> str:
     if name.startswith("cuda") and not wp.is_cuda_available():
         raise SimulationError(f"run.device = {name!r}: no CUDA device is available here (use 'cpu' or 'auto')")
     return name
-
-
-FRAME_LAG_BLOCKS = 8
 
 
 class Simulation:
