@@ -159,6 +159,33 @@ def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed
     assert_same_series(ref, out)
 
 
+def test_stop_requested_by_a_lost_interrupt_still_stops_the_drag(tmp_path, monkeypatch):
+    """The KeyboardInterrupt a signal handler raises is lost where it lands in a weakref callback
+    (seen in CI: a SIGTERM'd run went on to its end); the stop the handler also requested ends the
+    drag after its current block: KeyboardInterrupt, the file marked interrupted with the resume
+    hint, fewer samples than the whole drag."""
+    import warpfiber.experiment as experiment
+    from warpfiber import progress
+
+    real_prepare = experiment.prepare_run
+
+    def prepared(*a, **k):
+        p = real_prepare(*a, **k)
+        progress.request_stop()  # what the handler does before its exception is swallowed
+        return p
+
+    monkeypatch.setattr(experiment, "prepare_run", prepared)
+    out = tmp_path / "lost.h5"
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run(load_config(None, TINY), out=str(out), progress=False)
+    finally:
+        progress.clear_stop()
+    status, message = read_status(out)
+    assert status == STATUS_FAILED and "--resume" in message
+    assert len(series(out)["series/displacement"]) < 20  # 1 d at 0.05 d per sample
+
+
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):
     """A NaN appearing in the drag stops the run with a message naming step, displacement and
     time step; the file is marked failed and keeps every sample so far."""

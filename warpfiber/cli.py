@@ -7,6 +7,8 @@ import json
 import signal
 import sys
 
+from .progress import clear_stop, request_stop
+
 
 def _run(args) -> int:
     from .config import load_config
@@ -172,8 +174,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _terminate(signum, frame):
-    """SIGTERM (a batch scheduler's time limit, `kill`, `timeout`) stops a run like Ctrl-C: the
-    file is closed and marked interrupted, ready for `--resume`."""
+    """SIGTERM (a batch scheduler's time limit, `kill`, `timeout`) and SIGINT (Ctrl-C) stop a run:
+    the file is closed and marked interrupted, ready for `--resume`. The stop is also requested,
+    so a KeyboardInterrupt that Python swallows still stops the run at its next block."""
+    request_stop()
     raise KeyboardInterrupt
 
 
@@ -183,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     from .recorder import RecorderError
     from .simulation import SimulationError
 
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    clear_stop()
+    previous = {sig: signal.signal(sig, _terminate) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         return args.func(args)
     except (ConfigError, SimulationError, RecorderError, ValueError, FileNotFoundError) as e:
@@ -193,7 +198,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warpfiber {args.command}: interrupted", file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        clear_stop()
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from .analysis import analyze_file, chi as elastogranular_number
 from .config import Config, load_config_text
 from .model import STATE_VERSION
 from .prepare import Prepared, drag_kinematics, prepare_run
-from .progress import Progress, eta_text
+from .progress import Progress, eta_text, stop_point
 from .recorder import Recorder, open_for_reading
 from .scene import choose_dt, driven_node, fiber_constants, make_scene, physics_from_config
 from .simulation import Simulation, SimulationError, resolve_device
@@ -38,6 +38,7 @@ def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None, l
     while n > 0:
         k = min(n, block)
         sim.step(k)
+        stop_point()
         n -= k
         if pending is not None:
             due -= 1

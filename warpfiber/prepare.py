@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from .config import Config, bed_cache_path
-from .progress import Progress
+from .progress import Progress, stop_point
 from .scene import (
     critical_steps,
     driven_node,
@@ -69,6 +69,7 @@ def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = 
     t, t_max = 0.0, cfg.prep.max_time
     while True:
         sim.step(n)
+        stop_point()
         t += n * dt
         sim.check()
         support = sim.take_floor_force_sum()[0] / n

@@ -4,7 +4,28 @@ place on a terminal, plain lines otherwise (logs, CI)."""
 from __future__ import annotations
 
 import sys
+import threading
 import time
+
+_stop = threading.Event()
+
+
+def request_stop() -> None:
+    """Ask the long work in progress to stop at its next `stop_point` (called by the CLI's signal
+    handler, which also raises KeyboardInterrupt at once)."""
+    _stop.set()
+
+
+def clear_stop() -> None:
+    _stop.clear()
+
+
+def stop_point() -> None:
+    """Raise KeyboardInterrupt if a stop was requested. The preparation and drag loops call it
+    between blocks of steps: the KeyboardInterrupt raised by a signal handler is lost when it lands
+    where Python ignores exceptions (a weakref callback or __del__, e.g. as Warp frees an array)."""
+    if _stop.is_set():
+        raise KeyboardInterrupt
 
 
 class Progress:
