@@ -17,6 +17,7 @@ def request_stop() -> None:
 
 
 def clear_stop() -> None:
+    """Forget a stop request (at the start and end of each `warpfiber` command)."""
     _stop.clear()
 
 
