@@ -91,9 +91,7 @@ def integrate(
             f = wp.vec2d(ft[0], ft[1])
             grain_f[w, i] = f
             m_inv = grain_inv_mass[w, i]
-            if m_inv > ZERO:
-                f = f + prm.gravity / m_inv
-            v = kick(grain_v[w, i], f, m_inv, prm)
+            v = kick(grain_v[w, i], f + prm.gravity / m_inv, m_inv, prm)
             om = grain_w[w, i]
             om = om + damped(ft[2], om, prm.local_damping) * (grain_inv_inertia[w, i] * dt)
             x = grain_x[w, i] + v * dt
