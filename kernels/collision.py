@@ -3,9 +3,10 @@
 Grains are binned into cells of width >= 2 r_max + skin (nx cells exactly spanning L_x, so the
 grid wraps with the box). Each grain lists the grains within r_i + r_j + skin (sorted by index,
 so the list does not depend on the binning order) and the fiber segments within r_i + r_f +
-skin. The lists are rebuilt only when some grain or node has moved more than skin / 2 since the
-last build (flag set on the device by the integrator). Each grain keeps its own copy of the
-tangential history of each of its pairs, carried across a rebuild by partner id.
+skin. The lists are rebuilt once some grain or node has moved more than 0.4 skin since the last
+build (flag set on the device by the integrator, checked every few steps; skin / 2 could miss a
+contact). Each grain keeps its own copy of the tangential history of each of its pairs, carried
+across a rebuild by partner id.
 """
 
 import warp as wp
