@@ -5,7 +5,7 @@
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
 #   times; tune: 10k grains with the wheels of other versions in .whl/ab/NAME/ (e.g. `pip wheel
 #   --no-deps DIR -w .whl/ab/NAME` of a worktree; in name order, each alternated with this one),
-#   with 2, 8 and 16 threads per grain's contact slots (default 4), and with 128, 256 and 32 CUDA
+#   with 1, 3, 4 and 8 threads per grain's contact slots (default 2), and with 128, 256 and 32 CUDA
 #   threads per block (default 64; each block size compiles the modules anew); more: 40k grains,
 #   4 and 16 worlds of 10k grains in one batch.
 # view: the cost of a live viewer with a websocket client; viser and its dependencies come from
@@ -34,6 +34,7 @@ mkdir -p "$out" /root/runs/beds
 export WARPFIBER_CACHE=/root/runs/beds PYTHONUNBUFFERED=1
 [ -d .beds ] && cp -n .beds/*.npz /root/runs/beds/ 2>/dev/null
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp
+rm -rf /tmp/wf  # a warm machine may hold an older copy, which pip --target would keep
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 py="python3 -P"  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
@@ -64,7 +65,7 @@ case $part in checks|tune)
     PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile ${AB_ARGS:-}  # AB_ARGS: e.g. --slot-threads 4
     bench "10k grains, this version again" --profile
   done
-  for s in 2 8 16; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
+  for s in 1 3 4 8; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
   for b in 128 256 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
 esac
 case $part in checks|more)

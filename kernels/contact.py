@@ -67,8 +67,15 @@ def grain_pair(
     """(F_x, F_y, torque) on grain i from partner j of its list slot k, normal n from j to i,
     tangent t = perp(n); updates the slot's tangential history. Every term is symmetric in (i, j)
     up to exact sign changes, so j's evaluation of the pair gives exactly the opposite force."""
-    dx = min_image(xi - grain_x[w, j], prm.box_length)
+    # every load of the pair at once, also for a pair not in contact: one memory round trip (H100:
+    # 0.6 us of the launch's 12)
+    xj = grain_x[w, j]
     rj = grain_radius[w, j]
+    vj = grain_v[w, j]
+    wj = grain_w[w, j]
+    mj_inv = grain_inv_mass[w, j]
+    hist = nbr_hist[w, i, k]
+    dx = min_image(xi - xj, prm.box_length)
     dist = wp.length(dx)
     delta = ri + rj - dist
     out = wp.vec3d(ZERO, ZERO, ZERO)
@@ -78,13 +85,13 @@ def grain_pair(
         t = perp(n)
         li = ri - HALF * delta
         lj = rj - HALF * delta
-        vrel = vi - grain_v[w, j]
-        vt = wp.dot(vrel, t) - (wi * li + grain_w[w, j] * lj)
+        vrel = vi - vj
+        vt = wp.dot(vrel, t) - (wi * li + wj * lj)
         kn = TWO * prm.young * (ri * rj) / (ri + rj)
-        m_eff = ONE / (grain_inv_mass[w, i] + grain_inv_mass[w, j])
+        m_eff = ONE / (grain_inv_mass[w, i] + mj_inv)
         law = contact_law(
             delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
-            nbr_hist[w, i, k], prm.dt,
+            hist, prm.dt,
         )
         h = law[2]
         f = n * law[0] + t * law[1]
@@ -293,7 +300,7 @@ def contacts(
     overflow: wp.array(dtype=wp.int32),
 ):
     """Every contact force of the step. Grain i has slot_threads threads g: thread g evaluates
-    list slots k = g, g + slot_threads, ... (pair_f[w, i, k]); thread 0 also the walls
+    list slots k = g, g + slot_threads, ... (pair_f[w, k, i]); thread 0 also the walls
     (wall_fiber_f[w, i, 0]), the last thread the fiber contacts (wall_fiber_f[w, i, 1]). Items
     i >= n_grains are the fiber's passive forces instead (item i - n_grains of
     `fiber.fiber_passive`, on thread 0), so they cost no launch of their own. One grain per
@@ -311,7 +318,7 @@ def contacts(
         wi = grain_w[w, i]
         ri = grain_radius[w, i]
         for k in range(g, nbr_count[w, i], slot_threads):
-            pair_f[w, i, k] = grain_pair(prm, grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
+            pair_f[w, k, i] = grain_pair(prm, grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
                                          w, i, k, nbr[w, i, k], xi, vi, wi, ri)
         if g == 0:
             wall_fiber_f[w, i, 0] = wall_contacts(prm, grain_inv_mass[w, i], wall_y, wall_v, wall_hist, wall_f, floor_acc,

@@ -87,7 +87,7 @@ def integrate(
         if i < n_grains:
             ft = wall_fiber_f[w, i, 0] + wall_fiber_f[w, i, 1]
             for k in range(nbr_count[w, i]):
-                ft += pair_f[w, i, k]
+                ft += pair_f[w, k, i]
             f = wp.vec2d(ft[0], ft[1])
             grain_f[w, i] = f
             m_inv = grain_inv_mass[w, i]

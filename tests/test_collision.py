@@ -156,12 +156,12 @@ def test_threads_per_grain_do_not_change_the_result():
     assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
     # both grains of a pair evaluate it: equal histories and exactly opposite forces (Newton's third law)
     nbr, cnt, hist = state["nbr"][0], state["nbr_count"][0], state["nbr_hist"][0]
-    pair_f = serial.d.pair_f.numpy()[0]
+    pair_f = serial.d.pair_f.numpy()[0]  # [k, i]
     slot = {(i, int(nbr[i, k])): k for i in range(len(cnt)) for k in range(cnt[i])}
     sliding = 0
     for (i, j), k in slot.items():
         q = slot[j, i]
-        assert hist[i, k] == hist[j, q] and np.array_equal(pair_f[i, k, :2], -pair_f[j, q, :2]), (i, j)
+        assert hist[i, k] == hist[j, q] and np.array_equal(pair_f[k, i, :2], -pair_f[q, j, :2]), (i, j)
         sliding += hist[i, k] != 0.0
     assert sliding > 100
     for other in (four, per_slot):

@@ -17,7 +17,7 @@ import warp as wp
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
-CUDA_SLOT_THREADS = 4  # threads per grain of the contact launch on a GPU (see Model)
+CUDA_SLOT_THREADS = 2  # threads per grain of the contact launch on a GPU (see Model)
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
@@ -93,10 +93,10 @@ class Model:
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
-        # threads per grain of the contact launch, each taking every slot_threads-th list slot: 4 on
-        # a GPU (H100, 10k grains, the three-launch code of 1fdd049 and 359b23d: 4 beat 1, 2, 8 and
-        # 16; `gpu_session.sh OUT tune` times 2, 8, 16 for the current code), 1 on the CPU; every count
-        # gives bitwise the same result (pair forces stored per slot, summed in slot order)
+        # threads per grain of the contact launch, each taking every slot_threads-th list slot: 2 on
+        # a GPU (H100, 10k grains, d4e6813: contacts 12.8 us with 2, 13.8 with 3, 17.4 with 4, 16.8
+        # with 1, 19.3 with 8, 31.8 with 16), 1 on the CPU; every count gives bitwise the same result
+        # (pair forces stored per slot, summed in slot order)
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if not 1 <= slot_threads <= MAX_NEIGHBOURS:
@@ -228,9 +228,10 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # rewritten every step: (F_x, F_y, torque) on grain i from the pair of each list slot, and
-        # from the walls [0] and the fiber [1]
-        self.pair_f = zeros((nw, ng, MAX_NEIGHBOURS), wp.vec3d)
+        # rewritten every step: (F_x, F_y, torque) on grain i from the pair of list slot k at [w, k, i]
+        # (slot-major: the integrator's threads, one grain each, read adjacent grains' slots at adjacent
+        # addresses), and from the walls [w, i, 0] and the fiber [w, i, 1]
+        self.pair_f = zeros((nw, MAX_NEIGHBOURS, ng), wp.vec3d)
         self.wall_fiber_f = zeros((nw, ng, 2), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
