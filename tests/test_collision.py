@@ -137,19 +137,20 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 
 def test_threads_per_grain_do_not_change_the_result():
-    """The GPU layout of the contact launch (4 threads per grain, each taking every 4th list slot,
-    one grain per thread) and one thread per slot (16 grains per thread) give bitwise the CPU
+    """The GPU layout of the contact launch (CUDA_SLOT_THREADS threads per grain, each taking every
+    CUDA_SLOT_THREADS-th list slot, one grain per thread) and one thread per slot (16 grains per thread) give bitwise the CPU
     layout's result (one thread per 16 grains, each grain's slots in turn): each pair's force is
     stored in the grain's list slot and every grain sums its slots in slot order. A resting
     lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts (with
     history hand-over between segments) are all exercised. 0 or 17 threads are refused."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
+    from warpfiber.model import CUDA_SLOT_THREADS
 
-    serial, four, per_slot = dragged_lattice(None), dragged_lattice(4, 1), dragged_lattice(MAX_NEIGHBOURS)
+    serial, gpu, per_slot = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1), dragged_lattice(MAX_NEIGHBOURS)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
     touching = 0
     for _ in range(4):
-        for sim in (serial, four, per_slot):
+        for sim in (serial, gpu, per_slot):
             sim.step(500)
         touching += (serial.state()["fc_seg"] >= 0).sum()
     state = serial.state()
@@ -164,7 +165,7 @@ def test_threads_per_grain_do_not_change_the_result():
         assert hist[i, k] == hist[j, q] and np.array_equal(pair_f[k, i, :2], -pair_f[q, j, :2]), (i, j)
         sliding += hist[i, k] != 0.0
     assert sliding > 100
-    for other in (four, per_slot):
+    for other in (gpu, per_slot):
         for k, v in state.items():
             assert np.array_equal(v, other.state()[k]), (other.m.slot_threads, k)
     for bad in (0, MAX_NEIGHBOURS + 1):
