@@ -44,3 +44,23 @@ def test_bench_counts_the_grain_steps_of_every_world(capsys):
     assert out["grain_steps_per_s"] == pytest.approx(2 * out["steps_per_s"] * out["n_grains"])
     assert main(["bench", "--device", "cpu", "--worlds", "0"]) == 2
     assert "--worlds" in capsys.readouterr().err
+
+
+def test_bench_view_times_both_runs_from_the_same_state(monkeypatch):
+    """`bench --view` compares the steps with and without the viewer from one starting state (the
+    dragged bed changes over the steps, which would otherwise count as the viewer's cost), and the
+    viewed run publishes frames to its client."""
+    import numpy as np
+
+    import warpfiber.bench as bench_module
+
+    starts, timed = [], bench_module.timed_blocks
+
+    def recording(sim, steps, block, viewer=None, cfg=None):
+        starts.append((sim.step_count, sim.state()["grain_x"].copy()))
+        return timed(sim, steps, block, viewer, cfg)
+
+    monkeypatch.setattr(bench_module, "timed_blocks", recording)
+    out = bench_module.bench("cpu", n_grains=400, steps=400, view=True, view_client="socket")
+    assert len(starts) == 2 and starts[0][0] == starts[1][0] and np.array_equal(starts[0][1], starts[1][1])
+    assert out["view_frames"] >= 1 and out["steps_per_s_view"] > 0 and out["steps_per_s_no_view"] > 0

@@ -117,7 +117,11 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         from .viewer.frames import FrameBuffer
 
         block = sim.chunk  # as `Drag` steps with a viewer: a frame can follow every chunk
-        before, _ = timed_blocks(sim, steps, block)
+        # both timings start from the same state: the dragged bed's rebuilds and contacts change
+        # over the steps, which a later timing would count as the viewer's cost
+        start = sim.state()
+        plain, _ = timed_blocks(sim, steps, block)
+        sim.load_state(start)
         buffer = FrameBuffer()
         buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, h=depth, L_x=box,
                            L_y=height, d_f=cfg.fiber.diameter, steady_from=0.0, steady_to=1.0,
@@ -130,9 +134,6 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
                 viewed, frames = timed_blocks(sim, steps, block, buffer, cfg)
         finally:
             app.stop()
-        # the dragged bed changes (rebuilds, contacts) over the steps: compare with the mean of the
-        # runs without the viewer just before and just after
-        plain = 0.5 * (before + timed_blocks(sim, steps, block)[0])
     out = {
         "device": sim.device,
         "device_name": wp.get_device(sim.device).name,
