@@ -211,6 +211,21 @@ def test_analyze_file_writes_summary(tmp_path, summary_writer):
     assert "Cd" in text and "reference" in text and "4" in text
 
 
+def test_analyze_file_of_a_running_run_returns_the_summary_unstored(tmp_path, monkeypatch, capsys):
+    """A file its run is still writing (write_summary raises FileBusy) is analysed, not written."""
+    import warpfiber.recorder as recorder
+
+    p = write_run(tmp_path / "run.h5", nodes=straight(40), drag=lambda x: np.full_like(x, 7.0),
+                  lift=np.zeros_like)
+
+    def busy(path, summary):
+        raise recorder.FileBusy(f"{path} is being written by process 1")
+
+    monkeypatch.setattr(recorder, "write_summary", busy)
+    assert an.analyze_file(p)["drag_mean"] == pytest.approx(7.0)
+    assert "summary not stored" in capsys.readouterr().err
+
+
 def test_parameters_from_config_when_attrs_missing(tmp_path):
     p = write_run(tmp_path / "cfg.h5", nodes=straight(40), drag=np.ones_like,
                   lift=np.ones_like, attrs=False, eta=1.0, h=20.0)

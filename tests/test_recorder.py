@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from warpfiber.recorder import (Recorder, RecorderError, open_for_reading, read_checkpoint,
+from warpfiber.recorder import (FileBusy, Recorder, RecorderError, open_for_reading, read_checkpoint,
                                 read_status, write_summary)
 
 N_GRAINS, N_NODES, N_SEG = 7, 5, 4
@@ -216,22 +216,30 @@ WRITER = textwrap.dedent("""
 """)
 
 
+def rows_seen(p) -> int:
+    try:
+        with open_for_reading(p) as f:
+            return f["series/time"].shape[0]
+    except (OSError, KeyError):
+        return 0
+
+
+def wait_for_rows(proc, p, n) -> int:
+    deadline, seen = time.time() + 60, 0
+    while seen < n:
+        assert proc.poll() is None, "writer died on its own"
+        assert time.time() < deadline, "writer too slow"
+        time.sleep(0.05)
+        seen = rows_seen(p)
+    return seen
+
+
 def test_sigkill_safety(tmp_path):
     p = str(tmp_path / "kill.h5")
     code = WRITER.format(root=os.path.dirname(__file__), path=p, n=N_GRAINS)
     proc = subprocess.Popen([sys.executable, "-c", code])
-    seen = 0
     try:
-        deadline = time.time() + 60
-        while seen < 40:
-            assert proc.poll() is None, "writer died on its own"
-            assert time.time() < deadline, "writer too slow"
-            time.sleep(0.05)
-            try:
-                with open_for_reading(p) as f:
-                    seen = f["series/time"].shape[0]
-            except (OSError, KeyError):
-                pass
+        seen = wait_for_rows(proc, p, 40)
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -255,3 +263,23 @@ def test_sigkill_safety(tmp_path):
     with h5py.File(p, "r") as f:
         assert f["series/time"].shape == (k + 2,)
         assert f["summary"].attrs["drag_mean"] == 3.0
+
+
+def test_a_live_writers_file_is_not_opened_for_writing(tmp_path):
+    """Summarising or resuming a file whose writer is alive on this machine is refused (clearing
+    the writer's SWMR flags would let two processes write one file); the writer goes on."""
+    p = str(tmp_path / "live.h5")
+    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=os.path.dirname(__file__), path=p, n=N_GRAINS)])
+    try:
+        seen = wait_for_rows(proc, p, 5)
+        with pytest.raises(FileBusy, match=f"process {proc.pid} "):
+            write_summary(p, {"drag_mean": 1.0})
+        with pytest.raises(FileBusy, match=f"process {proc.pid} "):
+            Recorder.resume(p)
+        wait_for_rows(proc, p, seen + 20)  # still appending, still readable
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    write_summary(p, {"drag_mean": 2.0})  # once it is dead, as before
+    with open_for_reading(p) as f:
+        assert f["summary"].attrs["drag_mean"] == 2.0

@@ -6,6 +6,7 @@ densities in m / d^3, g = 1. Pure numpy/h5py; no Warp.
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from pathlib import Path
 
@@ -179,8 +180,11 @@ def analyze_file(path, write=True, steady_from=None, steady_to=None):
                             steady_from=s0, steady_to=s1)
         summary["floor_slip"] = floor_slip(f, s0, s1)
     if write:
-        from warpfiber.recorder import write_summary
-        write_summary(path, summary)
+        from warpfiber.recorder import FileBusy, write_summary
+        try:
+            write_summary(path, summary)
+        except FileBusy as e:  # a run still writing the file: the summary is returned, not stored
+            print(f"warpfiber: summary not stored: {e}", file=sys.stderr)
     return summary
 
 

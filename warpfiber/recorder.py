@@ -8,6 +8,8 @@ the other intact.
 """
 from __future__ import annotations
 
+import os
+import socket
 from datetime import datetime, timezone
 
 import h5py
@@ -26,6 +28,10 @@ _REQUIRED_ATTRS = ("config", "device", "dt", "phi", "rho", "chi")
 
 class RecorderError(RuntimeError):
     """Raised for a malformed file, a missing checkpoint, or misuse of the recorder."""
+
+
+class FileBusy(RecorderError):
+    """Raised when a file is to be opened for writing while its writer is still alive."""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -110,13 +116,38 @@ def _clear_status_flags(path) -> bool:
     return True
 
 
+def _writer_id() -> str:
+    """host:pid of this process, stored in the file by its writer (root attr `writer`)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _live_writer(path) -> int | None:
+    """PID of the process on this host that the file names as its writer, if it is alive."""
+    with open_for_reading(path) as f:
+        host, _, pid = str(f.attrs.get("writer", "")).rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return None  # another machine's (or an older file's) writer: cannot tell, taken as dead
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass
+    return int(pid)
+
+
 def _open_rw(path) -> h5py.File:
-    """Open r+ (libver latest); clears flags left by a dead SWMR writer if needed."""
+    """Open r+ (libver latest); clears flags left by a dead SWMR writer if needed, and raises
+    FileBusy if the writer is alive (clearing its flags would let two writers corrupt the file)."""
     try:
         return h5py.File(path, "r+", libver="latest")
     except OSError as exc:
         if "already open for write" not in str(exc):
             raise
+    pid = _live_writer(path)
+    if pid is not None:
+        raise FileBusy(f"{path} is being written by process {pid} on this machine (a run still going?); "
+                       "read it with `warpfiber analyze --no-write` or `warpfiber view`, or stop that process")
     _clear_status_flags(path)
     return h5py.File(path, "r+", libver="latest")
 
@@ -264,6 +295,7 @@ class Recorder:
 
             f.create_dataset("status", data=np.int64(STATUS_RUNNING))
             f.create_dataset("status_message", data=np.bytes_(b""), dtype=f"S{_MSG_LEN}")
+            f.attrs["writer"] = _writer_id()
             f.flush()
             f.swmr_mode = True
         except BaseException:
@@ -297,6 +329,7 @@ class Recorder:
             when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
             f.attrs["resume_log"] = (f.attrs.get("resume_log", "")
                                      + f"{when} resumed at sample {n_samples} on {device or '?'}\n")
+            f.attrs["writer"] = _writer_id()
             f.flush()
             f.swmr_mode = True
         except BaseException:
