@@ -228,6 +228,28 @@ def test_skip_resume_fallback_and_failure(in_tmp, capsys):
     assert exit_code([r for r in res2 if r["name"] != "eta=7"]) == 0
 
 
+def test_a_run_still_going_elsewhere_is_not_restarted(in_tmp):
+    """An unfinished file that another live process is writing: resuming is refused (FileBusy)
+    and the sweep reports the run failed instead of starting it again over that file."""
+    import subprocess
+
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nname = "r"\n[grid]\n"fiber.eta" = [1.0]\n'))
+    (_, cfg, out), = s.runs
+    s.out_dir.mkdir(parents=True)
+    write_unfinished(out, cfg)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from warpfiber.recorder import Recorder; "
+                               f"held = Recorder.resume({str(out)!r}); print('open', flush=True); time.sleep(120)"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        (res,) = run_sweep(s, runner=fake_run, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert res["status"] == "failed" and "FileBusy" in res["error"] and str(holder.pid) in res["error"]
+    assert [c["mode"] for c in calls(out)] == ["resume"]   # not run again from the start
+
+
 def test_existing_file_with_other_config_is_not_touched(in_tmp):
     s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1]\n'))
     name, cfg, out = s.runs[0]

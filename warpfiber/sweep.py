@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import Config, ConfigError, bed_cache_path, load_config, tomllib
+from .recorder import FileBusy
 
 __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
            "CSV_SUMMARY_KEYS"]
@@ -312,6 +313,8 @@ def _execute(task: dict) -> dict:
         if task["plan"] == "resume":
             try:
                 summary, status = run(cfg, resume=out, device=dev, progress=prog), "resumed"
+            except FileBusy:
+                raise  # another process is still running it: never start it again over its file
             except Exception as e:
                 res["note"] = f"resume failed ({_error_text(e)}); ran from the start"
                 print(f"warpfiber sweep: {task['name']}: {res['note']}", file=sys.stderr)
