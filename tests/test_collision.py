@@ -138,11 +138,12 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 def test_threads_per_grain_do_not_change_the_result():
     """The GPU layout of the contact launch (CUDA_SLOT_THREADS threads per grain, each taking every
-    CUDA_SLOT_THREADS-th list slot, one grain per thread) and one thread per slot (16 grains per thread) give bitwise the CPU
-    layout's result (one thread per 16 grains, each grain's slots in turn): each pair's force is
-    stored in the grain's list slot and every grain sums its slots in slot order. A resting
-    lattice bed with a fiber dragged through it, so grain-grain and grain-fiber contacts (with
-    history hand-over between segments) are all exercised. 0 or 17 threads are refused."""
+    CUDA_SLOT_THREADS-th list slot, one grain per thread) and one thread per slot (16 grains per
+    thread) give bitwise the CPU layout's result (one thread per 16 grains, each grain's slots in
+    turn): each pair's force is stored in the grain's list slot and every grain sums its slots in
+    slot order. A resting lattice bed with a fiber dragged through it, so grain-grain and
+    grain-fiber contacts (with history hand-over between segments) are all exercised. 0 or 17
+    threads are refused."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
     from warpfiber.model import CUDA_SLOT_THREADS
 

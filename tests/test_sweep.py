@@ -237,7 +237,7 @@ def test_a_run_still_going_elsewhere_is_not_restarted(in_tmp):
     (_, cfg, out), = s.runs
     s.out_dir.mkdir(parents=True)
     write_unfinished(out, cfg)
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from warpfiber.recorder import Recorder; "
+    holder = subprocess.Popen([sys.executable, "-c", "import time; from warpfiber.recorder import Recorder; "
                                f"held = Recorder.resume({str(out)!r}); print('open', flush=True); time.sleep(120)"],
                               stdout=subprocess.PIPE, text=True)
     try:
