@@ -44,23 +44,28 @@ def test_bench_counts_the_grain_steps_of_every_world(capsys):
     assert out["grain_steps_per_s"] == pytest.approx(2 * out["steps_per_s"] * out["n_grains"])
     assert main(["bench", "--device", "cpu", "--worlds", "0"]) == 2
     assert "--worlds" in capsys.readouterr().err
+    assert main(["bench", "--device", "cpu", "--view", "--view-repeats", "0"]) == 2
+    assert "--view-repeats" in capsys.readouterr().err
 
 
 def test_bench_view_times_both_runs_from_the_same_state(monkeypatch):
     """`bench --view` compares the steps with and without the viewer from one starting state (the
-    dragged bed changes over the steps, which would otherwise count as the viewer's cost), and the
-    viewed run publishes frames to its client."""
+    dragged bed changes over the steps, which would otherwise count as the viewer's cost), in
+    alternated pairs, and the viewed runs publish frames to their client."""
     import numpy as np
 
     import warpfiber.bench as bench_module
 
-    starts, timed = [], bench_module.timed_blocks
+    starts, viewed, timed = [], [], bench_module.timed_blocks
 
     def recording(sim, steps, block, viewer=None, cfg=None):
         starts.append((sim.step_count, sim.state()["grain_x"].copy()))
+        viewed.append(viewer is not None)
         return timed(sim, steps, block, viewer, cfg)
 
     monkeypatch.setattr(bench_module, "timed_blocks", recording)
-    out = bench_module.bench("cpu", n_grains=400, steps=400, view=True, view_client="socket")
-    assert len(starts) == 2 and starts[0][0] == starts[1][0] and np.array_equal(starts[0][1], starts[1][1])
+    out = bench_module.bench("cpu", n_grains=400, steps=400, view=True, view_client="socket", view_repeats=2)
+    assert viewed == [False, True, False, True]
+    assert all(s[0] == starts[0][0] and np.array_equal(s[1], starts[0][1]) for s in starts)
+    assert len(out["view_overheads"]) == 2 and out["view_overhead"] == np.median(out["view_overheads"])
     assert out["view_frames"] >= 1 and out["steps_per_s_view"] > 0 and out["steps_per_s_no_view"] > 0

@@ -44,6 +44,24 @@ def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None)
     return time.perf_counter() - t0, frames
 
 
+def viewed_blocks(sim: Simulation, steps: int, block: int, cfg, view_client: str, info: dict) -> tuple[float, int]:
+    """(seconds, frames) of `timed_blocks` with a live viewer serving one client (its own server,
+    started and stopped around the timing)."""
+    from .viewer.app import serve_live
+    from .viewer.frames import FrameBuffer
+    from .viewer.screenshot import viewer_client
+
+    buffer = FrameBuffer()
+    buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, d_f=cfg.fiber.diameter,
+                       steady_from=0.0, steady_to=1.0, **info)
+    app = serve_live(buffer, host="127.0.0.1", port=0)
+    try:
+        with viewer_client(app.url, view_client):  # the viewer only asks for frames while a client is connected
+            return timed_blocks(sim, steps, block, buffer, cfg)
+    finally:
+        app.stop()
+
+
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
     """Mean time (µs) of each kernel of a step, launched alone `repeats` times in a row: on CUDA
     replayed as one CUDA graph (the kernel's device time plus a graph node's cost, what it costs
@@ -73,15 +91,18 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
-          slot_threads: int | None = None, block_dim: int | None = None) -> dict:
+          slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
-    in blocks of one chunk of steps as in the drag loop. slot_threads, block_dim: see `Model` (None:
-    the device's default)."""
+    in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
+    steps without it, every run from one saved state; the overhead is the median of the pairs'.
+    slot_threads, block_dim: see `Model` (None: the device's default)."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
+    if view and view_repeats < 1:
+        raise ValueError(f"--view-repeats: {view_repeats} must be at least 1")
     x, r, box, height = lattice_bed(n_grains)
     depth = min(22.0, 0.45 * height)
     cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", f"fiber.length={min(fiber_length, 0.8 * height)}",
@@ -113,27 +134,20 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     sim.synchronize()
     rebuild = time.perf_counter() - t1
     if view:
-        from .viewer.app import serve_live
-        from .viewer.frames import FrameBuffer
-
         block = sim.chunk  # as `Drag` steps with a viewer: a frame can follow every chunk
-        # both timings start from the same state: the dragged bed's rebuilds and contacts change
-        # over the steps, which a later timing would count as the viewer's cost
+        # every timing starts from the same state: the dragged bed's rebuilds and contacts change
+        # over the steps, which a later timing would count as the viewer's cost; alternated pairs,
+        # since a machine's speed wanders too (shared CPUs, clocks)
         start = sim.state()
-        plain, _ = timed_blocks(sim, steps, block)
-        sim.load_state(start)
-        buffer = FrameBuffer()
-        buffer.info.update(name="bench", L_f=cfg.fiber.length, eta=cfg.fiber.eta, chi=0.0, h=depth, L_x=box,
-                           L_y=height, d_f=cfg.fiber.diameter, steady_from=0.0, steady_to=1.0,
-                           n_grains=scene.n_grains, n_nodes=scene.n_nodes)
-        app = serve_live(buffer, host="127.0.0.1", port=0)
-        try:
-            from .viewer.screenshot import viewer_client
-
-            with viewer_client(app.url, view_client):  # the viewer only asks for frames while a client is connected
-                viewed, frames = timed_blocks(sim, steps, block, buffer, cfg)
-        finally:
-            app.stop()
+        info = dict(L_x=box, L_y=height, h=depth, n_grains=scene.n_grains, n_nodes=scene.n_nodes)
+        plain, viewed, frames = [], [], []
+        for _ in range(view_repeats):
+            sim.load_state(start)
+            plain.append(timed_blocks(sim, steps, block)[0])
+            sim.load_state(start)
+            seconds_view, n_frames = viewed_blocks(sim, steps, block, cfg, view_client, info)
+            viewed.append(seconds_view)
+            frames.append(n_frames)
     out = {
         "device": sim.device,
         "device_name": wp.get_device(sim.device).name,
@@ -156,6 +170,10 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         if sim.device.startswith("cuda"):  # what the kernels alone leave of a step: list checks and rebuilds
             out["other_us"] = out["us_per_step"] - sum(out["kernel_us"].values())
     if view:
-        out.update(view_block_steps=block, view_frame_lag=sim.frame_lag, steps_per_s_no_view=steps / plain, steps_per_s_view=steps / viewed,
-                   view_overhead=viewed / plain - 1.0, view_client=view_client, view_frames=frames, view_frames_per_s=frames / viewed)
+        overheads = [v / p - 1.0 for p, v in zip(plain, viewed)]
+        out.update(view_block_steps=block, view_frame_lag=sim.frame_lag, view_client=view_client,
+                   steps_per_s_no_view=float(np.median([steps / p for p in plain])),
+                   steps_per_s_view=float(np.median([steps / v for v in viewed])),
+                   view_overhead=float(np.median(overheads)), view_overheads=overheads,
+                   view_frames=min(frames), view_frames_per_s=float(np.median([f / v for f, v in zip(frames, viewed)])))
     return out

@@ -106,7 +106,7 @@ def _bench(args) -> int:
 
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
-                   block_dim=args.block_dim)
+                   block_dim=args.block_dim, view_repeats=args.view_repeats)
     if args.json:
         print(json.dumps(result))
     else:
@@ -164,9 +164,11 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
     b.add_argument("--view-client", choices=("browser", "socket"), default="browser",
                    help="client of --view: headless Chromium, or a websocket client without a browser")
+    b.add_argument("--view-repeats", type=int, default=3,
+                   help="runs with the viewer, each alternated with one without (default 3; the median counts)")
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--slot-threads", type=int,
-                   help="threads per grain of the contact slots, 1-16 (default 4 on CUDA, 1 on the CPU)")
+                   help="threads per grain of the contact slots, 1-16 (default 2 on CUDA, 1 on the CPU)")
     b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 64)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
