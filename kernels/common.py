@@ -32,11 +32,19 @@ OVERFLOW_SEGMENTS = wp.constant(4)
 OVERFLOW_FIBER_CONTACTS = wp.constant(8)
 OVERFLOW_STALE = wp.constant(16)
 
-# The lists are checked for a rebuild every REBUILD_CHECK_EVERY steps; a rebuild is due once
-# something moved REBUILD_FRACTION x skin since the last build (skin / 2 would make a list miss a
-# contact: far out of reach in a few steps, and detected anyway).
-REBUILD_CHECK_EVERY = 5
+# A list rebuild is due once something moved REBUILD_FRACTION x skin since the last build (skin / 2
+# would make a list miss a contact; detected anyway). The lists are checked every `check_interval`
+# steps: a body at CHECK_SPEED (sqrt(g d); free fall from 50 d) covers less than the margin
+# (1/2 - REBUILD_FRACTION) skin between two checks. The intervals divide the driver's 200-step chunk.
 REBUILD_FRACTION = wp.constant(wp.float64(0.4))
+CHECK_SPEED = 10.0
+CHECK_INTERVALS = (1, 2, 4, 5, 10, 20)
+
+
+def check_interval(dt: float, skin: float) -> int:
+    """Steps between two rebuild checks at time step dt (sqrt(d/g)) and skin (d)."""
+    reach = (0.5 - float(REBUILD_FRACTION)) * skin / (CHECK_SPEED * dt)
+    return max(n for n in CHECK_INTERVALS if n == 1 or n <= reach)
 
 
 @wp.struct

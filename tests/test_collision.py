@@ -68,6 +68,26 @@ def test_lists_rebuilt_when_grains_move_half_skin():
     assert moved > 5 * skin  # several rebuilds happened
 
 
+def test_list_checks_come_before_a_list_can_go_stale():
+    """Between two rebuild checks a body at CHECK_SPEED covers less than the margin from the
+    rebuild trigger (0.4 skin) to a stale list (0.5 skin), the checks are no more frequent than
+    that needs, and the interval divides the driver's 200-step chunk; it follows dt."""
+    from warpfiber.kernels.common import CHECK_INTERVALS, CHECK_SPEED, check_interval
+
+    for skin in (0.05, 0.2, 0.5):
+        for dt in np.geomspace(1e-7, 1e-2, 60):
+            n = check_interval(dt, skin)
+            assert 200 % n == 0
+            assert n == 1 or n * CHECK_SPEED * dt <= 0.1 * skin * (1 + 1e-12)
+            longer = [m for m in CHECK_INTERVALS if m > n]
+            assert not longer or longer[0] * CHECK_SPEED * dt > 0.1 * skin
+    x, r = random_bed(30, 12.0, 4.0, seed=1)
+    sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=1e-3)
+    assert sim.check_every == 1
+    sim.set_physics(dt=2e-6)
+    assert sim.check_every == 20
+
+
 def bed_with_fiber():
     x, r = random_bed(120, 12.0, 8.0, seed=5)
     fiber = straight_fiber((6.0, 3.0), (0.0, 1.0), 8)

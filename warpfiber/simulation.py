@@ -13,7 +13,7 @@ import warp as wp
 from .forward import Pipeline
 from .kernels import collision, contact, integrate
 from .kernels.common import (
-    OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, REBUILD_CHECK_EVERY,
+    OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, check_interval,
 )
 from .model import Data, Model, Physics, Scene
 
@@ -24,7 +24,7 @@ OVERFLOW_MESSAGES = {
     int(OVERFLOW_NEIGHBOURS): "a grain has more neighbour candidates than the list holds (strong overlaps?)",
     int(OVERFLOW_SEGMENTS): "a grain is near more fiber segments than the list holds",
     int(OVERFLOW_FIBER_CONTACTS): "a grain touches the fiber at more places than the history table holds",
-    int(OVERFLOW_STALE): (f"something moved more than skin / 2 within {REBUILD_CHECK_EVERY} steps "
+    int(OVERFLOW_STALE): ("something moved more than skin / 2 between two list checks "
                           "(velocities far above physical: the run is unstable)"),
 }
 
@@ -71,10 +71,16 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             for module in (collision, contact, integrate):  # the variant of the launches' block size only
                 wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
+            every = self.check_every
             with wp.ScopedCapture(force_module_load=False) as cap:
                 for s in range(self.chunk):
-                    self.pipeline.step(check=s % REBUILD_CHECK_EVERY == 0)
+                    self.pipeline.step(check=s % every == 0)
             self._graph = cap.graph
+
+    @property
+    def check_every(self) -> int:
+        """Steps between two list-rebuild checks (`check_interval` of the smallest dt and skin)."""
+        return check_interval(min(p.dt for p in self.m.physics), min(p.skin for p in self.m.physics))
 
     def step(self, n: int = 1) -> None:
         """Advance n time steps (graph replays on CUDA, recorded launches on the CPU)."""
@@ -86,9 +92,9 @@ class Simulation:
                 for _ in range(left // self.chunk):
                     wp.capture_launch(self._graph)
                 left %= self.chunk
-            done = n - left
+            done, every = n - left, self.check_every
             for s in range(left):
-                self.pipeline.step(check=(self.step_count + done + s) % REBUILD_CHECK_EVERY == 0)
+                self.pipeline.step(check=(self.step_count + done + s) % every == 0)
         self.step_count += n
 
     def synchronize(self) -> None:
@@ -112,7 +118,10 @@ class Simulation:
 
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
+        every = self.check_every
         self.m.set_physics(world, **changes)
+        if self.check_every != every:  # the captured steps check the lists at the old interval
+            self._graph = None
 
     def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0)) -> None:
         """Choose which nodes are kinematic and the velocity they move with (all worlds)."""
