@@ -46,9 +46,21 @@ def segment_gap(prm: Params, xi: wp.vec2d, ri: wp.float64, x0: wp.vec2d, x1: wp.
     return wp.vec2d(c[0], ri + prm.fiber_radius - wp.sqrt(c[1]))
 
 
+@wp.struct
+class Partner:
+    """What grain i's list slot needs of its partner j (and the slot's tangential history),
+    loaded one slot ahead of its use so that the loads overlap the previous slot's arithmetic."""
+
+    x: wp.vec2d
+    v: wp.vec2d
+    w: wp.float64
+    r: wp.float64
+    m_inv: wp.float64
+    hist: wp.float64
+
+
 @wp.func
-def grain_pair(
-    prm: Params,
+def load_partner(
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     grain_x: wp.array2d(dtype=wp.vec2d),
@@ -59,44 +71,42 @@ def grain_pair(
     i: int,
     k: int,
     j: int,
-    xi: wp.vec2d,
-    vi: wp.vec2d,
-    wi: wp.float64,
-    ri: wp.float64,
 ):
-    """(F_x, F_y, torque) on grain i from partner j of its list slot k, normal n from j to i,
-    tangent t = perp(n); updates the slot's tangential history. Every term is symmetric in (i, j)
-    up to exact sign changes, so j's evaluation of the pair gives exactly the opposite force."""
-    # every load of the pair at once, also for a pair not in contact: one memory round trip (H100:
-    # 0.6 us of the launch's 12)
-    xj = grain_x[w, j]
-    rj = grain_radius[w, j]
-    vj = grain_v[w, j]
-    wj = grain_w[w, j]
-    mj_inv = grain_inv_mass[w, j]
-    hist = nbr_hist[w, i, k]
-    dx = min_image(xi - xj, prm.box_length)
+    """Partner j of grain i's list slot k, with the slot's history."""
+    p = Partner()
+    p.x = grain_x[w, j]
+    p.v = grain_v[w, j]
+    p.w = grain_w[w, j]
+    p.r = grain_radius[w, j]
+    p.m_inv = grain_inv_mass[w, j]
+    p.hist = nbr_hist[w, i, k]
+    return p
+
+
+@wp.func
+def grain_pair(prm: Params, p: Partner, xi: wp.vec2d, vi: wp.vec2d, wi: wp.float64, ri: wp.float64, mi_inv: wp.float64):
+    """(F_x, F_y, torque, new tangential history) on grain i from its partner p, normal n from p
+    to i, tangent t = perp(n). Every term is symmetric in (i, j) up to exact sign changes, so j's
+    evaluation of the pair gives exactly the opposite force."""
+    dx = min_image(xi - p.x, prm.box_length)
     dist = wp.length(dx)
-    delta = ri + rj - dist
-    out = wp.vec3d(ZERO, ZERO, ZERO)
-    h = ZERO
+    delta = ri + p.r - dist
+    out = wp.vec4d(ZERO, ZERO, ZERO, ZERO)
     if delta > ZERO:
         n = dx / dist
         t = perp(n)
         li = ri - HALF * delta
-        lj = rj - HALF * delta
-        vrel = vi - vj
-        vt = wp.dot(vrel, t) - (wi * li + wj * lj)
-        kn = TWO * prm.young * (ri * rj) / (ri + rj)
-        m_eff = ONE / (grain_inv_mass[w, i] + mj_inv)
+        lj = p.r - HALF * delta
+        vrel = vi - p.v
+        vt = wp.dot(vrel, t) - (wi * li + p.w * lj)
+        kn = TWO * prm.young * (ri * p.r) / (ri + p.r)
+        m_eff = ONE / (mi_inv + p.m_inv)
         law = contact_law(
             delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_grain,
-            hist, prm.dt,
+            p.hist, prm.dt,
         )
-        h = law[2]
         f = n * law[0] + t * law[1]
-        out = wp.vec3d(f[0], f[1], -(li * law[1]))
-    nbr_hist[w, i, k] = h
+        out = wp.vec4d(f[0], f[1], -(li * law[1]), law[2])
     return out
 
 
@@ -317,9 +327,22 @@ def contacts(
         vi = grain_v[w, i]
         wi = grain_w[w, i]
         ri = grain_radius[w, i]
-        for k in range(g, nbr_count[w, i], slot_threads):
-            pair_f[w, k, i] = grain_pair(prm, grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
-                                         w, i, k, nbr[w, i, k], xi, vi, wi, ri)
+        mi_inv = grain_inv_mass[w, i]
+        count = nbr_count[w, i]
+        k = g
+        ahead = Partner()
+        if k < count:
+            ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, i, k])
+        while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
+            p = ahead
+            k_next = k + slot_threads
+            if k_next < count:
+                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k_next,
+                                     nbr[w, i, k_next])
+            f = grain_pair(prm, p, xi, vi, wi, ri, mi_inv)
+            pair_f[w, k, i] = wp.vec3d(f[0], f[1], f[2])
+            nbr_hist[w, i, k] = f[3]
+            k = k_next
         if g == 0:
             wall_fiber_f[w, i, 0] = wall_contacts(prm, grain_inv_mass[w, i], wall_y, wall_v, wall_hist, wall_f, floor_acc,
                                                   w, i, xi, vi, wi, ri)
