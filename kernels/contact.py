@@ -111,6 +111,14 @@ def grain_pair(prm: Params, p: Partner, xi: wp.vec2d, vi: wp.vec2d, wi: wp.float
 
 
 @wp.func
+def store_pair(pair_f: wp.array3d(dtype=wp.vec3d), nbr_hist: wp.array3d(dtype=wp.float64), w: int, i: int, k: int,
+               f: wp.vec4d):
+    """Slot k's force and torque on grain i (pair_f[w, k, i]) and its new tangential history."""
+    pair_f[w, k, i] = wp.vec3d(f[0], f[1], f[2])
+    nbr_hist[w, i, k] = f[3]
+
+
+@wp.func
 def wall_contacts(
     prm: Params,
     mi_inv: wp.float64,
@@ -329,20 +337,25 @@ def contacts(
         ri = grain_radius[w, i]
         mi_inv = grain_inv_mass[w, i]
         count = nbr_count[w, i]
-        k = g
-        ahead = Partner()
-        if k < count:
-            ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, i, k])
-        while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
-            p = ahead
-            k_next = k + slot_threads
-            if k_next < count:
-                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k_next,
-                                     nbr[w, i, k_next])
-            f = grain_pair(prm, p, xi, vi, wi, ri, mi_inv)
-            pair_f[w, k, i] = wp.vec3d(f[0], f[1], f[2])
-            nbr_hist[w, i, k] = f[3]
-            k = k_next
+        if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
+            for k in range(count):
+                f = grain_pair(prm, load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
+                                                 w, i, k, nbr[w, i, k]), xi, vi, wi, ri, mi_inv)
+                store_pair(pair_f, nbr_hist, w, i, k, f)
+        else:
+            k = g
+            ahead = Partner()
+            if k < count:
+                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
+                                     nbr[w, i, k])
+            while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
+                p = ahead
+                k_next = k + slot_threads
+                if k_next < count:
+                    ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i,
+                                         k_next, nbr[w, i, k_next])
+                store_pair(pair_f, nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
+                k = k_next
         if g == 0:
             wall_fiber_f[w, i, 0] = wall_contacts(prm, grain_inv_mass[w, i], wall_y, wall_v, wall_hist, wall_f, floor_acc,
                                                   w, i, xi, vi, wi, ri)
