@@ -1,0 +1,103 @@
+"""Which part of the contact launch sets its time: each variant is a copy of kernels/contact.py
+with one part switched off (the fiber contacts, the fiber's passive forces, the walls, the grain
+pairs, or all), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with
+the shipped kernels, each variant's launch is timed alone (on CUDA a graph of 200 launches, as
+`bench --profile`), also at other block sizes ("base:256") and thread counts. It writes the
+variants into the installed package, so run it on an installed copy, not the source tree:
+    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS]
+(`bash benchmarks/gpu_session.sh OUT variants`). Prints one JSON line per variant."""
+import importlib
+import json
+import pathlib
+import sys
+import time
+
+import warp as wp
+
+import warpfiber.kernels.contact as base
+from warpfiber import bench, forward
+from warpfiber.simulation import Simulation
+
+DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
+STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
+# the lines that start each part of `contacts`, and how each is switched off
+FIBER = "if g == slot_threads - 1:\n            wall_fiber_f[w, i, 1] = fiber_contacts("
+PASSIVE = "if g == 0:\n                fiber_passive("
+WALLS = "if g == 0:\n            wall_fiber_f[w, i, 0] = wall_contacts("
+PAIRS = "count = nbr_count[w, i]"
+OFF = {FIBER: ("if g == ", "if g == -100 + 0 * "), PASSIVE: ("if g == ", "if g == -100 + 0 * "),
+       WALLS: ("if g == ", "if g == -100 + 0 * "), PAIRS: ("nbr_count[w, i]", "0 * nbr_count[w, i]")}
+VARIANTS = {
+    "base": [],
+    "no_fiber": [FIBER],
+    "no_passive": [PASSIVE],
+    "no_wall": [WALLS],
+    "no_pairs": [PAIRS],
+    "pairs_only": [FIBER, PASSIVE, WALLS],
+    "fiber_only": [PASSIVE, WALLS, PAIRS],
+    "empty": [FIBER, PASSIVE, WALLS, PAIRS],
+}
+
+
+def write_variants() -> None:
+    """contact_v_NAME.py beside the installed contact.py, one per variant."""
+    src = pathlib.Path(base.__file__).read_text()
+    for name, parts in VARIANTS.items():
+        text = src
+        for part in parts:
+            assert text.count(part) == 1, f"contact.py changed: {part!r} not found once"
+            text = text.replace(part, part.replace(*OFF[part]))
+        (pathlib.Path(base.__file__).parent / f"contact_v_{name}.py").write_text(text)
+
+
+def launch_time(launch, repeats: int = 200) -> float:
+    """Mean time (us) of one launch: on CUDA a graph of `repeats`, on the CPU 5 in a row."""
+    if DEVICE == "cpu":
+        t0 = time.perf_counter()
+        for _ in range(5):
+            launch.launch()
+        return 1e6 * (time.perf_counter() - t0) / 5
+    with wp.ScopedCapture(force_module_load=False) as cap:
+        for _ in range(repeats):
+            launch.launch()
+    for _ in range(2):  # a warm-up replay, then the timed one
+        wp.synchronize()
+        t0 = time.perf_counter()
+        wp.capture_launch(cap.graph)
+        wp.synchronize()
+    return 1e6 * (time.perf_counter() - t0) / repeats
+
+
+def run(slot_threads, labels) -> None:
+    """Time each variant ("NAME" or "NAME:BLOCK_DIM") on the bench bed after STEPS dragged steps."""
+    made = []
+    init = Simulation.__init__
+
+    def keep(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        made.append(self)
+
+    Simulation.__init__ = keep
+    try:
+        bench.bench(device=DEVICE, steps=STEPS, slot_threads=slot_threads)
+    finally:
+        Simulation.__init__ = init
+    sim = made[-1]
+    with wp.ScopedDevice(sim.device):
+        for label in labels:
+            name, _, block_dim = label.partition(":")
+            forward.contact.contacts = importlib.import_module(f"warpfiber.kernels.contact_v_{name}").contacts
+            shipped = sim.m.block_dim
+            sim.m.block_dim = int(block_dim) if block_dim else shipped
+            pipeline = forward.Pipeline(sim.m, sim.d)
+            sim.m.block_dim = shipped
+            forward.contact.contacts = base.contacts
+            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads,
+                              "contacts_us": [launch_time(pipeline.step_launches[0]) for _ in range(3)],
+                              "integrate_us": launch_time(pipeline.step_launches[1])}), flush=True)
+
+
+if __name__ == "__main__":
+    write_variants()
+    run(None, list(VARIANTS) + (["base:256"] if DEVICE == "cuda" else []))
+    run(3, ["base"])
