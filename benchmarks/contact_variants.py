@@ -1,16 +1,16 @@
 """Which part of the contact launch sets its time: each variant is a copy of kernels/contact.py
 with one part switched off (the fiber contacts, the fiber's passive forces, the walls, the grain
 pairs, or all), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with
-the shipped kernels, each variant's launch is timed alone (on CUDA a graph of 200 launches, as
-`bench --profile`), also at other block sizes ("base:256") and thread counts. It writes the
-variants into the installed package, so run it on an installed copy, not the source tree:
+the shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on CUDA a graph
+of 200 launches, as `bench --profile`), also at other block sizes ("base:256") and thread counts.
+It writes the variants into the installed package, so run it on an installed copy, not the source
+tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS]
 (`bash benchmarks/gpu_session.sh OUT variants`). Prints one JSON line per variant."""
 import importlib
 import json
 import pathlib
 import sys
-import time
 
 import warp as wp
 
@@ -50,24 +50,6 @@ def write_variants() -> None:
         (pathlib.Path(base.__file__).parent / f"contact_v_{name}.py").write_text(text)
 
 
-def launch_time(launch, repeats: int = 200) -> float:
-    """Mean time (us) of one launch: on CUDA a graph of `repeats`, on the CPU 5 in a row."""
-    if DEVICE == "cpu":
-        t0 = time.perf_counter()
-        for _ in range(5):
-            launch.launch()
-        return 1e6 * (time.perf_counter() - t0) / 5
-    with wp.ScopedCapture(force_module_load=False) as cap:
-        for _ in range(repeats):
-            launch.launch()
-    for _ in range(2):  # a warm-up replay, then the timed one
-        wp.synchronize()
-        t0 = time.perf_counter()
-        wp.capture_launch(cap.graph)
-        wp.synchronize()
-    return 1e6 * (time.perf_counter() - t0) / repeats
-
-
 def run(slot_threads, labels) -> None:
     """Time each variant ("NAME" or "NAME:BLOCK_DIM") on the bench bed after STEPS dragged steps."""
     made = []
@@ -89,12 +71,13 @@ def run(slot_threads, labels) -> None:
             forward.contact.contacts = importlib.import_module(f"warpfiber.kernels.contact_v_{name}").contacts
             shipped = sim.m.block_dim
             sim.m.block_dim = int(block_dim) if block_dim else shipped
-            pipeline = forward.Pipeline(sim.m, sim.d)
+            shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
             sim.m.block_dim = shipped
             forward.contact.contacts = base.contacts
+            times = bench.kernel_times(sim)  # (integrate, timed last, moves the grains a little)
+            sim.pipeline = shipped_pipeline
             print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads,
-                              "contacts_us": [launch_time(pipeline.step_launches[0]) for _ in range(3)],
-                              "integrate_us": launch_time(pipeline.step_launches[1])}), flush=True)
+                              "contacts_us": times["contacts"], "integrate_us": times["integrate"]}), flush=True)
 
 
 if __name__ == "__main__":
