@@ -1,10 +1,10 @@
-"""Which part of the contact launch sets its time: each variant is a copy of kernels/contact.py
-with one part switched off (the fiber contacts, the fiber's passive forces, the walls, the grain
-pairs, or all), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with
-the shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on CUDA a graph
-of 200 launches, as `bench --profile`), also at other block sizes ("base:256") and thread counts.
-It writes the variants into the installed package, so run it on an installed copy, not the source
-tree:
+"""Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
+kernels/step.py in one module with one part of the contacts switched off (the fiber contacts, the
+fiber's passive forces, the walls, the grain pairs, or all), imported as its own Warp module; on
+the 10k-grain bench bed, dragged a little with the shipped kernels, each variant's launch is timed
+alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench --profile`), also at
+other block sizes ("base:256") and thread counts. It writes the variants into the installed
+package, so run it on an installed copy, not the source tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS]
 (`bash benchmarks/gpu_session.sh OUT variants`). Prints one JSON line per variant."""
 import importlib
@@ -14,16 +14,17 @@ import sys
 
 import warp as wp
 
-import warpfiber.kernels.contact as base
+import warpfiber.kernels.contact as contact
+import warpfiber.kernels.step as base
 from warpfiber import bench, forward
 from warpfiber.simulation import Simulation
 
 DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
 STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
-# the lines that start each part of `contacts`, and how each is switched off
-FIBER = "if g == slot_threads - 1:\n            wall_fiber_f[w, i, 1] = fiber_contacts("
+# the lines that start each part of the contacts, and how each is switched off
+FIBER = "if g == slot_threads - 1:\n        wall_fiber_f[w, i, 1] = fiber_contacts("
 PASSIVE = "if g == 0:\n                fiber_passive("
-WALLS = "if g == 0:\n            wall_fiber_f[w, i, 0] = wall_contacts("
+WALLS = "if g == 0:\n        wall_fiber_f[w, i, 0] = wall_contacts("
 PAIRS = "count = nbr_count[w, i]"
 OFF = {FIBER: ("if g == ", "if g == -100 + 0 * "), PASSIVE: ("if g == ", "if g == -100 + 0 * "),
        WALLS: ("if g == ", "if g == -100 + 0 * "), PAIRS: ("nbr_count[w, i]", "0 * nbr_count[w, i]")}
@@ -40,14 +41,15 @@ VARIANTS = {
 
 
 def write_variants() -> None:
-    """contact_v_NAME.py beside the installed contact.py, one per variant."""
-    src = pathlib.Path(base.__file__).read_text()
+    """step_v_NAME.py beside the installed step.py, one per variant."""
+    src = pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
+        "from .contact import grain_contacts\n", "")
     for name, parts in VARIANTS.items():
         text = src
         for part in parts:
             assert text.count(part) == 1, f"contact.py changed: {part!r} not found once"
             text = text.replace(part, part.replace(*OFF[part]))
-        (pathlib.Path(base.__file__).parent / f"contact_v_{name}.py").write_text(text)
+        (pathlib.Path(base.__file__).parent / f"step_v_{name}.py").write_text(text)
 
 
 def run(slot_threads, labels) -> None:
@@ -68,19 +70,19 @@ def run(slot_threads, labels) -> None:
     with wp.ScopedDevice(sim.device):
         for label in labels:
             name, _, block_dim = label.partition(":")
-            forward.contact.contacts = importlib.import_module(f"warpfiber.kernels.contact_v_{name}").contacts
+            forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")
             shipped = sim.m.block_dim
             sim.m.block_dim = int(block_dim) if block_dim else shipped
             shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
             sim.m.block_dim = shipped
-            forward.contact.contacts = base.contacts
-            times = bench.kernel_times(sim)  # (integrate, timed last, moves the grains a little)
+            forward.step = base
+            times = bench.kernel_times(sim)  # (moves the grains a little)
             sim.pipeline = shipped_pipeline
             print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads,
-                              "contacts_us": times["contacts"], "integrate_us": times["integrate"]}), flush=True)
+                              "step_us": times["step"]}), flush=True)
 
 
 if __name__ == "__main__":
     write_variants()
     run(None, list(VARIANTS) + (["base:256"] if DEVICE == "cuda" else []))
-    run(3, ["base"])
+    run(4, ["base"])

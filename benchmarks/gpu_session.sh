@@ -5,10 +5,10 @@
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
 #   times; tune: 10k grains with the wheels of other versions in .whl/ab/NAME/ (e.g. `pip wheel
 #   --no-deps DIR -w .whl/ab/NAME` of a worktree; in name order, each alternated with this one),
-#   with 1, 3, 4 and 8 threads per grain's contact slots (default 2), and with 128, 256 and 32 CUDA
+#   with 1, 4 and 8 threads per grain's contact slots (default 2), and with 128, 256 and 32 CUDA
 #   threads per block (default 64; each block size compiles the modules anew); more: 40k grains,
 #   4 and 16 worlds of 10k grains in one batch.
-# variants: the contact launch with one part switched off at a time, timed alone
+# variants: the step launch with one part switched off at a time, timed alone
 #   (benchmarks/contact_variants.py: variants.jsonl).
 # view: the cost of a live viewer with a websocket client; viser and its dependencies come from
 #   .vwh/, downloaded here with `pip download viser==1.1.1 --python-version 3.12 --only-binary=:all:
@@ -67,7 +67,7 @@ case $part in checks|tune)
     PYTHONPATH=/tmp/wf_$name:$PYTHONPATH bench "10k grains, $name" --profile ${AB_ARGS:-}  # AB_ARGS: e.g. --slot-threads 4
     bench "10k grains, this version again" --profile
   done
-  for s in 1 3 4 8; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
+  for s in 1 4 8; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
   for b in 128 256 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
 esac
 case $part in checks|more)

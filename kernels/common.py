@@ -201,3 +201,63 @@ def scatter_to_segment(
         fc = perp(seg) * (moment / l2)
     wp.atomic_add(forces, world, s, f * (ONE - t) - fc)
     wp.atomic_add(forces, world, s + 1, f * t + fc)
+
+
+# ---- thread cooperation within one launch (CUDA code in the snippets; the CPU runs a launch's
+# threads one after the other in index order, which is what the CPU branches rely on) ----------
+GROUP_SYNC = """
+#if defined(__CUDA_ARCH__)
+__syncwarp(((1u << threads) - 1u) << ((threadIdx.x & 31u) & ~(unsigned)(threads - 1)));
+#endif
+"""
+
+
+@wp.func_native(GROUP_SYNC)
+def group_sync(threads: int):
+    """Wait for the other threads of this thread's group of `threads` consecutive threads (a
+    power of two up to 32, groups aligned to it): their global stores are visible after it."""
+    ...
+
+
+LAST_TO_ARRIVE = """
+#if defined(__CUDA_ARCH__)
+__shared__ int last;
+__threadfence();  // this thread's stores and atomics are visible device-wide before the count below
+__syncthreads();
+if (threadIdx.x == 0) {
+    last = atomicAdd(&arrivals.data[w], 1) == threads / (int)blockDim.x - 1;
+    if (last) arrivals.data[w] = 0;
+}
+__syncthreads();
+if (last) __threadfence();
+return last;
+#else
+if (arrivals.data[w]++ < threads - 1) return 0;
+arrivals.data[w] = 0;
+return 1;
+#endif
+"""
+
+
+@wp.func_native(LAST_TO_ARRIVE)
+def last_to_arrive(arrivals: wp.array(dtype=wp.int32), w: int, threads: int) -> int:
+    """1 in every thread of the block (on the CPU: the thread) that finishes world w's part of the
+    launch last, once all `threads` threads of the world (whole blocks of it on CUDA) are done
+    and their stores and atomics visible; 0 elsewhere. Every thread calls it once, unconditionally.
+    arrivals[w] counts the arrivals and is left at 0."""
+    ...
+
+
+BLOCK_THREAD = """
+#if defined(__CUDA_ARCH__)
+return wp::vec_t<2, int>(threadIdx.x, blockDim.x);
+#else
+return wp::vec_t<2, int>(0, 1);
+#endif
+"""
+
+
+@wp.func_native(BLOCK_THREAD)
+def block_thread() -> wp.vec2i:
+    """(this thread's index in its block, threads per block); (0, 1) on the CPU."""
+    ...

@@ -1,11 +1,11 @@
 """Contact geometry and contact law: grain-grain, grain-wall, grain-fiber and fiber-fiber.
 
-One launch (`contacts`) evaluates every contact of the step from the positions and velocities at
-its start, which no thread of it writes. Each grain's forces are written by that grain's threads
+Functions only (`step.step` calls them): every contact of the step is evaluated from the
+positions and velocities at its start, which no thread of the step writes. Each grain's forces are written by that grain's threads
 alone (no atomics on grains): the force of each listed pair on grain i in i's own list slot (both
 grains of a pair evaluate it, each with its copy of the tangential history; the law is written so
 that the two copies and the two forces are exactly opposite), the wall and the fiber contacts in
-two more slots; `integrate` sums them in a fixed order. Reactions on fiber nodes and on the top
+two more slots; the integrator sums them in a fixed order. Reactions on fiber nodes and on the top
 wall are scattered with atomics; the force from grains on each segment is also summed into a
 per-step accumulator (drag, lift) that the driver averages over an output interval.
 """
@@ -33,9 +33,6 @@ from .common import (
     vec4d,
     vec4i,
 )
-from .fiber import fiber_passive
-
-wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
 
 @wp.func
@@ -278,19 +275,14 @@ def fiber_contacts(
     return wp.vec3d(f[0], f[1], tau)
 
 
-@wp.kernel
-def contacts(
-    # Model:
-    params: wp.array(dtype=Params),
+@wp.func
+def grain_contacts(
+    prm: Params,
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_grains: int,
     n_nodes: int,
-    n_fiber_items: int,
     slot_threads: int,
-    items_per_thread: int,
-    # Data in:
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
@@ -299,16 +291,13 @@ def contacts(
     wall_y: wp.array(dtype=wp.float64),
     wall_v: wp.array(dtype=wp.float64),
     nbr: wp.array3d(dtype=wp.int32),
-    nbr_count: wp.array2d(dtype=wp.int32),
+    count: int,
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
-    # Data in/out (tangential histories):
     nbr_hist: wp.array3d(dtype=wp.float64),
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
-    self_hist: wp.array3d(dtype=wp.float64),
-    # Data out:
     pair_f: wp.array3d(dtype=wp.vec3d),
     wall_fiber_f: wp.array3d(dtype=wp.vec3d),
     node_f: wp.array2d(dtype=wp.vec2d),
@@ -316,50 +305,41 @@ def contacts(
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
+    w: int,
+    i: int,
+    g: int,
 ):
-    """Every contact force of the step. Grain i has slot_threads threads g: thread g evaluates
-    list slots k = g, g + slot_threads, ... (pair_f[w, k, i]); thread 0 also the walls
-    (wall_fiber_f[w, i, 0]), the last thread the fiber contacts (wall_fiber_f[w, i, 1]). Items
-    i >= n_grains are the fiber's passive forces instead (item i - n_grains of
-    `fiber.fiber_passive`, on thread 0), so they cost no launch of their own. One grain per
-    thread on a GPU, where the step is bound by the latency of the longest thread; on the CPU
-    items_per_thread consecutive grains (see `Model.items_per_thread`)."""
-    w, block, g = wp.tid()
-    prm = params[w]
-    for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
-        if i >= n_grains:
-            if g == 0:
-                fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
-            continue
-        xi = grain_x[w, i]
-        vi = grain_v[w, i]
-        wi = grain_w[w, i]
-        ri = grain_radius[w, i]
-        mi_inv = grain_inv_mass[w, i]
-        count = nbr_count[w, i]
-        if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
-            for k in range(count):
-                f = grain_pair(prm, load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
-                                                 w, i, k, nbr[w, i, k]), xi, vi, wi, ri, mi_inv)
-                store_pair(pair_f, nbr_hist, w, i, k, f)
-        else:
-            k = g
-            ahead = Partner()
-            if k < count:
-                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
-                                     nbr[w, i, k])
-            while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
-                p = ahead
-                k_next = k + slot_threads
-                if k_next < count:
-                    ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i,
-                                         k_next, nbr[w, i, k_next])
-                store_pair(pair_f, nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
-                k = k_next
-        if g == 0:
-            wall_fiber_f[w, i, 0] = wall_contacts(prm, grain_inv_mass[w, i], wall_y, wall_v, wall_hist, wall_f, floor_acc,
-                                                  w, i, xi, vi, wi, ri)
-        if g == slot_threads - 1:
-            wall_fiber_f[w, i, 1] = fiber_contacts(prm, grain_inv_mass[w, i], node_inv_mass, n_nodes - 1, node_x, node_v,
-                                                   seg_cand, seg_count, fc_seg, fc_hist, node_f, seg_acc, overflow,
-                                                   w, i, xi, vi, wi, ri)
+    """Thread g of grain i's slot_threads threads: its `count` list slots k = g, g + slot_threads,
+    ... (pair_f[w, k, i]); thread 0 also the walls (wall_fiber_f[w, i, 0]), the last thread the
+    fiber contacts (wall_fiber_f[w, i, 1])."""
+    xi = grain_x[w, i]
+    vi = grain_v[w, i]
+    wi = grain_w[w, i]
+    ri = grain_radius[w, i]
+    mi_inv = grain_inv_mass[w, i]
+    if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
+        for k in range(count):
+            f = grain_pair(prm, load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
+                                             w, i, k, nbr[w, i, k]), xi, vi, wi, ri, mi_inv)
+            store_pair(pair_f, nbr_hist, w, i, k, f)
+    else:
+        k = g
+        ahead = Partner()
+        if k < count:
+            ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
+                                 nbr[w, i, k])
+        while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
+            p = ahead
+            k_next = k + slot_threads
+            if k_next < count:
+                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i,
+                                     k_next, nbr[w, i, k_next])
+            store_pair(pair_f, nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
+            k = k_next
+    if g == 0:
+        wall_fiber_f[w, i, 0] = wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc,
+                                              w, i, xi, vi, wi, ri)
+    if g == slot_threads - 1:
+        wall_fiber_f[w, i, 1] = fiber_contacts(prm, mi_inv, node_inv_mass, n_nodes - 1, node_x, node_v,
+                                               seg_cand, seg_count, fc_seg, fc_hist, node_f, seg_acc, overflow,
+                                               w, i, xi, vi, wi, ri)

@@ -6,15 +6,14 @@ Fiber nodes: free nodes likewise (no rotation DOF), plus an optional external lo
 every node of a rigid fiber or disk) move at the prescribed drive velocity.
 Top wall: M a = (force from grains) - P_top L_x, y only.
 Optional Cundall local damping (preparation only): each force component is reduced by
-alpha |F| sign(v). The step also flags a neighbour-list rebuild once anything has moved more than
-0.4 skin since the last build, and clears the force accumulators it consumed.
+alpha |F| sign(v). Each body's update also flags a neighbour-list rebuild once it has moved more
+than 0.4 skin since the last build, and clears the force accumulators it consumed. Functions
+only: `step.step` calls them once the forces of the step are summed.
 """
 
 import warp as wp
 
 from .common import HALF, OVERFLOW_STALE, REBUILD_FRACTION, ZERO, Params, min_image
-
-wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
 
 @wp.func
@@ -43,78 +42,84 @@ def moved(d: wp.vec2d, prm: Params, rebuild: wp.array(dtype=wp.int32), overflow:
             wp.atomic_or(overflow, 0, OVERFLOW_STALE)
 
 
-@wp.kernel
-def integrate(
-    # Model:
-    params: wp.array(dtype=Params),
+@wp.func
+def advance_grain(
+    prm: Params,
     grain_inv_mass: wp.array2d(dtype=wp.float64),
     grain_inv_inertia: wp.array2d(dtype=wp.float64),
-    node_inv_mass: wp.array2d(dtype=wp.float64),
-    node_kinematic: wp.array2d(dtype=wp.int32),
-    n_grains: int,
-    n_nodes: int,
-    items_per_thread: int,
-    # Data in:
-    grain_x_build: wp.array2d(dtype=wp.vec2d),
-    node_x_build: wp.array2d(dtype=wp.vec2d),
-    node_f_ext: wp.array2d(dtype=wp.vec2d),
-    drive_v: wp.array(dtype=wp.vec2d),
-    nbr_count: wp.array2d(dtype=wp.int32),
-    pair_f: wp.array3d(dtype=wp.vec3d),
-    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
-    # Data in/out:
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
-    node_x: wp.array2d(dtype=wp.vec2d),
-    node_v: wp.array2d(dtype=wp.vec2d),
-    node_f: wp.array2d(dtype=wp.vec2d),
-    wall_y: wp.array(dtype=wp.float64),
-    wall_v: wp.array(dtype=wp.float64),
-    wall_f: wp.array(dtype=wp.float64),
-    # Data out:
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    count: int,
+    pair_f: wp.array3d(dtype=wp.vec3d),
+    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
+    grain_x_next: wp.array2d(dtype=wp.vec2d),
+    grain_v_next: wp.array2d(dtype=wp.vec2d),
+    grain_w_next: wp.array2d(dtype=wp.float64),
     grain_f: wp.array2d(dtype=wp.vec2d),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    w: int,
+    i: int,
 ):
-    """Item i < n_grains: grain i (its contact force, kept in grain_f, is the sum of its list
-    slots in slot order, then its wall and fiber slots); the next n_nodes items: the fiber
-    nodes; the last: the top wall. items_per_thread consecutive items per thread."""
-    w, block = wp.tid()
-    prm = params[w]
+    """Grain i one step on: its contact force (kept in grain_f) is the sum of its wall and fiber
+    slots, then its `count` list slots in slot order; the new state goes to the *_next arrays."""
     dt = prm.dt
-    for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_nodes + 1)):
-        if i < n_grains:
-            ft = wall_fiber_f[w, i, 0] + wall_fiber_f[w, i, 1]
-            for k in range(nbr_count[w, i]):
-                ft += pair_f[w, k, i]
-            f = wp.vec2d(ft[0], ft[1])
-            grain_f[w, i] = f
-            m_inv = grain_inv_mass[w, i]
-            v = kick(grain_v[w, i], f + prm.gravity / m_inv, m_inv, prm)
-            om = grain_w[w, i]
-            om = om + damped(ft[2], om, prm.local_damping) * (grain_inv_inertia[w, i] * dt)
-            x = grain_x[w, i] + v * dt
-            x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
-            grain_x[w, i] = x
-            grain_v[w, i] = v
-            grain_w[w, i] = om
-            moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow)
-        elif i < n_grains + n_nodes:
-            k = i - n_grains
-            v = drive_v[w]
-            if node_kinematic[w, k] == 0:
-                m_inv = node_inv_mass[w, k]
-                v = kick(node_v[w, k], node_f[w, k] + node_f_ext[w, k] + prm.gravity / m_inv, m_inv, prm)
-            x = node_x[w, k] + v * dt
-            node_x[w, k] = x
-            node_v[w, k] = v
-            node_f[w, k] = wp.vec2d(ZERO, ZERO)
-            moved(min_image(x - node_x_build[w, k], prm.box_length), prm, rebuild, overflow)
-        else:
-            if prm.top_pressure > ZERO:
-                fw = wall_f[w] - prm.top_pressure * prm.box_length
-                vw = wall_v[w] + damped(fw, wall_v[w], prm.local_damping) * (dt / prm.wall_mass)
-                wall_v[w] = vw
-                wall_y[w] = wall_y[w] + vw * dt
-            wall_f[w] = ZERO
+    ft = wall_fiber_f[w, i, 0] + wall_fiber_f[w, i, 1]
+    for k in range(count):
+        ft += pair_f[w, k, i]
+    f = wp.vec2d(ft[0], ft[1])
+    grain_f[w, i] = f
+    m_inv = grain_inv_mass[w, i]
+    v = kick(grain_v[w, i], f + prm.gravity / m_inv, m_inv, prm)
+    om = grain_w[w, i]
+    om = om + damped(ft[2], om, prm.local_damping) * (grain_inv_inertia[w, i] * dt)
+    x = grain_x[w, i] + v * dt
+    x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
+    grain_x_next[w, i] = x
+    grain_v_next[w, i] = v
+    grain_w_next[w, i] = om
+    moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow)
+
+
+@wp.func
+def advance_node(
+    prm: Params,
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    node_kinematic: wp.array2d(dtype=wp.int32),
+    node_x_build: wp.array2d(dtype=wp.vec2d),
+    node_f_ext: wp.array2d(dtype=wp.vec2d),
+    drive_v: wp.array(dtype=wp.vec2d),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    rebuild: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    w: int,
+    k: int,
+):
+    """Fiber node k one step on under the force summed in node_f (then cleared) and its external
+    load, or at the drive velocity if it is kinematic."""
+    v = drive_v[w]
+    if node_kinematic[w, k] == 0:
+        m_inv = node_inv_mass[w, k]
+        v = kick(node_v[w, k], node_f[w, k] + node_f_ext[w, k] + prm.gravity / m_inv, m_inv, prm)
+    x = node_x[w, k] + v * prm.dt
+    node_x[w, k] = x
+    node_v[w, k] = v
+    node_f[w, k] = wp.vec2d(ZERO, ZERO)
+    moved(min_image(x - node_x_build[w, k], prm.box_length), prm, rebuild, overflow)
+
+
+@wp.func
+def advance_wall(prm: Params, wall_y: wp.array(dtype=wp.float64), wall_v: wp.array(dtype=wp.float64),
+                 wall_f: wp.array(dtype=wp.float64), w: int):
+    """The top wall one step on under the grains' force summed in wall_f (then cleared) and the
+    pressure load P_top L_x (only under a top pressure)."""
+    if prm.top_pressure > ZERO:
+        fw = wall_f[w] - prm.top_pressure * prm.box_length
+        vw = wall_v[w] + damped(fw, wall_v[w], prm.local_damping) * (prm.dt / prm.wall_mass)
+        wall_v[w] = vw
+        wall_y[w] = wall_y[w] + vw * prm.dt
+    wall_f[w] = ZERO

@@ -19,14 +19,17 @@ needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA devi
 
 def test_kernels_compile_for_cuda(tmp_path):
     """Every kernel module builds for sm_90 (H100/H200), so CUDA-only compile errors show up on a
-    CPU-only machine before any GPU time is spent."""
-    from warpfiber.kernels import collision, contact, integrate
+    CPU-only machine before any GPU time is spent; the step's thread cooperation compiles to its
+    CUDA form (warp and block barriers, memory fences), not to the CPU's."""
+    from warpfiber.kernels import collision, step
 
-    for module in (collision, contact, integrate):
+    for module in (collision, step):
         out = tmp_path / module.__name__.rsplit(".", 1)[-1]
         wp.compile_aot_module(module, arch=90, module_dir=str(out), use_ptx=True)
         ptx = list(out.glob("*.sm90.ptx"))
         assert len(ptx) == 1 and ".entry" in ptx[0].read_text(errors="replace"), module.__name__
+    text = ptx[0].read_text(errors="replace")
+    assert all(op in text for op in ("bar.warp.sync", "bar.sync", "membar.gl", "atom.global.add.u32"))
 
 
 def dragged_bed(device):

@@ -168,7 +168,7 @@ def parser() -> argparse.ArgumentParser:
                    help="runs with the viewer, each alternated with one without (default 3; the median counts)")
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--slot-threads", type=int,
-                   help="threads per grain of the contact slots, 1-16 (default 2 on CUDA, 1 on the CPU)")
+                   help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default 2 on CUDA, 1 on the CPU)")
     b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 64)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)

@@ -18,6 +18,7 @@ from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, M
 
 BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
 CUDA_SLOT_THREADS = 2  # threads per grain of the contact launch on a GPU (see Model)
+SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
@@ -93,14 +94,15 @@ class Model:
         self.n_nodes = s0.n_nodes
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
-        # threads per grain of the contact launch, each taking every slot_threads-th list slot: 2 on
-        # a GPU (H100, 10k grains, d4e6813: contacts 12.8 us with 2, 13.8 with 3, 17.4 with 4, 16.8
-        # with 1, 19.3 with 8, 31.8 with 16), 1 on the CPU; every count gives bitwise the same result
-        # (pair forces stored per slot, summed in slot order)
+        # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
+        # one summing them: 2 on a GPU (H100, 10k grains, d4e6813: contacts 12.8 us with 2, 13.8 with
+        # 3, 17.4 with 4, 16.8 with 1, 19.3 with 8, 31.8 with 16), 1 on the CPU; a power of two, so
+        # that a grain's threads share a warp; every count gives bitwise the same result (pair
+        # forces stored per slot, summed in slot order)
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
-        if not 1 <= slot_threads <= MAX_NEIGHBOURS:
-            raise ValueError(f"slot_threads = {slot_threads}: must be 1 to {MAX_NEIGHBOURS}")
+        if slot_threads not in SLOT_THREADS:
+            raise ValueError(f"slot_threads = {slot_threads}: must be one of {', '.join(map(str, SLOT_THREADS))}")
         self.slot_threads = slot_threads
         # consecutive grains per thread of the contact kernels: 1 on a GPU; CPU_ITEMS_PER_THREAD on
         # the CPU, where each call of a large kernel costs ~45 ns before any work (the generated C++
@@ -208,9 +210,13 @@ class Data:
         def stack(attr, shape):
             return np.stack([np.zeros(shape) if getattr(s, attr) is None else getattr(s, attr) for s in scenes])
 
-        self.grain_x = arr(np.stack([s.grain_x for s in scenes]), wp.vec2d)
-        self.grain_v = arr(stack("grain_v", (ng, 2)), wp.vec2d)
-        self.grain_w = arr(stack("grain_w", (ng,)), wp.float64)
+        # the grains' state, double-buffered: a step reads one buffer and writes the other (`swap`)
+        x0 = np.stack([s.grain_x for s in scenes])
+        self.grain_buffers = [
+            (arr(x0, wp.vec2d), arr(stack("grain_v", (ng, 2)), wp.vec2d), arr(stack("grain_w", (ng,)), wp.float64)),
+            (zeros((nw, ng), wp.vec2d), zeros((nw, ng), wp.vec2d), zeros((nw, ng), wp.float64)),
+        ]
+        self.parity = 0  # grain_buffers[parity] holds the current state
         self.grain_f = zeros((nw, ng), wp.vec2d)
         self.node_x = arr(np.stack([s.node_x for s in scenes]), wp.vec2d)
         self.node_v = arr(stack("node_v", (nn, 2)), wp.vec2d)
@@ -229,7 +235,7 @@ class Data:
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
         # rewritten every step: (F_x, F_y, torque) on grain i from the pair of list slot k at [w, k, i]
-        # (slot-major: the integrator's threads, one grain each, read adjacent grains' slots at adjacent
+        # (slot-major: the threads that sum them, one per grain, read adjacent grains' slots at nearby
         # addresses), and from the walls [w, i, 0] and the fiber [w, i, 1]
         self.pair_f = zeros((nw, MAX_NEIGHBOURS, ng), wp.vec3d)
         self.wall_fiber_f = zeros((nw, ng, 2), wp.vec3d)
@@ -242,9 +248,29 @@ class Data:
         self.grain_x_build = zeros((nw, ng), wp.vec2d)
         self.node_x_build = zeros((nw, nn), wp.vec2d)
         self.rebuild = arr([1], wp.int32)  # build the lists before the first step
+        self.arrivals = zeros(nw, wp.int32)  # threads (blocks on CUDA) of a world done with a step (see step.step)
         self.overflow = zeros(1, wp.int32)
         self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
         self.seg_acc = zeros((nw, ns), wp.vec2d)
+
+    @property
+    def grain_x(self) -> wp.array:
+        """Grain positions (d), current buffer."""
+        return self.grain_buffers[self.parity][0]
+
+    @property
+    def grain_v(self) -> wp.array:
+        """Grain velocities (sqrt(g d)), current buffer."""
+        return self.grain_buffers[self.parity][1]
+
+    @property
+    def grain_w(self) -> wp.array:
+        """Grain angular velocities (sqrt(g / d)), current buffer."""
+        return self.grain_buffers[self.parity][2]
+
+    def swap(self) -> None:
+        """After a step: the buffer it wrote becomes the current one."""
+        self.parity ^= 1
 
     def state(self) -> dict[str, np.ndarray]:
         """Every array needed to continue the run exactly (plain numpy, float64 / int32)."""

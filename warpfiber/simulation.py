@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from .forward import Pipeline
-from .kernels import collision, contact, integrate
+from .kernels import collision, step
 from .kernels.common import (
     OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, check_interval,
 )
@@ -55,9 +55,11 @@ class Simulation:
             self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
+        if chunk < 2 or chunk % 2:
+            raise ValueError(f"chunk = {chunk}: must be even (a chunk leaves the grains' state in the buffer it found it in)")
         self.chunk = chunk
         self.step_count = 0
-        self._graph = None
+        self._graphs = {}  # captured chunk of steps, by the grains' buffer it starts from
         self._use_graph = wp.get_device(self.device).is_cuda
         # blocks of steps launched between starting a snapshot and waiting for it (`snapshot`): on
         # a GPU, enough queued work (8 x 200 steps, ~20 ms) that the device stays busy while the
@@ -69,13 +71,13 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self) -> None:
         with wp.ScopedDevice(self.device):
-            for module in (collision, contact, integrate):  # the variant of the launches' block size only
+            for module in (collision, step):  # the variant of the launches' block size only
                 wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
             every = self.check_every
             with wp.ScopedCapture(force_module_load=False) as cap:
                 for s in range(self.chunk):
                     self.pipeline.step(check=s % every == 0)
-            self._graph = cap.graph
+            self._graphs[self.d.parity] = cap.graph
 
     @property
     def check_every(self) -> int:
@@ -87,10 +89,10 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             left = n
             if self._use_graph and left >= self.chunk:
-                if self._graph is None:
+                if self.d.parity not in self._graphs:
                     self._capture()
                 for _ in range(left // self.chunk):
-                    wp.capture_launch(self._graph)
+                    wp.capture_launch(self._graphs[self.d.parity])
                 left %= self.chunk
             done, every = n - left, self.check_every
             for s in range(left):
@@ -121,7 +123,7 @@ class Simulation:
         every = self.check_every
         self.m.set_physics(world, **changes)
         if self.check_every != every:  # the captured steps check the lists at the old interval
-            self._graph = None
+            self._graphs = {}
 
     def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0)) -> None:
         """Choose which nodes are kinematic and the velocity they move with (all worlds)."""

@@ -1,0 +1,104 @@
+"""One time step after the collider, in one launch: contact geometry and contact law, then the
+integrator (YADE's engine list from the contacts on).
+
+Each grain's threads evaluate its contacts (`contact.grain_contacts`) from the state at the start
+of the step, which is double-buffered: the last of them, once the others' slots are stored, sums
+them and writes the grain's new state into the other buffer (`integrate.advance_grain`), so no
+thread writes what another reads. The fiber's passive forces run on extra threads. The forces on
+fiber nodes and on the top wall are sums of many threads' atomics: the block that finishes a
+world's part of the launch last advances them (`integrate.advance_node`, `advance_wall`).
+"""
+
+import warp as wp
+
+from .common import Params, block_thread, group_sync, last_to_arrive
+from .contact import grain_contacts
+from .fiber import fiber_passive
+from .integrate import advance_grain, advance_node, advance_wall
+
+wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
+
+@wp.kernel
+def step(
+    # Model:
+    params: wp.array(dtype=Params),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    node_kinematic: wp.array2d(dtype=wp.int32),
+    n_grains: int,
+    n_nodes: int,
+    n_fiber_items: int,
+    n_blocks: int,
+    slot_threads: int,
+    items_per_thread: int,
+    # Data in (this step's state of the grains, and what the lists were built from):
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    node_x_build: wp.array2d(dtype=wp.vec2d),
+    node_f_ext: wp.array2d(dtype=wp.vec2d),
+    drive_v: wp.array(dtype=wp.vec2d),
+    nbr: wp.array3d(dtype=wp.int32),
+    nbr_count: wp.array2d(dtype=wp.int32),
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    # Data in/out (fiber, wall, tangential histories, force sums):
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    wall_y: wp.array(dtype=wp.float64),
+    wall_v: wp.array(dtype=wp.float64),
+    wall_f: wp.array(dtype=wp.float64),
+    nbr_hist: wp.array3d(dtype=wp.float64),
+    wall_hist: wp.array3d(dtype=wp.float64),
+    fc_seg: wp.array3d(dtype=wp.int32),
+    fc_hist: wp.array3d(dtype=wp.float64),
+    self_hist: wp.array3d(dtype=wp.float64),
+    floor_acc: wp.array2d(dtype=wp.float64),
+    seg_acc: wp.array2d(dtype=wp.vec2d),
+    arrivals: wp.array(dtype=wp.int32),
+    # Data out (the grains' next state, their contact forces, the step's scratch slots):
+    grain_x_next: wp.array2d(dtype=wp.vec2d),
+    grain_v_next: wp.array2d(dtype=wp.vec2d),
+    grain_w_next: wp.array2d(dtype=wp.float64),
+    grain_f: wp.array2d(dtype=wp.vec2d),
+    pair_f: wp.array3d(dtype=wp.vec3d),
+    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
+    rebuild: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    """Launched with dim (nworld, n_blocks, slot_threads): thread (w, b, g) takes items
+    b * items_per_thread ... (b + 1) * items_per_thread - 1 of world w; item i < n_grains is grain
+    i (slot_threads threads, consecutive), the next n_fiber_items items are `fiber.fiber_passive`'s
+    (thread g = 0). One item per thread on a GPU, where the step is bound by the latency of the
+    longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`)."""
+    w, block, g = wp.tid()
+    prm = params[w]
+    for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
+        if i >= n_grains:
+            if g == 0:
+                fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
+            continue
+        count = nbr_count[w, i]
+        grain_contacts(prm, grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x, grain_v,
+                       grain_w, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist, wall_hist,
+                       fc_seg, fc_hist, pair_f, wall_fiber_f, node_f, wall_f, floor_acc, seg_acc, overflow, w, i, g)
+        group_sync(slot_threads)
+        if g == slot_threads - 1:
+            advance_grain(prm, grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, count,
+                          pair_f, wall_fiber_f, grain_x_next, grain_v_next, grain_w_next, grain_f, rebuild, overflow,
+                          w, i)
+    if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:
+        lane = block_thread()
+        k = lane[0]
+        while k <= n_nodes:  # the nodes, then the wall
+            if k < n_nodes:
+                advance_node(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x, node_v,
+                             node_f, rebuild, overflow, w, k)
+            else:
+                advance_wall(prm, wall_y, wall_v, wall_f, w)
+            k += lane[1]
