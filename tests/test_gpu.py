@@ -32,47 +32,58 @@ def test_kernels_compile_for_cuda(tmp_path):
     assert all(op in text for op in ("bar.warp.sync", "bar.sync", "membar.gl", "atom.global.add.u32"))
 
 
-def dragged_bed(device):
+# the agreement cases: config overrides, and the threads per grain on CUDA (None: the default)
+CASES = {"drag": ([], None), "pressed": (["bed.top_pressure=20"], 4)}
+
+
+def dragged_bed(device, case="drag"):
+    overrides, slot_threads = CASES[case]
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
     x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
     r = 0.5 + 1e-4 * rng.uniform(0, 1, len(x))
     cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", "fiber.length=10.5", "fiber.depth=8", "fiber.angle=60",
-                             "contact.young=1e6"])
+                             "contact.young=1e6", *overrides])
     nodes = fiber_nodes(cfg, (0.3 * box, height - 8))
     keep = remove_overlapping(x, r, nodes, 0.24, box)  # leave grains pressed 0.01 d into the fiber
     sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes), physics_from_config(cfg, 2e-5), device=device,
-                     chunk=100)
+                     chunk=100, slot_threads=slot_threads if device == "cuda" else None)
     sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
 
 def advance(sim):
     for _ in range(5):
-        sim.step(400)  # on CUDA: 2 graph launches of 200 steps
+        sim.step(400)  # on CUDA: 4 graph launches of 100 steps
     return {"grain_x": sim.grain_positions(), "node_x": sim.node_positions(), "grain_f": sim.grain_forces(),
             "seg_acc": sim.take_segment_force_sum(), "step_count": np.array(sim.step_count),
+            "wall_y": sim.d.wall_y.numpy(),
             **{k: getattr(sim.d, k).numpy() for k in ("nbr", "nbr_count", "seg_count", "fc_seg")}}
 
 
-def cpu_result():
-    """The CPU side: computed here, or read from $WARPFIBER_CPU_REFERENCE (written by
+def cpu_results():
+    """The CPU side of every case: computed here, or read from $WARPFIBER_CPU_REFERENCE (written by
     `python tests/test_gpu.py FILE.npz` on a machine with Warp's CPU compiler; the GPU kit has none)."""
     path = os.environ.get("WARPFIBER_CPU_REFERENCE")
     if path:
-        return dict(np.load(path))
-    return advance(dragged_bed("cpu"))
+        saved = np.load(path)
+        return {case: {k.split(":", 1)[1]: saved[k] for k in saved.files if k.startswith(case + ":")} for case in CASES}
+    return {case: advance(dragged_bed("cpu", case)) for case in CASES}
 
 
 @needs_cuda
-def test_cpu_and_cuda_agree_on_a_short_run():
+@pytest.mark.parametrize("case", CASES)
+def test_cpu_and_cuda_agree_on_a_short_run(case):
     """Same lists and contacts; positions and forces equal within round-off growth (float64
-    atomics on the GPU sum the node forces in another order, so bitwise equality is not expected)."""
-    cpu, gpu = cpu_result(), advance(dragged_bed("cuda"))
+    atomics on the GPU sum the node forces in another order, so bitwise equality is not expected).
+    "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
+    block that finishes the step last, as the nodes are) and 4 threads per grain."""
+    cpu, gpu = cpu_results()[case], advance(dragged_bed("cuda", case))
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name
     assert np.abs(cpu["grain_x"] - gpu["grain_x"]).max() < 1e-9
     assert np.abs(cpu["node_x"] - gpu["node_x"]).max() < 1e-9
+    assert np.abs(cpu["wall_y"] - gpu["wall_y"]).max() < 1e-9
     assert np.abs(cpu["grain_f"] - gpu["grain_f"]).max() < 1e-6 * np.abs(cpu["grain_f"]).max()
     assert (cpu["fc_seg"] >= 0).sum() > 0  # grains touch the fiber
     assert np.abs(cpu["seg_acc"] - gpu["seg_acc"]).max() < 1e-6 * np.abs(cpu["seg_acc"]).max()
@@ -80,4 +91,4 @@ def test_cpu_and_cuda_agree_on_a_short_run():
 
 
 if __name__ == "__main__":
-    np.savez(sys.argv[1], **advance(dragged_bed("cpu")))
+    np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
