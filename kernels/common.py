@@ -222,14 +222,16 @@ def group_sync(threads: int):
 LAST_TO_ARRIVE = """
 #if defined(__CUDA_ARCH__)
 __shared__ int last;
-__threadfence();  // this thread's stores and atomics are visible device-wide before the count below
 __syncthreads();
 if (threadIdx.x == 0) {
+    __threadfence();  // the block's stores and atomics (ordered before by the barrier) before the count
     last = atomicAdd(&arrivals.data[w], 1) == threads / (int)blockDim.x - 1;
-    if (last) arrivals.data[w] = 0;
+    if (last) {
+        arrivals.data[w] = 0;
+        __threadfence();  // then the other blocks' stores and atomics, for the whole block after the barrier
+    }
 }
 __syncthreads();
-if (last) __threadfence();
 return last;
 #else
 if (arrivals.data[w]++ < threads - 1) return 0;
