@@ -157,7 +157,7 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 
 def test_threads_per_grain_do_not_change_the_result():
-    """The GPU layout of the contact launch (CUDA_SLOT_THREADS threads per grain, each taking every
+    """The GPU layout of the step launch (CUDA_SLOT_THREADS threads per grain, each taking every
     CUDA_SLOT_THREADS-th list slot, one grain per thread) and one thread per slot (16 grains per
     thread) give bitwise the CPU layout's result (one thread per 16 grains, each grain's slots in
     turn): each pair's force is stored in the grain's list slot and every grain sums its slots in

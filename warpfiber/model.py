@@ -17,7 +17,7 @@ import warp as wp
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
-CUDA_SLOT_THREADS = 2  # threads per grain of the contact launch on a GPU (see Model)
+CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
