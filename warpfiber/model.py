@@ -95,8 +95,8 @@ class Model:
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
-        # one summing them: 2 on a GPU (H100, 10k grains, d4e6813: contacts 12.8 us with 2, 13.8 with
-        # 3, 17.4 with 4, 16.8 with 1, 19.3 with 8, 31.8 with 16), 1 on the CPU; a power of two, so
+        # one summing them: 2 on a GPU (H200, 10k grains, the one-launch step: 15.0 us a step with 2,
+        # 20.0 with 1, 21.0 with 4), 1 on the CPU; a power of two, so
         # that a grain's threads share a warp; every count gives bitwise the same result (pair
         # forces stored per slot, summed in slot order)
         if slot_threads is None:
