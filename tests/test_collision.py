@@ -162,10 +162,11 @@ def test_threads_per_grain_do_not_change_the_result():
     thread) give bitwise the CPU layout's result (one thread per 16 grains, each grain's slots in
     turn): each pair's force is stored in the grain's list slot and every grain sums its slots in
     slot order. A resting lattice bed with a fiber dragged through it, so grain-grain and
-    grain-fiber contacts (with history hand-over between segments) are all exercised. 0 or 17
-    threads are refused."""
+    grain-fiber contacts (with history hand-over between segments) are all exercised. 0, 3 or 17
+    threads are refused, and so is an odd chunk of steps."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
     from warpfiber.model import CUDA_SLOT_THREADS
+    from warpfiber.simulation import Simulation
 
     serial, gpu, per_slot = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1), dragged_lattice(MAX_NEIGHBOURS)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
@@ -194,3 +195,7 @@ def test_threads_per_grain_do_not_change_the_result():
             dragged_lattice(bad)
     with pytest.raises(ValueError, match="items_per_thread = 0"):
         dragged_lattice(1, 0)
+    with pytest.raises(ValueError, match="slot_threads = 3: must be one of 1, 2, 4, 8, 16"):
+        dragged_lattice(3)  # a grain's threads must share a warp
+    with pytest.raises(ValueError, match="chunk = 7: must be an even number"):
+        Simulation(serial.m._scenes, serial.m.physics, device="cpu", chunk=7)

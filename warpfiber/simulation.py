@@ -48,6 +48,9 @@ class Simulation:
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
                  chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None,
                  items_per_thread: int | None = None):
+        if chunk < 2 or chunk % 2:
+            raise ValueError(f"chunk = {chunk}: must be an even number of steps, at least 2 (a chunk leaves the "
+                             "grains' state in the buffer it found it in)")
         scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
         physics = [physics] * len(scenes) if isinstance(physics, Physics) else list(physics)
         self.device = resolve_device(device)
@@ -55,8 +58,6 @@ class Simulation:
             self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
-        if chunk < 2 or chunk % 2:
-            raise ValueError(f"chunk = {chunk}: must be even (a chunk leaves the grains' state in the buffer it found it in)")
         self.chunk = chunk
         self.step_count = 0
         self._graphs = {}  # captured chunk of steps, by the grains' buffer it starts from
