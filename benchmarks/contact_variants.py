@@ -1,6 +1,7 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
-kernels/step.py in one module with one part of the contacts switched off (the fiber contacts, the
-fiber's passive forces, the walls, the grain pairs, or all), imported as its own Warp module; on
+kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's passive
+forces, the walls, the grain pairs, or all of them; the grains' update, the last block's nodes
+and wall, or the arrival count that finds that block), imported as its own Warp module; on
 the 10k-grain bench bed, dragged a little with the shipped kernels, each variant's launch is timed
 alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench --profile`), also at
 other block sizes ("base:256") and thread counts. It writes the variants into the installed
@@ -21,13 +22,21 @@ from warpfiber.simulation import Simulation
 
 DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
 STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
-# the lines that start each part of the contacts, and how each is switched off
-FIBER = "if g == slot_threads - 1:\n        wall_fiber_f[w, i, 1] = fiber_contacts("
-PASSIVE = "if g == 0:\n                fiber_passive("
-WALLS = "if g == 0:\n        wall_fiber_f[w, i, 0] = wall_contacts("
-PAIRS = "count = nbr_count[w, i]"
-OFF = {FIBER: ("if g == ", "if g == -100 + 0 * "), PASSIVE: ("if g == ", "if g == -100 + 0 * "),
-       WALLS: ("if g == ", "if g == -100 + 0 * "), PAIRS: ("nbr_count[w, i]", "0 * nbr_count[w, i]")}
+
+
+def part(line, old="if g == ", new="if g == -100 + 0 * "):
+    """A part of the step: the line that starts it, and the text in it that switches it off."""
+    return line, old, new
+
+
+ARRIVAL = "if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:"
+FIBER = part("if g == slot_threads - 1:\n        wall_fiber_f[w, i, 1] = fiber_contacts(")
+PASSIVE = part("if g == 0:\n                fiber_passive(")
+WALLS = part("if g == 0:\n        wall_fiber_f[w, i, 0] = wall_contacts(")
+PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
+ADVANCE = part("if g == slot_threads - 1:\n            advance_grain(")  # the grains' sum and update
+NODES = part(ARRIVAL, "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)
+BARRIER = part(ARRIVAL, ARRIVAL, "if n_blocks < 0:")  # the arrival count too (block barriers, fences, atomic)
 VARIANTS = {
     "base": [],
     "no_fiber": [FIBER],
@@ -37,6 +46,10 @@ VARIANTS = {
     "pairs_only": [FIBER, PASSIVE, WALLS],
     "fiber_only": [PASSIVE, WALLS, PAIRS],
     "empty": [FIBER, PASSIVE, WALLS, PAIRS],
+    "no_advance": [ADVANCE],
+    "no_nodes": [NODES],
+    "no_barrier": [BARRIER],
+    "bare": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
 }
 
 
@@ -46,9 +59,9 @@ def write_variants() -> None:
         "from .contact import grain_contacts\n", "")
     for name, parts in VARIANTS.items():
         text = src
-        for part in parts:
-            assert text.count(part) == 1, f"contact.py changed: {part!r} not found once"
-            text = text.replace(part, part.replace(*OFF[part]))
+        for line, old, new in parts:
+            assert text.count(line) == 1, f"contact.py or step.py changed: {line!r} not found once"
+            text = text.replace(line, line.replace(old, new))
         (pathlib.Path(base.__file__).parent / f"step_v_{name}.py").write_text(text)
 
 
