@@ -1,7 +1,9 @@
-"""Shared types and device functions: per-world parameters, periodic geometry, the contact law.
+"""Shared types and device functions: per-world parameters, periodic geometry, the contact law,
+and the few lines of thread cooperation the one-launch step needs.
 
 Nothing here is a kernel, so this module is never compiled on its own: its functions are
-inlined into the stage modules (collision, contact, fiber, integrate) that use them.
+compiled into the two modules with kernels (collision, step) through the stage modules
+(contact, fiber, integrate) that use them.
 Units are the dimensionless ones of SPEC §1 (length d, mass m, time sqrt(d/g)).
 """
 
