@@ -217,7 +217,8 @@ __syncwarp(((1u << threads) - 1u) << ((threadIdx.x & 31u) & ~(unsigned)(threads 
 @wp.func_native(GROUP_SYNC)
 def group_sync(threads: int):
     """Wait for the other threads of this thread's group of `threads` consecutive threads (a
-    power of two up to 32, groups aligned to it): their global stores are visible after it."""
+    power of two up to 16, groups aligned to it, so within one warp): their global stores are
+    visible after it."""
     ...
 
 
