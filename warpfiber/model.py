@@ -96,9 +96,9 @@ class Model:
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
         # one summing them: 2 on a GPU (H200, 10k grains, the one-launch step: 15.0 us a step with 2,
-        # 20.0 with 1, 21.0 with 4), 1 on the CPU; a power of two, so
-        # that a grain's threads share a warp; every count gives bitwise the same result (pair
-        # forces stored per slot, summed in slot order)
+        # 20.0 with 1, 21.0 with 4), 1 on the CPU; a power of two, so that a grain's threads share a
+        # warp; every count gives bitwise the same result (pair forces stored per slot, summed in
+        # slot order)
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if slot_threads not in SLOT_THREADS:
