@@ -23,13 +23,15 @@ def test_kernels_compile_for_cuda(tmp_path):
     CUDA form (warp and block barriers, memory fences), not to the CPU's."""
     from warpfiber.kernels import collision, step
 
+    ptx = {}
     for module in (collision, step):
         out = tmp_path / module.__name__.rsplit(".", 1)[-1]
         wp.compile_aot_module(module, arch=90, module_dir=str(out), use_ptx=True)
-        ptx = list(out.glob("*.sm90.ptx"))
-        assert len(ptx) == 1 and ".entry" in ptx[0].read_text(errors="replace"), module.__name__
-    text = ptx[0].read_text(errors="replace")
-    assert all(op in text for op in ("bar.warp.sync", "bar.sync", "membar.gl", "atom.global.add.u32"))
+        files = list(out.glob("*.sm90.ptx"))
+        assert len(files) == 1, module.__name__
+        ptx[module] = files[0].read_text(errors="replace")
+        assert ".entry" in ptx[module], module.__name__
+    assert all(op in ptx[step] for op in ("bar.warp.sync", "bar.sync", "membar.gl", "atom.global.add.u32"))
 
 
 # the agreement cases: config overrides, and the threads per grain on CUDA (None: the default)
