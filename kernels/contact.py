@@ -1,11 +1,12 @@
 """Contact geometry and contact law: grain-grain, grain-wall, grain-fiber and fiber-fiber.
 
 Functions only (`step.step` calls them): every contact of the step is evaluated from the
-positions and velocities at its start, which no thread of the step writes. Each grain's forces are written by that grain's threads
-alone (no atomics on grains): the force of each listed pair on grain i in i's own list slot (both
-grains of a pair evaluate it, each with its copy of the tangential history; the law is written so
-that the two copies and the two forces are exactly opposite), the wall and the fiber contacts in
-two more slots; the integrator sums them in a fixed order. Reactions on fiber nodes and on the top
+positions and velocities at its start, which no thread of the step writes. Each grain's forces
+are written by that grain's threads alone (no atomics on grains): the force of each listed pair
+on grain i in i's own list slot (both grains of a pair evaluate it, each with its copy of the
+tangential history; the law is written so that the two copies and the two forces are exactly
+opposite), the wall and the fiber contacts in two more slots; the integrator sums them in a
+fixed order. Reactions on fiber nodes and on the top
 wall are scattered with atomics; the force from grains on each segment is also summed into a
 per-step accumulator (drag, lift) that the driver averages over an output interval.
 """

@@ -2,8 +2,9 @@
 
 Grains: v += (F + m g) / m dt, omega += tau / I dt, x += v dt, x wrapped into [0, L_x), with F and
 tau the sums of the contact forces that `contact.grain_contacts` left in the grain's slots.
-Fiber nodes: free nodes likewise (no rotation DOF), plus an optional external load; kinematic nodes (the driven middle node, or
-every node of a rigid fiber or disk) move at the prescribed drive velocity.
+Fiber nodes: free nodes likewise (no rotation DOF), plus an optional external load; kinematic
+nodes (the driven middle node, or every node of a rigid fiber or disk) move at the prescribed
+drive velocity.
 Top wall: M a = (force from grains) - P_top L_x, y only.
 Optional Cundall local damping (preparation only): each force component is reduced by
 alpha |F| sign(v). Each body's update also flags a neighbour-list rebuild once it has moved more
