@@ -1,7 +1,7 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
 kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's passive
 forces, the walls, the grain pairs, or all of them; the grains' update, the last block's nodes
-and wall, or the arrival count that finds that block), imported as its own Warp module; on
+and wall, or the arrival count that finds that block; or every item, leaving the launch alone), imported as its own Warp module; on
 the 10k-grain bench bed, dragged a little with the shipped kernels, each variant's launch is timed
 alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench --profile`), also at
 other block sizes ("base:256") and thread counts. It writes the variants into the installed
@@ -37,6 +37,7 @@ PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]"
 ADVANCE = part("if g == slot_threads - 1:\n            advance_grain(")  # the grains' sum and update
 NODES = part(ARRIVAL, "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)
 BARRIER = part(ARRIVAL, ARRIVAL, "if n_blocks < 0:")  # the arrival count too (block barriers, fences, atomic)
+ITEMS = part("for i in range(block * items_per_thread,", "range(block", "range(n_grains + n_fiber_items + 0 * block")
 VARIANTS = {
     "base": [],
     "no_fiber": [FIBER],
@@ -50,6 +51,8 @@ VARIANTS = {
     "no_nodes": [NODES],
     "no_barrier": [BARRIER],
     "bare": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
+    "bare_barrier": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
+    "null": [ITEMS, BARRIER],  # threads that do nothing: the launch alone
 }
 
 

@@ -16,7 +16,6 @@ import warp as wp
 from .common import (
     HALF,
     MAX_FIBER_CONTACTS,
-    MAX_SEGMENTS,
     OVERFLOW_FIBER_CONTACTS,
     ONE,
     TWO,
@@ -199,13 +198,12 @@ def fiber_contacts(
     nc = seg_count[w, i]
     if nc > 0:
         active = int(0)
-        for k in range(MAX_SEGMENTS):
-            if k < nc:
-                s = seg_cand[w, i, k]
-                gap = segment_gap(prm, xi, ri, node_x[w, s], node_x[w, s + 1])
-                if gap[1] > ZERO:
-                    if fiber_owns(node_x, w, s, n_seg, gap[0], xi, prm.box_length):
-                        active = active | (1 << k)
+        for k in range(nc):  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
+            s = seg_cand[w, i, k]
+            gap = segment_gap(prm, xi, ri, node_x[w, s], node_x[w, s + 1])
+            if gap[1] > ZERO:
+                if fiber_owns(node_x, w, s, n_seg, gap[0], xi, prm.box_length):
+                    active = active | (1 << k)
         old_seg = vec4i()
         old_h = vec4d()
         for q in range(MAX_FIBER_CONTACTS):
@@ -231,9 +229,10 @@ def fiber_contacts(
                             if still == 0:
                                 slot = q
                 hist = ZERO
-                if slot >= 0:
-                    hist = old_h[slot]
-                    claimed = claimed | (1 << slot)
+                for q in range(MAX_FIBER_CONTACTS):  # old_h[slot] with a constant index: kept in registers
+                    if q == slot:
+                        hist = old_h[q]
+                        claimed = claimed | (1 << q)
                 x0 = node_x[w, s]
                 x1 = node_x[w, s + 1]
                 v0 = node_v[w, s]

@@ -77,19 +77,19 @@ def step(
     (thread g = 0). One item per thread on a GPU, where the step is bound by the latency of the
     longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`)."""
     w, block, g = wp.tid()
-    prm = params[w]
+    # params[w] at each call, not one copy held through the launch: on CUDA its fields spilled
     for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
         if i >= n_grains:
             if g == 0:
-                fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
+                fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
             continue
         count = nbr_count[w, i]
-        grain_contacts(prm, grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x, grain_v,
+        grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x, grain_v,
                        grain_w, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist, wall_hist,
                        fc_seg, fc_hist, pair_f, wall_fiber_f, node_f, wall_f, floor_acc, seg_acc, overflow, w, i, g)
         group_sync(slot_threads)
         if g == slot_threads - 1:
-            advance_grain(prm, grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, count,
+            advance_grain(params[w], grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, count,
                           pair_f, wall_fiber_f, grain_x_next, grain_v_next, grain_w_next, grain_f, rebuild, overflow,
                           w, i)
     if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:
@@ -97,8 +97,8 @@ def step(
         k = lane[0]
         while k <= n_nodes:  # the nodes, then the wall
             if k < n_nodes:
-                advance_node(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x, node_v,
-                             node_f, rebuild, overflow, w, k)
+                advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
+                             node_v, node_f, rebuild, overflow, w, k)
             else:
-                advance_wall(prm, wall_y, wall_v, wall_f, w)
+                advance_wall(params[w], wall_y, wall_v, wall_f, w)
             k += lane[1]
