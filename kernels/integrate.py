@@ -102,10 +102,10 @@ def advance_node(
 ):
     """Fiber node k one step on under the force summed in node_f (then cleared) and its external
     load, or at the drive velocity if it is kinematic."""
-    v = drive_v[w]
-    if node_kinematic[w, k] == 0:
-        m_inv = node_inv_mass[w, k]
-        v = kick(node_v[w, k], node_f[w, k] + node_f_ext[w, k] + prm.gravity / m_inv, m_inv, prm)
+    m_inv = node_inv_mass[w, k]  # loaded whatever the node: a load inside the branch would wait for node_kinematic
+    v = kick(node_v[w, k], node_f[w, k] + node_f_ext[w, k] + prm.gravity / m_inv, m_inv, prm)
+    if node_kinematic[w, k] != 0:
+        v = drive_v[w]
     x = node_x[w, k] + v * prm.dt
     node_x[w, k] = x
     node_v[w, k] = v
@@ -118,9 +118,10 @@ def advance_wall(prm: Params, wall_y: wp.array(dtype=wp.float64), wall_v: wp.arr
                  wall_f: wp.array(dtype=wp.float64), w: int):
     """The top wall one step on under the grains' force summed in wall_f (then cleared) and the
     pressure load P_top L_x (only under a top pressure)."""
+    fw = wall_f[w] - prm.top_pressure * prm.box_length  # loaded before the test, as in advance_node
+    vw = wall_v[w] + damped(fw, wall_v[w], prm.local_damping) * (prm.dt / prm.wall_mass)
+    y = wall_y[w] + vw * prm.dt
     if prm.top_pressure > ZERO:
-        fw = wall_f[w] - prm.top_pressure * prm.box_length
-        vw = wall_v[w] + damped(fw, wall_v[w], prm.local_damping) * (prm.dt / prm.wall_mass)
         wall_v[w] = vw
-        wall_y[w] = wall_y[w] + vw * prm.dt
+        wall_y[w] = y
     wall_f[w] = ZERO
