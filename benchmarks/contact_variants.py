@@ -30,9 +30,9 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
 
 
 ARRIVAL = "if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:"
-FIBER = part("if g == slot_threads - 1:\n        wall_fiber_f[w, i, 1] = fiber_contacts(")
+FIBER = part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")
 PASSIVE = part("if g == 0:\n                fiber_passive(")
-WALLS = part("if g == 0:\n        wall_fiber_f[w, i, 0] = wall_contacts(")
+WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n            advance_grain(")  # the grains' sum and update
 NODES = part(ARRIVAL, "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)

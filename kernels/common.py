@@ -207,18 +207,36 @@ def scatter_to_segment(
 
 # ---- thread cooperation within one launch (CUDA code in the snippets; the CPU runs a launch's
 # threads one after the other in index order, which is what the CPU branches rely on) ----------
-GROUP_SYNC = """
+GROUP_SUM = """
 #if defined(__CUDA_ARCH__)
-__syncwarp(((1u << threads) - 1u) << ((threadIdx.x & 31u) & ~(unsigned)(threads - 1)));
+unsigned mask = ((1u << threads) - 1u) << ((threadIdx.x & 31u) & ~(unsigned)(threads - 1));
+for (int o = threads >> 1; o > 0; o >>= 1)
+    for (int c = 0; c < 3; ++c)
+        f[c] = f[c] + __shfl_xor_sync(mask, f[c], o);
+return f;
+#else
+*wp::address(lanes, w, g, i) = f;
+if (g < threads - 1) return f;
+wp::vec_t<3, wp::float64> s[16];
+for (int l = 0; l < threads; ++l) s[l] = *wp::address(lanes, w, l, i);
+for (int o = threads >> 1; o > 0; o >>= 1) {
+    wp::vec_t<3, wp::float64> t[16];
+    for (int l = 0; l < threads; ++l) t[l] = wp::add(s[l], s[l ^ o]);
+    for (int l = 0; l < threads; ++l) s[l] = t[l];
+}
+return s[threads - 1];
 #endif
 """
 
 
-@wp.func_native(GROUP_SYNC)
-def group_sync(threads: int):
-    """Wait for the other threads of this thread's group of `threads` consecutive threads (a
-    power of two up to 16, groups aligned to it, so within one warp): their global stores are
-    visible after it."""
+@wp.func_native(GROUP_SUM)
+def group_sum(f: wp.vec3d, lanes: wp.array3d(dtype=wp.vec3d), w: int, i: int, g: int, threads: int) -> wp.vec3d:
+    """The sum of f over grain i's `threads` threads (a power of two up to 16, consecutive and
+    aligned to it, so within one warp), as a butterfly: at offsets threads/2, ..., 1 each thread
+    adds the value of the thread whose index differs in that bit. In the last thread of the group
+    (on CUDA in every one); every thread of the group calls it. On CUDA by warp shuffles; on the
+    CPU, which runs the group's threads one after the other in index order, through
+    lanes[w, g, i], the last thread doing the same additions in the same order."""
     ...
 
 

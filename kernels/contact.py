@@ -2,13 +2,12 @@
 
 Functions only (`step.step` calls them): every contact of the step is evaluated from the
 positions and velocities at its start, which no thread of the step writes. Each grain's forces
-are written by that grain's threads alone (no atomics on grains): the force of each listed pair
-on grain i in i's own list slot (both grains of a pair evaluate it, each with its copy of the
-tangential history; the law is written so that the two copies and the two forces are exactly
-opposite), the wall and the fiber contacts in two more slots; the integrator sums them in a
-fixed order. Reactions on fiber nodes and on the top
-wall are scattered with atomics; the force from grains on each segment is also summed into a
-per-step accumulator (drag, lift) that the driver averages over an output interval.
+are summed by that grain's threads alone (no atomics on grains), in a fixed order (see
+`grain_contacts`). Both grains of a pair evaluate it, each with its copy of the tangential
+history; the law is written so that the two copies and the two forces are exactly opposite.
+Reactions on fiber nodes and on the top wall are scattered with atomics; the force from grains
+on each segment is also summed into a per-step accumulator (drag, lift) that the driver averages
+over an output interval.
 """
 
 import warp as wp
@@ -108,11 +107,10 @@ def grain_pair(prm: Params, p: Partner, xi: wp.vec2d, vi: wp.vec2d, wi: wp.float
 
 
 @wp.func
-def store_pair(pair_f: wp.array3d(dtype=wp.vec3d), nbr_hist: wp.array3d(dtype=wp.float64), w: int, i: int, k: int,
-               f: wp.vec4d):
-    """Slot k's force and torque on grain i (pair_f[w, k, i]) and its new tangential history."""
-    pair_f[w, k, i] = wp.vec3d(f[0], f[1], f[2])
+def slot_force(nbr_hist: wp.array3d(dtype=wp.float64), w: int, i: int, k: int, f: wp.vec4d):
+    """Store list slot k's new tangential history; return its force and torque on grain i."""
     nbr_hist[w, i, k] = f[3]
+    return wp.vec3d(f[0], f[1], f[2])
 
 
 @wp.func
@@ -298,8 +296,6 @@ def grain_contacts(
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
-    pair_f: wp.array3d(dtype=wp.vec3d),
-    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
     node_f: wp.array2d(dtype=wp.vec2d),
     wall_f: wp.array(dtype=wp.float64),
     floor_acc: wp.array2d(dtype=wp.float64),
@@ -309,19 +305,27 @@ def grain_contacts(
     i: int,
     g: int,
 ):
-    """Thread g of grain i's slot_threads threads: its `count` list slots k = g, g + slot_threads,
-    ... (pair_f[w, k, i]); thread 0 also the walls (wall_fiber_f[w, i, 0]), the last thread the
-    fiber contacts (wall_fiber_f[w, i, 1])."""
+    """Thread g's part of grain i's contact force and torque (F_x, F_y, torque), to be summed over
+    its slot_threads threads (`common.group_sum`): the list slots k = g, g + slot_threads, ... in
+    slot order, on thread 0 then the walls, on the last thread the fiber contacts added to them.
+    One thread (the CPU) sums the even and the odd slots apart, so that it adds in the order of
+    two threads: (even slots + walls) + (odd slots + fiber), bitwise the GPU's result."""
     xi = grain_x[w, i]
     vi = grain_v[w, i]
     wi = grain_w[w, i]
     ri = grain_radius[w, i]
     mi_inv = grain_inv_mass[w, i]
+    f0 = wp.vec3d(ZERO, ZERO, ZERO)  # this thread's slots (one thread: the even ones), then the walls
+    f1 = wp.vec3d(ZERO, ZERO, ZERO)  # one thread: the odd slots; the last thread: the fiber
     if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
         for k in range(count):
-            f = grain_pair(prm, load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist,
-                                             w, i, k, nbr[w, i, k]), xi, vi, wi, ri, mi_inv)
-            store_pair(pair_f, nbr_hist, w, i, k, f)
+            pair = slot_force(nbr_hist, w, i, k, grain_pair(prm, load_partner(
+                grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, i, k]),
+                xi, vi, wi, ri, mi_inv))
+            if k % 2 == 0:
+                f0 += pair
+            else:
+                f1 += pair
     else:
         k = g
         ahead = Partner()
@@ -334,12 +338,11 @@ def grain_contacts(
             if k_next < count:
                 ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i,
                                      k_next, nbr[w, i, k_next])
-            store_pair(pair_f, nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
+            f0 += slot_force(nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
             k = k_next
     if g == 0:
-        wall_fiber_f[w, i, 0] = wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc,
-                                              w, i, xi, vi, wi, ri)
+        f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)
     if g == slot_threads - 1:
-        wall_fiber_f[w, i, 1] = fiber_contacts(prm, mi_inv, node_inv_mass, n_nodes - 1, node_x, node_v,
-                                               seg_cand, seg_count, fc_seg, fc_hist, node_f, seg_acc, overflow,
-                                               w, i, xi, vi, wi, ri)
+        f1 += fiber_contacts(prm, mi_inv, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, seg_count, fc_seg,
+                             fc_hist, node_f, seg_acc, overflow, w, i, xi, vi, wi, ri)
+    return f0 + f1

@@ -1,7 +1,7 @@
 """Integrator: symplectic Euler (leapfrog) with the pseudo-2D constraints and the drive.
 
 Grains: v += (F + m g) / m dt, omega += tau / I dt, x += v dt, x wrapped into [0, L_x), with F and
-tau the sums of the contact forces that `contact.grain_contacts` left in the grain's slots.
+tau the sums of the contact forces of `contact.grain_contacts`.
 Fiber nodes: free nodes likewise (no rotation DOF), plus an optional external load; kinematic
 nodes (the driven middle node, or every node of a rigid fiber or disk) move at the prescribed
 drive velocity.
@@ -52,9 +52,7 @@ def advance_grain(
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
     grain_x_build: wp.array2d(dtype=wp.vec2d),
-    count: int,
-    pair_f: wp.array3d(dtype=wp.vec3d),
-    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
+    ft: wp.vec3d,
     grain_x_next: wp.array2d(dtype=wp.vec2d),
     grain_v_next: wp.array2d(dtype=wp.vec2d),
     grain_w_next: wp.array2d(dtype=wp.float64),
@@ -64,12 +62,9 @@ def advance_grain(
     w: int,
     i: int,
 ):
-    """Grain i one step on: its contact force (kept in grain_f) is the sum of its wall and fiber
-    slots, then its `count` list slots in slot order; the new state goes to the *_next arrays."""
+    """Grain i one step on under its contact force and torque ft (the force kept in grain_f); the
+    new state goes to the *_next arrays."""
     dt = prm.dt
-    ft = wall_fiber_f[w, i, 0] + wall_fiber_f[w, i, 1]
-    for k in range(count):
-        ft += pair_f[w, k, i]
     f = wp.vec2d(ft[0], ft[1])
     grain_f[w, i] = f
     m_inv = grain_inv_mass[w, i]

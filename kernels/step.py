@@ -2,16 +2,17 @@
 integrator (YADE's engine list from the contacts on).
 
 Each grain's threads evaluate its contacts (`contact.grain_contacts`) from the state at the start
-of the step, which is double-buffered: the last of them, once the others' slots are stored, sums
-them and writes the grain's new state into the other buffer (`integrate.advance_grain`), so no
-thread writes what another reads. The fiber's passive forces run on extra threads. The forces on
-fiber nodes and on the top wall are sums of many threads' atomics: the block that finishes a
-world's part of the launch last advances them (`integrate.advance_node`, `advance_wall`).
+of the step, which is double-buffered; their parts are summed across them (`common.group_sum`)
+and the last of them writes the grain's new state into the other buffer
+(`integrate.advance_grain`), so no thread writes what another reads. The fiber's passive forces
+run on extra threads. The forces on fiber nodes and on the top wall are sums of many threads'
+atomics: the block that finishes a world's part of the launch last advances them
+(`integrate.advance_node`, `advance_wall`).
 """
 
 import warp as wp
 
-from .common import Params, block_thread, group_sync, last_to_arrive
+from .common import Params, block_thread, group_sum, last_to_arrive
 from .contact import grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_node, advance_wall
@@ -61,13 +62,12 @@ def step(
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     arrivals: wp.array(dtype=wp.int32),
-    # Data out (the grains' next state, their contact forces, the step's scratch slots):
+    # Data out (the grains' next state, their contact forces, the CPU's scratch for `group_sum`):
     grain_x_next: wp.array2d(dtype=wp.vec2d),
     grain_v_next: wp.array2d(dtype=wp.vec2d),
     grain_w_next: wp.array2d(dtype=wp.float64),
     grain_f: wp.array2d(dtype=wp.vec2d),
-    pair_f: wp.array3d(dtype=wp.vec3d),
-    wall_fiber_f: wp.array3d(dtype=wp.vec3d),
+    lane_f: wp.array3d(dtype=wp.vec3d),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
@@ -84,14 +84,14 @@ def step(
                 fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
             continue
         count = nbr_count[w, i]
-        grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x, grain_v,
-                       grain_w, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist, wall_hist,
-                       fc_seg, fc_hist, pair_f, wall_fiber_f, node_f, wall_f, floor_acc, seg_acc, overflow, w, i, g)
-        group_sync(slot_threads)
+        part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x,
+                              grain_v, grain_w, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count,
+                              nbr_hist, wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow,
+                              w, i, g)
+        f = group_sum(part, lane_f, w, i, g, slot_threads)
         if g == slot_threads - 1:
-            advance_grain(params[w], grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, count,
-                          pair_f, wall_fiber_f, grain_x_next, grain_v_next, grain_w_next, grain_f, rebuild, overflow,
-                          w, i)
+            advance_grain(params[w], grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, f,
+                          grain_x_next, grain_v_next, grain_w_next, grain_f, rebuild, overflow, w, i)
     if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:
         lane = block_thread()
         k = lane[0]

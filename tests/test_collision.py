@@ -157,39 +157,47 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 
 def test_threads_per_grain_do_not_change_the_result():
-    """The GPU layout of the step launch (CUDA_SLOT_THREADS threads per grain, each taking every
-    CUDA_SLOT_THREADS-th list slot, one grain per thread) and one thread per slot (16 grains per
-    thread) give bitwise the CPU layout's result (one thread per 16 grains, each grain's slots in
-    turn): each pair's force is stored in the grain's list slot and every grain sums its slots in
-    slot order. A resting lattice bed with a fiber dragged through it, so grain-grain and
-    grain-fiber contacts (with history hand-over between segments) are all exercised. 0, 3 or 17
-    threads are refused, and so is an odd chunk of steps."""
+    """The GPU layout of the step launch (CUDA_SLOT_THREADS = 2 threads per grain, each taking
+    every other list slot, one grain per thread) gives bitwise the CPU layout's result (one thread
+    per 16 grains, each grain's slots in turn): the one thread adds the even and the odd slots
+    apart, in the two threads' order. 16 threads (one slot each) add the same forces in another
+    order: equal up to round-off after 100 steps (1e-12 d, 1e-10 sqrt(g d); a slot lost or counted
+    twice would move a grain by ~1e-4 d in that time). A resting lattice bed with a fiber dragged
+    through it, so grain-grain and grain-fiber contacts (with history hand-over between segments)
+    are all exercised; both grains of a pair keep equal tangential histories. 0, 3 or 17 threads
+    are refused, and so is an odd chunk of steps."""
     from warpfiber.kernels.common import MAX_NEIGHBOURS
     from warpfiber.model import CUDA_SLOT_THREADS
     from warpfiber.simulation import Simulation
 
-    serial, gpu, per_slot = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1), dragged_lattice(MAX_NEIGHBOURS)
+    serial, gpu = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
+    assert CUDA_SLOT_THREADS == 2
     touching = 0
     for _ in range(4):
-        for sim in (serial, gpu, per_slot):
+        for sim in (serial, gpu):
             sim.step(500)
         touching += (serial.state()["fc_seg"] >= 0).sum()
     state = serial.state()
     assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
-    # both grains of a pair evaluate it: equal histories and exactly opposite forces (Newton's third law)
+    # both grains of a pair evaluate it, each with its copy of the history: the copies stay equal
     nbr, cnt, hist = state["nbr"][0], state["nbr_count"][0], state["nbr_hist"][0]
-    pair_f = serial.d.pair_f.numpy()[0]  # [k, i]
     slot = {(i, int(nbr[i, k])): k for i in range(len(cnt)) for k in range(cnt[i])}
     sliding = 0
     for (i, j), k in slot.items():
-        q = slot[j, i]
-        assert hist[i, k] == hist[j, q] and np.array_equal(pair_f[k, i, :2], -pair_f[q, j, :2]), (i, j)
+        assert hist[i, k] == hist[j, slot[j, i]], (i, j)
         sliding += hist[i, k] != 0.0
     assert sliding > 100
-    for other in (gpu, per_slot):
-        for k, v in state.items():
-            assert np.array_equal(v, other.state()[k]), (other.m.slot_threads, k)
+    for k, v in state.items():
+        assert np.array_equal(v, gpu.state()[k]), k
+    one, wide = dragged_lattice(None), dragged_lattice(MAX_NEIGHBOURS)
+    for sim in (one, wide):
+        sim.step(100)
+    a, b = one.state(), wide.state()
+    for k in ("nbr", "nbr_count", "fc_seg", "step_count"):
+        assert np.array_equal(a[k], b[k]), k
+    assert np.abs(a["grain_x"] - b["grain_x"]).max() < 1e-12 and np.abs(a["grain_v"] - b["grain_v"]).max() < 1e-10
+    assert not np.array_equal(a["grain_v"], b["grain_v"])  # another order of the same additions
     for bad in (0, MAX_NEIGHBOURS + 1):
         with pytest.raises(ValueError, match=f"slot_threads = {bad}"):
             dragged_lattice(bad)

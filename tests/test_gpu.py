@@ -20,7 +20,7 @@ needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA devi
 def test_kernels_compile_for_cuda(tmp_path):
     """Every kernel module builds for sm_90 (H100/H200), so CUDA-only compile errors show up on a
     CPU-only machine before any GPU time is spent; the step's thread cooperation compiles to its
-    CUDA form (warp and block barriers, memory fences), not to the CPU's."""
+    CUDA form (warp shuffles, block barriers, memory fences), not to the CPU's."""
     from warpfiber.kernels import collision, step
 
     ptx = {}
@@ -31,7 +31,7 @@ def test_kernels_compile_for_cuda(tmp_path):
         assert len(files) == 1, module.__name__
         ptx[module] = files[0].read_text(errors="replace")
         assert ".entry" in ptx[module], module.__name__
-    assert all(op in ptx[step] for op in ("bar.warp.sync", "bar.sync", "membar.gl", "atom.global.add.u32"))
+    assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "membar.gl", "atom.global.add.u32"))
 
 
 # the agreement cases: config overrides, and the threads per grain on CUDA (None: the default)

@@ -54,7 +54,7 @@ class Pipeline:
                      ng, nn, fiber_items, blocks, st, per, *now, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v,
                      d.nbr, d.nbr_count, d.seg_cand, d.seg_count, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v,
                      d.wall_f, d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc,
-                     d.arrivals, *nxt, d.grain_f, d.pair_f, d.wall_fiber_f, d.rebuild, d.overflow]),
+                     d.arrivals, *nxt, d.grain_f, d.lane_f, d.rebuild, d.overflow]),
             ]
 
         buf = d.grain_buffers

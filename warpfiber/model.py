@@ -97,8 +97,8 @@ class Model:
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
         # one summing them: 2 on a GPU (H200, 10k grains, the one-launch step: 15.0 us a step with 2,
         # 20.0 with 1, 21.0 with 4), 1 on the CPU; a power of two, so that a grain's threads share a
-        # warp; every count gives bitwise the same result (pair forces stored per slot, summed in
-        # slot order)
+        # warp; 1 and 2 give bitwise the same result (`contact.grain_contacts`), more threads the
+        # same up to round-off
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if slot_threads not in SLOT_THREADS:
@@ -234,11 +234,9 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # rewritten every step: (F_x, F_y, torque) on grain i from the pair of list slot k at [w, k, i]
-        # (slot-major: the threads that sum them, one per grain, read adjacent grains' slots at nearby
-        # addresses), and from the walls [w, i, 0] and the fiber [w, i, 1]
-        self.pair_f = zeros((nw, MAX_NEIGHBOURS, ng), wp.vec3d)
-        self.wall_fiber_f = zeros((nw, ng, 2), wp.vec3d)
+        # the CPU's scratch of `common.group_sum` (CUDA sums by warp shuffles): thread g's part of grain
+        # i's contact force and torque at [w, g, i]
+        self.lane_f = zeros((nw, m.slot_threads, ng), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)
