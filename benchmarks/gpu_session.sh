@@ -5,8 +5,8 @@
 #   time is short): agree: the CPU/CUDA agreement test; bench: 10k grains with per-kernel device
 #   times; tune: 10k grains with the wheels of other versions in .whl/ab/NAME/ (e.g. `pip wheel
 #   --no-deps DIR -w .whl/ab/NAME` of a worktree; in name order, each alternated with this one),
-#   with 1, 4 and 8 threads per grain's contact slots (default 2), and with 128, 256 and 32 CUDA
-#   threads per block (default 64; each block size compiles the modules anew); more: 40k grains,
+#   with 1, 4 and 8 threads per grain's contact slots (default 2), and with 64, 128 and 32 CUDA
+#   threads per block (default 256; each block size compiles the modules anew); more: 40k grains,
 #   4 and 16 worlds of 10k grains in one batch.
 # variants: the step launch with one part switched off at a time, timed alone
 #   (benchmarks/contact_variants.py: variants.jsonl).
@@ -68,7 +68,7 @@ case $part in checks|tune)
     bench "10k grains, this version again" --profile
   done
   for s in 1 4 8; do bench "10k grains, $s slot threads" --slot-threads $s --profile; done
-  for b in 128 256 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
+  for b in 64 128 32; do bench "10k grains, block_dim $b" --block-dim $b --profile; done
 esac
 case $part in checks|more)
   bench "40k grains" --grains 40000 --profile

@@ -169,7 +169,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--slot-threads", type=int,
                    help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default 2 on CUDA, 1 on the CPU)")
-    b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 64)")
+    b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 256)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
     return p

@@ -16,7 +16,7 @@ import warp as wp
 
 from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
-BLOCK_DIM = 64  # CUDA threads per block of the engine's launches (see Model)
+BLOCK_DIM = 256  # CUDA threads per block of the engine's launches (see Model)
 CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
@@ -95,10 +95,10 @@ class Model:
         self.n_seg = s0.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
-        # one summing them: 2 on a GPU (H200, 10k grains, the one-launch step: 15.0 us a step with 2,
-        # 20.0 with 1, 21.0 with 4), 1 on the CPU; a power of two, so that a grain's threads share a
-        # warp; 1 and 2 give bitwise the same result (`contact.grain_contacts`), more threads the
-        # same up to round-off
+        # one advancing the grain: 2 on a GPU (H100, 10k grains, 64 threads a block: 12.9 us a step
+        # with 2, 17.8 with 1, 17.6 with 4), 1 on the CPU; a power of two, so that a grain's threads
+        # share a warp; 1 and 2 give bitwise the same result (`contact.grain_contacts`), more threads
+        # the same up to round-off
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if slot_threads not in SLOT_THREADS:
@@ -113,9 +113,9 @@ class Model:
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
-        # CUDA threads per block of every launch: 64 by default, so that a launch of one thread per
-        # grain (10k) spreads over all SMs of an H100 (132) instead of 40 blocks of Warp's default 256;
-        # None (Warp's default) on the CPU, where it means nothing
+        # CUDA threads per block of every launch: 256 by default (H100, 10k grains: 12.0-12.1 us a
+        # step against 12.7 with 128 and 12.9 with 64; the same at 40k grains and 16 worlds); None
+        # (Warp's default) on the CPU, where it means nothing
         if block_dim is None and cuda:
             block_dim = BLOCK_DIM
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= 1024):
