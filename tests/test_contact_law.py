@@ -32,6 +32,28 @@ def test_two_grain_restitution(zeta):
         assert e > math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
 
 
+@pytest.mark.parametrize("seam", [False, True])
+def test_pair_forces_exactly_opposite(seam):
+    """Both grains of a pair evaluate it, each with its own copy of the tangential history: the two
+    forces are exactly opposite (Newton's third law to the last bit) and the copies equal, step
+    after step, through an oblique impact of unequal spinning grains (the tangential spring
+    loaded, then released when they part), also across the periodic seam (the minimum image
+    taken from either side)."""
+    x0 = 19.7 if seam else 5.0  # box 20: the second grain wraps to x ~ 0.6
+    sim = make_sim([[x0, 3.0], [(x0 + 0.86) % 20.0, 3.25]], [0.5, 0.4], grain_v=[[0.3, 0.1], [-0.2, -0.4]],
+                   grain_w=[7.0, -3.0], gravity=(0.0, 0.0), mu_grain=0.3, dt=5e-5)
+    slid = touching = 0
+    for _ in range(300):
+        sim.step(2)
+        f, s = sim.grain_forces(), sim.state()
+        assert np.array_equal(f[0], -f[1])
+        touching += bool(f[0].any())
+        k0, k1 = list(s["nbr"][0, 0]).index(1), list(s["nbr"][0, 1]).index(0)
+        assert s["nbr_hist"][0, 0, k0] == s["nbr_hist"][0, 1, k1]
+        slid += bool(s["nbr_hist"][0, 0, k0])
+    assert touching > 20 and slid > 20 and not f.any()  # in contact with a loaded tangential spring, then apart
+
+
 def test_grain_wall_restitution():
     zeta = 0.3
     sim = make_sim([[5.0, 0.51]], [0.5], grain_v=[[0.0, -1.0]], gravity=(0.0, 0.0), damping_ratio=zeta)
