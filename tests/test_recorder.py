@@ -283,3 +283,46 @@ def test_a_live_writers_file_is_not_opened_for_writing(tmp_path):
     write_summary(p, {"drag_mean": 2.0})  # once it is dead, as before
     with open_for_reading(p) as f:
         assert f["summary"].attrs["drag_mean"] == 2.0
+
+
+def stretch_stored_eof(path, extra):
+    """Make the superblock (v2/v3) record an end of file `extra` bytes past the file's end, as a
+    writer killed between growing its file and writing the new bytes leaves it."""
+    from warpfiber.recorder import _lookup3
+
+    with open(path, "r+b") as fh:
+        head = fh.read(12)
+        size, n = head[9], 12 + 4 * head[9]
+        fh.seek(0)
+        sb = bytearray(fh.read(n + 4))
+        at = 12 + 2 * size  # base address, extension address, then the end-of-file address
+        sb[at:at + size] = (int.from_bytes(sb[at:at + size], "little") + extra).to_bytes(size, "little")
+        sb[n:n + 4] = _lookup3(bytes(sb[:n])).to_bytes(4, "little")
+        fh.seek(0)
+        fh.write(sb)
+
+
+def test_a_file_cut_short_by_a_killed_writer_is_repaired(tmp_path, capsys):
+    """A writer SIGKILLed while its file grew can leave the file shorter than the end its
+    superblock records, which HDF5 refuses to open for writing ("truncated file"; a flaky
+    failure of the test above until this was handled). Summarising it extends the file with
+    zeros to that end (and clears the dead writer's flags); the rows written before read back
+    unchanged, and the run resumes."""
+    p = str(tmp_path / "cut.h5")
+    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=os.path.dirname(__file__), path=p, n=N_GRAINS)])
+    try:
+        wait_for_rows(proc, p, 5)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    with open_for_reading(p) as f:
+        drag = f["series/drag"][...]
+    size = os.path.getsize(p)
+    stretch_stored_eof(p, 17)
+    with pytest.raises(OSError, match="truncated file"):
+        h5py.File(p, "r+", libver="latest")
+    write_summary(p, {"drag_mean": 2.0})
+    assert os.path.getsize(p) == size + 17 and "extended by 17 bytes" in capsys.readouterr().err
+    with open_for_reading(p) as f:
+        assert f["summary"].attrs["drag_mean"] == 2.0 and np.array_equal(f["series/drag"][...], drag)
+    Recorder.resume(p)[0].close()

@@ -9,7 +9,9 @@ the other intact.
 from __future__ import annotations
 
 import os
+import re
 import socket
+import sys
 from datetime import datetime, timezone
 
 import h5py
@@ -136,19 +138,44 @@ def _live_writer(path) -> int | None:
     return int(pid)
 
 
+def _extend_truncated(path, message: str) -> bool:
+    """A writer killed while its file grew can leave the file shorter than the end of file that
+    its superblock records (HDF5's "truncated file", which only SWMR readers tolerate): the last
+    bytes it had not written yet. Extend the file with zeros to that length (at most 64 MiB more),
+    so that it opens for writing again; whatever those bytes held (the newest rows) reads as 0.
+    Returns False if the message is not such a case. Only call this when no writer is alive."""
+    m = re.search(r"truncated file: eof = (\d+), sblock->base_addr = 0, stored_eof = (\d+)", message)
+    if not m:
+        return False
+    eof, stored = int(m[1]), int(m[2])
+    if not eof == os.path.getsize(path) < stored <= eof + 64 * 2**20:
+        return False
+    os.truncate(path, stored)
+    print(f"warning: {path} was cut short by its killed writer; extended by {stored - eof} bytes of zeros "
+          "to open it", file=sys.stderr)
+    return True
+
+
 def _open_rw(path) -> h5py.File:
-    """Open r+ (libver latest); clears flags left by a dead SWMR writer if needed, and raises
-    FileBusy if the writer is alive (clearing its flags would let two writers corrupt the file)."""
-    try:
-        return h5py.File(path, "r+", libver="latest")
-    except OSError as exc:
-        if "already open for write" not in str(exc):
-            raise
-    pid = _live_writer(path)
-    if pid is not None:
-        raise FileBusy(f"{path} is being written by process {pid} on this machine (a run still going?); "
-                       "read it with `warpfiber analyze --no-write` or `warpfiber view`, or stop that process")
-    _clear_status_flags(path)
+    """Open r+ (libver latest); repairs what a dead SWMR writer left (its status flags, a file
+    cut short), and raises FileBusy if the writer is alive (clearing its flags would let two
+    writers corrupt the file)."""
+    for _ in range(2):  # a dead writer may have left both
+        try:
+            return h5py.File(path, "r+", libver="latest")
+        except OSError as exc:
+            error = exc
+        message = str(error)
+        if "already open for write" not in message and "truncated file" not in message:
+            raise error
+        pid = _live_writer(path)
+        if pid is not None:
+            raise FileBusy(f"{path} is being written by process {pid} on this machine (a run still going?); "
+                           "read it with `warpfiber analyze --no-write` or `warpfiber view`, or stop that process")
+        if "truncated file" not in message:
+            _clear_status_flags(path)
+        elif not _extend_truncated(path, message):
+            raise error
     return h5py.File(path, "r+", libver="latest")
 
 
