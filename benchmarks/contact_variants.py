@@ -1,12 +1,12 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
-kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's passive
-forces, the walls, the grain pairs, or all of them; the grains' update, the last block's nodes
-and wall, or the arrival count that finds that block; or every item, leaving the launch alone),
-imported as its own Warp module; on
-the 10k-grain bench bed, dragged a little with the shipped kernels, each variant's launch is timed
-alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench --profile`), also at
-other block sizes ("base:256") and thread counts. It writes the variants into the installed
-package, so run it on an installed copy, not the source tree:
+kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
+passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
+nodes and wall, or the arrival count that finds that block; or every item, leaving the launch
+alone), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with the
+shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on CUDA a graph
+of 200 launches, as `bench --profile`), also at other block sizes ("base:64") and thread
+counts. It writes the variants into the installed package, so run it on an installed copy, not
+the source tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS]
 (`bash benchmarks/gpu_session.sh OUT variants`). Prints one JSON line per variant."""
 import importlib
@@ -101,5 +101,5 @@ def run(slot_threads, labels) -> None:
 
 if __name__ == "__main__":
     write_variants()
-    run(None, list(VARIANTS) + (["base:256"] if DEVICE == "cuda" else []))
+    run(None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
     run(4, ["base"])
