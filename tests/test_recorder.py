@@ -287,7 +287,8 @@ def test_a_live_writers_file_is_not_opened_for_writing(tmp_path):
 
 def stretch_stored_eof(path, extra):
     """Make the superblock (v2/v3) record an end of file `extra` bytes past the file's end, as a
-    writer killed between growing its file and writing the new bytes leaves it."""
+    writer killed between growing its file and writing the new bytes leaves it (a killed writer
+    may also leave the file longer than the recorded end, which HDF5 accepts)."""
     from warpfiber.recorder import _lookup3
 
     with open(path, "r+b") as fh:
@@ -296,7 +297,7 @@ def stretch_stored_eof(path, extra):
         fh.seek(0)
         sb = bytearray(fh.read(n + 4))
         at = 12 + 2 * size  # base address, extension address, then the end-of-file address
-        sb[at:at + size] = (int.from_bytes(sb[at:at + size], "little") + extra).to_bytes(size, "little")
+        sb[at:at + size] = (os.path.getsize(path) + extra).to_bytes(size, "little")
         sb[n:n + 4] = _lookup3(bytes(sb[:n])).to_bytes(4, "little")
         fh.seek(0)
         fh.write(sb)
