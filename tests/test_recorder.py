@@ -289,18 +289,14 @@ def stretch_stored_eof(path, extra):
     """Make the superblock (v2/v3) record an end of file `extra` bytes past the file's end, as a
     writer killed between growing its file and writing the new bytes leaves it (a killed writer
     may also leave the file longer than the recorded end, which HDF5 accepts)."""
-    from warpfiber.recorder import _lookup3
+    from warpfiber.recorder import _edit_superblock
 
-    with open(path, "r+b") as fh:
-        head = fh.read(12)
-        size, n = head[9], 12 + 4 * head[9]
-        fh.seek(0)
-        sb = bytearray(fh.read(n + 4))
+    def stretch(sb, size):
         at = 12 + 2 * size  # base address, extension address, then the end-of-file address
         sb[at:at + size] = (os.path.getsize(path) + extra).to_bytes(size, "little")
-        sb[n:n + 4] = _lookup3(bytes(sb[:n])).to_bytes(4, "little")
-        fh.seek(0)
-        fh.write(sb)
+        return True
+
+    assert _edit_superblock(path, stretch)
 
 
 def test_a_file_cut_short_by_a_killed_writer_is_repaired(tmp_path, capsys):

@@ -89,12 +89,11 @@ def _lookup3(data: bytes, initval: int = 0) -> int:
     return c
 
 
-def _clear_status_flags(path) -> bool:
-    """Clear the superblock "open for (SWMR) write" flags a killed writer leaves behind.
-
-    Equivalent to ``h5clear -s``. Only call this when no writer is alive. Returns True if
-    flags were cleared.
-    """
+def _edit_superblock(path, edit) -> bool:
+    """Rewrite the file's (version >= 2) superblock through ``edit(sb, size_of_offsets)``, which
+    changes the bytearray in place and returns whether it did; a change is written only over an
+    intact checksum, which is recomputed. Returns what ``edit`` returned (False for a version 0/1
+    superblock)."""
     with open(path, "r+b") as fh:
         for base in (0, 512, 1024, 2048, 4096, 8192):
             fh.seek(base)
@@ -103,19 +102,35 @@ def _clear_status_flags(path) -> bool:
                 break
         else:
             raise RecorderError(f"{path}: no HDF5 superblock found")
-        version, size_off, flags = head[8], head[9], head[11]
-        if version < 2 or flags == 0:
+        version, size_off = head[8], head[9]
+        if version < 2:
             return False
         n = 12 + 4 * size_off
         fh.seek(base)
         sb = bytearray(fh.read(n + 4))
-        if _lookup3(bytes(sb[:n])) != int.from_bytes(sb[n:n + 4], "little"):
+        intact = _lookup3(bytes(sb[:n])) == int.from_bytes(sb[n:n + 4], "little")
+        if not edit(sb, size_off):
+            return False
+        if not intact:
             raise RecorderError(f"{path}: superblock checksum mismatch, not touching it")
-        sb[11] = 0
         sb[n:n + 4] = _lookup3(bytes(sb[:n])).to_bytes(4, "little")
         fh.seek(base)
         fh.write(sb)
     return True
+
+
+def _clear_status_flags(path) -> bool:
+    """Clear the superblock "open for (SWMR) write" flags a killed writer leaves behind.
+
+    Equivalent to ``h5clear -s``. Only call this when no writer is alive. Returns True if
+    flags were cleared.
+    """
+
+    def clear(sb, _):
+        cleared, sb[11] = sb[11] != 0, 0
+        return cleared
+
+    return _edit_superblock(path, clear)
 
 
 def _writer_id() -> str:
