@@ -22,6 +22,7 @@ MAX_NEIGHBOURS = 16  # grain-grain Verlet candidates per grain
 MAX_SEGMENTS = 12  # fiber-segment Verlet candidates per grain
 MAX_FIBER_CONTACTS = 4  # simultaneous grain-fiber contacts (tangential history slots) per grain
 CELL_CAPACITY = 8  # grains per cell of the binning grid
+MAX_BLOCK_DIM = 256  # CUDA threads per block at most (the step kernel's launch bound)
 
 vec16i = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.int32)
 vec4i = wp.types.vector(length=MAX_FIBER_CONTACTS, dtype=wp.int32)
@@ -33,6 +34,7 @@ OVERFLOW_NEIGHBOURS = wp.constant(2)
 OVERFLOW_SEGMENTS = wp.constant(4)
 OVERFLOW_FIBER_CONTACTS = wp.constant(8)
 OVERFLOW_STALE = wp.constant(16)
+OVERFLOW_BARRIER = wp.constant(32)
 
 # A list rebuild is due once something moved REBUILD_FRACTION x skin since the last build (skin / 2
 # would make a list miss a contact; detected anyway). The lists are checked every `check_interval`
@@ -243,31 +245,93 @@ def group_sum(f: wp.vec3d, lanes: wp.array3d(dtype=wp.vec3d), w: int, i: int, g:
 LAST_TO_ARRIVE = """
 #if defined(__CUDA_ARCH__)
 __shared__ int last;
+int* count = wp::address(barrier, w, 0);
 __syncthreads();
 if (threadIdx.x == 0) {
     __threadfence();  // the block's stores and atomics (ordered before by the barrier) before the count
-    last = atomicAdd(&arrivals.data[w], 1) == threads / (int)blockDim.x - 1;
+    last = atomicAdd(count, 1) == threads / (int)blockDim.x - 1;
     if (last) {
-        arrivals.data[w] = 0;
+        *count = 0;
         __threadfence();  // then the other blocks' stores and atomics, for the whole block after the barrier
     }
 }
 __syncthreads();
 return last;
 #else
-if (arrivals.data[w]++ < threads - 1) return 0;
-arrivals.data[w] = 0;
+int* count = wp::address(barrier, w, 0);
+if ((*count)++ < threads - 1) return 0;
+*count = 0;
 return 1;
 #endif
 """
 
 
 @wp.func_native(LAST_TO_ARRIVE)
-def last_to_arrive(arrivals: wp.array(dtype=wp.int32), w: int, threads: int) -> int:
+def last_to_arrive(barrier: wp.array2d(dtype=wp.int32), w: int, threads: int) -> int:
     """1 in every thread of the block (on the CPU: the thread) that finishes world w's part of the
-    launch last, once all `threads` threads of the world (whole blocks of it on CUDA) are done
-    and their stores and atomics visible; 0 elsewhere. Every thread calls it once, unconditionally.
-    arrivals[w] counts the arrivals and is left at 0."""
+    step last, once all `threads` threads of the world (whole blocks of it on CUDA) are done
+    and their stores and atomics visible; 0 elsewhere. Every thread calls it once a step,
+    unconditionally. barrier[w, 0] counts the arrivals and is left at 0."""
+    ...
+
+
+# a block waits this many clock cycles (~10 s) for the step's last block before it gives up (OVERFLOW_BARRIER)
+BARRIER_PATIENCE = 1 << 34
+
+RELEASE_STEP = """
+#if defined(__CUDA_ARCH__)
+volatile int* done = wp::address(barrier, w, 1);
+__syncthreads();  // the last block: every thread done with the nodes and the wall
+if (threadIdx.x == 0) {
+    if (last) {
+        __threadfence();
+        *done = s + 1 < steps ? s + 1 : 0;
+    } else if (s + 1 < steps) {
+        long long start = clock64();
+        while (*done <= s) {
+            if (clock64() - start > %dll) {
+                atomicOr(overflow.data, %d);
+                break;
+            }
+        }
+        __threadfence();
+    }
+}
+__syncthreads();
+#endif
+return 0;
+""" % (BARRIER_PATIENCE, int(OVERFLOW_BARRIER))
+
+
+@wp.func_native(RELEASE_STEP)
+def release_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), w: int, s: int,
+                 steps: int, last: int) -> int:
+    """The end of step s of `steps` in one CUDA launch (a grid barrier per world): the block that
+    arrived last (`last_to_arrive`, done with the nodes and the wall) counts the step done in
+    barrier[w, 1]; the other blocks wait for it, so that step s + 1 reads all of step s's state.
+    Needs every block of the world resident at once (`Model.steps_per_launch`); a block that waits
+    longer than BARRIER_PATIENCE cycles stops waiting and flags OVERFLOW_BARRIER. barrier[w, 1] is
+    left at 0. Every thread calls it after each step; nothing on the CPU, whose launches hold one
+    step."""
+    ...
+
+
+FRESH = """
+#if defined(__CUDA_ARCH__)
+int y;
+asm volatile("mov.b32 %0, %1;" : "=r"(y) : "r"(x));
+return y;
+#else
+return x;
+#endif
+"""
+
+
+@wp.func_native(FRESH)
+def fresh(x: int) -> int:
+    """x, as a value the CUDA compiler cannot carry over from an earlier step of a launch's loop
+    (an opaque copy): what is computed from it is computed again in each step, where a value held
+    through the whole loop would take a register of every thread (and spill)."""
     ...
 
 

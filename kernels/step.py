@@ -6,13 +6,15 @@ of the step, which is double-buffered; their parts are summed across them (`comm
 and the last of them writes the grain's new state into the other buffer
 (`integrate.advance_grain`), so no thread writes what another reads. The fiber's passive forces
 run on extra threads. The forces on fiber nodes and on the top wall are sums of many threads'
-atomics: the block that finishes a world's part of the launch last advances them
-(`integrate.advance_node`, `advance_wall`).
+atomics: the block that finishes a world's part of the step last advances them
+(`integrate.advance_node`, `advance_wall`). On CUDA one launch can hold several steps, a grid
+barrier per world between them (`common.release_step`), which pays the launch's start (its
+arguments' loads, the graph node) once for all of them.
 """
 
 import warp as wp
 
-from .common import Params, block_thread, group_sum, last_to_arrive
+from .common import MAX_BLOCK_DIM, Params, block_thread, fresh, group_sum, last_to_arrive, release_step
 from .contact import grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_node, advance_wall
@@ -20,7 +22,8 @@ from .integrate import advance_grain, advance_node, advance_wall
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
 
-@wp.kernel
+# the registers' spills go to shared memory, not local memory (CUDA 13; needs the launch bound)
+@wp.kernel(enable_cuda_smem_spilling=True, launch_bounds=MAX_BLOCK_DIM)
 def step(
     # Model:
     params: wp.array(dtype=Params),
@@ -35,10 +38,9 @@ def step(
     n_blocks: int,
     slot_threads: int,
     items_per_thread: int,
-    # Data in (this step's state of the grains, and what the lists were built from):
-    grain_x: wp.array2d(dtype=wp.vec2d),
-    grain_v: wp.array2d(dtype=wp.vec2d),
-    grain_w: wp.array2d(dtype=wp.float64),
+    steps: int,
+    parity: int,
+    # Data in (what the lists were built from):
     grain_x_build: wp.array2d(dtype=wp.vec2d),
     node_x_build: wp.array2d(dtype=wp.vec2d),
     node_f_ext: wp.array2d(dtype=wp.vec2d),
@@ -47,7 +49,11 @@ def step(
     nbr_count: wp.array2d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
-    # Data in/out (fiber, wall, tangential histories, force sums):
+    # Data in/out (the grains' state in two buffers, a step reading [parity] and writing [1 - parity];
+    # fiber, wall, tangential histories, force sums, the count of the blocks done with a step):
+    grain_x: wp.array3d(dtype=wp.vec2d),
+    grain_v: wp.array3d(dtype=wp.vec2d),
+    grain_w: wp.array3d(dtype=wp.float64),
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     node_f: wp.array2d(dtype=wp.vec2d),
@@ -61,44 +67,53 @@ def step(
     self_hist: wp.array3d(dtype=wp.float64),
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
-    arrivals: wp.array(dtype=wp.int32),
-    # Data out (the grains' next state, their contact forces, the CPU's scratch for `group_sum`):
-    grain_x_next: wp.array2d(dtype=wp.vec2d),
-    grain_v_next: wp.array2d(dtype=wp.vec2d),
-    grain_w_next: wp.array2d(dtype=wp.float64),
+    barrier: wp.array2d(dtype=wp.int32),
+    # Data out (the grains' contact forces, the CPU's scratch for `group_sum`):
     grain_f: wp.array2d(dtype=wp.vec2d),
     lane_f: wp.array3d(dtype=wp.vec3d),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """Launched with dim (nworld, n_blocks, slot_threads): thread (w, b, g) takes items
+    """`steps` steps (1 on the CPU) from buffer `parity`, launched with dim (nworld, n_blocks,
+    slot_threads): thread (w, b, g) takes items
     b * items_per_thread ... (b + 1) * items_per_thread - 1 of world w; item i < n_grains is grain
     i (slot_threads threads, consecutive), the next n_fiber_items items are `fiber.fiber_passive`'s
     (thread g = 0). One item per thread on a GPU, where the step is bound by the latency of the
     longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`)."""
-    w, block, g = wp.tid()
-    # params[w] at each call, not one copy held through the launch: on CUDA its fields spilled
-    for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
-        if i >= n_grains:
-            if g == 0:
-                fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, i - n_grains)
-            continue
-        count = nbr_count[w, i]
-        part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, grain_x,
-                              grain_v, grain_w, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count,
-                              nbr_hist, wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow,
-                              w, i, g)
-        f = group_sum(part, lane_f, w, i, g, slot_threads)
-        if g == slot_threads - 1:
-            advance_grain(params[w], grain_inv_mass, grain_inv_inertia, grain_x, grain_v, grain_w, grain_x_build, f,
-                          grain_x_next, grain_v_next, grain_w_next, grain_f, rebuild, overflow, w, i)
-    if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:
-        lane = block_thread()
-        k = lane[0]
-        while k <= n_nodes:  # the nodes, then the wall
-            if k < n_nodes:
-                advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
-                             node_v, node_f, rebuild, overflow, w, k)
-            else:
-                advance_wall(params[w], wall_y, wall_v, wall_f, w)
-            k += lane[1]
+    w0, block0, g0 = wp.tid()
+    for s in range(steps):
+        w = fresh(w0)
+        block = fresh(block0)
+        g = fresh(g0)
+        now = (parity + s) % 2
+        x = grain_x[now]
+        v = grain_v[now]
+        spin = grain_w[now]
+        # params[w] at each call, not one copy held through the launch: on CUDA its fields spilled
+        for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
+            if i >= n_grains:
+                if g == 0:
+                    fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w,
+                                  i - n_grains)
+                continue
+            count = nbr_count[w, i]
+            part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, x, v,
+                                  spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist,
+                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, w, i, g)
+            f = group_sum(part, lane_f, w, i, g, slot_threads)
+            if g == slot_threads - 1:
+                advance_grain(params[w], grain_inv_mass, grain_inv_inertia, x, v, spin, grain_x_build, f,
+                              grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild, overflow, w, i)
+        last = last_to_arrive(barrier, w, n_blocks * slot_threads)
+        if last == 1:
+            lane = block_thread()
+            k = lane[0]
+            while k <= n_nodes:  # the nodes, then the wall
+                if k < n_nodes:
+                    advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
+                                 node_v, node_f, rebuild, overflow, w, k)
+                else:
+                    advance_wall(params[w], wall_y, wall_v, wall_f, w)
+                k += lane[1]
+        if steps > 1:
+            release_step(barrier, overflow, w, s, steps, last)

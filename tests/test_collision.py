@@ -88,6 +88,25 @@ def test_list_checks_come_before_a_list_can_go_stale():
     assert sim.check_every == 20
 
 
+def test_steps_in_pieces_check_the_lists_before_the_same_steps():
+    """However a run is cut into calls of `step`, the lists are checked before every step that is a
+    multiple of `check_every` and nowhere else, each stretch between two checks advanced by one
+    call of `Pipeline.advance` (one launch on CUDA where `multi_step`; one a step on the CPU, which
+    refuses several steps a launch)."""
+    from warpfiber.simulation import Simulation
+
+    x, r = random_bed(30, 12.0, 4.0, seed=1)
+    sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=2e-6)
+    assert sim.check_every == 20 and not sim.m.multi_step
+    calls = []
+    sim.pipeline.advance = lambda n, check: calls.append((n, check))
+    for n in (7, 30, 3, 40):
+        sim.step(n)
+    assert calls == [(7, True), (13, False), (17, True), (3, False), (20, True), (20, True)]
+    with pytest.raises(ValueError, match="multi_step: several steps per launch need CUDA"):
+        Simulation(sim.m._scenes, sim.m.physics, device="cpu", multi_step=True)
+
+
 def bed_with_fiber():
     x, r = random_bed(120, 12.0, 8.0, seed=5)
     fiber = straight_fiber((6.0, 3.0), (0.0, 1.0), 8)

@@ -31,15 +31,17 @@ def test_kernels_compile_for_cuda(tmp_path):
         assert len(files) == 1, module.__name__
         ptx[module] = files[0].read_text(errors="replace")
         assert ".entry" in ptx[module], module.__name__
-    assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "membar.gl", "atom.global.add.u32"))
+    assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "membar.gl", "atom.global.add.u32",
+                                          "ld.volatile.global.u32", "enable_smem_spilling"))
 
 
-# the agreement cases: config overrides, and the threads per grain on CUDA (None: the default)
-CASES = {"drag": ([], None), "pressed": (["bed.top_pressure=20"], 4)}
+# the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
+# whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
+CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False)}
 
 
 def dragged_bed(device, case="drag"):
-    overrides, slot_threads = CASES[case]
+    overrides, slot_threads, multi_step = CASES[case]
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
     x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
@@ -49,7 +51,8 @@ def dragged_bed(device, case="drag"):
     nodes = fiber_nodes(cfg, (0.3 * box, height - 8))
     keep = remove_overlapping(x, r, nodes, 0.24, box)  # leave grains pressed 0.01 d into the fiber
     sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes), physics_from_config(cfg, 2e-5), device=device,
-                     chunk=100, slot_threads=slot_threads if device == "cuda" else None)
+                     chunk=100, slot_threads=slot_threads if device == "cuda" else None,
+                     multi_step=multi_step if device == "cuda" else None)
     sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
@@ -79,8 +82,12 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     """Same lists and contacts; positions and forces equal within round-off growth (float64
     atomics on the GPU sum the node forces in another order, so bitwise equality is not expected).
     "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
-    block that finishes the step last, as the nodes are) and 4 threads per grain."""
-    cpu, gpu = cpu_results()[case], advance(dragged_bed("cuda", case))
+    block that finishes the step last, as the nodes are) and 4 threads per grain; both with the
+    steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
+    step."""
+    sim = dragged_bed("cuda", case)
+    assert sim.m.multi_step == (CASES[case][2] is None)
+    cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name
     assert np.abs(cpu["grain_x"] - gpu["grain_x"]).max() < 1e-9

@@ -63,42 +63,42 @@ def viewed_blocks(sim: Simulation, steps: int, block: int, cfg, view_client: str
 
 
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
-    """Mean time (µs) of each kernel of a step, launched alone `repeats` times in a row: on CUDA
-    replayed as one CUDA graph (the kernel's device time plus a graph node's cost, what it costs
-    inside a step), on the CPU the wall time. Repeating a step's kernel alone changes the state:
-    call it last."""
-    times = {}
+    """Mean time (µs) a step of the step kernel takes, launched alone `repeats` times in a row as
+    in a step (a launch holding `check_every` steps where `Model.multi_step`): on CUDA replayed as
+    one CUDA graph (the kernel's device time plus a graph node's cost, what it costs inside a
+    step), on the CPU the wall time. Repeating a step's kernel alone changes the state: call it last."""
+    steps = sim.check_every if sim.m.multi_step else 1
+    pipe = sim.pipeline
     with wp.ScopedDevice(sim.device):
-        for launch in sim.pipeline.step_launches:
-            graph = None
-            if sim.device.startswith("cuda"):
-                with wp.ScopedCapture(force_module_load=False) as cap:  # loaded: no other block size built
-                    for _ in range(repeats):
-                        launch.launch()
-                graph = cap.graph
-            for _ in range(2):  # a warm-up pass, then the timed one
-                sim.synchronize()
-                t0 = time.perf_counter()
-                if graph is not None:
-                    wp.capture_launch(graph)
-                else:
-                    for _ in range(repeats):
-                        launch.launch()
-                sim.synchronize()
-            times[launch.kernel.key] = 1e6 * (time.perf_counter() - t0) / repeats
-    return times
+        graph = None
+        if sim.device.startswith("cuda"):
+            with wp.ScopedCapture(force_module_load=False) as cap:  # loaded: no other block size built
+                for _ in range(repeats):
+                    pipe.launch_steps(steps)
+            graph = cap.graph
+        for _ in range(2):  # a warm-up pass, then the timed one
+            sim.synchronize()
+            t0 = time.perf_counter()
+            if graph is not None:
+                wp.capture_launch(graph)
+            else:
+                for _ in range(repeats):
+                    pipe.launch_steps(steps)
+            sim.synchronize()
+    return {pipe.step_launch.kernel.key: 1e6 * (time.perf_counter() - t0) / (repeats * steps)}
 
 
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
-          slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3) -> dict:
+          slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
+          multi_step: bool | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim: see `Model` (None: the device's default)."""
+    slot_threads, block_dim, multi_step: see `Model` (None: the device's default)."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
@@ -112,7 +112,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
     scene = make_scene(cfg, x[keep], r[keep], nodes)
     sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device,
-                     slot_threads=slot_threads, block_dim=block_dim)
+                     slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
     kin = np.zeros(scene.n_nodes, np.int32)
     kin[driven_node(cfg)] = 1
     sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
@@ -164,6 +164,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
         "items_per_thread": sim.m.items_per_thread,
+        "steps_per_launch": sim.check_every if sim.m.multi_step else 1,
     }
     if profile:
         out["kernel_us"] = kernel_times(sim)

@@ -106,7 +106,7 @@ def _bench(args) -> int:
 
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
-                   block_dim=args.block_dim, view_repeats=args.view_repeats)
+                   block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step)
     if args.json:
         print(json.dumps(result))
     else:
@@ -170,6 +170,9 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--slot-threads", type=int,
                    help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default 2 on CUDA, 1 on the CPU)")
     b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch (default 256)")
+    b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
+                   help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
+                        "one launch when the launch fits on the GPU at once)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
     return p

@@ -1,6 +1,7 @@
 """One time step, in the order of YADE's engine list: collider (only when the Verlet lists are
 due, decided on the device and checked every few steps), then contact geometry, contact law and
-integrator in one launch (`kernels/step.py`, with the fiber's internal forces on extra threads).
+integrator in one launch (`kernels/step.py`, with the fiber's internal forces on extra threads),
+which on a GPU holds all the steps between two list checks when the launch fits on it at once.
 
 `Pipeline` records every kernel launch once (`wp.launch(..., record_cmd=True)`), so a step costs
 no argument packing in Python; on CUDA the driver captures many steps into one graph.
@@ -15,19 +16,13 @@ from .model import Data, Model
 
 
 class Pipeline:
-    """The recorded kernel launches of one step for a (Model, Data) pair, one set for each of the
-    two buffers the grains' state can be in."""
+    """The recorded kernel launches for a (Model, Data) pair: the collider's, one set for each of
+    the two buffers the grains' state can be in, and the step's."""
 
     def __init__(self, m: Model, d: Data):
         self.m, self.d = m, d
         dev = m.device
         nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
-        fiber_items = max(nn, ns * ns)  # items after the grains' in the step: axial, bending, self-contact
-        per, st = m.items_per_thread, m.slot_threads
-        blocks = (ng + fiber_items + per - 1) // per
-        if m.block_dim is not None:  # whole CUDA blocks per world (`last_to_arrive`)
-            group = m.block_dim // st
-            blocks = (blocks + group - 1) // group * group
 
         def rec(kernel, dim, inputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
@@ -47,34 +42,31 @@ class Pipeline:
                 rec(collision.clear_flag, 1, [d.rebuild]),
             ]
 
-        def step_launches(now, nxt):
-            return [
-                rec(step.step, (nw, blocks, st),
-                    [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
-                     ng, nn, fiber_items, blocks, st, per, *now, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v,
-                     d.nbr, d.nbr_count, d.seg_cand, d.seg_count, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v,
-                     d.wall_f, d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc,
-                     d.arrivals, *nxt, d.grain_f, d.lane_f, d.rebuild, d.overflow]),
-            ]
-
-        buf = d.grain_buffers
-        self.collide_sets = [collide_launches(buf[p][0]) for p in (0, 1)]
-        self.step_sets = [step_launches(buf[p], buf[1 - p]) for p in (0, 1)]
-
-    @property
-    def step_launches(self) -> list:
-        """The launches of one step from the current buffer."""
-        return self.step_sets[self.d.parity]
+        self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
+        self.step_launch = rec(
+            step.step, (nw, m.n_blocks, m.slot_threads),
+            [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic, ng, nn,
+             m.n_fiber_items, m.n_blocks, m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build,
+             d.node_f_ext, d.drive_v, d.nbr, d.nbr_count, d.seg_cand, d.seg_count, d.grain_x_buf, d.grain_v_buf,
+             d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist, d.wall_hist, d.fc_seg,
+             d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.lane_f, d.rebuild, d.overflow])
 
     def collide(self) -> None:
         """Collider: rebuild the Verlet lists (binning, grain and segment candidates, history carry-over)."""
         for launch in self.collide_sets[self.d.parity]:
             launch.launch()
 
-    def step(self, check: bool = True) -> None:
-        """Advance every world by one time step; with check, first rebuild the lists if flagged."""
+    def launch_steps(self, n: int) -> None:
+        """One launch of the step kernel advancing every world by n time steps (n = 1 on the CPU)."""
+        self.step_launch.set_param_by_name("steps", n)
+        self.step_launch.set_param_by_name("parity", self.d.parity)
+        self.step_launch.launch()
+        self.d.swap(n)
+
+    def advance(self, n: int, check: bool = True) -> None:
+        """Advance every world by n time steps, within one interval between list checks; with check,
+        first rebuild the lists if flagged."""
         if check:
             wp.capture_if(self.d.rebuild, self.collide)
-        for launch in self.step_launches:
-            launch.launch()
-        self.d.swap()
+        for _ in range(1 if self.m.multi_step else n):
+            self.launch_steps(n if self.m.multi_step else 1)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import warp as wp
 
-from .kernels.common import CELL_CAPACITY, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
+from .kernels.common import CELL_CAPACITY, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
 
 BLOCK_DIM = 256  # CUDA threads per block of the engine's launches (see Model)
 CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
@@ -86,7 +86,7 @@ class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
-                 block_dim: int | None = None, items_per_thread: int | None = None):
+                 block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None):
         s0 = scenes[0]
         self.device = device
         self.nworld = len(scenes)
@@ -118,9 +118,25 @@ class Model:
         # (Warp's default) on the CPU, where it means nothing
         if block_dim is None and cuda:
             block_dim = BLOCK_DIM
-        if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= 1024):
-            raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to 1024")
+        if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
+            raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
         self.block_dim = block_dim
+        # the step launch's items: the grains, then the fiber's (axial, bending, self-contact), in
+        # n_blocks groups of items_per_thread x slot_threads threads, whole CUDA blocks per world
+        self.n_fiber_items = max(self.n_nodes, self.n_seg * self.n_seg)
+        self.n_blocks = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
+        if block_dim is not None:
+            group = block_dim // slot_threads
+            self.n_blocks = -(-self.n_blocks // group) * group
+        # whether one launch holds all the steps between two list checks (`common.release_step`): on
+        # CUDA when every block of the launch is resident at once; the step kernel takes at most 255
+        # registers a thread, so an SM's 64k registers hold 256 of its threads, whatever else runs
+        if multi_step is None:
+            multi_step = cuda and 256 // block_dim * wp.get_device(device).sm_count >= (
+                self.nworld * self.n_blocks * slot_threads // block_dim)
+        if multi_step and not cuda:
+            raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
+        self.multi_step = bool(multi_step)
         for s in scenes:
             if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
                 raise ValueError("all worlds of a batch need the same numbers of grains and nodes")
@@ -210,13 +226,12 @@ class Data:
         def stack(attr, shape):
             return np.stack([np.zeros(shape) if getattr(s, attr) is None else getattr(s, attr) for s in scenes])
 
-        # the grains' state, double-buffered: a step reads one buffer and writes the other (`swap`)
+        # the grains' state, double-buffered: a step reads [parity] and writes [1 - parity]
         x0 = np.stack([s.grain_x for s in scenes])
-        self.grain_buffers = [
-            (arr(x0, wp.vec2d), arr(stack("grain_v", (ng, 2)), wp.vec2d), arr(stack("grain_w", (ng,)), wp.float64)),
-            (zeros((nw, ng), wp.vec2d), zeros((nw, ng), wp.vec2d), zeros((nw, ng), wp.float64)),
-        ]
-        self.parity = 0  # grain_buffers[parity] holds the current state
+        self.grain_x_buf = arr(np.stack([x0, np.zeros_like(x0)]), wp.vec2d)  # (2, nworld, n_grains)
+        self.grain_v_buf = arr(np.stack([stack("grain_v", (ng, 2)), np.zeros((nw, ng, 2))]), wp.vec2d)
+        self.grain_w_buf = arr(np.stack([stack("grain_w", (ng,)), np.zeros((nw, ng))]), wp.float64)
+        self.parity = 0  # which buffer holds the current state
         self.grain_f = zeros((nw, ng), wp.vec2d)
         self.node_x = arr(np.stack([s.node_x for s in scenes]), wp.vec2d)
         self.node_v = arr(stack("node_v", (nn, 2)), wp.vec2d)
@@ -246,7 +261,8 @@ class Data:
         self.grain_x_build = zeros((nw, ng), wp.vec2d)
         self.node_x_build = zeros((nw, nn), wp.vec2d)
         self.rebuild = arr([1], wp.int32)  # build the lists before the first step
-        self.arrivals = zeros(nw, wp.int32)  # threads (blocks on CUDA) of a world done with a step (see step.step)
+        # per world: threads (blocks on CUDA) done with the step, steps of the launch done (`common.release_step`)
+        self.barrier = zeros((nw, 2), wp.int32)
         self.overflow = zeros(1, wp.int32)
         self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
         self.seg_acc = zeros((nw, ns), wp.vec2d)
@@ -254,21 +270,21 @@ class Data:
     @property
     def grain_x(self) -> wp.array:
         """Grain positions (d), current buffer."""
-        return self.grain_buffers[self.parity][0]
+        return self.grain_x_buf[self.parity]
 
     @property
     def grain_v(self) -> wp.array:
         """Grain velocities (sqrt(g d)), current buffer."""
-        return self.grain_buffers[self.parity][1]
+        return self.grain_v_buf[self.parity]
 
     @property
     def grain_w(self) -> wp.array:
         """Grain angular velocities (sqrt(g / d)), current buffer."""
-        return self.grain_buffers[self.parity][2]
+        return self.grain_w_buf[self.parity]
 
-    def swap(self) -> None:
-        """After a step: the buffer it wrote becomes the current one."""
-        self.parity ^= 1
+    def swap(self, steps: int = 1) -> None:
+        """After `steps` steps: the buffer the last one wrote becomes the current one."""
+        self.parity ^= steps & 1
 
     def state(self) -> dict[str, np.ndarray]:
         """Every array needed to continue the run exactly (plain numpy, float64 / int32)."""

@@ -13,7 +13,8 @@ import warp as wp
 from .forward import Pipeline
 from .kernels import collision, step
 from .kernels.common import (
-    OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE, check_interval,
+    OVERFLOW_BARRIER, OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE,
+    check_interval,
 )
 from .model import Data, Model, Physics, Scene
 
@@ -26,6 +27,8 @@ OVERFLOW_MESSAGES = {
     int(OVERFLOW_FIBER_CONTACTS): "a grain touches the fiber at more places than the history table holds",
     int(OVERFLOW_STALE): ("something moved more than skin / 2 between two list checks "
                           "(velocities far above physical: the run is unstable)"),
+    int(OVERFLOW_BARRIER): ("the blocks of a launch holding several steps did not all run at once (another program "
+                            "using the GPU?); the state is invalid: rerun with one launch a step (multi_step=False)"),
 }
 
 
@@ -47,7 +50,7 @@ class Simulation:
 
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
                  chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None,
-                 items_per_thread: int | None = None):
+                 items_per_thread: int | None = None, multi_step: bool | None = None):
         if chunk < 2 or chunk % 2:
             raise ValueError(f"chunk = {chunk}: must be an even number of steps, at least 2 (a chunk leaves the "
                              "grains' state in the buffer it found it in)")
@@ -55,7 +58,7 @@ class Simulation:
         physics = [physics] * len(scenes) if isinstance(physics, Physics) else list(physics)
         self.device = resolve_device(device)
         with wp.ScopedDevice(self.device):
-            self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread)
+            self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread, multi_step)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
         self.chunk = chunk
@@ -74,10 +77,8 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             for module in (collision, step):  # the variant of the launches' block size only
                 wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
-            every = self.check_every
             with wp.ScopedCapture(force_module_load=False) as cap:
-                for s in range(self.chunk):
-                    self.pipeline.step(check=s % every == 0)
+                self._advance(0, self.chunk)
             self._graphs[self.d.parity] = cap.graph
 
     @property
@@ -95,10 +96,17 @@ class Simulation:
                 for _ in range(left // self.chunk):
                     wp.capture_launch(self._graphs[self.d.parity])
                 left %= self.chunk
-            done, every = n - left, self.check_every
-            for s in range(left):
-                self.pipeline.step(check=(self.step_count + done + s) % every == 0)
+            self._advance(self.step_count + n - left, left)
         self.step_count += n
+
+    def _advance(self, start: int, n: int) -> None:
+        """Steps start ... start + n - 1, the lists checked before every step that is a multiple of
+        `check_every`."""
+        every = self.check_every
+        while n > 0:
+            k = min(n, every - start % every)
+            self.pipeline.advance(k, check=start % every == 0)
+            start, n = start + k, n - k
 
     def synchronize(self) -> None:
         wp.synchronize_device(self.device)
