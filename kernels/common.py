@@ -287,9 +287,10 @@ if (threadIdx.x == 0) {
         __threadfence();
         *done = s + 1 < steps ? s + 1 : 0;
     } else if (s + 1 < steps) {
+        volatile int* flags = overflow.data;
         long long start = clock64();
         while (*done <= s) {
-            if (clock64() - start > %dll) {
+            if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another block did
                 atomicOr(overflow.data, %d);
                 break;
             }
@@ -300,7 +301,7 @@ if (threadIdx.x == 0) {
 __syncthreads();
 #endif
 return 0;
-""" % (BARRIER_PATIENCE, int(OVERFLOW_BARRIER))
+""" % (BARRIER_PATIENCE, int(OVERFLOW_BARRIER), int(OVERFLOW_BARRIER))
 
 
 @wp.func_native(RELEASE_STEP)
@@ -309,10 +310,10 @@ def release_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=w
     """The end of step s of `steps` in one CUDA launch (a grid barrier per world): the block that
     arrived last (`last_to_arrive`, done with the nodes and the wall) counts the step done in
     barrier[w, 1]; the other blocks wait for it, so that step s + 1 reads all of step s's state.
-    Needs every block of the world resident at once (`Model.steps_per_launch`); a block that waits
-    longer than BARRIER_PATIENCE cycles stops waiting and flags OVERFLOW_BARRIER. barrier[w, 1] is
-    left at 0. Every thread calls it after each step; nothing on the CPU, whose launches hold one
-    step."""
+    Needs every block of the world resident at once (`Model.multi_step`); a block that waits
+    longer than BARRIER_PATIENCE cycles stops waiting and flags OVERFLOW_BARRIER (then no block waits
+    any more). barrier[w, 1] is left at 0. Every thread calls it after each step; nothing on the
+    CPU, whose launches hold one step."""
     ...
 
 
