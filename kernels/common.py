@@ -39,10 +39,11 @@ OVERFLOW_BARRIER = wp.constant(32)
 # A list rebuild is due once something moved REBUILD_FRACTION x skin since the last build (skin / 2
 # would make a list miss a contact; detected anyway). The lists are checked every `check_interval`
 # steps: a body at CHECK_SPEED (sqrt(g d); free fall from 50 d) covers less than the margin
-# (1/2 - REBUILD_FRACTION) skin between two checks. The intervals divide the driver's 200-step chunk.
+# (1/2 - REBUILD_FRACTION) skin between two checks. The intervals divide the driver's 200-step chunk;
+# on CUDA one launch can hold the steps of an interval (`release_step`), so longer is faster.
 REBUILD_FRACTION = wp.constant(wp.float64(0.4))
 CHECK_SPEED = 10.0
-CHECK_INTERVALS = (1, 2, 4, 5, 10, 20)
+CHECK_INTERVALS = (1, 2, 4, 5, 8, 10, 20, 25, 40, 50, 100, 200)
 
 
 def check_interval(dt: float, skin: float) -> int:

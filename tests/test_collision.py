@@ -85,7 +85,7 @@ def test_list_checks_come_before_a_list_can_go_stale():
     sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=1e-3)
     assert sim.check_every == 1
     sim.set_physics(dt=2e-6)
-    assert sim.check_every == 20
+    assert sim.check_every == 200
 
 
 def test_steps_in_pieces_check_the_lists_before_the_same_steps():
@@ -96,7 +96,7 @@ def test_steps_in_pieces_check_the_lists_before_the_same_steps():
     from warpfiber.simulation import Simulation
 
     x, r = random_bed(30, 12.0, 4.0, seed=1)
-    sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=2e-6)
+    sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=9e-5)
     assert sim.check_every == 20 and not sim.m.multi_step
     calls = []
     sim.pipeline.advance = lambda n, check: calls.append((n, check))
