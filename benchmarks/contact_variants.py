@@ -1,8 +1,8 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
 kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
 passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
-nodes and wall, or the arrival count that finds that block; or every item, leaving the launch
-alone), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with the
+nodes and wall, or the arrival count that finds that block (then with one launch a step); or every
+item, leaving the launch and its barriers alone), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with the
 shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on CUDA a graph
 of 200 launches, as `bench --profile`), also at other block sizes ("base:64") and thread
 counts. It writes the variants into the installed package, so run it on an installed copy, not
@@ -30,14 +30,16 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
     return line, old, new
 
 
-ARRIVAL = "if last_to_arrive(arrivals, w, n_blocks * slot_threads) == 1:"
+ARRIVAL = "last = last_to_arrive(barrier, w, n_blocks * slot_threads)"
 FIBER = part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")
-PASSIVE = part("if g == 0:\n                fiber_passive(")
+PASSIVE = part("if g == 0:\n                    fiber_passive(")
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
-ADVANCE = part("if g == slot_threads - 1:\n            advance_grain(")  # the grains' sum and update
-NODES = part(ARRIVAL, "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)
-BARRIER = part(ARRIVAL, ARRIVAL, "if n_blocks < 0:")  # the arrival count too (block barriers, fences, atomic)
+ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
+NODES = part("if last == 1:", "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)
+# the arrival count too (block barriers, fences, atomic): only with one launch a step, whose end is
+# then the only barrier (a launch of several steps needs the count between them)
+BARRIER = part(ARRIVAL, ARRIVAL, "last = 0 * n_blocks")
 ITEMS = part("for i in range(block * items_per_thread,", "range(block", "range(n_grains + n_fiber_items + 0 * block")
 VARIANTS = {
     "base": [],
@@ -88,15 +90,16 @@ def run(slot_threads, labels) -> None:
         for label in labels:
             name, _, block_dim = label.partition(":")
             forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")
-            shipped = sim.m.block_dim
-            sim.m.block_dim = int(block_dim) if block_dim else shipped
+            shipped = sim.m.block_dim, sim.m.multi_step
+            sim.m.block_dim = int(block_dim) if block_dim else shipped[0]
+            sim.m.multi_step = shipped[1] and BARRIER not in VARIANTS[name]
             shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
-            sim.m.block_dim = shipped
             forward.step = base
             times = bench.kernel_times(sim)  # (moves the grains a little)
-            sim.pipeline = shipped_pipeline
-            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads,
+            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads, "multi_step": sim.m.multi_step,
                               "step_us": times["step"]}), flush=True)
+            sim.m.block_dim, sim.m.multi_step = shipped
+            sim.pipeline = shipped_pipeline
 
 
 if __name__ == "__main__":

@@ -113,9 +113,9 @@ class Model:
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
-        # CUDA threads per block of every launch: 256 by default (H100, 10k grains: 12.0-12.1 us a
-        # step against 12.7 with 128 and 12.9 with 64; the same at 40k grains and 16 worlds); None
-        # (Warp's default) on the CPU, where it means nothing
+        # CUDA threads per block of every launch: 256 by default (H100, 10k grains, one launch a step:
+        # 12.0-12.1 us a step against 12.7 with 128 and 12.9 with 64, the same at 40k grains and 16
+        # worlds; 20 steps a launch: 10.0 against 10.1 and 10.2); None (Warp's default) on the CPU
         if block_dim is None and cuda:
             block_dim = BLOCK_DIM
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
@@ -249,9 +249,10 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # the CPU's scratch of `common.group_sum` (CUDA sums by warp shuffles): thread g's part of grain
-        # i's contact force and torque at [w, g, i]
-        self.lane_f = zeros((nw, m.slot_threads, ng), wp.vec3d)
+        # the CPU's scratch of `common.group_sum`: thread g's part of grain i's contact force and torque
+        # at [w, g, i] (CUDA sums by warp shuffles: one unused element there)
+        cpu = not wp.get_device(dev).is_cuda
+        self.lane_f = zeros((nw, m.slot_threads, ng) if cpu else (1, 1, 1), wp.vec3d)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)
