@@ -249,12 +249,12 @@ __shared__ int last;
 int* count = wp::address(barrier, w, 0);
 __syncthreads();
 if (threadIdx.x == 0) {
-    __threadfence();  // the block's stores and atomics (ordered before by the barrier) before the count
-    last = atomicAdd(count, 1) == threads / (int)blockDim.x - 1;
-    if (last) {
-        *count = 0;
-        __threadfence();  // then the other blocks' stores and atomics, for the whole block after the barrier
-    }
+    // acquire and release at GPU scope: the block's stores and atomics (ordered before by the
+    // barrier) before the count; for the last block, the other blocks' ones after it
+    unsigned int before;
+    asm volatile("atom.acq_rel.gpu.global.add.u32 %0, [%1], 1;" : "=r"(before) : "l"(count) : "memory");
+    last = before == threads / blockDim.x - 1;
+    if (last) *count = 0;
 }
 __syncthreads();
 return last;
@@ -281,22 +281,23 @@ BARRIER_PATIENCE = 1 << 34
 
 RELEASE_STEP = """
 #if defined(__CUDA_ARCH__)
-volatile int* done = wp::address(barrier, w, 1);
+int* done = wp::address(barrier, w, 1);
 __syncthreads();  // the last block: every thread done with the nodes and the wall
 if (threadIdx.x == 0) {
     if (last) {
-        __threadfence();
-        *done = s + 1 < steps ? s + 1 : 0;
+        int next = s + 1 < steps ? s + 1 : 0;
+        asm volatile("st.release.gpu.global.u32 [%%0], %%1;" :: "l"(done), "r"(next) : "memory");
     } else if (s + 1 < steps) {
         volatile int* flags = overflow.data;
         long long start = clock64();
-        while (*done <= s) {
+        int now;
+        do {
+            asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(now) : "l"(done) : "memory");
             if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another block did
                 atomicOr(overflow.data, %d);
                 break;
             }
-        }
-        __threadfence();
+        } while (now <= s);
     }
 }
 __syncthreads();

@@ -31,8 +31,9 @@ def test_kernels_compile_for_cuda(tmp_path):
         assert len(files) == 1, module.__name__
         ptx[module] = files[0].read_text(errors="replace")
         assert ".entry" in ptx[module], module.__name__
-    assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "membar.gl", "atom.global.add.u32",
-                                          "ld.volatile.global.u32", "enable_smem_spilling"))
+    assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "atom.acq_rel.gpu.global.add.u32",
+                                          "st.release.gpu.global.u32", "ld.acquire.gpu.global.u32",
+                                          "enable_smem_spilling"))
 
 
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
