@@ -36,7 +36,7 @@ PASSIVE = part("if g == 0:\n                    fiber_passive(")
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
-NODES = part("if last == 1:", "== 1:", "== -1:")  # the last block's nodes and wall (the arrival count kept)
+NODES = part("while k < n_nodes:", "k < n_nodes", "k < 0 * n_nodes")  # the last block's nodes (the barriers kept)
 # the arrival count too (block barriers, fences, atomic): only with one launch a step, whose end is
 # then the only barrier (a launch of several steps needs the count between them)
 BARRIER = part(ARRIVAL, ARRIVAL, "last = 0 * n_blocks")

@@ -40,7 +40,7 @@ OVERFLOW_BARRIER = wp.constant(32)
 # would make a list miss a contact; detected anyway). The lists are checked every `check_interval`
 # steps: a body at CHECK_SPEED (sqrt(g d); free fall from 50 d) covers less than the margin
 # (1/2 - REBUILD_FRACTION) skin between two checks. The intervals divide the driver's 200-step chunk;
-# on CUDA one launch can hold the steps of an interval (`release_step`), so longer is faster.
+# on CUDA one launch can hold the steps of an interval (`post_step`, `await_step`), so longer is faster.
 REBUILD_FRACTION = wp.constant(wp.float64(0.4))
 CHECK_SPEED = 10.0
 CHECK_INTERVALS = (1, 2, 4, 5, 8, 10, 20, 25, 40, 50, 100, 200)
@@ -276,46 +276,61 @@ def last_to_arrive(barrier: wp.array2d(dtype=wp.int32), w: int, threads: int) ->
     ...
 
 
-# a block waits this many clock cycles (~10 s) for the step's last block before it gives up (OVERFLOW_BARRIER)
+# a thread waits this many clock cycles (~10 s) for another block before it gives up (OVERFLOW_BARRIER)
 BARRIER_PATIENCE = 1 << 34
+GRAINS_DONE = wp.constant(1)  # barrier[w, GRAINS_DONE]: steps of the launch whose grains and wall are written
+NODES_DONE = wp.constant(2)  # barrier[w, NODES_DONE]: steps of the launch whose nodes are written
 
-RELEASE_STEP = """
+POST_STEP = """
 #if defined(__CUDA_ARCH__)
-int* done = wp::address(barrier, w, 1);
-__syncthreads();  // the last block: every thread done with the nodes and the wall
+int* flag = wp::address(barrier, w, slot);
+__syncthreads();  // every thread of the block done with what the flag posts
 if (threadIdx.x == 0) {
-    if (last) {
-        int next = s + 1 < steps ? s + 1 : 0;
-        asm volatile("st.release.gpu.global.u32 [%%0], %%1;" :: "l"(done), "r"(next) : "memory");
-    } else if (s + 1 < steps) {
-        volatile int* flags = overflow.data;
-        long long start = clock64();
-        int now;
-        do {
-            asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(now) : "l"(done) : "memory");
-            if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another block did
-                atomicOr(overflow.data, %d);
-                break;
-            }
-        } while (now <= s);
-    }
+    int next = s + 1 < steps ? s + 1 : 0;
+    asm volatile("st.release.gpu.global.u32 [%0], %1;" :: "l"(flag), "r"(next) : "memory");
 }
-__syncthreads();
+#endif
+return 0;
+"""
+
+
+@wp.func_native(POST_STEP)
+def post_step(barrier: wp.array2d(dtype=wp.int32), w: int, s: int, steps: int, slot: int) -> int:
+    """Called by the block that arrived last at the end of step s of `steps` in one CUDA launch
+    (`last_to_arrive`): posts that step's part `slot` (GRAINS_DONE, NODES_DONE) done in
+    barrier[w, slot], left at 0 after the last step. Nothing on the CPU, whose launches hold one step."""
+    ...
+
+
+AWAIT_STEP = """
+#if defined(__CUDA_ARCH__)
+int* flag = wp::address(barrier, w, slot);
+if (!block || threadIdx.x == 0) {
+    volatile int* flags = overflow.data;
+    long long start = clock64();
+    int done;
+    do {
+        asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
+        if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another thread did
+            atomicOr(overflow.data, %d);
+            break;
+        }
+    } while (done < target);
+}
+if (block) __syncthreads();
 #endif
 return 0;
 """ % (BARRIER_PATIENCE, int(OVERFLOW_BARRIER), int(OVERFLOW_BARRIER))
 
 
-@wp.func_native(RELEASE_STEP)
-def release_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), w: int, s: int,
-                 steps: int, last: int) -> int:
-    """The end of step s of `steps` in one CUDA launch (a grid barrier per world): the block that
-    arrived last (`last_to_arrive`, done with the nodes and the wall) counts the step done in
-    barrier[w, 1]; the other blocks wait for it, so that step s + 1 reads all of step s's state.
-    Needs every block of the world resident at once (`Model.multi_step`); a block that waits
-    longer than BARRIER_PATIENCE cycles stops waiting and flags OVERFLOW_BARRIER (then no block waits
-    any more). barrier[w, 1] is left at 0. Every thread calls it after each step; nothing on the
-    CPU, whose launches hold one step."""
+@wp.func_native(AWAIT_STEP)
+def await_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), w: int, slot: int,
+               target: int, block: int) -> int:
+    """Wait until barrier[w, slot] >= target (`post_step`), and see what was written before it: with
+    block 1 every thread of the block (the first one waits), with block 0 the calling thread. A
+    grid barrier per world between the steps of one CUDA launch, which needs every block resident
+    at once (`Model.multi_step`); a thread that waits longer than BARRIER_PATIENCE cycles stops
+    waiting and flags OVERFLOW_BARRIER (then no thread waits any more). Nothing on the CPU."""
     ...
 
 

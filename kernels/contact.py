@@ -15,11 +15,13 @@ import warp as wp
 from .common import (
     HALF,
     MAX_FIBER_CONTACTS,
+    NODES_DONE,
     OVERFLOW_FIBER_CONTACTS,
     ONE,
     TWO,
     ZERO,
     Params,
+    await_step,
     contact_law,
     closest_on_segment,
     fiber_owns,
@@ -180,6 +182,8 @@ def fiber_contacts(
     node_f: wp.array2d(dtype=wp.vec2d),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
+    barrier: wp.array2d(dtype=wp.int32),
+    step: int,
     w: int,
     i: int,
     xi: wp.vec2d,
@@ -195,6 +199,8 @@ def fiber_contacts(
     tau = ZERO
     nc = seg_count[w, i]
     if nc > 0:
+        if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
+            await_step(barrier, overflow, w, NODES_DONE, step, 0)
         active = int(0)
         for k in range(nc):  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
             s = seg_cand[w, i, k]
@@ -301,6 +307,8 @@ def grain_contacts(
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
+    barrier: wp.array2d(dtype=wp.int32),
+    step: int,
     w: int,
     i: int,
     g: int,
@@ -344,5 +352,5 @@ def grain_contacts(
         f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)
     if g == slot_threads - 1:
         f1 += fiber_contacts(prm, mi_inv, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, seg_count, fc_seg,
-                             fc_hist, node_f, seg_acc, overflow, w, i, xi, vi, wi, ri)
+                             fc_hist, node_f, seg_acc, overflow, barrier, step, w, i, xi, vi, wi, ri)
     return f0 + f1

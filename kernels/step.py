@@ -8,13 +8,16 @@ and the last of them writes the grain's new state into the other buffer
 run on extra threads. The forces on fiber nodes and on the top wall are sums of many threads'
 atomics: the block that finishes a world's part of the step last advances them
 (`integrate.advance_node`, `advance_wall`). On CUDA one launch can hold several steps, a grid
-barrier per world between them (`common.release_step`), which pays the launch's start (its
+barrier per world between them (`common.post_step`, `await_step`), which pays the launch's start (its
 arguments' loads, the graph node) once for all of them.
 """
 
 import warp as wp
 
-from .common import MAX_BLOCK_DIM, Params, block_thread, fresh, group_sum, last_to_arrive, release_step
+from .common import (
+    GRAINS_DONE, MAX_BLOCK_DIM, NODES_DONE, Params, await_step, block_thread, fresh, group_sum, last_to_arrive,
+    post_step,
+)
 from .contact import grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_node, advance_wall
@@ -93,27 +96,32 @@ def step(
         for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
             if i >= n_grains:
                 if g == 0:
+                    if s > 0:  # the nodes of this step, advanced by the last block of the step before
+                        await_step(barrier, overflow, w, NODES_DONE, s, 0)
                     fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w,
                                   i - n_grains)
                 continue
             count = nbr_count[w, i]
             part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, x, v,
                                   spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist,
-                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, w, i, g)
+                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier, s, w, i, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
                 advance_grain(params[w], grain_inv_mass, grain_inv_inertia, x, v, spin, grain_x_build, f,
                               grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild, overflow, w, i)
         last = last_to_arrive(barrier, w, n_blocks * slot_threads)
-        if last == 1:
+        if last == 1:  # the wall, which every grain's next step reads, then the grains go on; then the nodes
             lane = block_thread()
+            if lane[0] == 0:
+                advance_wall(params[w], wall_y, wall_v, wall_f, w)
+            if steps > 1:
+                post_step(barrier, w, s, steps, GRAINS_DONE)
             k = lane[0]
-            while k <= n_nodes:  # the nodes, then the wall
-                if k < n_nodes:
-                    advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
-                                 node_v, node_f, rebuild, overflow, w, k)
-                else:
-                    advance_wall(params[w], wall_y, wall_v, wall_f, w)
+            while k < n_nodes:
+                advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
+                             node_v, node_f, rebuild, overflow, w, k)
                 k += lane[1]
-        if steps > 1:
-            release_step(barrier, overflow, w, s, steps, last)
+            if steps > 1:
+                post_step(barrier, w, s, steps, NODES_DONE)
+        elif s + 1 < steps:
+            await_step(barrier, overflow, w, GRAINS_DONE, s + 1, 1)

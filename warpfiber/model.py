@@ -262,8 +262,9 @@ class Data:
         self.grain_x_build = zeros((nw, ng), wp.vec2d)
         self.node_x_build = zeros((nw, nn), wp.vec2d)
         self.rebuild = arr([1], wp.int32)  # build the lists before the first step
-        # per world: threads (blocks on CUDA) done with the step, steps of the launch done (`common.release_step`)
-        self.barrier = zeros((nw, 2), wp.int32)
+        # per world: threads (blocks on CUDA) done with the step; steps of the launch whose grains and wall,
+        # whose nodes are written (`common.last_to_arrive`, `post_step`)
+        self.barrier = zeros((nw, 3), wp.int32)
         self.overflow = zeros(1, wp.int32)
         self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
         self.seg_acc = zeros((nw, ns), wp.vec2d)
