@@ -32,7 +32,7 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
 
 ARRIVAL = "last = last_to_arrive(barrier, w, n_blocks * slot_threads)"
 FIBER = part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")
-PASSIVE = part("if g == 0:\n                    fiber_passive(")
+PASSIVE = part("if g == 0:\n                    if s > 0:")  # the fiber's items: their wait for the nodes, then the forces
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
@@ -71,8 +71,26 @@ def write_variants() -> None:
         (pathlib.Path(base.__file__).parent / f"step_v_{name}.py").write_text(text)
 
 
+def time_variants(sim, labels) -> None:
+    """Time each variant ("NAME" or "NAME:BLOCK_DIM") on the state of sim (moves it a little)."""
+    with wp.ScopedDevice(sim.device):
+        for label in labels:
+            name, _, block_dim = label.partition(":")
+            forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")
+            shipped = sim.m.block_dim, sim.m.multi_step
+            sim.m.block_dim = int(block_dim) if block_dim else shipped[0]
+            sim.m.multi_step = shipped[1] and BARRIER not in VARIANTS[name]
+            shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
+            forward.step = base
+            times = bench.kernel_times(sim)
+            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads, "multi_step": sim.m.multi_step,
+                              "step_us": times["step"]}), flush=True)
+            sim.m.block_dim, sim.m.multi_step = shipped
+            sim.pipeline = shipped_pipeline
+
+
 def run(slot_threads, labels) -> None:
-    """Time each variant ("NAME" or "NAME:BLOCK_DIM") on the bench bed after STEPS dragged steps."""
+    """Time each variant on the bench bed after STEPS dragged steps."""
     made = []
     init = Simulation.__init__
 
@@ -85,21 +103,7 @@ def run(slot_threads, labels) -> None:
         bench.bench(device=DEVICE, steps=STEPS, slot_threads=slot_threads)
     finally:
         Simulation.__init__ = init
-    sim = made[-1]
-    with wp.ScopedDevice(sim.device):
-        for label in labels:
-            name, _, block_dim = label.partition(":")
-            forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")
-            shipped = sim.m.block_dim, sim.m.multi_step
-            sim.m.block_dim = int(block_dim) if block_dim else shipped[0]
-            sim.m.multi_step = shipped[1] and BARRIER not in VARIANTS[name]
-            shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
-            forward.step = base
-            times = bench.kernel_times(sim)  # (moves the grains a little)
-            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads, "multi_step": sim.m.multi_step,
-                              "step_us": times["step"]}), flush=True)
-            sim.m.block_dim, sim.m.multi_step = shipped
-            sim.pipeline = shipped_pipeline
+    time_variants(made[-1], labels)
 
 
 if __name__ == "__main__":

@@ -128,7 +128,7 @@ class Model:
         if block_dim is not None:
             group = block_dim // slot_threads
             self.n_blocks = -(-self.n_blocks // group) * group
-        # whether one launch holds all the steps between two list checks (`common.release_step`): on
+        # whether one launch holds all the steps between two list checks (`common.post_step`, `await_step`): on
         # CUDA when every block of the launch is resident at once; the step kernel takes at most 255
         # registers a thread, so an SM's 64k registers hold 256 of its threads, whatever else runs
         if multi_step is None:
