@@ -104,7 +104,8 @@ def step(
             count = nbr_count[w, i]
             part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, x, v,
                                   spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist,
-                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier, s, w, i, g)
+                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier,
+                                  s, w, i, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
                 advance_grain(params[w], grain_inv_mass, grain_inv_inertia, x, v, spin, grain_x_build, f,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import warp as wp
@@ -128,11 +129,13 @@ class Model:
         if block_dim is not None:
             group = block_dim // slot_threads
             self.n_blocks = -(-self.n_blocks // group) * group
-        # whether one launch holds all the steps between two list checks (`common.post_step`, `await_step`): on
-        # CUDA when every block of the launch is resident at once; the step kernel takes at most 255
-        # registers a thread, so an SM's 64k registers hold 256 of its threads, whatever else runs
+        # whether one launch holds all the steps between two list checks (`common.post_step`,
+        # `await_step`): on CUDA when every block of the launch is resident at once; the step kernel
+        # takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads,
+        # whatever else runs; WARPFIBER_MULTI_STEP=0 in the environment: one launch a step
         if multi_step is None:
-            multi_step = cuda and 256 // block_dim * wp.get_device(device).sm_count >= (
+            multi_step = cuda and os.environ.get("WARPFIBER_MULTI_STEP", "1") != "0" and (
+                256 // block_dim * wp.get_device(device).sm_count) >= (
                 self.nworld * self.n_blocks * slot_threads // block_dim)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")

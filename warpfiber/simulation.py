@@ -28,7 +28,8 @@ OVERFLOW_MESSAGES = {
     int(OVERFLOW_STALE): ("something moved more than skin / 2 between two list checks "
                           "(velocities far above physical: the run is unstable)"),
     int(OVERFLOW_BARRIER): ("the blocks of a launch holding several steps did not all run at once (another program "
-                            "using the GPU?); the state is invalid: rerun with one launch a step (multi_step=False)"),
+                            "using the GPU?); the state is invalid: rerun with one launch a step "
+                            "(WARPFIBER_MULTI_STEP=0 in the environment, or Simulation(multi_step=False))"),
 }
 
 
