@@ -4,12 +4,16 @@ by ptxas -v. A kernel that spills (local-memory stores and loads of values that 
 255 registers) pays them in every thread that passes there: the step kernel's 360 bytes of spills
 cost it 8% of its time at 10k grains, 18% at 40k (README). With --where, each module's
 local-memory stores and loads (spills, and arrays indexed at run time) are listed by the Python
-lines they were inlined from, innermost first (needs nvdisasm beside ptxas).
+lines they were inlined from, innermost first (needs nvdisasm beside ptxas). With --sizes, the
+step kernel's machine code by the function of kernels/ it comes from (the innermost one of
+contact.py, fiber.py, integrate.py, step.py it was inlined into): code a few warps run now and then
+(the fiber contacts) may wait for the instruction cache.
 
-    python benchmarks/registers.py [--where]
+    python benchmarks/registers.py [--where] [--sizes]
 
 ptxas and nvdisasm come from the CUDA toolkit, or without one from pip:
 `pip install nvidia-cuda-nvcc nvidia-cuda-nvdisasm` (PTXAS=path if neither is found)."""
+import ast
 import collections
 import glob
 import os
@@ -39,11 +43,12 @@ def find_tool(name: str) -> str:
     sys.exit(f"{name} not found: install the CUDA toolkit or `pip install nvidia-cuda-nvcc`, or set PTXAS")
 
 
-def spill_lines(cubin: str) -> collections.Counter:
-    """(STL|LDL, innermost-to-outermost .py lines) -> count, from nvdisasm's inline line info."""
+def sass_lines(cubin: str):
+    """(innermost-to-outermost "file.py:line"s, text) of each instruction of the cubin, from
+    nvdisasm's inline line info."""
     sass = subprocess.run([find_tool("nvdisasm"), "-gi", "-c", cubin], capture_output=True, text=True,
                           check=True).stdout
-    counts, block, where, fresh = collections.Counter(), [], (), False
+    block, where, fresh = [], (), False
     for line in sass.splitlines():
         if "//##" in line:
             block = block if fresh else []
@@ -52,16 +57,49 @@ def spill_lines(cubin: str) -> collections.Counter:
             continue
         if fresh:
             where, fresh = tuple(dict.fromkeys(block)), False
+        if re.match(r"\s+/\*[0-9a-f]{4,}\*/", line):
+            yield where, line
+
+
+def spill_lines(cubin: str) -> collections.Counter:
+    """(STL|LDL, innermost-to-outermost .py lines) -> count."""
+    counts = collections.Counter()
+    for where, line in sass_lines(cubin):
         op = re.search(r"\b(STL|LDL)\b", line)
         if op:
             counts[(op.group(1), where)] += 1
     return counts
 
 
+STAGES = ("contact.py", "fiber.py", "integrate.py", "step.py")
+
+
+def code_sizes(cubin: str) -> collections.Counter:
+    """Instructions by the innermost function of the stage modules (STAGES) they were inlined into."""
+    import warpfiber.kernels as kernels
+
+    spans = {}  # file -> [(first line, last line, function)]
+    for name in STAGES:
+        tree = ast.parse(pathlib.Path(kernels.__path__[0], name).read_text())
+        spans[name] = [(f.lineno, f.end_lineno, f.name) for f in tree.body if isinstance(f, ast.FunctionDef)]
+    counts = collections.Counter()
+    for where, _ in sass_lines(cubin):
+        owner = "(no line info)"
+        for frame in where:
+            name, line = frame.rsplit(":", 1)
+            hit = [f for a, b, f in spans.get(name, []) if a <= int(line) <= b]
+            if hit:
+                owner = f"{name}:{hit[0]}"
+                break
+        counts[owner] += 1
+    return counts
+
+
 def main() -> None:
     where = "--where" in sys.argv
+    sizes = "--sizes" in sys.argv
     wp.config.quiet = True
-    wp.config.lineinfo = where
+    wp.config.lineinfo = where or sizes
     wp.init()
     ptxas = find_tool("ptxas")
     work = tempfile.mkdtemp(prefix="wf_registers_")
@@ -74,7 +112,7 @@ def main() -> None:
             clean = ptx + ".clean.ptx"  # Warp's PTX ends in a NUL byte, which ptxas rejects
             pathlib.Path(clean).write_bytes(pathlib.Path(ptx).read_bytes().replace(b"\0", b""))
             cubin = ptx + ".cubin"
-            log = subprocess.run([ptxas, "-arch=sm_90", "-v", *(["-lineinfo"] if where else []), clean, "-o", cubin],
+            log = subprocess.run([ptxas, "-arch=sm_90", "-v", *(["-lineinfo"] if where or sizes else []), clean, "-o", cubin],
                                  capture_output=True, text=True, check=True).stderr
             for kernel, body in re.findall(r"Function properties for (\w+)\n(.*?)(?=ptxas info\s+: Compile|\Z)", log,
                                            re.S):
@@ -86,6 +124,11 @@ def main() -> None:
             if where:
                 for (op, lines), n in sorted(spill_lines(cubin).items(), key=lambda kv: kv[0][1]):
                     print(f"    {op} x{n}: {' <- '.join(lines)}")
+            if sizes and name.endswith(".step"):
+                counts = code_sizes(cubin)
+                print(f"    machine code: {sum(counts.values())} instructions, {16 * sum(counts.values()) / 1024:.1f} KB")
+                for owner, n in counts.most_common():
+                    print(f"    {n:6d} instructions {16 * n / 1024:6.1f} KB  {owner}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
