@@ -89,6 +89,28 @@ def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
     assert not bed_cache_path(cfg.replace(**{"bed.height": 9.0}).bed_key()).exists()
 
 
+def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tmp_path, capsys):
+    """`warpfiber bench --from-run FILE` steps the state of the file's latest checkpoint (its
+    grains, its dt) and only reads the file."""
+    from warpfiber.bench import bench
+    from warpfiber.cli import main
+
+    path = tmp_path / "run.h5"
+    run(load_config(None, TINY), out=str(path), progress=False)
+    before = path.read_bytes()
+    arrays, scalars = read_checkpoint(path)
+    with h5py.File(path, "r") as f:
+        dt = float(f.attrs["dt"])
+    out = bench("cpu", steps=40, from_run=str(path))
+    assert out["n_grains"] == arrays["grain_x"].shape[1] and out["dt"] == dt and out["steps"] == 40
+    assert out["bed"].endswith(f"checkpoint at step {int(scalars['step'])}")
+    assert path.read_bytes() == before
+    assert main(["bench", "--device", "cpu", "--from-run", str(path), "--worlds", "2"]) == 2
+    assert "--worlds: 2 with --from-run" in capsys.readouterr().err
+    assert main(["bench", "--device", "cpu", "--from-run", str(tmp_path / "none.h5")]) == 2
+    assert "none.h5" in capsys.readouterr().err
+
+
 def wait_for_checkpoint(child, path, sample=5, timeout=120.0):
     """Wait (at most timeout s) until the file of a running child holds a checkpoint at >= sample."""
     deadline = time.time() + timeout

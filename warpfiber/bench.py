@@ -91,31 +91,41 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
-          multi_step: bool | None = None) -> dict:
+          multi_step: bool | None = None, from_run: str | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim, multi_step: see `Model` (None: the device's default)."""
+    slot_threads, block_dim, multi_step: see `Model` (None: the device's default). from_run: a run
+    file whose latest checkpoint is timed instead of the lattice (its bed, fiber and contacts as
+    the run left them, its dt; the file is only read): what a step of that run costs."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
         raise ValueError(f"--view-repeats: {view_repeats} must be at least 1")
-    x, r, box, height = lattice_bed(n_grains)
-    depth = min(22.0, 0.45 * height)
-    cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}", f"fiber.length={min(fiber_length, 0.8 * height)}",
-                             f"fiber.depth={depth}"])
-    centre = (0.25 * box, height - depth)
-    nodes = fiber_nodes(cfg, centre)
-    keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
-    scene = make_scene(cfg, x[keep], r[keep], nodes)
-    sim = Simulation([scene] * worlds, [physics_from_config(cfg, 2e-6)] * worlds, device=device,
-                     slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
-    kin = np.zeros(scene.n_nodes, np.int32)
-    kin[driven_node(cfg)] = 1
-    sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
+    options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
+    if from_run is not None:
+        from .experiment import checkpoint_simulation
+
+        if worlds != 1:
+            raise ValueError(f"--worlds: {worlds} with --from-run (a run file holds one world)")
+        cfg, sim, _, dt, _, scalars = checkpoint_simulation(from_run, device, **options)
+        box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
+    else:
+        x, r, box, height = lattice_bed(n_grains)
+        depth = min(22.0, 0.45 * height)
+        cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}",
+                                 f"fiber.length={min(fiber_length, 0.8 * height)}", f"fiber.depth={depth}"])
+        nodes = fiber_nodes(cfg, (0.25 * box, height - depth))
+        keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
+        scene = make_scene(cfg, x[keep], r[keep], nodes)
+        dt = 2e-6
+        sim = Simulation([scene] * worlds, [physics_from_config(cfg, dt)] * worlds, device=device, **options)
+        kin = np.zeros(scene.n_nodes, np.int32)
+        kin[driven_node(cfg)] = 1
+        sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
     sim.step(2 * sim.chunk)  # compile, capture, first list build
@@ -139,7 +149,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         # over the steps, which a later timing would count as the viewer's cost; alternated pairs,
         # since a machine's speed wanders too (shared CPUs, clocks)
         start = sim.state()
-        info = dict(L_x=box, L_y=height, h=depth, n_grains=scene.n_grains, n_nodes=scene.n_nodes)
+        info = dict(L_x=box, L_y=height, h=depth, n_grains=sim.m.n_grains, n_nodes=sim.m.n_nodes)
         plain, viewed, frames = [], [], []
         for _ in range(view_repeats):
             sim.load_state(start)
@@ -151,16 +161,17 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     out = {
         "device": sim.device,
         "device_name": wp.get_device(sim.device).name,
-        "n_grains": int(scene.n_grains),
-        "n_nodes": int(scene.n_nodes),
+        "n_grains": int(sim.m.n_grains),
+        "n_nodes": int(sim.m.n_nodes),
         "n_worlds": worlds,
         "steps": int(steps),
         "seconds": seconds,
         "steps_per_s": steps / seconds,
-        "grain_steps_per_s": steps * scene.n_grains * worlds / seconds,
+        "grain_steps_per_s": steps * sim.m.n_grains * worlds / seconds,
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
-        "dt": 2e-6,
+        "dt": dt,
+        "bed": "lattice" if from_run is None else f"{from_run}, checkpoint at step {int(scalars['step'])}",
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
         "items_per_thread": sim.m.items_per_thread,

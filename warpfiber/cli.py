@@ -106,7 +106,8 @@ def _bench(args) -> int:
 
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
-                   block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step)
+                   block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
+                   from_run=args.from_run)
     if args.json:
         print(json.dumps(result))
     else:
@@ -173,6 +174,9 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")
+    b.add_argument("--from-run", metavar="FILE",
+                   help="time the latest checkpoint of a run file instead of the lattice (its bed, fiber and contacts "
+                        "as the run left them, its dt; the file is only read)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
     return p

@@ -20,7 +20,7 @@ from .config import Config, load_config_text
 from .model import STATE_VERSION
 from .prepare import Prepared, drag_kinematics, prepare_run
 from .progress import Progress, eta_text, stop_point
-from .recorder import Recorder, open_for_reading
+from .recorder import Recorder, open_for_reading, read_checkpoint
 from .scene import choose_dt, driven_node, fiber_constants, make_scene, physics_from_config
 from .simulation import Simulation, SimulationError, resolve_device
 
@@ -182,19 +182,31 @@ def _start(cfg: Config, device: str, out: Path, progress: Progress | None):
     return sim, rec, dt, critical, 0
 
 
-def _resume(path: Path, device: str | None, progress: Progress | None):
+def checkpoint_simulation(path: Path, device: str | None = None, resume: bool = False, **options):
+    """(cfg, sim, recorder, dt, critical, scalars): a Simulation in the state of the latest
+    checkpoint of a run file, on `device` (None: the run's). With resume the file is reopened for
+    writing (`Recorder.resume`), else only read (recorder None). options: Simulation's."""
     with open_for_reading(path) as f:
         cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
         radii = f["bed/radii"][()]
         dt, critical = float(f.attrs["dt"]), float(f.attrs["critical_dt"])
         device = resolve_device(device or str(f.attrs["device"]))
-    rec, arrays, scalars = Recorder.resume(path, device)
+    rec = None
+    if resume:
+        rec, arrays, scalars = Recorder.resume(path, device)
+    else:
+        arrays, scalars = read_checkpoint(path)
     if int(scalars["state_version"]) != STATE_VERSION:
         raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads layout "
                               f"{STATE_VERSION}: resume it with the warpfiber version that wrote it")
     scene = make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0], kinematic=arrays["node_kinematic"][0])
-    sim = Simulation(scene, physics_from_config(cfg, dt), device=device)
+    sim = Simulation(scene, physics_from_config(cfg, dt), device=device, **options)
     sim.load_state(arrays)
+    return cfg, sim, rec, dt, critical, scalars
+
+
+def _resume(path: Path, device: str | None, progress: Progress | None):
+    cfg, sim, rec, dt, critical, scalars = checkpoint_simulation(path, device, resume=True)
     if progress:
         progress.note(f"resuming {path} at displacement {scalars['displacement']:.3f} d (step {int(scalars['step'])})")
     return cfg, sim, rec, dt, critical, int(scalars["sample"])
