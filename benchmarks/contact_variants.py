@@ -2,13 +2,14 @@
 kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
 passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
 nodes and wall, or the arrival count that finds that block (then with one launch a step); or every
-item, leaving the launch and its barriers alone), imported as its own Warp module; on the 10k-grain bench bed, dragged a little with the
-shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on CUDA a graph
-of 200 launches, as `bench --profile`), also at other block sizes ("base:64") and thread
-counts. It writes the variants into the installed package, so run it on an installed copy, not
-the source tree:
-    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS]
-(`bash benchmarks/gpu_session.sh OUT variants`). Prints one JSON line per variant."""
+item, leaving the launch and its barriers alone), imported as its own Warp module; on the
+10k-grain bench bed, dragged a little with the shipped kernels (or on the latest checkpoint of a
+run file, RUN.h5, only read), each variant's launch is timed alone by `bench.kernel_times` (on
+CUDA a graph of 200 launches, as `bench --profile`), also at other block sizes ("base:64") and
+thread counts. It writes the variants into the installed package, so run it on an installed
+copy, not the source tree:
+    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5]
+(`bash benchmarks/gpu_session.sh OUT variants [RUN.h5]`). Prints one JSON line per variant."""
 import importlib
 import json
 import pathlib
@@ -23,6 +24,7 @@ from warpfiber.simulation import Simulation
 
 DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
 STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
+RUN = sys.argv[3] if len(sys.argv) > 3 else None
 
 
 def part(line, old="if g == ", new="if g == -100 + 0 * "):
@@ -108,5 +110,12 @@ def run(slot_threads, labels) -> None:
 
 if __name__ == "__main__":
     write_variants()
-    run(None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
-    run(4, ["base"])
+    if RUN is None:
+        run(None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
+        run(4, ["base"])
+    else:
+        from warpfiber.experiment import checkpoint_simulation
+
+        sim = checkpoint_simulation(RUN, DEVICE)[1]
+        sim.step(STEPS)
+        time_variants(sim, list(VARIANTS))
