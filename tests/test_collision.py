@@ -1,5 +1,7 @@
 """Verlet lists equal brute force (periodic in x); the run continues bitwise from a saved state."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -105,6 +107,23 @@ def test_steps_in_pieces_check_the_lists_before_the_same_steps():
     assert calls == [(7, True), (13, False), (17, True), (3, False), (20, True), (20, True)]
     with pytest.raises(ValueError, match="multi_step: several steps per launch need CUDA"):
         Simulation(sim.m._scenes, sim.m.physics, device="cpu", multi_step=True)
+
+
+def test_every_overflow_flag_stops_the_run_naming_its_cause():
+    """Each flag bit the kernels can set (every OVERFLOW_* constant) has a message, and
+    `Simulation.check` raises it; the barrier's names how to run with one launch a step."""
+    import warpfiber.kernels.common as common
+    from warpfiber.simulation import OVERFLOW_MESSAGES, SimulationError
+
+    bits = {int(v) for k, v in vars(common).items() if k.startswith("OVERFLOW_")}
+    assert bits == set(OVERFLOW_MESSAGES)
+    x, r = random_bed(30, 12.0, 4.0, seed=1)
+    sim = make_sim(x, r, box_length=12.0)
+    for bit, message in OVERFLOW_MESSAGES.items():
+        sim.d.overflow.fill_(bit)
+        with pytest.raises(SimulationError, match=re.escape(message)):
+            sim.check()
+    assert "WARPFIBER_MULTI_STEP=0" in OVERFLOW_MESSAGES[int(common.OVERFLOW_BARRIER)]
 
 
 def bed_with_fiber():
