@@ -67,7 +67,7 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
     in a step (a launch holding `check_every` steps where `Model.multi_step`): on CUDA replayed as
     one CUDA graph (the kernel's device time plus a graph node's cost, what it costs inside a
     step), on the CPU the wall time. Repeating a step's kernel alone changes the state: call it last."""
-    steps = sim.check_every if sim.m.multi_step else 1
+    steps = sim.steps_per_launch
     pipe = sim.pipeline
     with wp.ScopedDevice(sim.device):
         graph = None
@@ -175,7 +175,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
         "items_per_thread": sim.m.items_per_thread,
-        "steps_per_launch": sim.check_every if sim.m.multi_step else 1,
+        "steps_per_launch": sim.steps_per_launch,
     }
     if profile:
         out["kernel_us"] = kernel_times(sim)

@@ -87,6 +87,11 @@ class Simulation:
         """Steps between two list-rebuild checks (`check_interval` of the smallest dt and skin)."""
         return check_interval(min(p.dt for p in self.m.physics), min(p.skin for p in self.m.physics))
 
+    @property
+    def steps_per_launch(self) -> int:
+        """Steps one launch of the step kernel holds: a check interval's where `Model.multi_step`, else 1."""
+        return self.check_every if self.m.multi_step else 1
+
     def step(self, n: int = 1) -> None:
         """Advance n time steps (graph replays on CUDA, recorded launches on the CPU)."""
         with wp.ScopedDevice(self.device):
