@@ -7,6 +7,10 @@ skin. The lists are rebuilt once some grain or node has moved more than 0.4 skin
 build (flag set on the device by the integrator, checked every few steps; skin / 2 could miss a
 contact). Each grain keeps its own copy of the tangential history of each of its pairs, carried
 across a rebuild by partner id.
+
+Each world of a batch is rebuilt only when it is flagged itself and stepped now (`due`), so a
+world's lists never depend on the other worlds; the arrays are sized for the batch's largest
+world and the items past a world's own grain and node counts are skipped.
 """
 
 import warp as wp
@@ -38,9 +42,19 @@ def cell_of(x: wp.vec2d, prm: Params, nx: int, ny: int):
     return wp.vec2i(cx, cy)
 
 
+@wp.func
+def due(active: wp.array(dtype=wp.int32), rebuild: wp.array(dtype=wp.int32), w: int):
+    """Whether world w's lists are rebuilt now: it is stepped and flagged (rebuild[1 + w])."""
+    return active[w] != 0 and rebuild[1 + w] != 0
+
+
 @wp.kernel
 def save_build_state(
+    # Model:
+    grain_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     nbr: wp.array3d(dtype=wp.int32),
     nbr_hist: wp.array3d(dtype=wp.float64),
@@ -53,6 +67,8 @@ def save_build_state(
 ):
     """Keep the positions at build time and the old lists (for the history carry-over)."""
     w, i = wp.tid()
+    if not due(active, rebuild, w) or i >= grain_count[w]:
+        return
     grain_x_build[w, i] = grain_x[w, i]
     nbr_count_old[w, i] = nbr_count[w, i]
     for k in range(MAX_NEIGHBOURS):
@@ -62,21 +78,33 @@ def save_build_state(
 
 @wp.kernel
 def save_node_build_state(
+    # Model:
+    node_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     node_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
     node_x_build: wp.array2d(dtype=wp.vec2d),
 ):
     w, i = wp.tid()
+    if not due(active, rebuild, w) or i >= node_count[w]:
+        return
     node_x_build[w, i] = node_x[w, i]
 
 
 @wp.kernel
 def clear_cells(
+    # Model:
+    active: wp.array(dtype=wp.int32),
+    # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
 ):
     w, cy, cx = wp.tid()
+    if not due(active, rebuild, w):
+        return
     cell_count[w, cy, cx] = 0
 
 
@@ -84,9 +112,12 @@ def clear_cells(
 def bin_grains(
     # Model:
     params: wp.array(dtype=Params),
+    grain_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     nx: int,
     ny: int,
     # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
@@ -94,12 +125,14 @@ def bin_grains(
     overflow: wp.array(dtype=wp.int32),
 ):
     w, i = wp.tid()
+    if not due(active, rebuild, w) or i >= grain_count[w]:
+        return
     c = cell_of(grain_x[w, i], params[w], nx, ny)
     slot = wp.atomic_add(cell_count, w, c[1], c[0], 1)
     if slot < CELL_CAPACITY:
         cell_items[w, c[1], c[0], slot] = i
     else:
-        wp.atomic_or(overflow, 0, OVERFLOW_CELL)
+        wp.atomic_or(overflow, w, OVERFLOW_CELL)
 
 
 @wp.kernel
@@ -107,9 +140,12 @@ def build_neighbours(
     # Model:
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
+    grain_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     nx: int,
     ny: int,
     # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     cell_count: wp.array3d(dtype=wp.int32),
     cell_items: wp.array4d(dtype=wp.int32),
@@ -125,6 +161,8 @@ def build_neighbours(
     """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping grain i's
     history of each pair that was listed before."""
     w, i = wp.tid()
+    if not due(active, rebuild, w) or i >= grain_count[w]:
+        return
     prm = params[w]
     xi = grain_x[w, i]
     ri = grain_radius[w, i]
@@ -157,7 +195,7 @@ def build_neighbours(
                                 found[k] = j
                                 n += 1
                             else:
-                                wp.atomic_or(overflow, 0, OVERFLOW_NEIGHBOURS)
+                                wp.atomic_or(overflow, w, OVERFLOW_NEIGHBOURS)
     n_old = nbr_count_old[w, i]
     for k in range(MAX_NEIGHBOURS):
         j = int(-1)
@@ -177,8 +215,11 @@ def build_segment_candidates(
     # Model:
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
-    n_seg: int,
+    grain_count: wp.array(dtype=wp.int32),
+    node_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     # Data in:
+    rebuild: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     node_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
@@ -188,6 +229,9 @@ def build_segment_candidates(
 ):
     """List the fiber segments whose axis lies within r_i + r_f + skin of grain i."""
     w, i = wp.tid()
+    if not due(active, rebuild, w) or i >= grain_count[w]:
+        return
+    n_seg = node_count[w] - 1
     prm = params[w]
     xi = grain_x[w, i]
     cut = grain_radius[w, i] + prm.fiber_radius + prm.skin
@@ -198,13 +242,21 @@ def build_segment_candidates(
                 seg_cand[w, i, n] = s
                 n += 1
             else:
-                wp.atomic_or(overflow, 0, OVERFLOW_SEGMENTS)
+                wp.atomic_or(overflow, w, OVERFLOW_SEGMENTS)
     seg_count[w, i] = n
 
 
 @wp.kernel
-def clear_flag(
+def clear_flags(
+    # Model:
+    active: wp.array(dtype=wp.int32),
     # Data out:
-    flag: wp.array(dtype=wp.int32),
+    rebuild: wp.array(dtype=wp.int32),
 ):
-    flag[0] = 0
+    """After a rebuild: the flags of the worlds stepped now are cleared (a world held still keeps
+    its flag for when it goes on), and rebuild[0] (some world due)."""
+    w = wp.tid()
+    if active[w] != 0:
+        rebuild[1 + w] = 0
+    if w == 0:
+        rebuild[0] = 0

@@ -306,13 +306,13 @@ AWAIT_STEP = """
 #if defined(__CUDA_ARCH__)
 int* flag = wp::address(barrier, w, slot);
 if (!block || threadIdx.x == 0) {
-    volatile int* flags = overflow.data;
+    volatile int* flags = wp::address(overflow, w);
     long long start = clock64();
     int done;
     do {
         asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
         if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another thread did
-            atomicOr(overflow.data, %d);
+            atomicOr(wp::address(overflow, w), %d);
             break;
         }
     } while (done < target);
@@ -330,7 +330,7 @@ def await_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.
     block 1 every thread of the block (the first one waits), with block 0 the calling thread. A
     grid barrier per world between the steps of one CUDA launch, which needs every block resident
     at once (`Model.multi_step`); a thread that waits longer than BARRIER_PATIENCE cycles stops
-    waiting and flags OVERFLOW_BARRIER (then no thread waits any more). Nothing on the CPU."""
+    waiting and flags OVERFLOW_BARRIER in overflow[w] (then no thread waits any more). Nothing on the CPU."""
     ...
 
 

@@ -268,7 +268,7 @@ def fiber_contacts(
                     fc_hist[w, i, n_new] = law[2]
                     n_new += 1
                 else:
-                    wp.atomic_or(overflow, 0, OVERFLOW_FIBER_CONTACTS)
+                    wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
         for q in range(n_new, MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO

@@ -31,16 +31,19 @@ def kick(v: wp.vec2d, f: wp.vec2d, m_inv: wp.float64, prm: Params):
 
 
 @wp.func
-def moved(d: wp.vec2d, prm: Params, rebuild: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
-    """Flag a list rebuild from the displacement d since the last build: lists are checked every
-    few steps and rebuilt once something moved 0.4 skin; beyond skin / 2 (a list may miss a
-    contact) the stale bit stops the run at the next check."""
+def moved(d: wp.vec2d, prm: Params, rebuild: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32),
+          w: int):
+    """Flag a list rebuild of world w from the displacement d since the last build (rebuild[1 + w],
+    and rebuild[0]: some world is due): lists are checked every few steps and rebuilt once
+    something moved 0.4 skin; beyond skin / 2 (a list may miss a contact) the stale bit stops the
+    world at the next check."""
     d2 = wp.dot(d, d)
     trigger = REBUILD_FRACTION * prm.skin
     if d2 > trigger * trigger:
         rebuild[0] = 1
+        rebuild[1 + w] = 1
         if d2 > (HALF * prm.skin) * (HALF * prm.skin):
-            wp.atomic_or(overflow, 0, OVERFLOW_STALE)
+            wp.atomic_or(overflow, w, OVERFLOW_STALE)
 
 
 @wp.func
@@ -76,7 +79,7 @@ def advance_grain(
     grain_x_next[w, i] = x
     grain_v_next[w, i] = v
     grain_w_next[w, i] = om
-    moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow)
+    moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow, w)
 
 
 @wp.func
@@ -105,7 +108,7 @@ def advance_node(
     node_x[w, k] = x
     node_v[w, k] = v
     node_f[w, k] = wp.vec2d(ZERO, ZERO)
-    moved(min_image(x - node_x_build[w, k], prm.box_length), prm, rebuild, overflow)
+    moved(min_image(x - node_x_build[w, k], prm.box_length), prm, rebuild, overflow, w)
 
 
 @wp.func

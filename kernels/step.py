@@ -35,8 +35,10 @@ def step(
     grain_inv_inertia: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     node_kinematic: wp.array2d(dtype=wp.int32),
+    grain_count: wp.array(dtype=wp.int32),
+    node_count: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     n_grains: int,
-    n_nodes: int,
     n_fiber_items: int,
     n_blocks: int,
     slot_threads: int,
@@ -82,8 +84,13 @@ def step(
     b * items_per_thread ... (b + 1) * items_per_thread - 1 of world w; item i < n_grains is grain
     i (slot_threads threads, consecutive), the next n_fiber_items items are `fiber.fiber_passive`'s
     (thread g = 0). One item per thread on a GPU, where the step is bound by the latency of the
-    longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`)."""
+    longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`).
+    n_grains and n_fiber_items are the batch's largest world's; a world's own grain_count[w] and
+    node_count[w] bound its items (the others are padding, skipped). A world with active[w] = 0
+    is held still: none of its threads does anything."""
     w0, block0, g0 = wp.tid()
+    if active[w0] == 0:
+        return
     for s in range(steps):
         w = fresh(w0)
         block = fresh(block0)
@@ -98,14 +105,16 @@ def step(
                 if g == 0:
                     if s > 0:  # the nodes of this step, advanced by the last block of the step before
                         await_step(barrier, overflow, w, NODES_DONE, s, 0)
-                    fiber_passive(params[w], node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w,
+                    fiber_passive(params[w], node_inv_mass, node_count[w], node_x, node_v, self_hist, node_f, w,
                                   i - n_grains)
                 continue
+            if i >= grain_count[w]:
+                continue
             count = nbr_count[w, i]
-            part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, n_nodes, slot_threads, x, v,
-                                  spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count, nbr_hist,
-                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier,
-                                  s, w, i, g)
+            part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, node_count[w], slot_threads,
+                                  x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count,
+                                  nbr_hist, wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow,
+                                  barrier, s, w, i, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
                 advance_grain(params[w], grain_inv_mass, grain_inv_inertia, x, v, spin, grain_x_build, f,
@@ -118,7 +127,7 @@ def step(
             if steps > 1:
                 post_step(barrier, w, s, steps, GRAINS_DONE)
             k = lane[0]
-            while k < n_nodes:
+            while k < node_count[w]:
                 advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
                              node_v, node_f, rebuild, overflow, w, k)
                 k += lane[1]

@@ -119,7 +119,7 @@ class Drag:
                     self.viewer.info.update(step=sim.step_count, displacement=disp, steps_per_s=rate)
 
     def checkpoint(self) -> None:
-        self.rec.write_checkpoint(self.sim.state(), {
+        self.rec.write_checkpoint(self.sim.state(0), {
             "sample": self.sample, "step": self.sim.step_count, "time": self.displacement(self.sample) / self.cfg.drag.velocity,
             "displacement": self.displacement(self.sample), "state_version": STATE_VERSION})
 
@@ -174,7 +174,7 @@ def _start(cfg: Config, device: str, out: Path, progress: Progress | None):
     sim.set_fiber_mode(drag_kinematics(cfg, sim.m.n_nodes), drive_v=(cfg.drag.velocity, 0.0))
     sim.take_segment_force_sum()
     sim.take_floor_force_sum()
-    state = sim.state()
+    state = sim.state(0)
     rec = Recorder.create(
         out, attrs=run_attrs(cfg, prepared, sim, dt, critical, prepared.bed.phi),
         radii=sim.m.grain_radius.numpy()[0], n_nodes=sim.m.n_nodes, n_segments=sim.m.n_seg,
@@ -201,7 +201,7 @@ def checkpoint_simulation(path: Path, device: str | None = None, resume: bool = 
                               f"{STATE_VERSION}: resume it with the warpfiber version that wrote it")
     scene = make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0], kinematic=arrays["node_kinematic"][0])
     sim = Simulation(scene, physics_from_config(cfg, dt), device=device, **options)
-    sim.load_state(arrays)
+    sim.load_state(arrays, 0)
     return cfg, sim, rec, dt, critical, scalars
 
 

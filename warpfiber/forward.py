@@ -22,7 +22,7 @@ class Pipeline:
     def __init__(self, m: Model, d: Data):
         self.m, self.d = m, d
         dev = m.device
-        nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
+        nw, ng, nn = m.nworld, m.n_grains, m.n_nodes
 
         def rec(kernel, dim, inputs):
             return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
@@ -30,30 +30,37 @@ class Pipeline:
         def collide_launches(gx):
             return [
                 rec(collision.save_build_state, (nw, ng),
-                    [gx, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old, d.nbr_hist_old, d.nbr_count_old]),
-                rec(collision.save_node_build_state, (nw, nn), [d.node_x, d.node_x_build]),
-                rec(collision.clear_cells, (nw, m.ny, m.nx), [d.cell_count]),
-                rec(collision.bin_grains, (nw, ng), [m.params, m.nx, m.ny, gx, d.cell_count, d.cell_items, d.overflow]),
+                    [m.grain_count, m.active, d.rebuild, gx, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old,
+                     d.nbr_hist_old, d.nbr_count_old]),
+                rec(collision.save_node_build_state, (nw, nn),
+                    [m.node_count, m.active, d.rebuild, d.node_x, d.node_x_build]),
+                rec(collision.clear_cells, (nw, m.ny, m.nx), [m.active, d.rebuild, d.cell_count]),
+                rec(collision.bin_grains, (nw, ng),
+                    [m.params, m.grain_count, m.active, m.nx, m.ny, d.rebuild, gx, d.cell_count, d.cell_items,
+                     d.overflow]),
                 rec(collision.build_neighbours, (nw, ng),
-                    [m.params, m.grain_radius, m.nx, m.ny, gx, d.cell_count, d.cell_items, d.nbr_old, d.nbr_hist_old,
-                     d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count, d.overflow]),
+                    [m.params, m.grain_radius, m.grain_count, m.active, m.nx, m.ny, d.rebuild, gx, d.cell_count,
+                     d.cell_items, d.nbr_old, d.nbr_hist_old, d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count,
+                     d.overflow]),
                 rec(collision.build_segment_candidates, (nw, ng),
-                    [m.params, m.grain_radius, ns, gx, d.node_x, d.seg_cand, d.seg_count, d.overflow]),
-                rec(collision.clear_flag, 1, [d.rebuild]),
+                    [m.params, m.grain_radius, m.grain_count, m.node_count, m.active, d.rebuild, gx, d.node_x,
+                     d.seg_cand, d.seg_count, d.overflow]),
+                rec(collision.clear_flags, nw, [m.active, d.rebuild]),
             ]
 
         self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
         self.step_launch = rec(
             step.step, (nw, m.n_blocks, m.slot_threads),
-            [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic, ng, nn,
-             m.n_fiber_items, m.n_blocks, m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build,
+            [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
+             m.grain_count, m.node_count, m.active, ng, m.n_fiber_items, m.n_blocks, m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build,
              d.node_f_ext, d.drive_v, d.nbr, d.nbr_count, d.seg_cand, d.seg_count, d.grain_x_buf, d.grain_v_buf,
              d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist, d.wall_hist,
              d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.lane_f, d.rebuild,
              d.overflow])
 
     def collide(self) -> None:
-        """Collider: rebuild the Verlet lists (binning, grain and segment candidates, history carry-over)."""
+        """Collider: rebuild the Verlet lists (binning, grain and segment candidates, history carry-over)
+        of the worlds that are flagged and stepped."""
         for launch in self.collide_sets[self.d.parity]:
             launch.launch()
 

@@ -1,9 +1,10 @@
 """Model (constants) and Data (state) of a batch of worlds: plain structs of Warp arrays.
 
 The first axis of every array is the world, so several independent runs (other eta, L_f, h,
-seed) share the same arrays and kernels; kernels are launched with dim=(nworld, n). All worlds
-of a batch have the same numbers of grains and nodes. A `Scene` is the numpy description of one
-world, `Physics` its scalar constants.
+seed) share the same arrays and kernels; kernels are launched with dim=(nworld, n). The arrays
+are sized for the batch's largest world: a world with fewer grains or fiber nodes has padding
+items past its own counts (`Model.grain_count`, `node_count`), which no kernel touches. A `Scene`
+is the numpy description of one world, `Physics` its scalar constants.
 """
 
 from __future__ import annotations
@@ -78,6 +79,17 @@ class Scene:
         return 4.0 / 3.0 * np.pi * self.grain_radius**3 * self.grain_density
 
 
+def pad_stack(rows: list, n: int, fill: float) -> np.ndarray:
+    """The worlds' arrays stacked along a new first axis, each padded along its first axis to n
+    with `fill` (a smaller world's padding items)."""
+    out = []
+    for a in rows:
+        a = np.asarray(a)
+        pad = np.full((n - len(a),) + a.shape[1:], fill, dtype=a.dtype)
+        out.append(np.concatenate([a, pad]))
+    return np.stack(out)
+
+
 def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Moment of inertia of a solid sphere, 2/5 m r^2."""
     return 0.4 * mass * radius**2
@@ -88,12 +100,14 @@ class Model:
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
                  block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None):
-        s0 = scenes[0]
         self.device = device
         self.nworld = len(scenes)
-        self.n_grains = s0.n_grains
-        self.n_nodes = s0.n_nodes
-        self.n_seg = s0.n_nodes - 1
+        # each world's own grain and node counts; the arrays hold the largest
+        self.grain_counts = np.array([s.n_grains for s in scenes], np.int32)
+        self.node_counts = np.array([s.n_nodes for s in scenes], np.int32)
+        self.n_grains = int(self.grain_counts.max())
+        self.n_nodes = int(self.node_counts.max())
+        self.n_seg = self.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
         # one advancing the grain: 2 on a GPU (H100, 10k grains, 64 threads a block: 12.9 us a step
@@ -140,9 +154,6 @@ class Model:
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
-        for s in scenes:
-            if s.n_grains != self.n_grains or s.n_nodes != self.n_nodes:
-                raise ValueError("all worlds of a batch need the same numbers of grains and nodes")
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)
         self.box_lengths = np.array([s.box_length for s in scenes])
@@ -158,14 +169,19 @@ class Model:
         self._scenes = scenes
         self.cell_width = width
         self.params = wp.array([self._params(s, p, w) for s, p, w in zip(scenes, physics, width)], dtype=Params, device=device)
-        rad = np.stack([s.grain_radius for s in scenes])
-        mass = np.stack([s.grain_mass() for s in scenes])
+        # padding grains and nodes get unit radius and mass (never used, but finite)
+        rad = pad_stack([s.grain_radius for s in scenes], self.n_grains, 1.0)
+        mass = pad_stack([s.grain_mass() for s in scenes], self.n_grains, 1.0)
         self.grain_radius = wp.array(rad, dtype=wp.float64, device=device)
         self.grain_inv_mass = wp.array(1.0 / mass, dtype=wp.float64, device=device)
         self.grain_inv_inertia = wp.array(1.0 / sphere_inertia(mass, rad), dtype=wp.float64, device=device)
-        self.node_mass = np.stack([s.node_mass for s in scenes])
-        kin = np.stack([np.zeros(self.n_nodes, np.int32) if s.node_kinematic is None else s.node_kinematic for s in scenes])
-        self.node_kinematic = wp.array(kin.astype(np.int32), dtype=wp.int32, device=device)
+        self.grain_count = wp.array(self.grain_counts, dtype=wp.int32, device=device)
+        self.node_count = wp.array(self.node_counts, dtype=wp.int32, device=device)
+        self.active = wp.ones(self.nworld, dtype=wp.int32, device=device)  # 0: the world is held still
+        self.node_mass = pad_stack([s.node_mass for s in scenes], self.n_nodes, 1.0)
+        kin = pad_stack([np.zeros(s.n_nodes, np.int32) if s.node_kinematic is None else s.node_kinematic
+                         for s in scenes], self.n_nodes, 0).astype(np.int32)
+        self.node_kinematic = wp.array(kin, dtype=wp.int32, device=device)
         self.node_inv_mass = wp.zeros((self.nworld, self.n_nodes), dtype=wp.float64, device=device)
         self.set_kinematic(kin)
 
@@ -199,9 +215,15 @@ class Model:
         fresh = [self._params(s, p, c) for s, p, c in zip(self._scenes, self.physics, self.cell_width)]
         self.params.assign(wp.array(fresh, dtype=Params, device=self.device))
 
-    def set_kinematic(self, kinematic: np.ndarray) -> None:
-        """Mark fiber nodes kinematic (moved with the drive velocity, infinite mass for contacts)."""
-        kin = np.asarray(kinematic, dtype=np.int32).reshape(self.nworld, self.n_nodes)
+    def set_kinematic(self, kinematic: np.ndarray, world: int | None = None) -> None:
+        """Mark fiber nodes kinematic (moved with the drive velocity, infinite mass for contacts):
+        kinematic is (nworld, n_nodes) for all worlds, or one world's (its own node count)."""
+        if world is None:
+            kin = np.asarray(kinematic, dtype=np.int32).reshape(self.nworld, self.n_nodes)
+        else:
+            kin = self.node_kinematic.numpy().copy()
+            kin[world] = 0
+            kin[world, :self.node_counts[world]] = np.asarray(kinematic, dtype=np.int32)
         self.node_kinematic.assign(kin)
         self.node_inv_mass.assign(np.where(kin != 0, 0.0, 1.0 / self.node_mass))
 
@@ -217,6 +239,7 @@ class Data:
     )
 
     def __init__(self, m: Model, scenes: list[Scene]):
+        self.m = m
         dev = m.device
         nw, ng, nn, ns = m.nworld, m.n_grains, m.n_nodes, m.n_seg
 
@@ -226,18 +249,19 @@ class Data:
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
 
-        def stack(attr, shape):
-            return np.stack([np.zeros(shape) if getattr(s, attr) is None else getattr(s, attr) for s in scenes])
+        def stack(attr, n, shape):
+            return pad_stack([np.zeros((len(s.grain_radius) if n == ng else s.n_nodes,) + shape)
+                              if getattr(s, attr) is None else getattr(s, attr) for s in scenes], n, 0.0)
 
         # the grains' state, double-buffered: a step reads [parity] and writes [1 - parity]
-        x0 = np.stack([s.grain_x for s in scenes])
+        x0 = stack("grain_x", ng, (2,))
         self.grain_x_buf = arr(np.stack([x0, np.zeros_like(x0)]), wp.vec2d)  # (2, nworld, n_grains)
-        self.grain_v_buf = arr(np.stack([stack("grain_v", (ng, 2)), np.zeros((nw, ng, 2))]), wp.vec2d)
-        self.grain_w_buf = arr(np.stack([stack("grain_w", (ng,)), np.zeros((nw, ng))]), wp.float64)
+        self.grain_v_buf = arr(np.stack([stack("grain_v", ng, (2,)), np.zeros((nw, ng, 2))]), wp.vec2d)
+        self.grain_w_buf = arr(np.stack([stack("grain_w", ng, ()), np.zeros((nw, ng))]), wp.float64)
         self.parity = 0  # which buffer holds the current state
         self.grain_f = zeros((nw, ng), wp.vec2d)
-        self.node_x = arr(np.stack([s.node_x for s in scenes]), wp.vec2d)
-        self.node_v = arr(stack("node_v", (nn, 2)), wp.vec2d)
+        self.node_x = arr(stack("node_x", nn, (2,)), wp.vec2d)
+        self.node_v = arr(stack("node_v", nn, (2,)), wp.vec2d)
         self.node_f = zeros((nw, nn), wp.vec2d)
         self.node_f_ext = zeros((nw, nn), wp.vec2d)  # external load on the nodes (tests, pulling studies)
         self.wall_y = arr([s.wall_y if math.isfinite(s.wall_y) else 1e30 for s in scenes], wp.float64)
@@ -264,11 +288,12 @@ class Data:
         self.cell_items = zeros((nw, m.ny, m.nx, CELL_CAPACITY), wp.int32)
         self.grain_x_build = zeros((nw, ng), wp.vec2d)
         self.node_x_build = zeros((nw, nn), wp.vec2d)
-        self.rebuild = arr([1], wp.int32)  # build the lists before the first step
+        # rebuild[0]: some world's lists are due; rebuild[1 + w]: world w's (built before its first step)
+        self.rebuild = arr(np.ones(nw + 1, np.int32), wp.int32)
         # per world: threads (blocks on CUDA) done with the step; steps of the launch whose grains and wall,
         # whose nodes are written (`common.last_to_arrive`, `post_step`)
         self.barrier = zeros((nw, 3), wp.int32)
-        self.overflow = zeros(1, wp.int32)
+        self.overflow = zeros(nw, wp.int32)  # per world: the OVERFLOW_* bits of what went wrong
         self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
         self.seg_acc = zeros((nw, ns), wp.vec2d)
 
@@ -291,10 +316,43 @@ class Data:
         """After `steps` steps: the buffer the last one wrote becomes the current one."""
         self.parity ^= steps & 1
 
-    def state(self) -> dict[str, np.ndarray]:
-        """Every array needed to continue the run exactly (plain numpy, float64 / int32)."""
-        return {k: getattr(self, k).numpy().copy() for k in self.STATE}
+    # how each STATE array's axes after the world are cut to one world's own counts
+    GRAIN_AXES = ("grain_x", "grain_v", "grain_w", "nbr", "nbr_hist", "nbr_count", "seg_cand", "seg_count", "fc_seg",
+                  "fc_hist", "wall_hist", "grain_x_build", "floor_acc")
+    NODE_AXES = ("node_x", "node_v", "node_f", "node_f_ext", "node_x_build")
 
-    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+    def _world_index(self, key: str, w: int) -> tuple:
+        """Index of world w's own part of array `key` (without its padding), keeping a world axis of 1."""
+        ng, nn = int(self.m.grain_counts[w]), int(self.m.node_counts[w])
+        if key == "rebuild":
+            return (slice(1 + w, 2 + w),)
+        if key in self.GRAIN_AXES:
+            return slice(w, w + 1), slice(0, ng)
+        if key in self.NODE_AXES:
+            return slice(w, w + 1), slice(0, nn)
+        if key == "seg_acc":
+            return slice(w, w + 1), slice(0, nn - 1)
+        if key == "self_hist":
+            return slice(w, w + 1), slice(0, nn - 1), slice(0, nn - 1)
+        return (slice(w, w + 1),)
+
+    def state(self, world: int | None = None) -> dict[str, np.ndarray]:
+        """Every array needed to continue the run exactly (plain numpy, float64 / int32): the whole
+        batch's arrays, or one world's in the layout of a lone run (a world axis of 1, no padding),
+        which is what a run file's checkpoint holds."""
+        if world is None:
+            return {k: getattr(self, k).numpy().copy() for k in self.STATE}
+        return {k: getattr(self, k).numpy()[self._world_index(k, world)].copy() for k in self.STATE}
+
+    def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
+        """Load `state()`'s arrays: the whole batch's, or one world's (a lone run's layout)."""
         for k in self.STATE:
-            getattr(self, k).assign(arrays[k])
+            a = getattr(self, k)
+            if world is None:
+                a.assign(arrays[k])
+                continue
+            full = a.numpy().copy()
+            full[self._world_index(k, world)] = arrays[k]
+            if k == "rebuild":
+                full[0] = full[0] | full[1 + world]
+            a.assign(full)

@@ -117,21 +117,40 @@ class Simulation:
     def synchronize(self) -> None:
         wp.synchronize_device(self.device)
 
-    def check(self) -> None:
-        """Raise SimulationError if a table overflowed or the state holds NaN / escaped grains."""
-        flags = int(self.d.overflow.numpy()[0])
-        if flags:
-            causes = "; ".join(msg for bit, msg in OVERFLOW_MESSAGES.items() if flags & bit)
-            raise SimulationError(f"at step {self.step_count}: {causes}")
+    def failures(self) -> dict[int, str]:
+        """The worlds whose state became invalid, with the cause: a table overflowed, or positions
+        are NaN or a grain left the box. Each world is judged on its own grains and nodes alone."""
+        flags = self.d.overflow.numpy()
         x = self.d.grain_x.numpy()
         nodes = self.d.node_x.numpy()
-        if not (np.isfinite(x).all() and np.isfinite(nodes).all()):
-            raise SimulationError(f"at step {self.step_count}: positions are NaN/inf (time step above critical?)")
         top = self.m.ny * self.m.cell_width.min()
-        if (x[..., 1] < -1.0).any() or (x[..., 1] > top).any():
-            raise SimulationError(
-                f"at step {self.step_count}: a grain left the box (y outside [-1, {top:.1f}]); "
-                "the time step may be above critical or the contacts too soft")
+        out = {}
+        for w in range(self.m.nworld):
+            xw, nw = x[w, :self.m.grain_counts[w]], nodes[w, :self.m.node_counts[w]]
+            if flags[w]:
+                out[w] = "; ".join(msg for bit, msg in OVERFLOW_MESSAGES.items() if flags[w] & bit)
+            elif not (np.isfinite(xw).all() and np.isfinite(nw).all()):
+                out[w] = "positions are NaN/inf (time step above critical?)"
+            elif (xw[:, 1] < -1.0).any() or (xw[:, 1] > top).any():
+                out[w] = (f"a grain left the box (y outside [-1, {top:.1f}]); the time step may be above critical or "
+                          "the contacts too soft")
+        return out
+
+    def check(self) -> None:
+        """Raise SimulationError if a world's table overflowed or its state holds NaN / escaped grains."""
+        bad = self.failures()
+        if bad:
+            where = "" if self.m.nworld == 1 else "world {}: "
+            raise SimulationError(f"at step {self.step_count}: " + "; ".join(
+                where.format(w) + msg for w, msg in bad.items()))
+
+    def set_active(self, active) -> None:
+        """Which worlds the next steps advance (1) and which are held still (0), (nworld,). A world
+        held still keeps its state and its pending list rebuild for when it goes on."""
+        self.m.active.assign(np.asarray(active, np.int32))
+        flags = self.d.rebuild.numpy().copy()
+        flags[0] = int(flags[1:].any())
+        self.d.rebuild.assign(flags)
 
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
@@ -140,34 +159,49 @@ class Simulation:
         if self.check_every != every:  # the captured steps check the lists at the old interval
             self._graphs = {}
 
-    def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0)) -> None:
-        """Choose which nodes are kinematic and the velocity they move with (all worlds)."""
-        kin = np.broadcast_to(np.asarray(kinematic, np.int32), (self.m.nworld, self.m.n_nodes))
-        self.m.set_kinematic(kin)
-        self.d.drive_v.assign(np.broadcast_to(np.asarray(drive_v, np.float64), (self.m.nworld, 2)).copy())
-        nv = self.d.node_v.numpy()
-        nv[kin != 0] = np.asarray(drive_v, np.float64)
+    def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0), world: int | None = None) -> None:
+        """Choose which nodes are kinematic and the velocity they move with: of one world (its own
+        node count of flags) or of all (the same flags for every world)."""
+        worlds = range(self.m.nworld) if world is None else [world]
+        drive = self.d.drive_v.numpy().copy()
+        nv = self.d.node_v.numpy().copy()
+        for w in worlds:
+            kin = np.asarray(kinematic, np.int32)[:self.m.node_counts[w]]
+            self.m.set_kinematic(kin, world=w)
+            drive[w] = np.asarray(drive_v, np.float64)
+            nv[w, :len(kin)][kin != 0] = drive[w]
+        self.d.drive_v.assign(drive)
         self.d.node_v.assign(nv)
 
     # ---- read-back (numpy) ----------------------------------------------------------------
+    def _grains(self, a: wp.array, world: int) -> np.ndarray:
+        return a.numpy()[world, :self.m.grain_counts[world]]
+
+    def _nodes(self, a: wp.array, world: int) -> np.ndarray:
+        return a.numpy()[world, :self.m.node_counts[world]]
+
     def grain_positions(self, world: int = 0) -> np.ndarray:
-        return self.d.grain_x.numpy()[world]
+        """Grain positions (d), (n, 2), of one world's own grains."""
+        return self._grains(self.d.grain_x, world)
 
     def grain_velocities(self, world: int = 0) -> np.ndarray:
-        return self.d.grain_v.numpy()[world]
+        return self._grains(self.d.grain_v, world)
 
     def grain_spins(self, world: int = 0) -> np.ndarray:
-        return self.d.grain_w.numpy()[world]
+        return self._grains(self.d.grain_w, world)
 
     def grain_forces(self, world: int = 0) -> np.ndarray:
         """Contact force on each grain at the last step (gravity excluded), (n, 2)."""
-        return self.d.grain_f.numpy()[world]
+        return self._grains(self.d.grain_f, world)
+
+    def grain_radii(self, world: int = 0) -> np.ndarray:
+        return self._grains(self.m.grain_radius, world)
 
     def node_positions(self, world: int = 0) -> np.ndarray:
-        return self.d.node_x.numpy()[world]
+        return self._nodes(self.d.node_x, world)
 
     def node_velocities(self, world: int = 0) -> np.ndarray:
-        return self.d.node_v.numpy()[world]
+        return self._nodes(self.d.node_v, world)
 
     def snapshot(self, world: int = 0):
         """Start copying one world's grain positions, velocities, contact forces and radii, fiber
@@ -188,41 +222,59 @@ class Simulation:
         def finish() -> dict[str, np.ndarray]:
             if event is not None:
                 wp.synchronize_event(event)
+            ng, nn = self.m.grain_counts[world], self.m.node_counts[world]
             out = {n: self._host[n].numpy()[world].copy() for n in names}
-            out["grain_radius"] = self._host_radius[world].copy()
+            out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else a[:ng] for n, a in out.items()}
+            out["grain_radius"] = self._host_radius[world, :ng].copy()
             return out
 
         return finish
 
-    def take_segment_force_sum(self) -> np.ndarray:
-        """Sum over the steps since the last call of the force from grains on each segment,
-        (nworld, n_seg, 2); the accumulator is cleared."""
-        s = self.d.seg_acc.numpy().copy()
-        self.d.seg_acc.zero_()
-        return s
+    @staticmethod
+    def _take(acc: wp.array, worlds) -> np.ndarray:
+        """The accumulator's values, its rows of `worlds` (None: all) then cleared."""
+        full = acc.numpy().copy()  # on the CPU numpy() is a view of the array
+        if worlds is None:
+            acc.zero_()
+        else:
+            kept = full.copy()
+            kept[list(worlds)] = 0
+            acc.assign(kept)
+        return full
 
-    def take_floor_force_sum(self) -> np.ndarray:
-        """Sum over the steps since the last call of the floor's normal force, (nworld,)."""
-        s = self.d.floor_acc.numpy().sum(axis=1)
-        self.d.floor_acc.zero_()
-        return s
+    def take_segment_force_sum(self, worlds=None) -> np.ndarray:
+        """Sum over the steps since the last call of the force from grains on each segment,
+        (nworld, n_seg, 2) (a world's rows past its own segments are 0); the accumulators of
+        `worlds` (None: all) are cleared."""
+        return self._take(self.d.seg_acc, worlds)
+
+    def take_floor_force_sum(self, worlds=None) -> np.ndarray:
+        """Sum over the steps since the last call of the floor's normal force, (nworld,); the
+        accumulators of `worlds` are cleared."""
+        return self._take(self.d.floor_acc, worlds).sum(axis=1)
 
     def kinetic_energy(self, world: int = 0) -> float:
-        """Translational + rotational kinetic energy of the grains (m g d)."""
-        m = 1.0 / self.m.grain_inv_mass.numpy()[world]
-        inertia = 1.0 / self.m.grain_inv_inertia.numpy()[world]
+        """Translational + rotational kinetic energy of one world's grains (m g d)."""
+        m = 1.0 / self._grains(self.m.grain_inv_mass, world)
+        inertia = 1.0 / self._grains(self.m.grain_inv_inertia, world)
         v = self.grain_velocities(world)
         w = self.grain_spins(world)
         return float(0.5 * (m * (v**2).sum(axis=1)).sum() + 0.5 * (inertia * w**2).sum())
 
-    def state(self) -> dict[str, np.ndarray]:
-        """Checkpoint arrays (state, plus the kinematic flags and step count)."""
-        s = self.d.state()
-        s["node_kinematic"] = self.m.node_kinematic.numpy().copy()
+    def state(self, world: int | None = None) -> dict[str, np.ndarray]:
+        """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
+        one world's in the layout of a lone run (`Data.state`)."""
+        s = self.d.state(world)
+        kin = self.m.node_kinematic.numpy()
+        s["node_kinematic"] = kin.copy() if world is None else kin[world:world + 1, :self.m.node_counts[world]].copy()
         s["step_count"] = np.array([self.step_count], np.int64)
         return s
 
-    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
-        self.d.load_state(arrays)
-        self.m.set_kinematic(arrays["node_kinematic"])
+    def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
+        """Load `state()`'s arrays (of the batch, or of one world); the step count is the batch's."""
+        self.d.load_state(arrays, world)
+        if world is None:
+            self.m.set_kinematic(arrays["node_kinematic"])
+        else:
+            self.m.set_kinematic(arrays["node_kinematic"][0], world=world)
         self.step_count = int(arrays["step_count"][0])
