@@ -44,6 +44,7 @@ OVERFLOW_BARRIER = wp.constant(32)
 REBUILD_FRACTION = wp.constant(wp.float64(0.4))
 CHECK_SPEED = 10.0
 CHECK_INTERVALS = (1, 2, 4, 5, 8, 10, 20, 25, 40, 50, 100, 200)
+CHECK_PERIOD = 200  # every interval divides it: the checks of a batch repeat with this period
 
 
 def check_interval(dt: float, skin: float) -> int:

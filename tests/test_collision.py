@@ -101,10 +101,10 @@ def test_steps_in_pieces_check_the_lists_before_the_same_steps():
     sim = make_sim(x, r, box_length=12.0, skin=0.2, dt=9e-5)
     assert sim.check_every == 20 and not sim.m.multi_step
     calls = []
-    sim.pipeline.advance = lambda n, check: calls.append((n, check))
+    sim.pipeline.advance = lambda n, step: calls.append((n, step))  # step: the collider's (mod 200), or None
     for n in (7, 30, 3, 40):
         sim.step(n)
-    assert calls == [(7, True), (13, False), (17, True), (3, False), (20, True), (20, True)]
+    assert calls == [(7, 0), (13, None), (17, 20), (3, None), (20, 40), (20, 60)]
     with pytest.raises(ValueError, match="multi_step: several steps per launch need CUDA"):
         Simulation(sim.m._scenes, sim.m.physics, device="cpu", multi_step=True)
 

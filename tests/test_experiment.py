@@ -105,8 +105,8 @@ def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tm
     assert out["n_grains"] == arrays["grain_x"].shape[1] and out["dt"] == dt and out["steps"] == 40
     assert out["bed"].endswith(f"checkpoint at step {int(scalars['step'])}")
     assert path.read_bytes() == before
-    assert main(["bench", "--device", "cpu", "--from-run", str(path), "--worlds", "2"]) == 2
-    assert "--worlds: 2 with --from-run" in capsys.readouterr().err
+    two = bench("cpu", steps=40, from_run=str(path), worlds=2)  # two copies of the run's state
+    assert two["n_grains"] == out["n_grains"] and two["n_worlds"] == 2
     assert main(["bench", "--device", "cpu", "--from-run", str(tmp_path / "none.h5")]) == 2
     assert "none.h5" in capsys.readouterr().err
 
@@ -186,17 +186,16 @@ def test_stop_requested_by_a_lost_interrupt_still_stops_the_drag(tmp_path, monke
     (seen in CI: a SIGTERM'd run went on to its end); the stop the handler also requested ends the
     drag after its current block: KeyboardInterrupt, the file marked interrupted with the resume
     hint, fewer samples than the whole drag."""
-    import warpfiber.experiment as experiment
     from warpfiber import progress
+    from warpfiber.experiment import WorldRun
 
-    real_prepare = experiment.prepare_run
+    real_start = WorldRun.start_drag
 
-    def prepared(*a, **k):
-        p = real_prepare(*a, **k)
+    def start(self):
+        real_start(self)
         progress.request_stop()  # what the handler does before its exception is swallowed
-        return p
 
-    monkeypatch.setattr(experiment, "prepare_run", prepared)
+    monkeypatch.setattr(WorldRun, "start_drag", start)
     out = tmp_path / "lost.h5"
     try:
         with pytest.raises(KeyboardInterrupt):
@@ -208,34 +207,29 @@ def test_stop_requested_by_a_lost_interrupt_still_stops_the_drag(tmp_path, monke
     assert len(series(out)["series/displacement"]) < 20  # 1 d at 0.05 d per sample
 
 
+def poison_after(monkeypatch, sample: int, world: int = 0):
+    """Make world `world`'s grain 0 position NaN right after its output interval `sample` is written."""
+    from warpfiber.experiment import WorldRun
+
+    real = WorldRun.record_sample
+
+    def record(self):
+        real(self)
+        if self.world == world and self.sample == sample:
+            x = self.sim.d.grain_x.numpy().copy()
+            x[world, 0, 0] = np.nan
+            self.sim.d.grain_x.assign(x)
+
+    monkeypatch.setattr(WorldRun, "record_sample", record)
+
+
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):
     """A NaN appearing in the drag stops the run with a message naming step, displacement and
     time step; the file is marked failed and keeps every sample so far."""
-    import warpfiber.experiment as experiment
-
-    cfg = load_config(None, TINY)
+    poison_after(monkeypatch, 4)
     out = tmp_path / "bad.h5"
-    drag_checks = {"n": -1}  # counting starts once preparation is done
-    real_prepare, real_check = experiment.prepare_run, Simulation.check
-
-    def prepared(*a, **k):
-        p = real_prepare(*a, **k)
-        drag_checks["n"] = 0
-        return p
-
-    def check(self):
-        if drag_checks["n"] >= 0:
-            drag_checks["n"] += 1
-            if drag_checks["n"] == 5:
-                x = self.d.grain_x.numpy().copy()
-                x[0, 0, 0] = np.nan
-                self.d.grain_x.assign(x)
-        real_check(self)
-
-    monkeypatch.setattr(experiment, "prepare_run", prepared)
-    monkeypatch.setattr(Simulation, "check", check)
     with pytest.raises(SimulationError, match=r"NaN.*displacement .* d; dt = .*critical step"):
-        run(cfg, out=str(out), progress=False)
+        run(load_config(None, TINY), out=str(out), progress=False)
     status, message = read_status(out)
     assert status == STATUS_FAILED and "NaN" in message
     with h5py.File(out, "r") as f:

@@ -100,7 +100,8 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
     slot_threads, block_dim, multi_step: see `Model` (None: the device's default). from_run: a run
     file whose latest checkpoint is timed instead of the lattice (its bed, fiber and contacts as
-    the run left them, its dt; the file is only read): what a step of that run costs."""
+    the run left them, its dt; the file is only read; `worlds` copies of it): what a step of that
+    run costs."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
@@ -109,9 +110,9 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     if from_run is not None:
         from .experiment import checkpoint_simulation
 
-        if worlds != 1:
-            raise ValueError(f"--worlds: {worlds} with --from-run (a run file holds one world)")
-        cfg, sim, _, dt, _, scalars = checkpoint_simulation(from_run, device, **options)
+        plans, sim, _, scalars = checkpoint_simulation([from_run] * worlds, device, **options)  # copies of its state
+        scalars = scalars[0]
+        cfg, dt = plans[0].cfg, plans[0].dt
         box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     else:
         x, r, box, height = lattice_bed(n_grains)
@@ -140,7 +141,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     sim.synchronize()
     t1 = time.perf_counter()
     with wp.ScopedDevice(sim.device):
-        sim.pipeline.collide()
+        sim.pipeline.collide(0)  # batch step 0: every world checks its lists
     sim.synchronize()
     rebuild = time.perf_counter() - t1
     if view:

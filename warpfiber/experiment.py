@@ -1,9 +1,16 @@
 """A drag experiment end to end: preparation, drag with incremental HDF5 output, checkpoints,
-resume, instability detection, steady-state summary (SPEC §2-4).
+resume, instability detection, steady-state summary (SPEC §2-4), for one run or for a batch of
+runs stepped together as the worlds of one simulation.
 
     from warpfiber.config import load_config
-    from warpfiber.experiment import run
+    from warpfiber.experiment import run, run_batch
     summary = run(load_config("configs/quick.toml", ["fiber.eta=1.0"]), device="cpu")
+    results = run_batch([cfg_a, cfg_b], ["a.h5", "b.h5"], device="cuda")
+
+Each run of a batch lives its own life (`WorldRun`): its relaxation with the fiber held rigid,
+its drag, its file, its checkpoints, its failure. A world steps exactly as the same run alone
+(its own list checks, its own padding-free state), so its file is bitwise a lone run's on the
+CPU; a world that fails is held still and its file marked failed, and the others go on.
 """
 
 from __future__ import annotations
@@ -18,10 +25,11 @@ from . import __version__
 from .analysis import analyze_file, chi as elastogranular_number
 from .config import Config, load_config_text
 from .model import STATE_VERSION
-from .prepare import Prepared, drag_kinematics, prepare_run
+from .plan import RunPlan, plan_run
+from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
 from .progress import Progress, eta_text, stop_point
 from .recorder import Recorder, open_for_reading, read_checkpoint
-from .scene import choose_dt, driven_node, fiber_constants, make_scene, physics_from_config
+from .scene import driven_node, make_scene
 from .simulation import Simulation, SimulationError, resolve_device
 
 SCALARS = ["sample", "step", "time", "displacement", "state_version"]
@@ -54,74 +62,136 @@ def advance(sim: Simulation, n: int, block: int, viewer=None, make_frame=None, l
     return frames
 
 
-class Drag:
-    """The drag phase of one run: steps the simulation, averages the forces over each output
-    interval and writes samples, snapshots and checkpoints."""
+class WorldRun:
+    """One run's life as world `world` of a batch: relaxation with the fiber held rigid (phase
+    "relax"), then the drag ("drag"), until "done" or "failed". `next_step` is the world's own
+    step count at which it next needs the host (a relaxation check or the end of an output
+    interval); `event()` does what is due then."""
 
-    def __init__(self, cfg: Config, sim: Simulation, recorder: Recorder, dt: float, critical: float,
-                 start_sample: int = 0, viewer=None, progress: Progress | None = None):
-        self.cfg, self.sim, self.rec, self.dt, self.critical = cfg, sim, recorder, dt, critical
-        v = cfg.drag.velocity
-        self.steps_per_sample = max(1, int(round(cfg.output.sample_every / (v * dt))))
-        self.sample_disp = self.steps_per_sample * v * dt
-        self.n_samples = int(math.ceil(cfg.drag.distance / self.sample_disp - 1e-9))
-        self.snapshot_every = max(1, int(round(cfg.output.snapshot_every / self.sample_disp)))
-        self.checkpoint_every = max(1, int(round(cfg.output.checkpoint_every / self.sample_disp)))
-        self.sample = start_sample
-        self.viewer = viewer
+    def __init__(self, plan: RunPlan, sim: Simulation, world: int, path: Path, progress: Progress | None = None,
+                 bed=None, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
+                 recorder: Recorder | None = None):
+        self.plan, self.cfg, self.sim, self.world, self.path = plan, plan.cfg, sim, world, path
         self.progress = progress
-        # with a viewer, a frame can be handed over after every chunk of steps (one CUDA graph):
-        # 10-30 frames/s at the viewer's request; without one, a sample's steps go in one call
-        self.block = min(self.steps_per_sample, sim.chunk) if viewer is not None else self.steps_per_sample
-        self.origin_step = sim.step_count - start_sample * self.steps_per_sample  # step count at displacement 0
+        self.bed, self.n_removed, self.t_start = bed, n_removed, t_start
+        self.rec = recorder
+        self.error = ""
+        self.summary: dict | None = None
+        self.last_seg = np.zeros((sim.m.node_counts[world] - 1, 2))
+        self.drag_now = self.lift_now = math.nan
+        if resume_sample is not None:
+            self.resume_drag(resume_sample)
+            return
+        self.phase = "relax"
+        self.relaxation = Relaxation(sim, self.cfg, "fiber inserted (held rigid)", plan.relax_steps, world=world,
+                                     fiber=True, progress=progress)
+        self.next_step = sim.world_step(world) + plan.relax_steps
 
-    def displacement(self, sample: int) -> float:
-        return sample * self.sample_disp
+    @property
+    def live(self) -> bool:
+        return self.phase in ("relax", "drag")
 
-    def _frame(self):
-        disp = (self.sim.step_count - self.origin_step) * self.cfg.drag.velocity * self.dt
-        return frame(self.sim, self.cfg, self._last_seg, disp, disp / self.cfg.drag.velocity)
+    @property
+    def n_seg(self) -> int:
+        return int(self.sim.m.node_counts[self.world]) - 1
 
-    def run(self) -> None:
-        sim, rec = self.sim, self.rec
-        self._last_seg = np.zeros((sim.m.n_seg, 2))
-        if self.sample == 0:
-            rec.append_snapshot(0.0, sim.grain_positions())
-        t0, s0 = time.perf_counter(), self.sample
-        while self.sample < self.n_samples:
-            advance(sim, self.steps_per_sample, self.block, self.viewer, self._frame)
-            # local (f_d, f_l): force from grains opposing the drag (-x) and lifting (+y), per segment
-            seg = sim.take_segment_force_sum()[0] / self.steps_per_sample * (-1.0, 1.0)
-            self.sample += 1
-            disp = self.displacement(self.sample)
+    # ---- the drag
+    def start_drag(self) -> None:
+        """The fiber released (drive on, drag physics), the run file created, sample 0 written."""
+        sim, w, plan = self.sim, self.world, self.plan
+        sim.set_physics(w, dt=plan.dt, local_damping=0.0)
+        sim.set_fiber_mode(drag_kinematics(self.cfg, sim.m.node_counts[w]), drive_v=(self.cfg.drag.velocity, 0.0),
+                           world=w)
+        sim.take_segment_force_sum([w])
+        sim.take_floor_force_sum([w])
+        state = sim.state(w)
+        self.rec = Recorder.create(
+            self.path, attrs=run_attrs(plan, sim, w, self.bed.phi, self.n_removed, time.perf_counter() - self.t_start),
+            radii=sim.grain_radii(w), n_nodes=int(sim.m.node_counts[w]), n_segments=self.n_seg,
+            checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS)
+        self.rec.append_snapshot(0.0, sim.grain_positions(w))
+        self.resume_drag(0)
+
+    def resume_drag(self, sample: int) -> None:
+        """Go on with the drag from output interval `sample` (the file open for writing)."""
+        self.phase, self.sample = "drag", sample
+        self.origin_step = self.sim.world_step(self.world) - sample * self.plan.steps_per_sample
+        self.next_step = self.sim.world_step(self.world) + self.plan.steps_per_sample
+
+    def displacement_now(self) -> float:
+        """The drive's displacement at the current step (d), for viewer frames."""
+        return (self.sim.world_step(self.world) - self.origin_step) * self.cfg.drag.velocity * self.plan.dt
+
+    def event(self, failure: str | None) -> bool:
+        """What is due at `next_step`: a relaxation check, or the end of an output interval; a
+        world whose state became invalid (`failure`) fails instead. True if a sample was written."""
+        if failure is not None:
+            where = f"displacement {self.plan.displacement(self.sample):.3f} d; " if self.phase == "drag" else ""
+            dt = self.sim.m.physics[self.world].dt
+            self.fail(f"at step {self.sim.world_step(self.world)}: {failure} ({where}dt = {dt:.3g}, "
+                      f"critical step {self.plan.critical_dt:.3g})")
+            return False
+        if self.phase == "relax":
             try:
-                sim.check()
+                relaxed = self.relaxation.check()
             except SimulationError as e:
-                raise SimulationError(
-                    f"{e} (displacement {disp:.3f} d; dt = {self.dt:.3g}, critical step {self.critical:.3g})") from None
-            drag, lift = seg.sum(axis=0)
-            nodes = sim.node_positions()
-            rec.append_sample(disp / self.cfg.drag.velocity, disp, float(drag), float(lift), nodes, seg)
-            self._last_seg = seg
-            if self.viewer is not None:
-                self.viewer.append_series(disp, float(drag), float(lift))
-            if self.sample % self.snapshot_every == 0:
-                rec.append_snapshot(disp / self.cfg.drag.velocity, sim.grain_positions())
-            if self.sample % self.checkpoint_every == 0 and self.sample < self.n_samples:
-                self.checkpoint()
-            if self.progress:
-                rate = (self.sample - s0) * self.steps_per_sample / max(time.perf_counter() - t0, 1e-9)
-                left = (self.n_samples - self.sample) * self.steps_per_sample / rate
-                self.progress.update(
-                    f"drag: {disp:7.2f} / {self.cfg.drag.distance:g} d  F_d = {drag:9.2f}  F_l = {lift:9.2f}  "
-                    f"{rate:9.0f} steps/s  ETA {eta_text(left)}", force=self.sample == self.n_samples)
-                if self.viewer is not None:
-                    self.viewer.info.update(step=sim.step_count, displacement=disp, steps_per_s=rate)
+                self.fail(str(e))
+                return False
+            if relaxed:
+                self.start_drag()
+            else:
+                self.next_step += self.plan.relax_steps
+            return False
+        self.record_sample()
+        return True
+
+    def record_sample(self) -> None:
+        sim, w, plan, rec = self.sim, self.world, self.plan, self.rec
+        sps = plan.steps_per_sample
+        # local (f_d, f_l): force from grains opposing the drag (-x) and lifting (+y), per segment
+        seg = sim.take_segment_force_sum([w])[w, :self.n_seg] / sps * (-1.0, 1.0)
+        self.sample += 1
+        disp = plan.displacement(self.sample)
+        drag, lift = seg.sum(axis=0)
+        t = disp / self.cfg.drag.velocity
+        rec.append_sample(t, disp, float(drag), float(lift), sim.node_positions(w), seg)
+        self.last_seg = seg
+        self.drag_now, self.lift_now = float(drag), float(lift)
+        if self.sample % plan.snapshot_every == 0:
+            rec.append_snapshot(t, sim.grain_positions(w))
+        if self.sample % plan.checkpoint_every == 0 and self.sample < plan.n_samples:
+            self.checkpoint()
+        if self.sample >= plan.n_samples:
+            self.finish()
+        else:
+            self.next_step += sps
 
     def checkpoint(self) -> None:
-        self.rec.write_checkpoint(self.sim.state(0), {
-            "sample": self.sample, "step": self.sim.step_count, "time": self.displacement(self.sample) / self.cfg.drag.velocity,
-            "displacement": self.displacement(self.sample), "state_version": STATE_VERSION})
+        disp = self.plan.displacement(self.sample)
+        self.rec.write_checkpoint(self.sim.state(self.world), {
+            "sample": self.sample, "step": self.sim.world_step(self.world), "time": disp / self.cfg.drag.velocity,
+            "displacement": disp, "state_version": STATE_VERSION})
+
+    # ---- the end
+    def finish(self) -> None:
+        self.rec.mark_finished()
+        self.rec.close()
+        self.phase = "done"
+        self.sim.hold(self.world)
+        self.summary = analyze_file(self.path, write=True)
+
+    def fail(self, message: str) -> None:
+        """Stop this world: held still, its file (if any) marked failed with the reason."""
+        self.phase, self.error = "failed", message
+        self.sim.hold(self.world)
+        if self.rec is not None:
+            self.rec.mark_failed(message)
+            self.rec.close()
+
+    def interrupt(self, message: str) -> None:
+        if self.rec is not None and self.live:
+            self.rec.mark_failed(message)
+            self.rec.close()
 
 
 def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0.0, t: float = 0.0):
@@ -144,9 +214,9 @@ def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0
     return finish
 
 
-def run_attrs(cfg: Config, prepared: Prepared | None, sim: Simulation, dt: float, critical: float, phi: float) -> dict:
-    """Root attributes of the run file (SPEC §4 plus what analysis and the viewer need)."""
-    fc = fiber_constants(cfg)
+def run_attrs(plan: RunPlan, sim: Simulation, world: int, phi: float, n_removed: int, prep_seconds: float) -> dict:
+    """Root attributes of a run file (the HDF5 layout's, plus what analysis and the viewer need)."""
+    cfg, fc = plan.cfg, plan.fiber
     rho = phi * cfg.bed.density
     g = cfg.gravity.g
     h_eff = cfg.fiber.depth + cfg.bed.top_pressure / (rho * g)
@@ -154,100 +224,209 @@ def run_attrs(cfg: Config, prepared: Prepared | None, sim: Simulation, dt: float
     d_f = cfg.fiber.disk_diameter if disk else cfg.fiber.diameter
     l_f = cfg.fiber.disk_diameter if disk else cfg.fiber.length
     return {
-        "config": cfg.to_toml(), "version": __version__, "device": sim.device, "dt": dt, "critical_dt": critical,
-        "phi": phi, "rho": rho, "chi": elastogranular_number(fc["E_f"], rho, g, h_eff, d_f, l_f) if not disk else 0.0,
-        "n_grains": sim.m.n_grains, "n_nodes": sim.m.n_nodes, "fiber_length": l_f, "fiber_diameter": d_f,
-        "E_f": fc["E_f"], "gravity": g, "depth_effective": h_eff, "steady_from": cfg.drag.steady_from,
-        "steady_to": cfg.drag.distance, "bed_length": cfg.bed.length, "bed_height": cfg.bed.height,
-        "driven_node": driven_node(cfg), "grains_removed": prepared.n_removed if prepared else -1,
-        "prep_seconds": prepared.prep_seconds if prepared else -1.0,
+        "config": cfg.to_toml(), "version": __version__, "device": sim.device, "dt": plan.dt,
+        "critical_dt": plan.critical_dt, "phi": phi, "rho": rho,
+        "chi": elastogranular_number(fc["E_f"], rho, g, h_eff, d_f, l_f) if not disk else 0.0,
+        "n_grains": int(sim.m.grain_counts[world]), "n_nodes": int(sim.m.node_counts[world]), "fiber_length": l_f,
+        "fiber_diameter": d_f, "E_f": fc["E_f"], "gravity": g, "depth_effective": h_eff,
+        "steady_from": cfg.drag.steady_from, "steady_to": cfg.drag.distance, "bed_length": cfg.bed.length,
+        "bed_height": cfg.bed.height, "driven_node": plan.driven_node, "grains_removed": n_removed,
+        "prep_seconds": prep_seconds,
     }
 
 
-def _start(cfg: Config, device: str, out: Path, progress: Progress | None):
-    dt, critical = choose_dt(cfg)
-    if progress:
-        progress.note(f"time step dt = {dt:.3g} (critical step {critical:.3g}, ratio {dt / critical:.3f})")
-    prepared = prepare_run(cfg, device, progress)
-    sim = prepared.sim
-    sim.set_physics(dt=dt, local_damping=0.0)
-    sim.set_fiber_mode(drag_kinematics(cfg, sim.m.n_nodes), drive_v=(cfg.drag.velocity, 0.0))
-    sim.take_segment_force_sum()
-    sim.take_floor_force_sum()
-    state = sim.state(0)
-    rec = Recorder.create(
-        out, attrs=run_attrs(cfg, prepared, sim, dt, critical, prepared.bed.phi),
-        radii=sim.m.grain_radius.numpy()[0], n_nodes=sim.m.n_nodes, n_segments=sim.m.n_seg,
-        checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS)
-    return sim, rec, dt, critical, 0
+def _fresh_batch(plans: list[RunPlan], paths: list[Path], device: str, progress: Progress | None):
+    """The batch's simulation from each run's (cached) bed with its fiber inserted, and its worlds."""
+    t0 = time.perf_counter()
+    beds, scenes, removed = [], [], []
+    for plan in plans:
+        bed = prepare_bed(plan.cfg, device, progress)
+        if progress:
+            progress.note(f"bed {'from cache' if bed.cached else 'prepared'}: {len(bed.r)} grains, phi = {bed.phi:.3f}")
+        scene, n_removed = insert_fiber(plan.cfg, bed)
+        beds.append(bed)
+        scenes.append(scene)
+        removed.append(n_removed)
+    sim = Simulation(scenes, [p.prep_physics() for p in plans], device=device)
+    worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed, n, t0)
+              for w, (p, path, bed, n) in enumerate(zip(plans, paths, beds, removed))]
+    return sim, worlds
 
 
-def checkpoint_simulation(path: Path, device: str | None = None, resume: bool = False, **options):
-    """(cfg, sim, recorder, dt, critical, scalars): a Simulation in the state of the latest
-    checkpoint of a run file, on `device` (None: the run's). With resume the file is reopened for
-    writing (`Recorder.resume`), else only read (recorder None). options: Simulation's."""
-    with open_for_reading(path) as f:
-        cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
-        radii = f["bed/radii"][()]
-        dt, critical = float(f.attrs["dt"]), float(f.attrs["critical_dt"])
-        device = resolve_device(device or str(f.attrs["device"]))
-    rec = None
+def checkpoint_simulation(paths, device: str | None = None, resume: bool = False, **options):
+    """(plans, sim, recorders, scalars): one simulation holding, as its worlds, the state of the
+    latest checkpoint of each run file in `paths` (one path: a one-world simulation), on `device`
+    (None: the first run's). With resume the files are reopened for writing (`Recorder.resume`),
+    else only read (recorders None). options: Simulation's."""
+    paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+    plans, loaded, recs, scenes = [], [], [], []
+    for path in paths:
+        with open_for_reading(path) as f:
+            cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
+            radii = f["bed/radii"][()]
+            if device is None:
+                device = str(f.attrs["device"])
+        if resume:
+            rec, arrays, scalars = Recorder.resume(path, resolve_device(device))
+        else:
+            rec, (arrays, scalars) = None, read_checkpoint(path)
+        recs.append(rec)
+        if int(scalars["state_version"]) != STATE_VERSION:
+            raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads "
+                                  f"layout {STATE_VERSION}: resume it with the warpfiber version that wrote it")
+        plans.append(plan_run(cfg))
+        loaded.append((arrays, scalars))
+        scenes.append(make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0],
+                                 kinematic=arrays["node_kinematic"][0]))
+    sim = Simulation(scenes, [p.drag_physics() for p in plans], device=resolve_device(device), **options)
+    for w, (arrays, _) in enumerate(loaded):
+        sim.load_state(arrays, world=w)
+    return plans, sim, recs, [s for _, s in loaded]
+
+
+def _resumed_batch(paths: list[Path], device: str | None, progress: Progress | None):
+    plans, sim, recs, scalars = checkpoint_simulation(paths, device, resume=True)
+    worlds = []
+    for w, (plan, path, rec, sc) in enumerate(zip(plans, paths, recs, scalars)):
+        if progress:
+            progress.note(f"resuming {path} at displacement {sc['displacement']:.3f} d (step {int(sc['step'])})")
+        worlds.append(WorldRun(plan, sim, w, path, progress if len(paths) == 1 else None,
+                               resume_sample=int(sc["sample"]), recorder=rec))
+    return sim, worlds
+
+
+class BatchProgress:
+    """The progress line of a batch: one run's own line, or the slowest and fastest run's
+    displacement, how many runs go on, steps/s and the ETA of the slowest."""
+
+    def __init__(self, worlds: list[WorldRun], progress: Progress, viewer=None):
+        self.worlds, self.progress, self.viewer = worlds, progress, viewer
+        self.restart()
+
+    def restart(self) -> None:
+        """Count steps/s from now (a run's drag starts)."""
+        self.t0, self.steps0 = time.perf_counter(), self.worlds[0].sim.step_count
+
+    def update(self) -> None:
+        """After an output interval of some run."""
+        sim = self.worlds[0].sim
+        rate = (sim.step_count - self.steps0) / max(time.perf_counter() - self.t0, 1e-9)
+        live = [w for w in self.worlds if w.live]
+        left = max([(w.plan.n_samples - w.sample) * w.plan.steps_per_sample for w in live if w.phase == "drag"] or [0])
+        left /= max(rate, 1e-9)
+        if len(self.worlds) == 1:
+            w = self.worlds[0]
+            disp = w.plan.displacement(w.sample)
+            self.progress.update(
+                f"drag: {disp:7.2f} / {w.cfg.drag.distance:g} d  F_d = {w.drag_now:9.2f}  F_l = {w.lift_now:9.2f}  "
+                f"{rate:9.0f} steps/s  ETA {eta_text(left)}", force=w.phase == "done")
+            if self.viewer is not None:
+                self.viewer.info.update(step=sim.step_count, displacement=disp, steps_per_s=rate)
+            return
+        disps = [w.plan.displacement(w.sample) for w in self.worlds if w.rec is not None]
+        failed = sum(w.phase == "failed" for w in self.worlds)
+        self.progress.update(
+            f"batch of {len(self.worlds)}: drag {min(disps):6.2f} .. {max(disps):6.2f} d (slowest .. fastest), "
+            f"{len(live)} going on, {failed} failed  {rate:8.0f} steps/s  ETA {eta_text(left)}", force=not live)
+
+
+def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=None, until_drag: bool = False) -> None:
+    """Step the batch from event to event (each world's next relaxation check or output interval)
+    until no world goes on (until_drag: until none is relaxing); with a viewer (one world),
+    frames between blocks of steps."""
+    bar = BatchProgress(worlds, progress, viewer)
+    one = worlds[0]
+    while True:
+        live = [w for w in worlds if w.live]
+        if not live or (until_drag and not any(w.phase == "relax" for w in live)):
+            return
+        k = min(w.next_step - sim.world_step(w.world) for w in live)
+        if viewer is not None and one.phase == "drag":
+            advance(sim, k, min(k, sim.chunk), viewer,
+                    lambda: frame(sim, one.cfg, one.last_seg, one.displacement_now(),
+                                  one.displacement_now() / one.cfg.drag.velocity))
+        else:
+            sim.step(k)
+            stop_point()
+        failures = sim.failures()
+        sampled = False
+        for w in live:
+            if w.next_step == sim.world_step(w.world) or w.world in failures:
+                relaxing = w.phase == "relax"
+                sampled |= w.event(failures.get(w.world))
+                if relaxing and w.phase == "drag":
+                    bar.restart()
+                if viewer is not None and w.phase in ("drag", "done") and w.sample > 0:
+                    viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
+        if sampled:
+            bar.update()
+
+
+def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None = None, resume=None,
+              progress: bool = True, viewer=None, on_start=None) -> list[dict | Exception]:
+    """Prepare (or resume) and drag several runs as the worlds of one simulation; write each
+    run's HDF5 file; return each run's steady-state summary, or the error it failed with.
+
+    cfgs and outs: the runs' configs and files (outs None: each config's run.out); resume: run
+    files to continue instead. Any runs can share a batch (each world has its own time step,
+    list checks and sizes); runs of a similar size and time step waste the least. viewer (one run only): a warpfiber.viewer.frames.FrameBuffer that receives
+    frames and the force series; on_start(viewer) is called once its run info is set."""
+    prog = Progress(enabled=progress)
     if resume:
-        rec, arrays, scalars = Recorder.resume(path, device)
+        paths = [Path(p) for p in ([resume] if isinstance(resume, (str, Path)) else resume)]
+        sim, worlds = _resumed_batch(paths, device, prog)
     else:
-        arrays, scalars = read_checkpoint(path)
-    if int(scalars["state_version"]) != STATE_VERSION:
-        raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads layout "
-                              f"{STATE_VERSION}: resume it with the warpfiber version that wrote it")
-    scene = make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0], kinematic=arrays["node_kinematic"][0])
-    sim = Simulation(scene, physics_from_config(cfg, dt), device=device, **options)
-    sim.load_state(arrays, 0)
-    return cfg, sim, rec, dt, critical, scalars
-
-
-def _resume(path: Path, device: str | None, progress: Progress | None):
-    cfg, sim, rec, dt, critical, scalars = checkpoint_simulation(path, device, resume=True)
-    if progress:
-        progress.note(f"resuming {path} at displacement {scalars['displacement']:.3f} d (step {int(scalars['step'])})")
-    return cfg, sim, rec, dt, critical, int(scalars["sample"])
+        plans = [plan_run(c) for c in cfgs]
+        paths = [Path(o) if o else c.out_path for o, c in zip(outs or [None] * len(cfgs), cfgs)]
+        for path in paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        dev = resolve_device(device or cfgs[0].run.device)
+        p0 = plans[0]
+        prog.note(f"time step dt = {p0.dt:.3g} (critical step {p0.critical_dt:.3g}, ratio {p0.dt / p0.critical_dt:.3f})")
+        sim, worlds = _fresh_batch(plans, paths, dev, prog)
+    if viewer is not None and len(worlds) != 1:
+        raise ValueError("the live viewer shows one run: run a batch without it")
+    try:
+        if viewer is not None:
+            _drive(sim, worlds, prog, until_drag=True)  # the run file exists from the drag on
+            viewer.info.update(run_info(worlds[0].cfg, worlds[0].path))
+            if on_start is not None:
+                on_start(viewer)
+        _drive(sim, worlds, prog, viewer)
+    except KeyboardInterrupt:
+        for w in worlds:
+            w.interrupt("interrupted; continue with `warpfiber run --resume FILE`")
+        raise
+    except Exception as e:
+        for w in worlds:
+            w.interrupt(str(e))
+        raise
+    results = []
+    for w in worlds:
+        if w.phase == "done":
+            prog.note(f"wrote {w.path}")
+            if abs(w.summary.get("floor_slip", 0.0)) > 0.05:
+                prog.note(f"warning: {w.path}: the bottom layer of grains slides at {w.summary['floor_slip']:.2f} v in "
+                          "the steady window: the flat floor does not hold the bed; use a longer or deeper bed "
+                          "(bed.length, bed.height)")
+            results.append(w.summary)
+        else:
+            results.append(SimulationError(w.error))
+    return results
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,
         progress: bool = True, viewer=None, on_start=None) -> dict:
-    """Prepare (or resume) and drag; write the HDF5 file; return the steady-state summary.
+    """Prepare (or resume) and drag one run; write its HDF5 file; return the steady-state summary
+    (a batch of one: `run_batch`). Raises SimulationError if the run fails.
 
     viewer: a warpfiber.viewer.frames.FrameBuffer that receives frames and the force series;
     on_start(viewer) is called once its run info is set, before the drag (e.g. to serve it)."""
-    prog = Progress(enabled=progress)
-    if resume:
-        path = Path(resume)
-        cfg, sim, rec, dt, critical, start = _resume(path, device, prog)
-    else:
-        path = Path(out) if out else cfg.out_path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        dev = resolve_device(device or cfg.run.device)
-        sim, rec, dt, critical, start = _start(cfg, dev, path, prog)
-    if viewer is not None:
-        viewer.info.update(run_info(cfg, path))
-        if on_start is not None:
-            on_start(viewer)
-    drag = Drag(cfg, sim, rec, dt, critical, start, viewer, prog)
-    with rec:
-        try:
-            drag.run()
-        except KeyboardInterrupt:
-            rec.mark_failed("interrupted; continue with `warpfiber run --resume FILE`")
-            raise
-        except Exception as e:
-            rec.mark_failed(str(e))
-            raise
-        rec.mark_finished()
-    summary = analyze_file(path, write=True)
-    prog.note(f"wrote {path}")
-    if abs(summary.get("floor_slip", 0.0)) > 0.05:
-        prog.note(f"warning: the bottom layer of grains slides at {summary['floor_slip']:.2f} v in the steady window: "
-                  "the flat floor does not hold the bed; use a longer or deeper bed (bed.length, bed.height)")
-    return summary
+    result = run_batch(None if resume else [cfg], None if resume else [out], device=device, resume=resume,
+                       progress=progress, viewer=viewer, on_start=on_start)[0]
+    if isinstance(result, Exception):
+        raise result
+    return result
 
 
 def run_info(cfg: Config, path: Path) -> dict:

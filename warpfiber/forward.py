@@ -30,22 +30,25 @@ class Pipeline:
         def collide_launches(gx):
             return [
                 rec(collision.save_build_state, (nw, ng),
-                    [m.grain_count, m.active, d.rebuild, gx, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old,
-                     d.nbr_hist_old, d.nbr_count_old]),
+                    [m.grain_count, m.active, m.check_every, m.check_offset, 0, d.rebuild, gx, d.nbr, d.nbr_hist,
+                     d.nbr_count, d.grain_x_build, d.nbr_old, d.nbr_hist_old, d.nbr_count_old]),
                 rec(collision.save_node_build_state, (nw, nn),
-                    [m.node_count, m.active, d.rebuild, d.node_x, d.node_x_build]),
-                rec(collision.clear_cells, (nw, m.ny, m.nx), [m.active, d.rebuild, d.cell_count]),
+                    [m.node_count, m.active, m.check_every, m.check_offset, 0, d.rebuild, d.node_x, d.node_x_build]),
+                rec(collision.clear_cells, (nw, m.ny, m.nx),
+                    [m.active, m.check_every, m.check_offset, 0, d.rebuild, d.cell_count]),
                 rec(collision.bin_grains, (nw, ng),
-                    [m.params, m.grain_count, m.active, m.nx, m.ny, d.rebuild, gx, d.cell_count, d.cell_items,
-                     d.overflow]),
+                    [m.params, m.grain_count, m.active, m.check_every, m.check_offset, 0, m.nx, m.ny, d.rebuild, gx,
+                     d.cell_count, d.cell_items, d.overflow]),
                 rec(collision.build_neighbours, (nw, ng),
-                    [m.params, m.grain_radius, m.grain_count, m.active, m.nx, m.ny, d.rebuild, gx, d.cell_count,
+                    [m.params, m.grain_radius, m.grain_count, m.active, m.check_every, m.check_offset, 0, m.nx, m.ny,
+                     d.rebuild, gx, d.cell_count,
                      d.cell_items, d.nbr_old, d.nbr_hist_old, d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count,
                      d.overflow]),
                 rec(collision.build_segment_candidates, (nw, ng),
-                    [m.params, m.grain_radius, m.grain_count, m.node_count, m.active, d.rebuild, gx, d.node_x,
+                    [m.params, m.grain_radius, m.grain_count, m.node_count, m.active, m.check_every, m.check_offset, 0,
+                     d.rebuild, gx, d.node_x,
                      d.seg_cand, d.seg_count, d.overflow]),
-                rec(collision.clear_flags, nw, [m.active, d.rebuild]),
+                rec(collision.clear_flags, 1, [nw, m.active, m.check_every, m.check_offset, 0, d.rebuild]),
             ]
 
         self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
@@ -58,10 +61,12 @@ class Pipeline:
              d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.lane_f, d.rebuild,
              d.overflow])
 
-    def collide(self) -> None:
-        """Collider: rebuild the Verlet lists (binning, grain and segment candidates, history carry-over)
-        of the worlds that are flagged and stepped."""
+    def collide(self, step: int) -> None:
+        """Collider before step `step` of the batch (modulo the checks' common period): rebuild the
+        Verlet lists (binning, grain and segment candidates, history carry-over) of the worlds
+        that check them now and are flagged."""
         for launch in self.collide_sets[self.d.parity]:
+            launch.set_param_by_name("step", step)
             launch.launch()
 
     def launch_steps(self, n: int) -> None:
@@ -71,10 +76,10 @@ class Pipeline:
         self.step_launch.launch()
         self.d.swap(n)
 
-    def advance(self, n: int, check: bool = True) -> None:
-        """Advance every world by n time steps, within one interval between list checks; with check,
-        first rebuild the lists if flagged."""
-        if check:
-            wp.capture_if(self.d.rebuild, self.collide)
+    def advance(self, n: int, step: int | None = None) -> None:
+        """Advance every world by n time steps, within one interval between list checks; first,
+        when `step` is given, the collider of that step if some world is flagged."""
+        if step is not None:
+            wp.capture_if(self.d.rebuild, lambda: self.collide(step))
         for _ in range(1 if self.m.multi_step else n):
             self.launch_steps(n if self.m.multi_step else 1)

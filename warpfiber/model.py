@@ -16,7 +16,9 @@ import os
 import numpy as np
 import warp as wp
 
-from .kernels.common import CELL_CAPACITY, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params
+from .kernels.common import (
+    CELL_CAPACITY, CHECK_PERIOD, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params, check_interval,
+)
 
 BLOCK_DIM = 256  # CUDA threads per block of the engine's launches (see Model)
 CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
@@ -178,6 +180,11 @@ class Model:
         self.grain_count = wp.array(self.grain_counts, dtype=wp.int32, device=device)
         self.node_count = wp.array(self.node_counts, dtype=wp.int32, device=device)
         self.active = wp.ones(self.nworld, dtype=wp.int32, device=device)  # 0: the world is held still
+        # each world's list-check interval (steps) and the offset of its own step count from the batch's
+        self.check_every = wp.zeros(self.nworld, dtype=wp.int32, device=device)
+        self.check_offset = wp.zeros(self.nworld, dtype=wp.int32, device=device)
+        self.check_offsets = np.zeros(self.nworld, np.int64)
+        self._set_check_intervals()
         self.node_mass = pad_stack([s.node_mass for s in scenes], self.n_nodes, 1.0)
         kin = pad_stack([np.zeros(s.n_nodes, np.int32) if s.node_kinematic is None else s.node_kinematic
                          for s in scenes], self.n_nodes, 0).astype(np.int32)
@@ -214,6 +221,17 @@ class Model:
             self.physics[w] = dataclasses.replace(self.physics[w], **changes)
         fresh = [self._params(s, p, c) for s, p, c in zip(self._scenes, self.physics, self.cell_width)]
         self.params.assign(wp.array(fresh, dtype=Params, device=self.device))
+        self._set_check_intervals()
+
+    def _set_check_intervals(self) -> None:
+        """Each world's list-check interval from its time step and skin (`common.check_interval`)."""
+        self.check_intervals = np.array([check_interval(p.dt, p.skin) for p in self.physics], np.int64)
+        self.check_every.assign(self.check_intervals.astype(np.int32))
+
+    def set_check_offset(self, world: int, offset: int) -> None:
+        """World `world`'s own step count is the batch's plus `offset` (a run resumed in a batch)."""
+        self.check_offsets[world] = offset
+        self.check_offset.assign((self.check_offsets % CHECK_PERIOD).astype(np.int32))
 
     def set_kinematic(self, kinematic: np.ndarray, world: int | None = None) -> None:
         """Mark fiber nodes kinematic (moved with the drive velocity, infinite mass for contacts):

@@ -58,36 +58,56 @@ def solid_fraction(x: np.ndarray, r: np.ndarray, box_length: float, height: floa
     return float(np.pi * (r[inside] ** 2).sum() / (box_length * (hi - lo)))
 
 
-def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = None, fiber: bool = False) -> float:
-    """Step with local damping until static (SPEC §2); returns the simulated time it took."""
-    dt = sim.m.physics[0].dt
-    n = max(1, int(round(cfg.prep.check_every / dt)))
-    mass = 1.0 / sim.m.grain_inv_mass.numpy()[0]
-    weight = float(mass.sum() * cfg.gravity.g) + cfg.bed.top_pressure * cfg.bed.length
-    sim.take_floor_force_sum()
-    sim.take_segment_force_sum()
-    t, t_max = 0.0, cfg.prep.max_time
-    while True:
-        sim.step(n)
-        stop_point()
-        t += n * dt
-        sim.check()
-        support = sim.take_floor_force_sum()[0] / n
-        if fiber:
-            support -= sim.take_segment_force_sum()[0, :, 1].sum() / n
-        ke = sim.kinetic_energy() / sim.m.n_grains
-        err = support / weight - 1.0  # > 0: the supports carry more than the weight (still decelerating)
-        line = f"{label}: t = {t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"
-        if ke < cfg.prep.ke_threshold and abs(err) < cfg.prep.weight_tolerance:
-            if progress:
-                progress.update(line + "  relaxed", force=True)
-            return t
-        if progress:
-            progress.update(line)
-        if t >= t_max:
+class Relaxation:
+    """The relaxation of one world of a simulation, judged every `steps` steps: static once the
+    supports (floor, plus the fiber with `fiber`, minus the top wall's load) carry the weight
+    within prep.weight_tolerance and the mean kinetic energy per grain is below prep.ke_threshold."""
+
+    def __init__(self, sim: Simulation, cfg: Config, label: str, steps: int, world: int = 0, fiber: bool = False,
+                 progress: Progress | None = None):
+        self.sim, self.cfg, self.label, self.steps, self.world, self.fiber = sim, cfg, label, steps, world, fiber
+        self.progress = progress
+        self.dt = sim.m.physics[world].dt
+        mass = 1.0 / sim.m.grain_inv_mass.numpy()[world, :sim.m.grain_counts[world]]
+        self.weight = float(mass.sum() * cfg.gravity.g) + cfg.bed.top_pressure * cfg.bed.length
+        self.t = 0.0
+        sim.take_floor_force_sum([world])
+        sim.take_segment_force_sum([world])
+
+    def check(self) -> bool:
+        """After `steps` more steps: whether the world is static; raises SimulationError past prep.max_time."""
+        sim, w, n = self.sim, self.world, self.steps
+        self.t += n * self.dt
+        support = sim.take_floor_force_sum([w])[w] / n
+        if self.fiber:
+            support -= sim.take_segment_force_sum([w])[w, :sim.m.node_counts[w] - 1, 1].sum() / n
+        ke = sim.kinetic_energy(w) / sim.m.grain_counts[w]
+        err = support / self.weight - 1.0  # > 0: the supports carry more than the weight (still decelerating)
+        line = f"{self.label}: t = {self.t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"
+        if ke < self.cfg.prep.ke_threshold and abs(err) < self.cfg.prep.weight_tolerance:
+            if self.progress:
+                self.progress.update(line + "  relaxed", force=True)
+            return True
+        if self.progress:
+            self.progress.update(line)
+        if self.t >= self.cfg.prep.max_time:
             raise SimulationError(
-                f"{label}: not relaxed after prep.max_time = {t_max:g} (KE/grain = {ke:.2e}, "
+                f"{self.label}: not relaxed after prep.max_time = {self.cfg.prep.max_time:g} (KE/grain = {ke:.2e}, "
                 f"supports/weight - 1 = {err:+.2e}); raise prep.max_time or prep.local_damping")
+        return False
+
+
+def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = None, fiber: bool = False) -> float:
+    """Step a one-world simulation with local damping until static (`Relaxation`); returns the
+    simulated time it took."""
+    r = Relaxation(sim, cfg, label, max(1, int(round(cfg.prep.check_every / sim.m.physics[0].dt))), fiber=fiber,
+                   progress=progress)
+    while True:
+        sim.step(r.steps)
+        stop_point()
+        sim.check()
+        if r.check():
+            return r.t
 
 
 def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> Bed:
@@ -121,37 +141,21 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
     return bed
 
 
-@dataclasses.dataclass
-class Prepared:
-    """A simulation ready for the drag: bed relaxed around the rigid fiber."""
-
-    sim: Simulation
-    bed: Bed
-    n_removed: int
-    prep_seconds: float
-
-
 def fiber_centre(cfg: Config) -> tuple[float, float]:
     """Initial centre (middle node) of the fiber: x = L_x / 4, depth h below the surface L_y."""
     return 0.25 * cfg.bed.length, cfg.bed.height - cfg.fiber.depth
 
 
-def prepare_run(cfg: Config, device: str, progress: Progress | None = None) -> Prepared:
-    """Bed (cached), fiber insertion, removal of overlapping grains, rigid-fiber relaxation."""
-    t0 = time.perf_counter()
-    bed = prepare_bed(cfg, device, progress)
-    if progress:
-        progress.note(f"bed {'from cache' if bed.cached else 'prepared'}: {len(bed.r)} grains, phi = {bed.phi:.3f}")
+def insert_fiber(cfg: Config, bed: Bed) -> tuple:
+    """(scene, n_removed): the bed with the straight fiber at depth h, its overlapping grains
+    removed, every node kinematic (the fiber held rigid for the relaxation)."""
     nodes = fiber_nodes(cfg, fiber_centre(cfg))
     r_f = 0.5 * (cfg.fiber.disk_diameter if cfg.fiber.kind == "disk" else cfg.fiber.diameter)
     keep = remove_overlapping(bed.x, bed.r, nodes, r_f, cfg.bed.length)
     scene = make_scene(cfg, bed.x[keep], bed.r[keep], nodes, kinematic=np.ones(len(nodes), np.int32))
     if cfg.bed.top_pressure > 0:
         scene.wall_y = bed.wall_y
-    sim = Simulation(scene, physics_from_config(cfg, prep_dt(cfg), local_damping=cfg.prep.local_damping),
-                     device=device)
-    relax(sim, cfg, "fiber inserted (held rigid)", progress, fiber=True)
-    return Prepared(sim, bed, int((~keep).sum()), time.perf_counter() - t0)
+    return scene, int((~keep).sum())
 
 
 def drag_kinematics(cfg: Config, n_nodes: int) -> np.ndarray:

@@ -13,8 +13,8 @@ import warp as wp
 from .forward import Pipeline
 from .kernels import collision, step
 from .kernels.common import (
-    OVERFLOW_BARRIER, OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS, OVERFLOW_STALE,
-    check_interval,
+    CHECK_PERIOD, OVERFLOW_BARRIER, OVERFLOW_CELL, OVERFLOW_FIBER_CONTACTS, OVERFLOW_NEIGHBOURS, OVERFLOW_SEGMENTS,
+    OVERFLOW_STALE,
 )
 from .model import Data, Model, Physics, Scene
 
@@ -74,18 +74,18 @@ class Simulation:
         self._host_radius = None  # grain radii (constant), read once by `snapshot`
 
     # ---- stepping -------------------------------------------------------------------------
-    def _capture(self) -> None:
+    def _capture(self, start: int) -> None:
         with wp.ScopedDevice(self.device):
             for module in (collision, step):  # the variant of the launches' block size only
                 wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
             with wp.ScopedCapture(force_module_load=False) as cap:
-                self._advance(0, self.chunk)
-            self._graphs[self.d.parity] = cap.graph
+                self._advance(start, self.chunk)
+            self._graphs[self.d.parity, start] = cap.graph
 
     @property
     def check_every(self) -> int:
-        """Steps between two list-rebuild checks (`check_interval` of the smallest dt and skin)."""
-        return check_interval(min(p.dt for p in self.m.physics), min(p.skin for p in self.m.physics))
+        """Steps between two list-rebuild checks of the world that checks most often."""
+        return int(self.m.check_intervals.min())
 
     @property
     def steps_per_launch(self) -> int:
@@ -97,21 +97,29 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             left = n
             if self._use_graph and left >= self.chunk:
-                if self.d.parity not in self._graphs:
-                    self._capture()
+                start = self.step_count % CHECK_PERIOD  # the checks repeat with this period
+                if (self.d.parity, start) not in self._graphs:
+                    self._capture(start)
                 for _ in range(left // self.chunk):
-                    wp.capture_launch(self._graphs[self.d.parity])
+                    wp.capture_launch(self._graphs[self.d.parity, start])
                 left %= self.chunk
             self._advance(self.step_count + n - left, left)
         self.step_count += n
 
+    def _to_check(self, start: int) -> int:
+        """Steps from batch step `start` to the next step after it at which some world checks its
+        lists (each world every `check_intervals[w]` of its own steps)."""
+        e, off = self.m.check_intervals, self.m.check_offsets
+        return int((e - (start + off) % e).min())
+
     def _advance(self, start: int, n: int) -> None:
-        """Steps start ... start + n - 1, the lists checked before every step that is a multiple of
-        `check_every`."""
-        every = self.check_every
+        """Batch steps start ... start + n - 1, the collider before every step at which some world
+        checks its lists (it rebuilds those of the worlds that are due)."""
+        e, off = self.m.check_intervals, self.m.check_offsets
         while n > 0:
-            k = min(n, every - start % every)
-            self.pipeline.advance(k, check=start % every == 0)
+            k = min(n, self._to_check(start))
+            check = bool(((start + off) % e == 0).any())
+            self.pipeline.advance(k, start % CHECK_PERIOD if check else None)
             start, n = start + k, n - k
 
     def synchronize(self) -> None:
@@ -144,19 +152,19 @@ class Simulation:
             raise SimulationError(f"at step {self.step_count}: " + "; ".join(
                 where.format(w) + msg for w, msg in bad.items()))
 
-    def set_active(self, active) -> None:
-        """Which worlds the next steps advance (1) and which are held still (0), (nworld,). A world
-        held still keeps its state and its pending list rebuild for when it goes on."""
-        self.m.active.assign(np.asarray(active, np.int32))
-        flags = self.d.rebuild.numpy().copy()
-        flags[0] = int(flags[1:].any())
-        self.d.rebuild.assign(flags)
+    def hold(self, world: int) -> None:
+        """Hold a world still from now on (its run is finished or failed): its state stays as it
+        is, and no kernel touches it any more."""
+        active = self.m.active.numpy().copy()
+        active[world] = 0
+        self.m.active.assign(active)
 
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
-        every = self.check_every
+        """Change scalar constants (`Physics` fields, e.g. dt, local_damping) of one world or of all."""
+        every = self.m.check_intervals.copy()
         self.m.set_physics(world, **changes)
-        if self.check_every != every:  # the captured steps check the lists at the old interval
+        if (self.m.check_intervals != every).any():  # the captured steps check the lists at the old intervals
             self._graphs = {}
 
     def set_fiber_mode(self, kinematic: np.ndarray, drive_v=(0.0, 0.0), world: int | None = None) -> None:
@@ -267,14 +275,21 @@ class Simulation:
         s = self.d.state(world)
         kin = self.m.node_kinematic.numpy()
         s["node_kinematic"] = kin.copy() if world is None else kin[world:world + 1, :self.m.node_counts[world]].copy()
-        s["step_count"] = np.array([self.step_count], np.int64)
+        s["step_count"] = np.array([self.world_step(0 if world is None else world)], np.int64)
         return s
 
+    def world_step(self, world: int) -> int:
+        """World `world`'s own step count (the batch's, plus the offset of a run resumed in it)."""
+        return self.step_count + int(self.m.check_offsets[world])
+
     def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
-        """Load `state()`'s arrays (of the batch, or of one world); the step count is the batch's."""
+        """Load `state()`'s arrays, of the whole batch (and its step count), or of one world (whose
+        step count then sets its offset from the batch's, `world_step`)."""
         self.d.load_state(arrays, world)
         if world is None:
             self.m.set_kinematic(arrays["node_kinematic"])
+            self.step_count = int(arrays["step_count"][0])
         else:
             self.m.set_kinematic(arrays["node_kinematic"][0], world=world)
-        self.step_count = int(arrays["step_count"][0])
+            self.m.set_check_offset(world, int(arrays["step_count"][0]) - self.step_count)
+        self._graphs = {}

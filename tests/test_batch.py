@@ -1,0 +1,120 @@
+"""Heterogeneous batches (CPU): runs of other fiber lengths, stiffnesses and time steps stepped as
+the worlds of one simulation give bitwise the files of the same runs alone, and a world that fails
+fails alone."""
+
+import h5py
+import numpy as np
+import pytest
+
+from warpfiber.config import load_config
+from warpfiber.experiment import run, run_batch
+from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_status
+from warpfiber.simulation import SimulationError
+from test_experiment import TINY, bed_cache, poison_after  # noqa: F401 (the module's bed cache fixture)
+
+# three runs on the tiny bed: the tiny run, a longer and stiffer fiber (other node count, other
+# dt = "auto", so other steps per output interval and list-check interval) dragged a shorter way,
+# and a frictionless fiber at another depth
+RUNS = {
+    "a": TINY,
+    "b": TINY + ["fiber.length=5.5", "fiber.eta=3.0", "drag.distance=0.75", "drag.steady_from=0.25"],
+    "c": TINY + ["fiber.friction=0.0", "fiber.depth=3.0"],
+}
+DATASETS = ("series/time", "series/displacement", "series/drag", "series/lift", "fiber/nodes", "fiber/segment_force",
+            "bed/radii", "bed/positions", "bed/snapshot_time")
+
+
+def contents(path):
+    """Everything a run file records that the physics decides: series, shapes, snapshots, the
+    checkpoints' arrays, the summary, the root attributes but the device and timing ones."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        for k in DATASETS:
+            out[k] = f[k][()]
+        for slot in ("a", "b"):
+            for k, ds in f[f"checkpoint/{slot}"].items():
+                out[f"checkpoint/{slot}/{k}"] = ds[()]
+        out["summary"] = dict(f["summary"].attrs)
+        out["attrs"] = {k: v for k, v in f.attrs.items() if k not in ("prep_seconds", "writer", "resume_log")}
+    return out
+
+
+def assert_same_file(a, b):
+    ca, cb = contents(a), contents(b)
+    assert ca.keys() == cb.keys()
+    for k in ca:
+        if isinstance(ca[k], dict):
+            assert ca[k].keys() == cb[k].keys(), k
+            for kk in ca[k]:
+                assert np.asarray(ca[k][kk]).tobytes() == np.asarray(cb[k][kk]).tobytes(), f"{k}/{kk}"  # NaN too
+        else:
+            assert ca[k].shape == cb[k].shape and ca[k].tobytes() == cb[k].tobytes(), k
+
+
+@pytest.fixture(scope="module")
+def lone(tmp_path_factory):
+    """Each run alone."""
+    d = tmp_path_factory.mktemp("lone")
+    for name, over in RUNS.items():
+        run(load_config(None, over), out=str(d / f"{name}.h5"), progress=False)
+    return d
+
+
+def test_runs_differ_in_size_and_time_step():
+    """The batch below is heterogeneous in what a batch must hold apart."""
+    from warpfiber.plan import plan_run
+
+    a, b = (plan_run(load_config(None, RUNS[k])) for k in "ab")
+    assert a.fiber["n_seg"] != b.fiber["n_seg"] and a.dt != b.dt and a.steps_per_sample != b.steps_per_sample
+
+
+def test_a_run_in_a_heterogeneous_batch_equals_the_run_alone(lone, tmp_path):
+    names = list(RUNS)
+    results = run_batch([load_config(None, RUNS[k]) for k in names], [str(tmp_path / f"{k}.h5") for k in names],
+                        progress=False)
+    assert all(isinstance(r, dict) for r in results)
+    for k in names:
+        assert read_status(tmp_path / f"{k}.h5")[0] == STATUS_FINISHED
+        assert_same_file(lone / f"{k}.h5", tmp_path / f"{k}.h5")
+
+
+def test_a_failing_world_fails_alone(lone, tmp_path, monkeypatch):
+    """A NaN forced into world 1 fails that run with its reason; the others finish as alone."""
+    poison_after(monkeypatch, 3, world=1)
+    names = list(RUNS)
+    results = run_batch([load_config(None, RUNS[k]) for k in names], [str(tmp_path / f"{k}.h5") for k in names],
+                        progress=False)
+    assert isinstance(results[1], SimulationError) and "NaN" in str(results[1])
+    status, message = read_status(tmp_path / "b.h5")
+    assert status == STATUS_FAILED and "NaN" in message
+    with h5py.File(tmp_path / "b.h5", "r") as f:
+        assert f["series/drag"].shape[0] == 3
+    for k in ("a", "c"):
+        assert_same_file(lone / f"{k}.h5", tmp_path / f"{k}.h5")
+
+
+def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
+    """Runs stopped mid-drag (interrupted) and resumed together end bitwise as alone."""
+    from warpfiber import progress
+    from warpfiber.experiment import WorldRun
+
+    real = WorldRun.record_sample
+
+    def record(self):
+        real(self)
+        if self.world == 0 and self.sample == 12:  # past a's first checkpoint (0.25 d)
+            progress.request_stop()
+
+    monkeypatch.setattr(WorldRun, "record_sample", record)
+    names = ["a", "c"]
+    paths = [tmp_path / f"{k}.h5" for k in names]
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_batch([load_config(None, RUNS[k]) for k in names], [str(p) for p in paths], progress=False)
+    finally:
+        progress.clear_stop()
+    monkeypatch.setattr(WorldRun, "record_sample", real)
+    results = run_batch(resume=[str(p) for p in paths], progress=False)
+    assert all(isinstance(r, dict) for r in results)
+    for k, p in zip(names, paths):
+        assert_same_file(lone / f"{k}.h5", p)
