@@ -171,8 +171,11 @@ def contact_law(
 
 @wp.func
 def node_inv_mass_at(inv_mass: wp.array2d(dtype=wp.float64), world: int, s: int, t: wp.float64):
-    """Inverse mass of the fiber at parameter t of segment s (0 where the nodes are kinematic)."""
-    return (ONE - t) * inv_mass[world, s] + t * inv_mass[world, s + 1]
+    """Effective inverse mass of segment s at parameter t, (1 - t)^2 / m_0 + t^2 / m_1 (0 where the
+    nodes are kinematic): a force F shared (1 - t, t) between the two point-mass nodes
+    (`scatter_to_segment`) accelerates the point at t by F ((1 - t)^2 / m_0 + t^2 / m_1)."""
+    u = ONE - t
+    return u * u * inv_mass[world, s] + t * t * inv_mass[world, s + 1]
 
 
 @wp.func

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from simkit import make_sim, sphere_mass
+from simkit import make_sim, sphere_mass, straight_fiber
 
 
 def clamped_restitution(zeta):
@@ -30,6 +30,63 @@ def test_two_grain_restitution(zeta):
     assert abs(v[:, 1]).max() == 0.0  # head-on: no tangential force
     if zeta > 0:  # the plain formula exp(-pi zeta / sqrt(1 - zeta^2)) ignores the clamp and is lower
         assert e > math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
+
+
+def segment_inv_mass(t, m0, m1):
+    """Inverse mass of a two-node segment (massless rod, point masses m0, m1; inf = kinematic) at
+    parameter t for a force normal to it: (1 - t)^2 / m0 + t^2 / m1. It is the rigid rod's
+    translation and rotation together: with M = m0 + m1 and the force at a = t l - x_c from the
+    centre of mass x_c = l m1 / M, 1/M + a^2 / I with I = l^2 m0 m1 / M is the same sum."""
+    return (1 - t) ** 2 / m0 + t**2 / m1
+
+
+@pytest.mark.parametrize("gamma", [None, 60.0])
+@pytest.mark.parametrize("t, m0, m1", [(0.5, 1.0, 1.0), (0.25, 0.5, 2.0), (0.25, 2.0, 0.5), (0.5, math.inf, 1.0)])
+def test_grain_segment_restitution(t, m0, m1, gamma):
+    """A grain (m = 1) hits a free two-node segment (no springs, frictionless, no gravity) at
+    parameter t: the relative normal coordinate of grain and contact point is one damped
+    oscillator of mass m_eff = 1 / (1/m + segment_inv_mass), so the normal relative velocity is
+    restituted by e(zeta), zeta = c_n / (2 sqrt(k_n m_eff)). With contact.damping_ratio the
+    engine's damping mass must be that m_eff (e = e(0.3); the old (1 - t)/m0 + t/m1 gave e 6-10%
+    higher here); with an absolute gamma, e checks the segment's response itself.
+    Tolerance: the contact lasts t_c = 1170-1540 steps, and symplectic Euler's damping from the
+    step-start velocity errs by up to ~1.2 dt / t_c ~ 1e-3 in e (a 1D model of the step); the
+    segment turns by ~1e-3 rad during the contact (a slow grain), a geometric error ~1e-4."""
+    rf, v0 = 0.25, 0.05
+    fiber = straight_fiber((4.0, 5.0), (1, 0), 1, kinematic=[m0 == math.inf, 0])
+    fiber.update(node_mass=np.array([1.0 if m0 == math.inf else m0, m1]), k_axial=0.0, k_bend=0.0)
+    contact = fiber["node_x"][0] + t * (fiber["node_x"][1] - fiber["node_x"][0])
+    sim = make_sim([contact + (0.0, 0.5 + rf + 2.5e-5)], [0.5], fiber=fiber, grain_v=[[0.0, -v0]],
+                   gravity=(0.0, 0.0), damping_ratio=0.3, gamma=gamma, mu_fiber=0.0)
+    sim.step(2000)
+    assert sim.take_segment_force_sum()[0, 0, 1] < 0  # it hit the segment
+    sim.step(1000)
+    assert not sim.grain_forces().any()  # and left it
+    vn = sim.grain_velocities()[0, 1] - sim.node_velocities()[:, 1] @ (1 - t, t)
+    kn = 2 * 1e5 * 0.5 * rf / (0.5 + rf)
+    m_eff = 1 / (1 + segment_inv_mass(t, m0, m1))
+    zeta = 0.3 if gamma is None else gamma / (2 * math.sqrt(kn * m_eff))
+    assert vn / v0 == pytest.approx(clamped_restitution(zeta), rel=2e-3)
+
+
+def test_fiber_self_contact_restitution():
+    """Segment 2 of a spring-less fiber falls end-first (node 3) onto segment 0 at t = 1/4: the
+    contact's damping mass is 1 / (segment_inv_mass(1/4, m0, m1) + 1/m3) (each side with its own
+    t; node 3 is segment 2's end, t = 1), so the normal relative velocity is restituted by
+    e(0.3) (the old (1 - t)/m0 + t/m1 gave e 7% higher). Tolerance as for a grain: contact
+    ~1350 steps."""
+    rf, v0, t, m = 0.25, 0.05, 0.25, np.array([0.5, 2.0, 1.0, 1.0])
+    x_a = 5.0 + t * 0.5
+    nodes = np.array([[5.0, 5.0], [5.5, 5.0], [x_a, 5.5 + 2 * rf + 2.5e-5], [x_a, 5.0 + 2 * rf + 2.5e-5]])
+    fiber = straight_fiber((5.0, 5.0), (1, 0), 3)
+    fiber.update(node_x=nodes, node_mass=m, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[15.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), damping_ratio=0.3, mu_fiber=0.0)
+    sim.d.node_v.assign(np.array([[[0.0, 0.0], [0.0, 0.0], [0.0, -v0], [0.0, -v0]]]))
+    sim.step(3000)
+    v = sim.node_velocities()[:, 1]
+    assert v[0] < 0 and v[3] > -v0  # they collided
+    vn = v[3] - v[:2] @ (1 - t, t)
+    assert vn / v0 == pytest.approx(clamped_restitution(0.3), rel=2e-3)
 
 
 @pytest.mark.parametrize("seam", [False, True])
