@@ -32,9 +32,10 @@ from .simulation import Simulation, SimulationError
 
 
 def prep_dt(cfg: Config) -> float:
-    """Preparation time step: time.safety x the smallest critical step of the grain contacts.
-    The fiber is held rigid (kinematic, infinite mass) during preparation, so neither its springs
-    nor its light end nodes count: a grain against it is softer than against another grain."""
+    """Preparation time step: time.safety x the smallest (damped) critical step of the grain
+    contacts (`critical_steps`). The fiber is held rigid (kinematic, infinite mass) during
+    preparation, so neither its springs nor its light end nodes count: a grain against it is
+    softer than against another grain."""
     crit = critical_steps(cfg)
     return cfg.time.safety * min(crit["grain-grain"], crit["grain-wall"])
 

@@ -244,30 +244,43 @@ def chain_critical_step(node_mass: np.ndarray, k_axial: float, k_bend: float, re
     return 2.0 / math.sqrt(omega2)
 
 
+def damped_critical_step(k: float, m_eff: float, cfg: Config) -> float:
+    """Largest stable step of symplectic Euler on the contact spring k with its normal dashpot,
+    mass m_eff: (2/omega) (sqrt(1 + zeta^2) - zeta), omega = sqrt(k / m_eff), zeta =
+    contact.damping_ratio, or c_n / (2 sqrt(k m_eff)) for an absolute c_n = contact.gamma
+    (the update matrix of x'' = -omega^2 x - 2 zeta omega x' has trace 2 - a^2 - 2 zeta a and
+    determinant 1 - 2 zeta a, a = omega dt: an eigenvalue reaches -1 at a^2 + 4 zeta a = 4)."""
+    c = cfg.contact
+    zeta = c.damping_ratio if c.gamma is None else c.gamma / (2.0 * math.sqrt(k * m_eff))
+    return 2.0 * math.sqrt(m_eff / k) * (math.sqrt(1.0 + zeta * zeta) - zeta)
+
+
 def critical_steps(cfg: Config) -> dict[str, float]:
-    """Critical time steps 2 sqrt(m_eff / k) of the stiffest springs present (SPEC §2 Time)."""
+    """Critical time steps of the stiffest springs present (SPEC §2 Time): the damped limit
+    `damped_critical_step` of each contact spring with its smallest m_eff (smallest grains, the
+    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs."""
     e = cfg.contact.young
     rho = cfg.bed.density
     r = 0.5 * (1.0 - cfg.bed.polydispersity)
     m = rho * 4.0 / 3.0 * math.pi * r**3
     fc = fiber_constants(cfg)
     out = {
-        "grain-grain": 2.0 * math.sqrt(0.5 * m / (e * r)),
-        "grain-wall": 2.0 * math.sqrt(m / (2.0 * e * r)),
+        "grain-grain": damped_critical_step(e * r, 0.5 * m, cfg),
+        "grain-wall": damped_critical_step(2.0 * e * r, m, cfg),
     }
     rf = fc["radius"]
     k_gf = 2.0 * e * r * rf / (r + rf)
     m_end = float(fc["node_mass"].min())
-    out["grain-fiber"] = 2.0 * math.sqrt((m * m_end / (m + m_end)) / k_gf)
+    out["grain-fiber"] = damped_critical_step(k_gf, m * m_end / (m + m_end), cfg)
     if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
         out["fiber"] = chain_critical_step(fc["node_mass"], fc["k_axial"], fc["k_bend"], fc["rest_length"])
-        out["fiber-fiber"] = 2.0 * math.sqrt(0.5 * m_end / (e * rf))
+        out["fiber-fiber"] = damped_critical_step(e * rf, 0.5 * m_end, cfg)
     return out
 
 
 def choose_dt(cfg: Config) -> tuple[float, float]:
-    """(dt, critical): time.dt, or time.safety x the smallest critical step for dt = "auto".
-    Raises ValueError naming time.dt when a fixed dt exceeds the critical step."""
+    """(dt, critical): time.dt, or time.safety x the smallest critical step (`critical_steps`,
+    damped) for dt = "auto". Raises ValueError naming time.dt when a fixed dt exceeds it."""
     steps = critical_steps(cfg)
     stiffest = min(steps, key=steps.get)
     crit = steps[stiffest]
@@ -276,5 +289,5 @@ def choose_dt(cfg: Config) -> tuple[float, float]:
     if cfg.time.dt > crit:
         raise ValueError(
             f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
-            f"({stiffest}); use a smaller dt or dt = \"auto\"")
+            f"({stiffest}, its damping included); use a smaller dt or dt = \"auto\"")
     return float(cfg.time.dt), crit
