@@ -1,15 +1,27 @@
 """Physics checks of the time step and of whole small runs (SPEC §2, §5): the damped critical
-step against the symplectic-Euler update, and its refusal."""
+step against the symplectic-Euler update, and its refusal; a top wall's load on the floor;
+drag and lift on a rigid fiber against the paper's hydrostatic laws; the prescribed motion of
+rigid fibers and disks; momentum in a grain-fiber collision."""
 
 import math
 
+import h5py
 import numpy as np
 import pytest
 
 from warpfiber.config import load_config
 from warpfiber.experiment import run
-from warpfiber.scene import critical_steps, damped_critical_step
-from simkit import make_sim
+from warpfiber.prepare import fiber_centre
+from warpfiber.scene import critical_steps, damped_critical_step, fiber_nodes
+from simkit import make_sim, sphere_mass, straight_fiber
+
+
+@pytest.fixture(scope="module", autouse=True)
+def bed_cache(tmp_path_factory):
+    """One prepared-bed cache for the module (each small bed is prepared once)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("WARPFIBER_CACHE", str(tmp_path_factory.mktemp("beds")))
+        yield
 
 SOFT = ["contact.young=1e5", "bed.polydispersity=0"]  # grains of d = 1, m = 1: k_wall = 2 E_c r = 1e5
 
@@ -80,3 +92,123 @@ def test_fixed_dt_between_damped_and_undamped_limit_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"time\.dt: .* above the critical time step"):
         run(load_config(None, base + [f"time.dt={dt}"]), out=str(tmp_path / "never.h5"), progress=False)
     assert not (tmp_path / "never.h5").exists()
+
+
+def test_top_wall_transmits_its_pressure_to_the_floor():
+    """A bed prepared under bed.top_pressure P (a heavy rigid wall on top), then at rest without
+    the preparation's local damping for one time unit: the floor carries the grains' weight
+    plus P L_x, and the grains hold the wall up with P L_x, read from the engine's floor force
+    and from the overlaps (sum of 2 E_c r delta). P L_x = 200 is 3x the weight, so a wall that
+    did not transmit would be off by 75%; the tolerance is prep.weight_tolerance (1%), what a
+    relaxed bed is held to (the wall then rings by ~5e-4)."""
+    from warpfiber.prepare import prep_dt, prepare_bed, relax
+    from warpfiber.scene import make_scene, physics_from_config
+    from warpfiber.simulation import Simulation
+
+    p_top, young = 20.0, 1e5
+    cfg = load_config(None, ["bed.length=10", "bed.height=6", f"bed.top_pressure={p_top}",
+                             f"contact.young={young}", "fiber.length=2", "fiber.depth=3"])
+    bed = prepare_bed(cfg, "cpu")
+    scene = make_scene(cfg, bed.x, bed.r)
+    scene.wall_y = bed.wall_y
+    dt = prep_dt(cfg)
+    sim = Simulation(scene, physics_from_config(cfg, dt, local_damping=cfg.prep.local_damping), device="cpu")
+    relax(sim, cfg, "bed under the wall")  # the cached bed keeps no tangential springs: load them again
+    sim.set_physics(local_damping=0.0)
+    sim.take_floor_force_sum()
+    n = int(round(1.0 / dt))
+    sim.step(n)
+    floor = sim.take_floor_force_sum()[0] / n
+    x, r = sim.grain_positions(), bed.r
+    wall_y = float(sim.d.wall_y.numpy()[0])
+    weight = float((1.0 / sim.m.grain_inv_mass.numpy()[0]).sum())  # g = 1
+    load = p_top * cfg.bed.length
+    tol = cfg.prep.weight_tolerance
+    assert floor == pytest.approx(weight + load, rel=tol)
+    k = 2.0 * young * r
+    assert float((k * np.clip(r - x[:, 1], 0, None)).sum()) == pytest.approx(weight + load, rel=tol)
+    assert float((k * np.clip(x[:, 1] + r - wall_y, 0, None)).sum()) == pytest.approx(load, rel=tol)
+
+
+# A small shallow bed, dragged quasi-statically (v = 0.5 sqrt(g d)): the rigid fiber and the disk
+# share its prepared bed. time.safety = 0.2: the bound of the grain-fiber contact assumes a light
+# free end node, while every node of a rigid fiber or disk is kinematic (softer contacts).
+SMALL_BED = ["run.device=cpu", "bed.length=24", "bed.height=8", "contact.young=1e5", "fiber.depth=4",
+             "time.dt=auto", "time.safety=0.2", "output.sample_every=0.1", "output.snapshot_every=1",
+             "output.checkpoint_every=4"]
+RIGID_45 = SMALL_BED + ["fiber.rigid=true", "fiber.angle=45", "fiber.length=3", "drag.distance=3.5",
+                        "drag.steady_from=0.5"]
+DISK = SMALL_BED + ["fiber.kind=disk", "fiber.disk_diameter=2", "drag.distance=0.5", "drag.steady_from=0"]
+
+
+@pytest.fixture(scope="module")
+def rigid_run(bed_cache, tmp_path_factory):
+    """(config, summary, file) of the rigid fiber at 45 degrees dragged 3.5 d."""
+    cfg = load_config(None, RIGID_45)
+    path = tmp_path_factory.mktemp("rigid") / "rigid.h5"
+    return cfg, run(cfg, out=str(path), progress=False), path
+
+
+def test_rigid_fiber_drag_and_lift_signs_and_hydrostatic_magnitude(rigid_run):
+    """Drag opposes the motion (F_d > 0: the force from grains along -x) and lift is upward, both
+    beyond two standard errors: at 45 degrees, top end ahead, the front face looks forward and
+    down, and the paper's Fig. A1 has the lift positive there (largest near 30 degrees). The drag
+    is hydrostatic, F_d = K rho g h L_f d: the appendix's law for a rigid fiber along the drag
+    (theta = 0, Fig. A2b) gives K = 0.5 (1 + 4.9 exp(-L_f / 4.9)) = 1.8 at L_f = 3 and the main
+    law at 45 degrees K = C_d(lambda) lambda / L_f = 4.6 (lambda = S_x S_y / L_f = 1.7,
+    C_d = 3.8 (1 + 2.6 exp(-lambda / 2))); Fig. A1 has the drag at 45 degrees above the one at
+    0. The bounds allow a factor 3 beyond that range for a shallow short bed in its transient."""
+    cfg, s, path = rigid_run
+    with h5py.File(path, "r") as f:
+        rho = float(f.attrs["rho"])
+    assert s["drag_mean"] > 2 * s["drag_sem"] > 0
+    assert s["lift_mean"] > 2 * s["lift_sem"] > 0
+    k = s["drag_mean"] / (rho * cfg.gravity.g * cfg.fiber.depth * cfg.fiber.length)
+    assert 1.8 / 3 < k < 4.6 * 3
+
+
+@pytest.mark.parametrize("which", ["rigid", "disk"])
+def test_rigid_fiber_and_disk_keep_their_prescribed_motion(which, rigid_run, tmp_path):
+    """Every node of a rigid fiber (or a disk) moves at the drive velocity: at each sample the
+    nodes sit at their initial positions + (displacement, 0) and the shape is the initial one,
+    to the round-off of the steps' additions x += v dt (steps x ulp of the coordinates)."""
+    if which == "rigid":
+        cfg, _, path = rigid_run
+    else:
+        cfg = load_config(None, DISK)
+        path = tmp_path / "disk.h5"
+        run(cfg, out=str(path), progress=False)
+    with h5py.File(path, "r") as f:
+        nodes, disp, dt = f["fiber/nodes"][:], f["series/displacement"][:], float(f.attrs["dt"])
+    start = fiber_nodes(cfg, fiber_centre(cfg))
+    tol = disp[-1] / (cfg.drag.velocity * dt) * np.spacing(np.abs(nodes).max())
+    moved = start[None] + np.stack([disp, np.zeros_like(disp)], axis=1)[:, None, :]
+    assert np.abs(nodes - moved).max() <= tol
+    assert np.abs((nodes - nodes[:, :1]) - (start - start[:1])[None]).max() <= tol
+    assert len(disp) >= 5 and disp[-1] >= cfg.drag.distance - 1e-9
+
+
+def test_grain_fiber_collision_conserves_momentum():
+    """A spinning grain hits a moving free fiber (4 segments, axial and bending springs; no
+    gravity, no walls near, friction on): grain + node momentum is constant through the
+    collision to round-off (every contact force is applied with its reaction; the tangential
+    moment goes to the nodes as a couple of zero sum). Round-off: ~1e-16 of the momenta per step
+    over a few thousand steps."""
+    fiber = straight_fiber((5.0, 5.0), (1.0, 0.3), 4)
+    m_n = fiber["node_mass"]
+    v_n = np.tile([0.2, -0.1], (5, 1))
+    r, x_g = 0.5, fiber["node_x"][1] + (0.1, 0.8)
+    sim = make_sim([x_g], [r], fiber=fiber, grain_v=[[0.3, -0.6]], grain_w=[4.0], gravity=(0.0, 0.0), mu_fiber=0.6)
+    sim.d.node_v.assign(v_n[None])
+
+    def momentum():
+        return sphere_mass(r) * sim.grain_velocities()[0] + m_n @ sim.node_velocities()
+
+    p0 = momentum()
+    touched = False
+    for _ in range(60):
+        sim.step(100)
+        touched |= bool(sim.grain_forces().any())
+        np.testing.assert_allclose(momentum(), p0, rtol=0, atol=1e-13)
+    assert touched and not sim.grain_forces().any()  # it hit the fiber and left it
+    assert np.abs(sim.node_velocities() - v_n).max() > 1e-2  # the nodes took a real share of the impulse
