@@ -277,7 +277,8 @@ def test_report_writes_figures(tmp_path):
     assert names == {"fig2a_drag_vs_lambda.png", "fig2b_cd_vs_lambda.png",
                      "fig3_lift_vs_lambda2_rg.png", "fig4a_lambda_vs_chi.png",
                      "fig4b_rg_vs_chi.png", "fig6_lift_to_drag_vs_chi.png",
-                     "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "report.md"}
+                     "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "fits.csv",
+                     "report.md"}
     for p in paths:
         assert (tmp_path / "out" / p.rsplit("/", 1)[-1]).stat().st_size > 0
     md = (tmp_path / "out" / "report.md").read_text()
@@ -290,7 +291,8 @@ def test_report_only_disks(tmp_path):
     write_run(d / "disk.h5", kind="disk", d_f=2.0, L_f=2.0, nodes=np.zeros((2, 2)),
               drag=lambda x: 100 + 0 * x, lift=np.zeros_like)
     paths = plots.report(d, tmp_path / "out")
-    assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "report.md"]
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "fits.csv",
+                                                         "report.md"]
 
 
 def test_plot_run(tmp_path):

@@ -152,7 +152,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--dry-run", action="store_true", help="list the runs without running them")
     s.set_defaults(func=_sweep)
 
-    rp = sub.add_parser("report", help="the paper's figures from a directory of runs")
+    rp = sub.add_parser("report", help="the paper's figures and laws refitted to a "
+                        "directory of runs (fits.csv, report.md)")
     rp.add_argument("directory")
     rp.add_argument("--out", help="output directory (default: the run directory)")
     rp.set_defaults(func=_report)

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import analysis as an  # noqa: E402
+from . import fits  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- one run
@@ -124,22 +125,6 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
 
 
 # ----------------------------------------------------------------------------- a directory
-def _get(r, k, default=None):
-    return r.get(k, default)
-
-
-def _is_disk(r):
-    return _get(r, "fiber.kind", "fiber") == "disk"
-
-
-def _is_rigid(r):
-    return not _is_disk(r) and bool(_get(r, "fiber.rigid", False))
-
-
-def _flexible(records):
-    return [r for r in records if not _is_disk(r) and not _is_rigid(r)]
-
-
 def _by_length(recs):
     groups = defaultdict(list)
     for r in recs:
@@ -158,149 +143,236 @@ def _scatter_by_length(ax, recs, fx, fy, fyerr=None):
                     label=f"$L_f$={L:g}")
 
 
-def report(directory, out_dir):
-    """The paper's figures from the runs under directory; PNGs and report.md in out_dir.
+def _new(xlabel, ylabel, logx=False):
+    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if logx:
+        ax.set_xscale("log")
+    return fig, ax
 
-    Only figures with data are drawn. Returns the written paths (report.md last).
-    """
-    recs = an.collect_runs(directory)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    flex, disks = _flexible(recs), [r for r in recs if _is_disk(r)]
-    rigid = [r for r in recs if _is_rigid(r)]
-    written, lines = [], [f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
-                          f"({len(flex)} flexible fibers, {len(rigid)} rigid fibers, "
-                          f"{len(disks)} disks).\n"]
 
-    def save(fig, fname, text, nruns):
-        p = out / fname
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(str(p))
-        lines.append(f"![{fname}]({fname})\n\n{text} ({nruns} runs)\n")
+def _coef_text(coefs):
+    return ", ".join(f"{k}={v:.3g}" for k, v in coefs.items())
 
-    def new(xlabel, ylabel, logx=False):
-        fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
-        if logx:
-            ax.set_xscale("log")
-        return fig, ax
 
-    P = lambda r: r["rho_g_h"]  # noqa: E731
+def _overlay(ax, x, fit, curve, eq):
+    """The law's curve(x, **coefficients) with the paper's coefficients (black dashed) and,
+    when `fit` (a fits.LawFit) was fitted, with the refitted ones (red); the legend says which."""
+    ax.plot(x, curve(x, **fits.PAPER[fit.law]), "k--",
+            label=f"paper {eq}: {_coef_text(fits.PAPER[fit.law])}")
+    if not fit.skipped:
+        ax.plot(x, curve(x, **fit.values()), "r-", lw=1.2,
+                label=f"refit {eq}: {_coef_text(fit.values())}")
+    ax.legend(fontsize=7)
+
+
+class _Runs:
+    """The runs of a directory by kind, and the laws refitted to them."""
+
+    def __init__(self, records):
+        self.flex = [r for r in records if fits.is_flexible(r)]
+        self.disks = [r for r in records if fits.is_disk(r)]
+        self.rigid = [r for r in records if fits.is_rigid(r)]
+        self.fits = fits.fit_all(records)
+        self.fit = {f.law: f for f in self.fits}
+
+
+def _fig2a(runs):
+    flex = runs.flex
+    if not flex:
+        return None
+    lam = np.linspace(0.0, max(_arr(flex, lambda r: r["lambda"])) * 1.1, 200)
+    fig, ax = _new(r"$\lambda$ [d]", r"$F_d/(\rho g h d)$ [d]")
+    _scatter_by_length(ax, flex, lambda r: r["lambda"], lambda r: r["drag_mean"] / fits.pressure(r),
+                       lambda r: r["drag_sem"] / fits.pressure(r))
+    _overlay(ax, lam, runs.fit["drag_cd"], lambda x, **c: an.cd_law(x, **c) * x, "Eq. (1)+(3)")
+    return fig, "fig2a_drag_vs_lambda.png", ("Fig. 2a: drag force scaled by the pressure "
+                                             "against lambda = S_x S_y / L_f, with the drag law "
+                                             "C_d(lambda) lambda"), len(flex)
+
+
+def _fig2b(runs):
+    flex, disks = runs.flex, runs.disks
+    if not (flex or disks):
+        return None
+    lam = np.linspace(0.05, max(_arr(flex + disks, lambda r: r["lambda"])) * 1.1, 200)
+    fig, ax = _new(r"$\lambda$ [d]", r"$C_d$")
     if flex:
-        lam = np.linspace(0.0, max(_arr(flex, lambda r: r["lambda"])) * 1.1, 200)
-        fig, ax = new(r"$\lambda$ [d]", r"$F_d/(\rho g h d)$ [d]")
-        _scatter_by_length(ax, flex, lambda r: r["lambda"], lambda r: r["drag_mean"] / P(r),
-                           lambda r: r["drag_sem"] / P(r))
-        ax.plot(lam, an.cd_law(lam) * lam, "k--", label="Eq. (1)+(3)")
-        ax.legend(fontsize=7)
-        save(fig, "fig2a_drag_vs_lambda.png", "Fig. 2a: drag force scaled by the pressure "
-             "against lambda = S_x S_y / L_f, with the drag law C_d(lambda) lambda", len(flex))
+        _scatter_by_length(ax, flex, lambda r: r["lambda"], lambda r: r["Cd"],
+                           lambda r: r["drag_sem"] / (fits.pressure(r) * r["lambda"]))
+    if disks:
+        k_fit = runs.fit["disk_factor"]
+        ks = [("kD", fits.PAPER["disk_factor"]["k_disk"], "paper")]
+        ks += [] if k_fit.skipped else [("rD", k_fit["k_disk"].value, "refit")]
+        for style, k, who in ks:
+            ax.plot(_arr(disks, lambda r: r["lambda"]), k * _arr(disks, lambda r: r["Cd"]),
+                    style, ms=5, mfc="none" if who == "refit" else None,
+                    label=rf"disks, $C_d\times {k:.3g}$ ({who})")
+    _overlay(ax, lam, runs.fit["drag_cd"], an.cd_law, "Eq. (3)")
+    return fig, "fig2b_cd_vs_lambda.png", ("Fig. 2b: drag coefficient against lambda with the "
+                                           "fit of Eq. (3); disks (if any) rescaled by the disk "
+                                           "factor (paper 2.1, and the refitted one)"), \
+        len(flex) + len(disks)
 
-    if flex or disks:
-        allr = flex + disks
-        lam = np.linspace(0.05, max(_arr(allr, lambda r: r["lambda"])) * 1.1, 200)
-        fig, ax = new(r"$\lambda$ [d]", r"$C_d$")
-        if flex:
-            _scatter_by_length(ax, flex, lambda r: r["lambda"], lambda r: r["Cd"],
-                               lambda r: r["drag_sem"] / (P(r) * r["lambda"]))
-        if disks:
-            ax.plot(_arr(disks, lambda r: r["lambda"]), 2.1 * _arr(disks, lambda r: r["Cd"]),
-                    "kD", ms=5, label=r"disks, $C_d\times 2.1$")
-        ax.plot(lam, an.cd_law(lam), "k--", label=r"Eq. (3): $C_\infty$=3.8, $\alpha_0$=2.6, "
-                r"$\tilde\lambda$=2")
-        ax.legend(fontsize=7)
-        save(fig, "fig2b_cd_vs_lambda.png", "Fig. 2b: drag coefficient against lambda with the "
-             "fit of Eq. (3); disks (if any) rescaled by 2.1 as in the paper", len(allr))
 
-    if flex:
-        xl = _arr(flex, lambda r: r["lambda"] ** 2 / r["Rg"])
-        fig, ax = new(r"$\lambda^2/R_g$ [d]", r"$F_l/(\rho g h d)$ [d]")
-        _scatter_by_length(ax, flex, lambda r: r["lambda"] ** 2 / r["Rg"],
-                           lambda r: r["lift_mean"] / P(r), lambda r: r["lift_sem"] / P(r))
-        xx = np.linspace(0, xl.max() * 1.1, 50)
-        ax.plot(xx, 2.0 * xx, "k--", label="Eq. (4), $C_l$=2")
-        ax.legend(fontsize=7)
-        save(fig, "fig3_lift_vs_lambda2_rg.png", "Fig. 3: lift force scaled by the pressure "
-             "against lambda^2/R_g, with C_l = 2", len(flex))
+def _fig3(runs):
+    flex = runs.flex
+    if not flex:
+        return None
+    xl = _arr(flex, lambda r: r["lambda"] ** 2 / r["Rg"])
+    fig, ax = _new(r"$\lambda^2/R_g$ [d]", r"$F_l/(\rho g h d)$ [d]")
+    _scatter_by_length(ax, flex, lambda r: r["lambda"] ** 2 / r["Rg"],
+                       lambda r: r["lift_mean"] / fits.pressure(r),
+                       lambda r: r["lift_sem"] / fits.pressure(r))
+    _overlay(ax, np.linspace(0, xl.max() * 1.1, 50), runs.fit["lift_cl"],
+             lambda x, Cl: Cl * x, "Eq. (4)")
+    return fig, "fig3_lift_vs_lambda2_rg.png", ("Fig. 3: lift force scaled by the pressure "
+                                                "against lambda^2/R_g, with Eq. (4)"), len(flex)
 
-        c = _arr(flex, lambda r: r["chi"])
-        cc = np.logspace(np.log10(c.min()) - 0.5, np.log10(c.max()) + 0.5, 200)
-        fig, ax = new(r"$\chi$", r"$2\lambda/L_f$", logx=True)
-        _scatter_by_length(ax, flex, lambda r: r["chi"], lambda r: 2 * r["lambda"] / r["L_f"])
-        ax.plot(cc, an.lambda_of_chi(cc, 2.0), "k--", label="Eq. (6)")
-        ax.legend(fontsize=7)
-        save(fig, "fig4a_lambda_vs_chi.png", "Fig. 4a: lambda/(L_f/2) against chi with Eq. (6) "
-             "(alpha = 0.85, chi_l = 0.17)", len(flex))
 
-        fig, ax = new(r"$\chi$", r"$\sqrt{12}R_g/L_f$", logx=True)
-        _scatter_by_length(ax, flex, lambda r: r["chi"],
-                           lambda r: np.sqrt(12) * r["Rg"] / r["L_f"])
-        ax.plot(cc, an.rg_of_chi(cc, np.sqrt(12)), "k--", label="Eq. (7)")
-        ax.legend(fontsize=7)
-        save(fig, "fig4b_rg_vs_chi.png", "Fig. 4b: R_g/(L_f/sqrt 12) against chi with Eq. (7) "
-             "(chi_Rg = 0.13)", len(flex))
+def _chi_axis(flex):
+    c = _arr(flex, lambda r: r["chi"])
+    return np.logspace(np.log10(c.min()) - 0.5, np.log10(c.max()) + 0.5, 200)
 
-        fig, ax = new(r"$\chi$", r"$F_l/F_d$", logx=True)
-        _scatter_by_length(ax, flex, lambda r: r["chi"],
-                           lambda r: r["lift_mean"] / r["drag_mean"])
+
+def _fig4a(runs):
+    flex = runs.flex
+    if not flex:
+        return None
+    fig, ax = _new(r"$\chi$", r"$2\lambda/L_f$", logx=True)
+    _scatter_by_length(ax, flex, lambda r: r["chi"], lambda r: 2 * r["lambda"] / r["L_f"])
+    _overlay(ax, _chi_axis(flex), runs.fit["lambda_chi"], fits.lambda_chi_law, "Eq. (6)")
+    return fig, "fig4a_lambda_vs_chi.png", "Fig. 4a: lambda/(L_f/2) against chi with Eq. (6)", \
+        len(flex)
+
+
+def _fig4b(runs):
+    flex = runs.flex
+    if not flex:
+        return None
+    fig, ax = _new(r"$\chi$", r"$\sqrt{12}R_g/L_f$", logx=True)
+    _scatter_by_length(ax, flex, lambda r: r["chi"], lambda r: np.sqrt(12) * r["Rg"] / r["L_f"])
+    _overlay(ax, _chi_axis(flex), runs.fit["rg_chi"], fits.rg_chi_law, "Eq. (7)")
+    return fig, "fig4b_rg_vs_chi.png", "Fig. 4b: R_g/(L_f/sqrt 12) against chi with Eq. (7)", \
+        len(flex)
+
+
+EQ8_LAWS = ("drag_cd", "lift_cl", "lambda_chi", "rg_chi")  # Eq. 8 composes these
+
+
+def _fig6(runs):
+    flex = runs.flex
+    if not flex:
+        return None
+    cc = _chi_axis(flex)
+    fig, ax = _new(r"$\chi$", r"$F_l/F_d$", logx=True)
+    _scatter_by_length(ax, flex, lambda r: r["chi"], lambda r: r["lift_mean"] / r["drag_mean"])
+    sets = [({k: v for law in EQ8_LAWS for k, v in fits.PAPER[law].items()}, "--", "k", "paper")]
+    if not any(runs.fit[law].skipped for law in EQ8_LAWS):
+        sets.append(({k: v for law in EQ8_LAWS for k, v in runs.fit[law].values().items()},
+                     ":", "r", "refit"))
+    for coefs, style, limit_color, who in sets:
         for i, L in enumerate(_by_length(flex)):
-            ax.plot(cc, an.lift_to_drag_law(cc, L), "--", color=f"C{i % 10}")
-        ax.plot(cc, an.lift_to_drag_law(cc), "k-", label="long-fiber limit")
-        ax.legend(fontsize=7)
-        save(fig, "fig6_lift_to_drag_vs_chi.png", "Fig. 6: lift-to-drag ratio against chi, "
-             "Eq. (8) per fiber length (dashed) and the long-fiber limit (solid)", len(flex))
+            ax.plot(cc, fits.lift_to_drag(cc, L, **coefs), style, color=f"C{i % 10}")
+        ax.plot(cc, fits.lift_to_drag(cc, **coefs), "-", color=limit_color,
+                label=f"long-fiber limit ({who})")
+    ax.legend(fontsize=7)
+    return fig, "fig6_lift_to_drag_vs_chi.png", (
+        "Fig. 6: lift-to-drag ratio against chi, Eq. (8) per fiber length (paper's "
+        "coefficients dashed, refitted dotted) and the long-fiber limit (solid)"), len(flex)
 
-    # Appendix A1: rigid frictional fibers at fixed angles, grouped by length
-    fric = [r for r in rigid if float(r["fiber.friction"]) != 0]
+
+def _figA1(runs):
+    """Appendix A1: rigid frictional fibers at fixed angles, grouped by length; the paper's
+    angles of largest drag and lift (dashed) and the refitted ones (red, ± one sigma)."""
+    fric = [r for r in runs.rigid if float(r["fiber.friction"]) != 0]
     angled = {L: g for L, g in _by_length(fric).items()
               if len({float(r["fiber.angle"]) for r in g}) >= 2}
-    if angled:
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-        nr = 0
-        for i, (L, grp) in enumerate(angled.items()):
-            byang = defaultdict(list)
-            for r in grp:
-                byang[float(r["fiber.angle"])].append(r)
-            th = np.array(sorted(byang))
-            nr += len(grp)
-            for ax, key in ((a1, "drag_mean"), (a2, "lift_mean")):
-                ax.plot(th, [np.mean([r[key] for r in byang[t]]) for t in th], "o-",
-                        color=f"C{i % 10}", label=f"$L_f$={L:g}")
-        for ax, lab in ((a1, "$F_d$ [m g]"), (a2, "$F_l$ [m g]")):
-            ax.set_xlabel(r"angle $\theta$ [deg]")
-            ax.set_ylabel(lab)
-            ax.legend(fontsize=7)
-        save(fig, "figA1_rigid_vs_angle.png", "Fig. A1: drag and lift on rigid fibers held "
-             "at a fixed angle of attack", nr)
+    if not angled:
+        return None
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    nr = 0
+    for i, (L, grp) in enumerate(angled.items()):
+        byang = defaultdict(list)
+        for r in grp:
+            byang[float(r["fiber.angle"])].append(r)
+        th = np.array(sorted(byang))
+        nr += len(grp)
+        for ax, key in ((a1, "drag_mean"), (a2, "lift_mean")):
+            ax.plot(th, [np.mean([r[key] for r in byang[t]]) for t in th], "o-",
+                    color=f"C{i % 10}", label=f"$L_f$={L:g}")
+    for ax, force, lab in ((a1, "drag", "$F_d$ [m g]"), (a2, "lift", "$F_l$ [m g]")):
+        fit = runs.fit[f"rigid_{force}_angle"]
+        paper = fits.PAPER[fit.law]["theta_max"]
+        ax.axvline(paper, color="k", ls="--", lw=1, label=f"paper max {paper:g}°")
+        if not fit.skipped:
+            c = fit["theta_max"]
+            ax.axvline(c.value, color="r", lw=1, label=f"refit max {c.value:.3g}±{c.stderr:.2g}°")
+            ax.axvspan(c.value - c.stderr, c.value + c.stderr, color="r", alpha=0.15)
+        ax.set_xlabel(r"angle $\theta$ [deg]")
+        ax.set_ylabel(lab)
+        ax.legend(fontsize=7)
+    return fig, "figA1_rigid_vs_angle.png", ("Fig. A1: drag and lift on rigid fibers held at a "
+                                             "fixed angle of attack"), nr
 
-    # Appendix A2: rigid fibers along the drag direction, against length
-    along = [r for r in rigid if abs(float(r["fiber.angle"])) < 1e-9]
-    if along:
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-        for sel, style, lab in ((lambda r: float(r["fiber.friction"]) != 0, "o", "frictional"),
-                                (lambda r: float(r["fiber.friction"]) == 0, "^", "frictionless")):
-            grp = [r for r in along if sel(r)]
-            if grp:
-                L = _arr(grp, lambda r: r["L_f"])
-                a1.plot(L, _arr(grp, lambda r: r["drag_mean"]), style, label=lab)
-                a2.plot(L, _arr(grp, lambda r: r["drag_mean"] / (P(r) * r["L_f"])), style,
-                        label=lab)
-        LL = np.linspace(0.5, max(_arr(along, lambda r: r["L_f"])) * 1.1, 200)
-        a2.plot(LL, an.cd_law(LL, Cinf=0.5, alpha0=4.9, lam_tilde=4.9), "k--",
-                label=r"Eq. (3): $C_\infty$=0.5, $\alpha_0$=4.9, $\tilde\lambda$=4.9")
-        a1.set_ylabel("$F_d$ [m g]")
-        a2.set_ylabel(r"$F_d/(\rho g h d L_f)$")
-        for ax in (a1, a2):
-            ax.set_xlabel("$L_f$ [d]")
-            ax.legend(fontsize=7)
-        save(fig, "figA2_rigid_drag_vs_length.png", "Fig. A2: drag on rigid fibers aligned "
-             "with the drag (theta = 0) against their length, frictionless ones as triangles",
-             len(along))
 
+def _figA2(runs):
+    """Appendix A2: rigid fibers along the drag direction, against length."""
+    along = [r for r in runs.rigid if abs(float(r["fiber.angle"])) < 1e-9]
+    if not along:
+        return None
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    for sel, style, lab in ((lambda r: float(r["fiber.friction"]) != 0, "o", "frictional"),
+                            (lambda r: float(r["fiber.friction"]) == 0, "^", "frictionless")):
+        grp = [r for r in along if sel(r)]
+        if grp:
+            L = _arr(grp, lambda r: r["L_f"])
+            a1.plot(L, _arr(grp, lambda r: r["drag_mean"]), style, label=lab)
+            a2.plot(L, _arr(grp, lambda r: r["drag_mean"] / (fits.pressure(r) * r["L_f"])), style,
+                    label=lab)
+    a1.set_ylabel("$F_d$ [m g]")
+    a2.set_ylabel(r"$F_d/(\rho g h d L_f)$")
+    for ax in (a1, a2):
+        ax.set_xlabel("$L_f$ [d]")
+        ax.legend(fontsize=7)
+    LL = np.linspace(0.5, max(_arr(along, lambda r: r["L_f"])) * 1.1, 200)
+    _overlay(a2, LL, runs.fit["rigid_length"], an.cd_law, "Eq. (3)")
+    return fig, "figA2_rigid_drag_vs_length.png", (
+        "Fig. A2: drag on rigid fibers aligned with the drag (theta = 0) against their length, "
+        "frictionless ones as triangles"), len(along)
+
+
+FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)
+
+
+def report(directory, out_dir):
+    """The paper's figures from the runs under directory, each with the paper's law and the
+    one refitted to the runs (warpfiber.fits); PNGs, fits.csv and report.md in out_dir.
+
+    Only figures with data are drawn. Returns the written paths (fits.csv, report.md last).
+    """
+    if not Path(directory).is_dir():
+        raise FileNotFoundError(f"{directory}: no such directory of runs")
+    recs = an.collect_runs(directory)
+    runs = _Runs(recs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written, sections = [], []
+    for draw in FIGURES:
+        drawn = draw(runs)
+        if drawn is None:
+            continue
+        fig, fname, text, nruns = drawn
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        written.append(str(out / fname))
+        sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} runs)\n")
+    written.append(str(fits.write_csv(runs.fits, out / "fits.csv")))
     md = out / "report.md"
-    md.write_text("\n".join(lines))
+    md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
+                  f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
+                  f"{len(runs.disks)} disks).\n\n" + fits.markdown(runs.fits)
+                  + "\n## Figures\n\n" + "\n".join(sections))
     written.append(str(md))
     return written
-

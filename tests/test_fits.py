@@ -1,0 +1,248 @@
+"""Refits of the paper's laws (warpfiber.fits) on synthetic runs drawn from those laws with
+noise of known size, and `warpfiber report` on synthetic run files.
+
+Each synthetic study uses true coefficients away from the paper's (so a fit that returned its
+starting point, the paper's value, would fail) and a fixed seed (so the test is reproducible).
+A correct fit with correct errors lands within 3 sigma of the truth for a coefficient with
+probability 99.7 %; a biased fit, or errors understated by a factor of ~3 or more, fails. The
+errors are also bounded from above (a fit reporting huge errors cannot pass), and their size
+is checked on their own by a coverage test over many noise draws.
+"""
+import csv
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from test_analysis import straight, write_run
+from warpfiber import analysis as an
+from warpfiber import cli, fits
+
+RHO, G = 0.81 * 6 / math.pi, 1.0
+P = RHO * G * 22.0  # rho g h at the reference depth [m g / d^2]
+TRUE = {  # the synthetic world's coefficients, each away from the paper's
+    "drag_cd": {"Cinf": 3.3, "alpha0": 3.2, "lam_tilde": 2.5},
+    "lift_cl": {"Cl": 1.7},
+    "lambda_chi": {"alpha_lambda": 0.75, "chi_lambda": 0.25},
+    "rg_chi": {"chi_Rg": 0.09},
+    "disk_factor": {"k_disk": 1.8},
+    "rigid_length": {"Cinf": 0.6, "alpha0": 4.0, "lam_tilde": 5.5},
+    "rigid_drag_angle": {"theta_max": 64.0},
+    "rigid_lift_angle": {"theta_max": 34.0},
+}
+REL_SEM = 0.02  # standard error of a run's mean force, relative
+SHAPE_NOISE = 0.02  # scatter of 2 lambda / L_f and sqrt(12) R_g / L_f between runs (absolute)
+
+
+def base(name, **kw):
+    """A record as analysis.collect_runs makes one (the keys the fits read)."""
+    r = {"path": f"/runs/{name}.h5", "fiber.kind": "fiber", "fiber.rigid": False,
+         "fiber.friction": 0.6, "contact.friction": 0.6, "fiber.angle": 90.0, "rho_g_h": P}
+    r.update(kw)
+    return r
+
+
+def force(rng, mean):
+    """(noisy mean, its standard error) of a run's steady force."""
+    sem = REL_SEM * abs(mean) + 0.5
+    return mean + rng.normal(0.0, sem), sem
+
+
+def flexible_study(rng, lengths=(7.5, 10.5, 15.5, 20.5, 25.5, 30.5),
+                   etas=(1e-3, 1e-2, 1e-1, 1.0, 10.0)):
+    """The main study's grid (fig2_fig4_eta_length.toml) with shapes from Eqs. 6, 7 and forces
+    from Eqs. 1, 3, 4, all with noise."""
+    t, out = TRUE, []
+    for L in lengths:
+        for eta in etas:
+            chi = an.chi(eta * 5e7, RHO, G, 22.0, 0.5, L)
+            lam = L / 2 * (fits.lambda_chi_law(chi, **t["lambda_chi"]) + rng.normal(0, SHAPE_NOISE))
+            rg = L / math.sqrt(12) * (fits.rg_chi_law(chi, **t["rg_chi"])
+                                      + rng.normal(0, SHAPE_NOISE))
+            fd, sd = force(rng, an.cd_law(lam, **t["drag_cd"]) * P * lam)
+            fl, sl = force(rng, t["lift_cl"]["Cl"] * P * lam ** 2 / rg)
+            out.append(base(f"L{L:g}_eta{eta:g}", L_f=L, chi=chi, Rg=rg, drag_mean=fd,
+                            drag_sem=sd, lift_mean=fl, lift_sem=sl, Cd=fd / (P * lam),
+                            **{"lambda": lam}))
+    return out
+
+
+def disk_study(rng, diameters=(1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)):
+    t = TRUE["drag_cd"]
+    out = []
+    for D in diameters:
+        cd = an.cd_law(D, Cinf=t["Cinf"] / TRUE["disk_factor"]["k_disk"], alpha0=t["alpha0"],
+                       lam_tilde=t["lam_tilde"])
+        fd, sd = force(rng, cd * P * D)
+        out.append(base(f"disk{D:g}", **{"fiber.kind": "disk", "lambda": D}, L_f=D,
+                        drag_mean=fd, drag_sem=sd, Cd=fd / (P * D)))
+    return out
+
+
+def rigid_drag_along(L):
+    """Fig. A2's drag law: rigid fiber aligned with the drag [m g]."""
+    return an.cd_law(L, **TRUE["rigid_length"]) * P * L
+
+
+def rigid_length_study(rng, lengths=(1.5, 2.5, 3.5, 5.5, 7.5, 10.5, 15.5, 30.5, 40.5)):
+    """Fig. A2's runs; L_f = 20.5 d at theta = 0 is the angle study's."""
+    out = []
+    for L in lengths:
+        fd, sd = force(rng, rigid_drag_along(L))
+        out.append(base(f"along{L:g}", **{"fiber.rigid": True, "fiber.angle": 0.0}, L_f=L,
+                        drag_mean=fd, drag_sem=sd))
+    # frictionless fibers (Fig. A2 triangles) and another length at an angle: not in the fits
+    out.append(base("frictionless", **{"fiber.rigid": True, "fiber.angle": 0.0,
+                                      "fiber.friction": 0.0}, L_f=10.5, drag_mean=1.0,
+                    drag_sem=0.1))
+    return out
+
+
+def rigid_angle_study(rng):
+    """Drag and lift on the rigid L_f = 20.5 d fiber against angle: smooth peaks (a + b cos
+    2(theta - theta_max)) at the true angles, the drag at theta = 0 that of Fig. A2's law."""
+    out = []
+    for th in range(0, 181, 15):
+        peak = 150 * (math.cos(math.radians(2 * (th - 64.0))) - math.cos(math.radians(128.0)))
+        fd, sd = force(rng, rigid_drag_along(20.5) + peak)
+        fl, sl = force(rng, 50 * math.cos(math.radians(2 * (th - 34.0))))
+        out.append(base(f"rigid{th}", **{"fiber.rigid": True, "fiber.angle": float(th)},
+                        L_f=20.5, drag_mean=fd, drag_sem=sd, lift_mean=fl, lift_sem=sl))
+    return out
+
+
+@pytest.fixture(scope="module")
+def study():
+    rng = np.random.default_rng(20261217)
+    recs = flexible_study(rng) + disk_study(rng) + rigid_length_study(rng) + rigid_angle_study(rng)
+    # a friction-study run (mu = 0.2): C_d differs, so it must stay out of the flexible fits
+    recs.append(base("mu0.2", **{"contact.friction": 0.2, "fiber.friction": 0.2}, L_f=20.5,
+                     chi=0.2, Rg=3.0, drag_mean=1e4, drag_sem=1.0, lift_mean=1e4, lift_sem=1.0,
+                     Cd=1e4 / (P * 5.0), **{"lambda": 5.0}))
+    return recs, {r.law: r for r in fits.fit_all(recs)}
+
+
+N_RUNS = {"drag_cd": 30, "lift_cl": 30, "lambda_chi": 30, "rg_chi": 30, "disk_factor": 8,
+          "rigid_length": 10, "rigid_drag_angle": 5, "rigid_lift_angle": 5}
+
+
+@pytest.mark.parametrize("law", list(fits.PAPER))
+def test_fit_recovers_the_true_coefficients(study, law):
+    res = study[1][law]
+    assert res.skipped is None
+    assert res.n_runs == N_RUNS[law]  # the friction run and the frictionless one left out
+    assert [c.name for c in res.coefficients] == list(fits.PAPER[law])
+    for c in res.coefficients:
+        true = TRUE[law][c.name]
+        assert abs(c.value - true) < 3 * c.stderr, (c, true)
+        # the errors are those of 2 % forces / 0.02 shapes over 5-30 runs: a few % of the
+        # value at most; a fit reporting errors as large as the value could never fail
+        assert 0 < c.stderr < 0.2 * abs(true), c
+        assert c.paper == fits.PAPER[law][c.name]
+    if law in ("lambda_chi", "rg_chi"):
+        assert math.isnan(res.chi2_dof) and "bootstrap" in res.method
+    else:
+        # chi^2/dof of correctly weighted data: 1 within ~3 sqrt(2/dof) (dof >= 2 here)
+        dof = res.n_runs - len(res.coefficients) - (2 if "angle" in law else 0)
+        assert abs(res.chi2_dof - 1) < 3 * math.sqrt(2 / dof) + 0.1, res.chi2_dof
+
+
+def test_errors_cover_the_truth_at_the_normal_rate():
+    """Over 200 noise draws the C_l and Eq. 3 fits land within 1 sigma of the truth 68 % of the
+    time (binomial sd 3.3 %: bounds at ~3 sd) and within 2 sigma 95 %: the errors are the true
+    scatter of the estimates, neither under- nor overstated."""
+    z = {"Cl": [], "Cinf": [], "alpha0": [], "lam_tilde": []}
+    for seed in range(200):
+        recs = flexible_study(np.random.default_rng(seed))
+        for res in (fits.fit_lift_cl(recs), fits.fit_drag_cd(recs)):
+            for c in res.coefficients:
+                z[c.name].append((c.value - TRUE[res.law][c.name]) / c.stderr)
+    for name, zs in z.items():
+        zs = np.abs(zs)
+        assert 0.58 < np.mean(zs < 1) < 0.78 and np.mean(zs < 2) > 0.90, (name, np.mean(zs < 1))
+
+
+def test_too_few_runs_are_reported_as_skipped():
+    rng = np.random.default_rng(1)
+    few = flexible_study(rng, lengths=(20.5,), etas=(1e-3, 1.0, 10.0))  # 3 runs, 3 coefficients
+    res = {r.law: r for r in fits.fit_all(few)}
+    assert res["drag_cd"].skipped and "needs 4" in res["drag_cd"].skipped
+    assert res["drag_cd"].coefficients == () and res["drag_cd"].n_runs == 3
+    assert res["lift_cl"].skipped is None  # one coefficient: 3 runs are enough
+    for law in ("disk_factor", "rigid_length", "rigid_drag_angle", "rigid_lift_angle"):
+        assert res[law].skipped and res[law].n_runs == 0, res[law]
+    # disks without the fibers' Eq. 3 use the paper's alpha0, lam_tilde and C_inf
+    disk = fits.fit_disk_factor(disk_study(rng), res["drag_cd"])
+    assert disk.skipped is None and "paper's" in disk.method
+
+
+def test_runs_without_a_standard_error_are_not_weighted():
+    recs = flexible_study(np.random.default_rng(2))
+    for r in recs[:27]:
+        r["drag_sem"] = math.nan  # fewer than two blocks in the window
+    res = fits.fit_drag_cd(recs)
+    assert res.skipped == "3 runs with a standard error at 3 distinct abscissae (30 selected); " \
+                          "needs 4"
+
+
+def test_paper_table_matches_the_laws_drawn_in_analysis():
+    """analysis' law functions default to the paper's constants: the same as PAPER."""
+    p = fits.PAPER
+    assert an.cd_law(3.0) == pytest.approx(fits._cd(3.0, **p["drag_cd"]))
+    assert an.lambda_of_chi(0.3, 2.0) == pytest.approx(fits.lambda_chi_law(0.3, **p["lambda_chi"]))
+    assert an.rg_of_chi(0.3, math.sqrt(12)) == pytest.approx(fits.rg_chi_law(0.3, **p["rg_chi"]))
+    coefs = {**p["drag_cd"], **p["lift_cl"], **p["lambda_chi"], **p["rg_chi"]}
+    for L in (None, 7.5):
+        assert fits.lift_to_drag(0.3, L, **coefs) == pytest.approx(an.lift_to_drag_law(0.3, L))
+
+
+# ----------------------------------------------------------------------------- report
+def write_study(d, recs):
+    """Run files whose /summary holds each record's values (the report reads the summary)."""
+    d.mkdir()
+    for r in recs:
+        kind = r["fiber.kind"]
+        p = write_run(d / f"{fits._name(r)}.h5", kind=kind, L_f=r["L_f"],
+                      d_f=r["L_f"] if kind == "disk" else 0.5, rigid=r["fiber.rigid"],
+                      angle=r["fiber.angle"], friction=r["fiber.friction"],
+                      nodes=straight(2), drag=np.zeros_like, lift=np.zeros_like,
+                      distance=41.0, segments=False)
+        keys = ("drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", "Rg", "chi", "Cd")
+        with h5py.File(p, "r+") as f:
+            f["summary"].attrs.update({k: r[k] for k in keys if k in r})
+
+
+def test_report_writes_fits_csv_and_markdown(tmp_path):
+    rng = np.random.default_rng(3)
+    recs = flexible_study(rng, lengths=(7.5, 20.5, 30.5), etas=(1e-3, 1e-1, 10.0)) \
+        + rigid_angle_study(rng)
+    write_study(tmp_path / "runs", recs)
+    assert cli.main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "out" / "fits.csv")))
+    assert [(r["law"], r["coefficient"]) for r in rows] == [
+        ("drag_cd", "Cinf"), ("drag_cd", "alpha0"), ("drag_cd", "lam_tilde"), ("lift_cl", "Cl"),
+        ("lambda_chi", "alpha_lambda"), ("lambda_chi", "chi_lambda"), ("rg_chi", "chi_Rg"),
+        ("rigid_drag_angle", "theta_max"), ("rigid_lift_angle", "theta_max")]
+    direct = {(r.law, c.name): (r, c) for r in fits.fit_all(an.collect_runs(tmp_path / "runs"))
+              for c in r.coefficients}
+    for row in rows:
+        res, c = direct[row["law"], row["coefficient"]]
+        assert float(row["value"]) == pytest.approx(c.value, rel=1e-5)
+        assert float(row["paper"]) == fits.PAPER[row["law"]][row["coefficient"]]
+        assert float(row["deviation_pct"]) == pytest.approx(
+            100 * (c.value - c.paper) / c.paper, rel=1e-2, abs=1e-2)
+        assert int(row["n_runs"]) == (9 if row["law"] in ("drag_cd", "lift_cl", "lambda_chi",
+                                                          "rg_chi") else 5)
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "| drag_cd | Cinf |" in md and "| rigid_lift_angle | theta_max |" in md
+    nf = md.split("## Laws not fitted")[1].split("##")[0]
+    assert "**disk_factor**" in nf and "**rigid_length**" in nf and "0 runs" in nf
+    assert "L7.5_eta0.001" in md.split("## Runs used")[1]
+    assert "![fig2a_drag_vs_lambda.png]" in md and "![figA1_rigid_vs_angle.png]" in md
+
+
+def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):
+    assert cli.main(["report", str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err.strip() == \
+        f"warpfiber report: error: {tmp_path / 'nope'}: no such directory of runs"

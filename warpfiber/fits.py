@@ -1,0 +1,417 @@
+"""Refits of the paper's laws to a directory of runs, beside the paper's fitted constants.
+
+One function per law. Each takes the flat run records of `analysis.collect_runs`, selects the
+runs the law applies to, fits the paper's form and returns a `LawFit` (coefficients with
+standard errors, runs used, chi^2/dof), or a `LawFit` whose `skipped` says why it could not be
+fitted (too few runs, no standard errors, no convergence). Lengths in d, forces in m g,
+pressure rho g h in m g / d^2, angles in degrees.
+
+Two ways to get the standard errors, chosen by what the runs measure:
+- Force laws (Eqs. 3, 4, the disk factor, Figs. A1, A2): every run has the standard error of
+  its steady mean force (drag_sem, lift_sem: block averages, SPEC §3), propagated into the
+  fitted quantity. Weighted least squares (scipy.optimize.curve_fit, absolute_sigma=True), so
+  the errors come from the runs' own uncertainties. If the scatter about the law is improbably
+  large for those errors (chi^2 above its 95 % quantile for the degrees of freedom), the law or
+  the block errors do not hold at that precision, and the standard errors are scaled by
+  sqrt(chi^2/dof) (the Particle Data Group's rule); `method` says so.
+- Shape laws (Eqs. 6, 7): lambda and R_g are window means without an error of their own in the
+  summary, and their scatter between runs (steady shapes differ with length and seed) is not
+  known beforehand. Unweighted least squares, standard errors from a bootstrap over runs
+  (resampled with replacement, refitted, standard deviation of the refits; fixed seed, so a
+  report is reproducible).
+"""
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import OptimizeWarning, curve_fit
+from scipy.stats import chi2 as chi2_dist
+
+from . import analysis as an
+
+# The paper's fitted constants, one row per law (lengths in d, angles in degrees).
+PAPER = {
+    "drag_cd": {"Cinf": 3.8, "alpha0": 2.6, "lam_tilde": 2.0},       # Eq. 3, Fig. 2b
+    "lift_cl": {"Cl": 2.0},                                          # Eq. 4, Fig. 3
+    "lambda_chi": {"alpha_lambda": 0.85, "chi_lambda": 0.17},        # Eq. 6, Fig. 4a
+    "rg_chi": {"chi_Rg": 0.13},                                      # Eq. 7, Fig. 4b
+    "disk_factor": {"k_disk": 2.1},                                  # Fig. 2b: C_inf / C_inf,disk
+    "rigid_length": {"Cinf": 0.5, "alpha0": 4.9, "lam_tilde": 4.9},  # Fig. A2b, Eq. 3 in L_f
+    "rigid_drag_angle": {"theta_max": 70.0},                         # Fig. A1 text: "around 70"
+    "rigid_lift_angle": {"theta_max": 30.0},                         # Fig. A1 text: "approx. 30"
+}
+
+TITLES = {
+    "drag_cd": "Eq. 3: C_d = C_inf [1 + alpha0 exp(-lambda / lam_tilde)] (flexible fibers)",
+    "lift_cl": "Eq. 4: F_l = C_l rho g h lambda^2 / R_g (flexible fibers)",
+    "lambda_chi": "Eq. 6: 2 lambda / L_f = 1 - alpha_lambda exp(-chi / chi_lambda)",
+    "rg_chi": "Eq. 7: sqrt(12) R_g / L_f = 1 - 0.5 exp(-chi / chi_Rg)",
+    "disk_factor": "Fig. 2b: disks follow Eq. 3 with C_inf / k_disk",
+    "rigid_length": "Fig. A2b: F_d / (rho g h L_f) = Eq. 3 in L_f (rigid, theta = 0, frictional)",
+    "rigid_drag_angle": "Fig. A1: angle of maximum drag (rigid, L_f = 20.5)",
+    "rigid_lift_angle": "Fig. A1: angle of maximum lift (rigid, L_f = 20.5)",
+}
+
+RIGID_ANGLE_LENGTH = 20.5  # the paper's rigid fiber of Fig. A1 [d]
+PEAK_HALF_WIDTH = 30.0  # Fig. A1 peak: a parabola over the angles within this of the largest [deg]
+N_BOOTSTRAP = 200  # resamples for the shape laws: their standard error to ~5 % (1/sqrt(2 N))
+
+
+@dataclass(frozen=True)
+class Coefficient:
+    """A refitted coefficient with its standard error, beside the paper's value."""
+    name: str
+    value: float
+    stderr: float
+    paper: float
+
+    @property
+    def deviation_pct(self) -> float:
+        return 100.0 * (self.value - self.paper) / self.paper
+
+    @property
+    def deviation_sigma(self) -> float:
+        return (self.value - self.paper) / self.stderr if self.stderr > 0 else math.nan
+
+
+@dataclass(frozen=True)
+class LawFit:
+    """One law refitted to the runs it applies to; `skipped` (a reason) when it could not be."""
+    law: str
+    coefficients: tuple[Coefficient, ...] = ()
+    runs: tuple[str, ...] = ()
+    chi2_dof: float = math.nan  # weighted fits only
+    method: str = ""
+    skipped: str | None = None
+
+    @property
+    def title(self) -> str:
+        return TITLES[self.law]
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.runs)
+
+    def values(self) -> dict[str, float]:
+        """{coefficient: refitted value} ({} when skipped)."""
+        return {c.name: c.value for c in self.coefficients}
+
+    def __getitem__(self, name: str) -> Coefficient:
+        return next(c for c in self.coefficients if c.name == name)
+
+
+# ----------------------------------------------------------------------------- which runs
+def is_disk(r) -> bool:
+    return r.get("fiber.kind", "fiber") == "disk"
+
+
+def is_rigid(r) -> bool:
+    return not is_disk(r) and bool(r.get("fiber.rigid", False))
+
+
+def is_flexible(r) -> bool:
+    return not is_disk(r) and not is_rigid(r)
+
+
+def _reference_friction(r) -> bool:
+    """Grain and fiber friction at the paper's 0.6: C_d depends on them (Fig. 2b inset), so the
+    friction study stays out of the fits; the other side studies collapse on the laws."""
+    ref = an.CONFIG_DEFAULTS
+    return all(float(r.get(f"{sec}.friction", ref[sec]["friction"])) == ref[sec]["friction"]
+               for sec in ("contact", "fiber"))
+
+
+def _flexible(records):
+    return [r for r in records if is_flexible(r) and _reference_friction(r)]
+
+
+def _name(r) -> str:
+    return Path(r["path"]).stem
+
+
+# ----------------------------------------------------------------------------- fitting core
+def _skip(law, reason, runs=()):
+    return LawFit(law, runs=tuple(_name(r) for r in runs), skipped=reason)
+
+
+def _points(recs, x, y, sigma=None):
+    """(records, x, y, sigma) arrays of the records whose values are all there and finite
+    (sigma > 0)."""
+    cols = [x, y] + ([sigma] if sigma else [])
+    keep, rows = [], []
+    for r in recs:
+        try:
+            v = [float(f(r)) for f in cols]
+        except (KeyError, TypeError, ZeroDivisionError):
+            continue
+        if all(math.isfinite(t) for t in v) and (not sigma or v[2] > 0):
+            keep.append(r)
+            rows.append(v)
+    a = np.array(rows, dtype=float).reshape(len(rows), len(cols))
+    return keep, a[:, 0], a[:, 1], (a[:, 2] if sigma else None)
+
+
+def _enough(recs, x, n_par, total):
+    """A skip reason when fewer runs (or distinct x) than n_par + 1 are usable, else None."""
+    if len(recs) >= n_par + 1 and len(np.unique(x)) >= n_par + 1:
+        return None
+    what = "runs with a standard error" if total is not None else "runs"
+    return (f"{len(recs)} {what} at {len(np.unique(x))} distinct abscissae "
+            f"({total if total is not None else len(recs)} selected); needs {n_par + 1}")
+
+
+def _solve(model, x, y, p0, sigma=None):
+    with warnings.catch_warnings(), np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        warnings.simplefilter("error", OptimizeWarning)  # trial steps may leave the laws' domain
+        p, cov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=sigma is not None,
+                           method="trf", max_nfev=20000)
+    if not np.all(np.isfinite(cov)):
+        raise RuntimeError("singular covariance")
+    return p, cov
+
+
+def _weighted(law, model, recs, x, y, sigma, p0, names=None, derived=None):
+    """Weighted least squares of y(x) = model(x, *p) with the runs' standard errors sigma.
+
+    derived(p, cov) -> (values, stderrs) maps the fitted parameters to the coefficients (the
+    identity by default). Returns a LawFit named by PAPER[law] (or `names`)."""
+    p, cov = _solve(model, x, y, p0, sigma)
+    dof = len(x) - len(p)
+    chi2 = float(np.sum(((y - model(x, *p)) / sigma) ** 2))
+    scale, method = 1.0, "weighted least squares (curve_fit, absolute_sigma)"
+    if chi2 > chi2_dist.ppf(0.95, dof):
+        scale = math.sqrt(chi2 / dof)
+        method += f"; chi^2/dof above its 95 % quantile, errors scaled by {scale:.3g}"
+    vals, ses = derived(p, cov) if derived else (p, np.sqrt(np.diag(cov)))
+    ref = PAPER[law]
+    coefs = tuple(Coefficient(n, float(v), float(s) * scale, ref[n])
+                  for n, v, s in zip(names or ref, vals, ses))
+    return LawFit(law, coefs, tuple(_name(r) for r in recs), chi2 / dof, method)
+
+
+def _bootstrap(law, model, recs, x, y, p0, n_boot=N_BOOTSTRAP, seed=0):
+    """Unweighted least squares of y(x) = model(x, *p), standard errors from a bootstrap over
+    runs (n_boot resamples with replacement; resamples with too few distinct x, or that do not
+    converge, are left out and counted in `method`)."""
+    p, _ = _solve(model, x, y, p0)
+    rng = np.random.default_rng(seed)
+    reps = []
+    for _ in range(n_boot):
+        i = rng.integers(0, len(x), len(x))
+        if len(np.unique(x[i])) <= len(p):
+            continue
+        try:
+            reps.append(_solve(model, x[i], y[i], p)[0])
+        except (RuntimeError, ValueError, OptimizeWarning):
+            continue
+    if len(reps) < n_boot // 2:
+        raise RuntimeError(f"only {len(reps)} of {n_boot} bootstrap refits converged")
+    se = np.std(np.array(reps), axis=0, ddof=1)
+    ref = PAPER[law]
+    coefs = tuple(Coefficient(n, float(v), float(s), ref[n]) for n, v, s in zip(ref, p, se))
+    method = f"unweighted least squares, bootstrap over runs ({len(reps)}/{n_boot} resamples)"
+    return LawFit(law, coefs, tuple(_name(r) for r in recs), math.nan, method)
+
+
+def _fit(law, model, selected, x, y, sigma=None, p0=None, **kw):
+    """Select the usable runs, check there are enough, fit (weighted when sigma is given)."""
+    p0 = list(PAPER[law].values()) if p0 is None else p0
+    recs, xs, ys, ss = _points(selected, x, y, sigma)
+    reason = _enough(recs, xs, len(p0), len(selected) if sigma else None)
+    if reason:
+        return _skip(law, reason, recs)
+    try:
+        if sigma:
+            return _weighted(law, model, recs, xs, ys, ss, p0, **kw)
+        return _bootstrap(law, model, recs, xs, ys, p0)
+    except (RuntimeError, ValueError, OptimizeWarning) as e:
+        return _skip(law, f"fit failed: {e}", recs)
+
+
+def pressure(r):
+    return r["rho_g_h"]  # rho g h at the fiber [m g / d^2]
+
+
+# ----------------------------------------------------------------------------- the laws
+def _cd(lam, Cinf, alpha0, lam_tilde):
+    return an.cd_law(lam, Cinf=Cinf, alpha0=alpha0, lam_tilde=lam_tilde)
+
+
+def fit_drag_cd(records) -> LawFit:
+    """Eq. 3 on the flexible fibers: C_d(lambda) = F_d / (rho g h lambda d), its error
+    sigma_Cd = drag_sem / (rho g h lambda) (lambda taken as exact). Coefficients C_inf,
+    alpha0, lam_tilde [d]."""
+    return _fit("drag_cd", _cd, _flexible(records), lambda r: r["lambda"], lambda r: r["Cd"],
+                lambda r: r["drag_sem"] / (pressure(r) * r["lambda"]))
+
+
+def fit_lift_cl(records) -> LawFit:
+    """Eq. 4 on the flexible fibers: F_l / (rho g h) = C_l lambda^2 / R_g [d], error
+    lift_sem / (rho g h). Coefficient C_l."""
+    return _fit("lift_cl", lambda q, Cl: Cl * q, _flexible(records),
+                lambda r: r["lambda"] ** 2 / r["Rg"], lambda r: r["lift_mean"] / pressure(r),
+                lambda r: r["lift_sem"] / pressure(r))
+
+
+def lambda_chi_law(chi, alpha_lambda, chi_lambda):
+    """Eq. 6 in reduced form: 2 lambda / L_f as a function of chi."""
+    return an.lambda_of_chi(chi, 2.0, alpha=alpha_lambda, chi_l=chi_lambda)
+
+
+def rg_chi_law(chi, chi_Rg):
+    """Eq. 7 in reduced form: sqrt(12) R_g / L_f as a function of chi."""
+    return an.rg_of_chi(chi, math.sqrt(12.0), chi_rg=chi_Rg)
+
+
+def fit_lambda_chi(records) -> LawFit:
+    """Eq. 6 on the flexible fibers: 2 lambda / L_f against chi (bootstrap errors, see the
+    module doc). Coefficients alpha_lambda, chi_lambda."""
+    return _fit("lambda_chi", lambda_chi_law, _flexible(records), lambda r: r["chi"],
+                lambda r: 2.0 * r["lambda"] / r["L_f"])
+
+
+def fit_rg_chi(records) -> LawFit:
+    """Eq. 7 on the flexible fibers: sqrt(12) R_g / L_f against chi (bootstrap errors).
+    Coefficient chi_Rg."""
+    return _fit("rg_chi", rg_chi_law, _flexible(records), lambda r: r["chi"],
+                lambda r: math.sqrt(12.0) * r["Rg"] / r["L_f"])
+
+
+def fit_disk_factor(records, drag: LawFit | None = None) -> LawFit:
+    """Fig. 2b's disk factor k = C_inf / C_inf,disk: the disks' C_d(D) (lambda = D, error
+    drag_sem / (rho g h D)) fitted by Eq. 3 with the fibers' alpha0 and lam_tilde held fixed
+    (refitted ones from `drag` when it was fitted, else the paper's) and C_inf,disk free;
+    sigma_k / k = sqrt((sigma_C_inf / C_inf)^2 + (sigma_C_inf,disk / C_inf,disk)^2), the
+    fibers' alpha0, lam_tilde taken as exact."""
+    fib = drag.values() if drag is not None and not drag.skipped else {}
+    source = "refitted" if fib else "paper's"
+    fib = fib or PAPER["drag_cd"]
+    c_inf = fib["Cinf"]
+    s_inf = drag["Cinf"].stderr if source == "refitted" else 0.0
+
+    def derived(p, cov):
+        k = c_inf / p[0]
+        return [k], [k * math.hypot(s_inf / c_inf, math.sqrt(cov[0, 0]) / p[0])]
+
+    disks = [r for r in records if is_disk(r) and _reference_friction(r)]
+    out = _fit("disk_factor", lambda D, c: _cd(D, c, fib["alpha0"], fib["lam_tilde"]), disks,
+               lambda r: r["lambda"], lambda r: r["Cd"],
+               lambda r: r["drag_sem"] / (pressure(r) * r["lambda"]),
+               p0=[c_inf / PAPER["disk_factor"]["k_disk"]], derived=derived)
+    if out.skipped:
+        return out
+    return LawFit(out.law, out.coefficients, out.runs, out.chi2_dof,
+                  out.method + f"; alpha0, lam_tilde, C_inf the fibers' {source}")
+
+
+def fit_rigid_length(records) -> LawFit:
+    """Fig. A2b on the rigid frictional fibers aligned with the drag (theta = 0):
+    F_d / (rho g h L_f d) against L_f, Eq. 3 with L_f for lambda; error drag_sem /
+    (rho g h L_f). Coefficients C_inf, alpha0, lam_tilde [d]."""
+    along = [r for r in records if is_rigid(r) and _reference_friction(r)
+             and abs(float(r.get("fiber.angle", 90.0))) < 1e-9]
+    return _fit("rigid_length", _cd, along, lambda r: r["L_f"],
+                lambda r: r["drag_mean"] / (pressure(r) * r["L_f"]),
+                lambda r: r["drag_sem"] / (pressure(r) * r["L_f"]))
+
+
+def fit_rigid_angle(records, force="drag") -> LawFit:
+    """Fig. A1 on the rigid frictional fibers of the paper's length (L_f = 20.5 d) at fixed
+    angles theta: the angle of the largest mean drag (force="drag") or lift ("lift"), the
+    vertex of a parabola a + b t + c t^2 (t = theta - theta_0) fitted, weighted by drag_sem /
+    lift_sem, to the runs within PEAK_HALF_WIDTH degrees of the angle theta_0 of the largest
+    force; its error by the delta method. The parabola is the local form of a smooth peak (its
+    vertex is biased where the peak is skewed within the window); the paper gives these angles
+    only roughly."""
+    law = f"rigid_{force}_angle"
+    key, sem = f"{force}_mean", f"{force}_sem"
+    runs = [r for r in records if is_rigid(r) and _reference_friction(r)
+            and abs(float(r["L_f"]) - RIGID_ANGLE_LENGTH) < 1e-6]
+    recs, th, y, _ = _points(runs, lambda r: r["fiber.angle"], lambda r: r[key])
+    if not recs:
+        return _skip(law, f"no rigid fiber of L_f = {RIGID_ANGLE_LENGTH} d at reference friction")
+    th0 = float(th[int(np.argmax(y))])
+    near = abs(th - th0) <= PEAK_HALF_WIDTH + 1e-9
+    lo, hi = th[near].min(), th[near].max()
+
+    def vertex(p, cov):
+        a, b, c = p
+        if c >= 0:
+            raise ValueError("the parabola through the largest force has no maximum")
+        t = -b / (2 * c)
+        if not lo <= th0 + t <= hi:
+            raise ValueError(f"the parabola's vertex {th0 + t:.3g} deg lies outside the angles "
+                             f"fitted ({lo:g}-{hi:g} deg)")
+        grad = np.array([0.0, -1.0 / (2 * c), b / (2 * c * c)])
+        return [th0 + t], [math.sqrt(float(grad @ cov @ grad))]
+
+    return _fit(law, lambda t, a, b, c: a + (t - th0) * (b + c * (t - th0)),
+                [r for r, k in zip(recs, near) if k], lambda r: r["fiber.angle"],
+                lambda r: r[key], lambda r: r[sem], p0=[float(max(y)), 0.0, -1e-3],
+                names=["theta_max"], derived=vertex)
+
+
+def fit_all(records) -> list[LawFit]:
+    """Every law of the paper refitted to the records (analysis.collect_runs), in PAPER order."""
+    drag = fit_drag_cd(records)
+    return [drag, fit_lift_cl(records), fit_lambda_chi(records), fit_rg_chi(records),
+            fit_disk_factor(records, drag), fit_rigid_length(records),
+            fit_rigid_angle(records, "drag"), fit_rigid_angle(records, "lift")]
+
+
+def lift_to_drag(chi, L_f=None, *, Cl, Cinf, alpha0, lam_tilde, alpha_lambda, chi_lambda,
+                 chi_Rg):
+    """Eq. 8 from chi: F_l / F_d = (C_l / C_d(lambda)) lambda / R_g with lambda(chi), R_g(chi)
+    of Eqs. 6, 7; L_f = None is the long-fiber limit C_d = C_inf."""
+    lam_n = lambda_chi_law(chi, alpha_lambda, chi_lambda) / 2.0
+    rg_n = rg_chi_law(chi, chi_Rg) / math.sqrt(12.0)
+    cd = Cinf if L_f is None else _cd(lam_n * L_f, Cinf, alpha0, lam_tilde)
+    return Cl / cd * lam_n / rg_n
+
+
+# ----------------------------------------------------------------------------- output
+CSV_COLUMNS = ("law", "coefficient", "value", "stderr", "paper", "deviation_pct",
+               "deviation_sigma", "n_runs", "chi2_dof", "method")
+
+
+def write_csv(results, path) -> Path:
+    """fits.csv: one row per refitted coefficient (skipped laws have none; see markdown)."""
+    path = Path(path)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_COLUMNS)
+        for res in results:
+            for c in res.coefficients:
+                w.writerow([res.law, c.name, f"{c.value:.6g}", f"{c.stderr:.3g}", f"{c.paper:g}",
+                            f"{c.deviation_pct:.3g}", f"{c.deviation_sigma:.3g}", res.n_runs,
+                            f"{res.chi2_dof:.3g}", res.method])
+    return path
+
+
+def markdown(results) -> str:
+    """The refits as markdown: a table beside the paper's values, the laws not fitted and why,
+    the runs each law used."""
+    rows = ["| law | coefficient | refit | ± stderr | paper | deviation | deviation / σ | runs "
+            "| χ²/dof |", "|---|---|---|---|---|---|---|---|---|"]
+    for res in results:
+        for c in res.coefficients:
+            chi2 = f"{res.chi2_dof:.3g}" if math.isfinite(res.chi2_dof) else "bootstrap"
+            rows.append(f"| {res.law} | {c.name} | {c.value:.4g} | {c.stderr:.2g} | {c.paper:g} "
+                        f"| {c.deviation_pct:+.1f} % | {c.deviation_sigma:+.1f} | {res.n_runs} "
+                        f"| {chi2} |")
+    out = ["## Refitted coefficients\n", "\n".join(rows), ""]
+    skipped = [r for r in results if r.skipped]
+    if skipped:
+        out.append("## Laws not fitted\n")
+        out += [f"- **{r.law}** ({r.title}): {r.skipped}" for r in skipped]
+        out.append("")
+    out.append("## Runs used\n")
+    for r in results:
+        if not r.skipped:
+            out.append(f"- **{r.law}** ({r.title}; {r.method}): {', '.join(r.runs)}")
+    return "\n".join(out) + "\n"
