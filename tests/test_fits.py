@@ -182,7 +182,7 @@ def test_runs_without_a_standard_error_are_not_weighted():
     for r in recs[:27]:
         r["drag_sem"] = math.nan  # fewer than two blocks in the window
     res = fits.fit_drag_cd(recs)
-    assert res.skipped == "3 runs with a standard error at 3 distinct abscissae (30 selected); " \
+    assert res.skipped == "30 runs selected, 3 with a standard error, at 3 distinct abscissae; " \
                           "needs 4"
 
 
@@ -237,7 +237,8 @@ def test_report_writes_fits_csv_and_markdown(tmp_path):
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| drag_cd | Cinf |" in md and "| rigid_lift_angle | theta_max |" in md
     nf = md.split("## Laws not fitted")[1].split("##")[0]
-    assert "**disk_factor**" in nf and "**rigid_length**" in nf and "0 runs" in nf
+    assert "**disk_factor**" in nf and "no runs selected; needs 2" in nf
+    assert "**rigid_length**" in nf and "1 runs selected, 1 with a standard error" in nf
     assert "L7.5_eta0.001" in md.split("## Runs used")[1]
     assert "![fig2a_drag_vs_lambda.png]" in md and "![figA1_rigid_vs_angle.png]" in md
 

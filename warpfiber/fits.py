@@ -156,13 +156,16 @@ def _points(recs, x, y, sigma=None):
     return keep, a[:, 0], a[:, 1], (a[:, 2] if sigma else None)
 
 
-def _enough(recs, x, n_par, total):
-    """A skip reason when fewer runs (or distinct x) than n_par + 1 are usable, else None."""
-    if len(recs) >= n_par + 1 and len(np.unique(x)) >= n_par + 1:
+def _enough(recs, x, n_par, selected, weighted):
+    """A skip reason when fewer usable runs (or distinct x) than n_par + 1 remain, else None."""
+    need = n_par + 1
+    if len(recs) >= need and len(np.unique(x)) >= need:
         return None
-    what = "runs with a standard error" if total is not None else "runs"
-    return (f"{len(recs)} {what} at {len(np.unique(x))} distinct abscissae "
-            f"({total if total is not None else len(recs)} selected); needs {n_par + 1}")
+    if not selected:
+        return f"no runs selected; needs {need}"
+    what = "with a standard error" if weighted else "with finite values"
+    return (f"{selected} runs selected, {len(recs)} {what}, at {len(np.unique(x))} distinct "
+            f"abscissae; needs {need}")
 
 
 def _solve(model, x, y, p0, sigma=None):
@@ -222,7 +225,7 @@ def _fit(law, model, selected, x, y, sigma=None, p0=None, **kw):
     """Select the usable runs, check there are enough, fit (weighted when sigma is given)."""
     p0 = list(PAPER[law].values()) if p0 is None else p0
     recs, xs, ys, ss = _points(selected, x, y, sigma)
-    reason = _enough(recs, xs, len(p0), len(selected) if sigma else None)
+    reason = _enough(recs, xs, len(p0), len(selected), sigma is not None)
     if reason:
         return _skip(law, reason, recs)
     try:
