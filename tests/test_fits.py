@@ -17,7 +17,7 @@ import pytest
 
 from test_analysis import straight, write_run
 from warpfiber import analysis as an
-from warpfiber import cli, fits
+from warpfiber import cli, fits, plots
 
 RHO, G = 0.81 * 6 / math.pi, 1.0
 P = RHO * G * 22.0  # rho g h at the reference depth [m g / d^2]
@@ -163,6 +163,22 @@ def test_errors_cover_the_truth_at_the_normal_rate():
         assert 0.58 < np.mean(zs < 1) < 0.78 and np.mean(zs < 2) > 0.90, (name, np.mean(zs < 1))
 
 
+def test_errors_understated_by_the_runs_are_scaled_by_the_scatter():
+    """Runs whose stated drag_sem is a third of their true scatter: chi^2/dof ~ 9, so the
+    errors are scaled by sqrt(chi^2/dof) ~ 3 and again cover the truth."""
+    recs = flexible_study(np.random.default_rng(4))
+    for r in recs:
+        r["lift_sem"] /= 3.0
+    res = fits.fit_lift_cl(recs)
+    assert 5 < res.chi2_dof < 14 and "errors scaled by" in res.method
+    c = res["Cl"]
+    assert abs(c.value - TRUE["lift_cl"]["Cl"]) < 3 * c.stderr
+    # linear one-parameter weighted fit: sigma_Cl = 1/sqrt(sum (x/sigma)^2), x = lambda^2/R_g
+    x_over_s = np.array([r["lambda"] ** 2 / r["Rg"] / (r["lift_sem"] / P) for r in recs])
+    assert c.stderr == pytest.approx(math.sqrt(res.chi2_dof) / math.sqrt(np.sum(x_over_s ** 2)),
+                                     rel=1e-6)
+
+
 def test_too_few_runs_are_reported_as_skipped():
     rng = np.random.default_rng(1)
     few = flexible_study(rng, lengths=(20.5,), etas=(1e-3, 1.0, 10.0))  # 3 runs, 3 coefficients
@@ -198,6 +214,21 @@ def test_paper_table_matches_the_laws_drawn_in_analysis():
 
 
 # ----------------------------------------------------------------------------- report
+@pytest.fixture(scope="module")
+def study_runs(study):
+    return plots._Runs(study[0])
+
+
+@pytest.mark.parametrize("draw", plots.FIGURES, ids=lambda f: f.__name__)
+def test_each_figure_draws_the_paper_and_the_refitted_law(study_runs, draw):
+    fig, *_ = draw(study_runs)
+    labels = [t.get_text() for ax in fig.axes if ax.get_legend()
+              for t in ax.get_legend().get_texts()]
+    plots.plt.close(fig)
+    assert any(t.startswith("paper") or "(paper)" in t for t in labels), labels
+    assert any(t.startswith("refit") or "(refit)" in t for t in labels), labels
+
+
 def write_study(d, recs):
     """Run files whose /summary holds each record's values (the report reads the summary)."""
     d.mkdir()
