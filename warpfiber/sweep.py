@@ -8,6 +8,9 @@ A sweep file names a base config, fixed overrides, a grid and explicit cases::
     out_dir = "runs/fig4"          # relative to the current directory (default: runs/<name>)
     workers = 1                    # local worker processes (spawned, one fresh process per run)
     devices = ["cuda:0", "cuda:1"] # cycled over the workers; optional (default: each run's run.device)
+    batch = "auto"                 # runs stepped together as the worlds of one simulation, one
+                                   # batch per worker: "auto" (up to 64 on CUDA, 8 on the CPU, of
+                                   # runs with the same bed size and time steps) or an integer
     scheduler = ""                 # "" = local; "dask://HOST:PORT" = a dask.distributed scheduler
 
     [set]                          # overrides for every run
@@ -59,7 +62,8 @@ __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_
 
 CSV_SUMMARY_KEYS = ("drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", "Rg", "chi",
                     "Cd", "Cl")
-_SWEEP_KEYS = ("name", "base", "out_dir", "workers", "devices", "scheduler")
+_SWEEP_KEYS = ("name", "base", "out_dir", "workers", "devices", "scheduler", "batch")
+BATCH_LIMIT = {"cuda": 64, "cpu": 8}  # worlds of one batch at most with batch = "auto"
 _TABLES = ("sweep", "set", "grid", "case")
 _RESERVED = ("run.name", "run.out")
 POLL_SECONDS = 2.0   # how often a run held back for its bed checks the bed cache
@@ -84,6 +88,7 @@ class Sweep:
     devices: list[str] | None = None
     scheduler: str = ""
     varied: list[str] = field(default_factory=list)   # "section.key" of every varied key
+    batch: int | str = "auto"  # runs stepped together as the worlds of one batch
     runs: list[tuple[str, Config, Path]] = field(default_factory=list)
 
 
@@ -164,6 +169,8 @@ def load_sweep(path) -> Sweep:
         isinstance(d, str) for d in v)), 'a non-empty list of device strings ("cuda:0", ...)')
     scheduler = get("scheduler", "", lambda v: isinstance(v, str) and (
         v == "" or (v.startswith("dask://") and len(v) > 7)), '"" or "dask://HOST:PORT"')
+    batch = get("batch", "auto", lambda v: v == "auto" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
+                '"auto" or an integer >= 1 (runs stepped together as the worlds of one batch)')
     for d in devices or []:
         try:
             Config().replace(**{"run.device": d})
@@ -201,7 +208,7 @@ def load_sweep(path) -> Sweep:
     shorts = [k.rpartition(".")[2] for k in varied]
     label = {k: (s if shorts.count(s) == 1 else k) for k, s in zip(varied, shorts)}
     sweep = Sweep(path=path, name=name, out_dir=Path(out_dir), workers=workers, devices=devices,
-                  scheduler=scheduler, varied=varied)
+                  scheduler=scheduler, varied=varied, batch=batch)
     used: set[str] = set()
     for where, p in points:
         run_name = _safe(",".join(f"{label[k]}={_value_text(v)}" for k, v in p.items())) \
@@ -328,16 +335,85 @@ def _execute(task: dict) -> dict:
     return res
 
 
+def _execute_batch(task: dict) -> list[dict]:
+    """Run (or resume) the runs of a batch task as the worlds of one simulation
+    (`experiment.run_batch`); if the batch as a whole cannot start, each run on its own."""
+    from .experiment import run_batch
+
+    members = task["members"]
+    if len(members) == 1:
+        return [_execute(members[0])]
+    t0 = time.time()
+    dev = task["device"]
+    cfgs = [m["cfg"].replace(**{"run.device": dev}) if dev else m["cfg"] for m in members]
+    outs = [m["out"] for m in members]
+    try:
+        if task["plan"] == "resume":
+            results = run_batch(resume=outs, device=dev, progress=task["progress"])
+        else:
+            results = run_batch(cfgs, outs, device=dev, progress=task["progress"])
+    except FileBusy:
+        raise
+    except Exception as e:
+        traceback.print_exc()
+        print(f"warpfiber sweep: batch of {len(members)} failed to run together ({_error_text(e)}); "
+              "running its runs one by one", file=sys.stderr)
+        return [_execute({**m, "device": dev, "progress": task["progress"]}) for m in members]
+    seconds = time.time() - t0
+    out = []
+    for m, r in zip(members, results):
+        ok = isinstance(r, dict)
+        out.append({"name": m["name"], "out": m["out"], "status": ("resumed" if task["plan"] == "resume" else
+                                                                   "finished") if ok else "failed",
+                    "summary": dict(r) if ok else {}, "error": "" if ok else _error_text(r),
+                    "note": f"in a batch of {len(members)}", "device": dev or "", "seconds": seconds})
+    return out
+
+
+def _execute_task(task: dict) -> list[dict]:
+    """A task's results: one run's, or a batch's."""
+    return _execute_batch(task) if "members" in task else [_execute(task)]
+
+
+def _batches(tasks: list[dict], batch, devices) -> list[dict]:
+    """The sweep's tasks packed into batch tasks: runs of the same plan (new or resume), bed size
+    and time steps (`RunPlan.batch_key`), at most `batch` of them ("auto": BATCH_LIMIT of the
+    device kind) each."""
+    from .plan import plan_run
+
+    groups: dict[tuple, list[dict]] = {}
+    for t in tasks:
+        dev = (devices[0] if devices else t["cfg"].run.device) or "auto"
+        kind = "cpu" if dev == "cpu" or (dev == "auto" and not _cuda_available()) else "cuda"
+        groups.setdefault((t["plan"], kind, plan_run(t["cfg"]).batch_key()), []).append(t)
+    out = []
+    for (plan, kind, _), members in groups.items():
+        size = BATCH_LIMIT[kind] if batch == "auto" else batch
+        for k in range(0, len(members), size):
+            chunk = members[k:k + size]
+            out.append({"members": chunk, "name": chunk[0]["name"], "out": chunk[0]["out"], "plan": plan,
+                        "device": None, "progress": False, "bed": chunk[0]["bed"],
+                        "index": chunk[0]["index"]})
+    return out
+
+
+def _cuda_available() -> bool:
+    import warp as wp
+
+    return wp.is_cuda_available()
+
+
 def _child(task: dict, conn) -> None:
     """Entry point of a spawned worker process: one run, result sent back through ``conn``."""
-    conn.send(_execute(task))
+    conn.send(_execute_task(task))
     conn.close()
 
 
 # ----------------------------------------------------------------------------- executors
-def _failure(task: dict, error: str, seconds: float = 0.0) -> dict:
-    return {"name": task["name"], "out": task["out"], "status": "failed", "summary": {},
-            "error": error, "note": "", "device": task["device"] or "", "seconds": seconds}
+def _failure(task: dict, error: str, seconds: float = 0.0) -> list[dict]:
+    """The failed results of a task's runs (one run's, or each of a batch's)."""
+    return [{"name": t["name"], "out": t["out"], "status": "failed", "summary": {}, "error": error, "note": "",
+             "device": task["device"] or "", "seconds": seconds} for t in task.get("members", [task])]
 
 
 def _bed_cached(task: dict) -> bool:
@@ -416,7 +492,7 @@ def _run_dask(tasks, client, devices, done) -> None:
     while queue or pending:
         while (i := _next_task(queue, list(pending.values()))) is not None:
             task = queue.pop(i)
-            pending[client.submit(_execute, task, pure=False)] = task
+            pending[client.submit(_execute_task, task, pure=False)] = task
         try:
             finished = wait(list(pending), timeout=POLL_SECONDS if queue else None,
                             return_when="FIRST_COMPLETED").done
@@ -542,10 +618,11 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         if r is not None:
             report(r)
 
-    def done(res: dict) -> None:
-        i = index_of[res["name"]]
-        results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
-        report(results[i])
+    def done(batch_results: list[dict]) -> None:
+        for res in batch_results:
+            i = index_of[res["name"]]
+            results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
+            report(results[i])
 
     if tasks:
         sweep.out_dir.mkdir(parents=True, exist_ok=True)
@@ -553,6 +630,10 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         for t in tasks:
             t["out"] = str(Path(t["out"]).resolve())
             t["cfg"] = t["cfg"].replace(**{"run.out": t["out"]})
+    if runner is None and sweep.batch != 1 and tasks:
+        tasks = _batches(tasks, sweep.batch, sweep.devices)
+        say(f"in {len(tasks)} batch(es) of {', '.join(str(len(t['members'])) for t in tasks)} run(s)")
+    if client is not None:
         with client:
             _run_dask(tasks, client, sweep.devices, done)
     elif sweep.workers > 1 and len(tasks) > 1:
@@ -561,7 +642,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         for t in tasks:
             t["device"] = sweep.devices[0] if sweep.devices else None
             t["progress"] = progress
-            done(_execute(t))
+            done(_execute_task(t))
 
     final: list[dict] = results  # type: ignore[assignment]
     csv_path = write_csv(sweep, final)

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# One device call of the study session (run from the repo root with Warp on PYTHONPATH):
+#   bash benchmarks/gpu_study.sh OUT SECONDS
+# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz), 2. the main study's
+# sweep for at most SECONDS (SIGTERM: its runs keep their checkpoints; the next call resumes them),
+# 3. the report of what is finished, the sweep's CSV and a compact copy of every run's series.
+set -u
+OUT=$1; BUDGET=${2:-420}
+export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=$PWD/.beds
+mkdir -p "$OUT"
+{ nvidia-smi --query-gpu=name,driver_version --format=csv; python -c "import warp; print('warp', warp.__version__)"; } > "$OUT/env.txt" 2>&1
+if [ ! -f .gpu_tests_done ]; then
+  WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz timeout 240 python -m pytest -q -x tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
+fi
+timeout -s TERM "$BUDGET" python -m warpfiber.cli sweep configs/sweeps/fig2_fig4_eta_length.toml > "$OUT/sweep.log" 2>&1
+echo "sweep exit $?" >> "$OUT/sweep.log"
+python -m warpfiber.cli report runs/fig2_fig4 --out runs/report > "$OUT/report.log" 2>&1
+cp runs/fig2_fig4/sweep.csv "$OUT/" 2>/dev/null
+tar czf "$OUT/report.tgz" runs/report 2>/dev/null
+python - "$OUT" <<'PY'
+import sys, glob, json, h5py, numpy as np
+out = {}
+for p in sorted(glob.glob("runs/fig2_fig4/*.h5")):
+    try:
+        with h5py.File(p, "r", swmr=True) as f:
+            d = {k: f[k][()] for k in ("series/displacement", "series/drag", "series/lift")}
+            nodes = f["fiber/nodes"]
+            d["nodes_every_50"] = nodes[::50]
+            d["segment_force_last"] = f["fiber/segment_force"][-100:] if nodes.shape[0] else nodes[:0]
+            d["status"] = np.array(int(f["status"][()]))
+            d["summary"] = np.array(json.dumps({k: float(v) for k, v in f["summary"].attrs.items()}))
+            d["attrs"] = np.array(json.dumps({k: (v if isinstance(v, str) else float(v)) for k, v in f.attrs.items()
+                                              if k not in ("config",)}, default=str))
+            d["config"] = np.array(f.attrs["config"])
+        name = p.split("/")[-1][:-3]
+        for k, v in d.items():
+            out[f"{name}/{k}"] = v
+    except Exception as e:
+        print("skip", p, e)
+np.savez_compressed(sys.argv[1] + "/study_series.npz", **out)
+PY
+ls -la "$OUT"
