@@ -1,4 +1,4 @@
-"""The `warpfiber` command line (SPEC §4): run, view, analyze, sweep, report, bench."""
+"""The `warpfiber` command line: run, view, analyze, sweep, report, bench, export."""
 
 from __future__ import annotations
 
@@ -116,8 +116,19 @@ def _bench(args) -> int:
     return 0
 
 
+def _export(args) -> int:
+    from .export import export_run
+
+    for path in export_run(args.file, args.to):
+        print(path)
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="warpfiber", description=__doc__)
+    p.add_argument("--version", action="version", version=f"warpfiber {__version__}", help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="prepare and drag one run from a TOML config")
@@ -133,13 +144,13 @@ def parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_run)
 
     v = sub.add_parser("view", help="replay a recorded run in the browser")
-    v.add_argument("file")
-    v.add_argument("--host", default="127.0.0.1")
-    v.add_argument("--port", type=int, default=8080)
+    v.add_argument("file", help="run file (HDF5), finished or still being written")
+    v.add_argument("--host", default="127.0.0.1", help="viewer host (default 127.0.0.1)")
+    v.add_argument("--port", type=int, default=8080, help="viewer port (default 8080, next free if busy)")
     v.set_defaults(func=_view)
 
     a = sub.add_parser("analyze", help="steady-state summary of a run file (also stored in /summary)")
-    a.add_argument("file")
+    a.add_argument("file", help="run file (HDF5)")
     a.add_argument("--steady-from", type=float, help="window start, d (default: drag.steady_from)")
     a.add_argument("--steady-to", type=float, help="window end, d (default: drag.distance)")
     a.add_argument("--no-write", action="store_true", help="do not store the summary in the file")
@@ -148,18 +159,18 @@ def parser() -> argparse.ArgumentParser:
     a.set_defaults(func=_analyze)
 
     s = sub.add_parser("sweep", help="run many configs from a sweep file")
-    s.add_argument("file")
+    s.add_argument("file", help="sweep file (TOML: [sweep], [set], [grid], [[case]])")
     s.add_argument("--dry-run", action="store_true", help="list the runs without running them")
     s.set_defaults(func=_sweep)
 
     rp = sub.add_parser("report", help="the paper's figures from a directory of runs")
-    rp.add_argument("directory")
+    rp.add_argument("directory", help="directory of run files (searched recursively for *.h5)")
     rp.add_argument("--out", help="output directory (default: the run directory)")
     rp.set_defaults(func=_report)
 
     b = sub.add_parser("bench", help="engine speed on a reference-size bed")
-    b.add_argument("--device", default="auto")
-    b.add_argument("--grains", type=int, default=10000)
+    b.add_argument("--device", default="auto", help='"auto", "cpu", "cuda" or "cuda:N" (default auto)')
+    b.add_argument("--grains", type=int, default=10000, help="grains of the lattice bed (default 10000)")
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
     b.add_argument("--worlds", type=int, default=1, help="copies of the bed stepped together in one batch (default 1)")
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
@@ -179,6 +190,11 @@ def parser() -> argparse.ArgumentParser:
                         "as the run left them, its dt; the file is only read)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
+
+    e = sub.add_parser("export", help="write a run as time series that ParaView opens (VTKHDF; docs/export.md)")
+    e.add_argument("file", help="run file (HDF5) with at least one bed snapshot")
+    e.add_argument("--to", metavar="DIR", help="output directory (default: RUN-paraview beside RUN.h5)")
+    e.set_defaults(func=_export)
     return p
 
 
