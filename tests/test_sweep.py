@@ -330,16 +330,34 @@ def test_dask_missing_is_a_clear_error(in_tmp, monkeypatch):
     assert not calls(s.runs[0][2])
 
 
-def test_dask_scheduler(in_tmp):
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, processes=False, protocol="tcp",
-                                   dashboard_address=None) as cl:
-        addr = cl.scheduler_address.replace("tcp://", "dask://")
-        s = load_sweep(sweep_file(in_tmp, f'[sweep]\nscheduler = "{addr}"\n'
-                                          f'[grid]\n"fiber.eta" = [0.1, 7.0]\n'))
-        res = run_sweep(s, runner=fake_run, progress=False)
-    assert [r["status"] for r in res] == ["finished", "failed"]
-    assert Path(res[0]["out"]).is_absolute() and read_status(res[0]["out"])[0] == STATUS_FINISHED
+def test_dask_scheduler(in_tmp, capsys):
+    """A sweep through a dask.distributed cluster of worker processes on this machine (loopback
+    only): each run goes to a worker process with a Warp cache of its own, a failing run is
+    recorded and the others go on, and the files, sweep.csv and the report are those of a local
+    sweep."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address.replace("tcp://", "dask://")
+        s = load_sweep(sweep_file(in_tmp, f'[sweep]\nname = "d"\nscheduler = "{addr}"\n'
+                                          '[grid]\n"fiber.eta" = [0.1, 0.2, 7.0]\n'))
+        res = run_sweep(s, runner=fake_run, progress=True)
+    assert [r["status"] for r in res] == ["finished", "finished", "failed"] and exit_code(res) == 1
+    assert res[2]["error"] == "RuntimeError: boom"
+    for r, eta in zip(res[:2], (0.1, 0.2)):
+        assert Path(r["out"]).is_absolute() and read_status(r["out"])[0] == STATUS_FINISHED
+        assert r["summary"] == pytest.approx(fake_summary(load_config(None, [f"fiber.eta={eta}"])))
+        (call,) = calls(r["out"])
+        assert call["pid"] != os.getpid() and call["cache"].endswith(f"warp-dask-{call['pid']}")
+    assert sum(c["prepared"] for r in res for c in calls(r["out"])) == 1  # the shared bed, once
+    rows = list(csv.DictReader(open(in_tmp / "runs" / "d" / "sweep.csv")))
+    assert [(row["fiber.eta"], row["status"]) for row in rows] == [("0.1", "finished"), ("0.2", "finished"),
+                                                                   ("7", "failed")]
+    assert float(rows[1]["drag_mean"]) == pytest.approx(2.0)
+    out = capsys.readouterr().out
+    assert f"sweep d: 3 run(s), 3 to run, {addr}" in out
+    assert "FAILED eta=7: RuntimeError: boom" in out and "2/3 run(s) ok" in out
 
 
 # ----------------------------------------------------------------------------- shipped files
