@@ -69,3 +69,37 @@ def test_bench_view_times_both_runs_from_the_same_state(monkeypatch):
     assert all(s[0] == starts[0][0] and np.array_equal(s[1], starts[0][1]) for s in starts)
     assert len(out["view_overheads"]) == 2 and out["view_overhead"] == np.median(out["view_overheads"])
     assert out["view_frames"] >= 1 and out["steps_per_s_view"] > 0 and out["steps_per_s_no_view"] > 0
+
+
+def test_every_argument_of_every_command_has_help():
+    import argparse
+
+    from warpfiber.cli import parser
+
+    def actions(p, where):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for choice in a._choices_actions:  # the subcommand's line in `warpfiber --help`
+                    yield f"{where} {choice.dest}", choice
+                for name, sub in a.choices.items():
+                    yield from actions(sub, f"{where} {name}")
+            elif not isinstance(a, argparse._HelpAction):
+                yield f"{where} {'/'.join(a.option_strings) or a.dest}", a
+
+    found = list(actions(parser(), "warpfiber"))
+    assert len(found) > 40 and any(w == "warpfiber export --to" for w, _ in found)
+    missing = [w for w, a in found if not a.help or a.help == argparse.SUPPRESS]
+    assert not missing, f"arguments without help: {missing}"
+    p = parser()
+    commands = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices.values()
+    for text in [p.format_help()] + [c.format_help() for c in commands]:
+        assert "SPEC" not in text and "§" not in text  # names no document a user does not have
+
+
+def test_version(capsys):
+    from warpfiber import __version__
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"warpfiber {__version__}"
