@@ -90,8 +90,9 @@ def test_fiber_is_a_polyline_with_the_segment_forces_of_each_sample(run_file, ex
     for (_, poly), x, fs in zip(steps, nodes, force):
         np.testing.assert_array_equal(points(poly)[:, :2], x)
         assert poly.GetNumberOfLines() == n_nodes - 1  # one cell per segment, node i to i + 1
-        conn = vtk_to_numpy(poly.GetLines().GetConnectivityArray()).reshape(-1, 2)
-        np.testing.assert_array_equal(conn, np.column_stack([np.arange(n_nodes - 1), np.arange(1, n_nodes)]))
+        cells = [[poly.GetCell(i).GetPointId(k) for k in range(poly.GetCell(i).GetNumberOfPoints())]
+                 for i in range(poly.GetNumberOfCells())]
+        assert cells == [[i, i + 1] for i in range(n_nodes - 1)]
         np.testing.assert_array_equal(cell_array(poly, "drag"), fs[:, 0])
         np.testing.assert_array_equal(cell_array(poly, "lift"), fs[:, 1])
         np.testing.assert_array_equal(point_array(poly, "radius"), d_f / 2)

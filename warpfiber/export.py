@@ -79,6 +79,18 @@ def _checkpoint_state(path) -> dict | None:
     return state
 
 
+def _dataset(group, name: str, data) -> None:
+    """An HDF5 dataset, gzip-compressed where large (the NaN fields and repeated radii shrink most)."""
+    data = np.asarray(data)
+    big = data.size > 4096
+    group.create_dataset(name, data=data, compression="gzip" if big else None, shuffle=big)
+
+
+def _starts(counts: np.ndarray) -> np.ndarray:
+    """Where each step's rows start in an array of all steps' rows, one after the other."""
+    return np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+
+
 def _write_series(path: Path, steps: list[dict]) -> None:
     """Write a temporal VTKHDF PolyData file (format version 2.0, one part per step).
 
@@ -89,7 +101,8 @@ def _write_series(path: Path, steps: list[dict]) -> None:
     cells = {t: [] for t in _TOPOLOGIES}
     for s in steps:
         n = len(s["points"])
-        cells["Vertices"].append(np.arange(n)[:, None] if s.get("verts") else np.zeros((0, 1), np.int64))
+        verts = np.arange(n, dtype=np.int64)[:, None] if s.get("verts") else np.zeros((0, 1), np.int64)
+        cells["Vertices"].append(verts)
         cells["Lines"].append(np.zeros((0, 2), np.int64) if s.get("lines") is None else np.asarray(s["lines"]))
         cells["Polygons"].append(np.zeros((0, 3), np.int64))
         cells["Strips"].append(np.zeros((0, 3), np.int64))
@@ -98,14 +111,14 @@ def _write_series(path: Path, steps: list[dict]) -> None:
         root = f.create_group("VTKHDF")
         root.attrs["Version"] = np.array([2, 0], np.int64)
         root.attrs["Type"] = np.bytes_("PolyData")
-        root.create_dataset("NumberOfPoints", data=n_points)
-        root.create_dataset("Points", data=np.concatenate([s["points"] for s in steps]).astype(np.float64))
+        _dataset(root, "NumberOfPoints", n_points)
+        _dataset(root, "Points", np.concatenate([s["points"] for s in steps]).astype(np.float64))
         st = root.create_group("Steps")
         st.attrs["NSteps"] = np.int64(n_steps)
-        st.create_dataset("Values", data=np.array([s["time"] for s in steps], np.float64))
-        st.create_dataset("PartOffsets", data=np.arange(n_steps, dtype=np.int64))
-        st.create_dataset("NumberOfParts", data=np.ones(n_steps, np.int64))
-        st.create_dataset("PointOffsets", data=np.concatenate([[0], np.cumsum(n_points)[:-1]]).astype(np.int64))
+        _dataset(st, "Values", np.array([s["time"] for s in steps], np.float64))
+        _dataset(st, "PartOffsets", np.arange(n_steps, dtype=np.int64))
+        _dataset(st, "NumberOfParts", np.ones(n_steps, np.int64))
+        _dataset(st, "PointOffsets", _starts(n_points))
         cell_offsets, conn_offsets = np.zeros((n_steps, 4), np.int64), np.zeros((n_steps, 4), np.int64)
         n_cells_step = np.zeros(n_steps, np.int64)
         for j, name in enumerate(_TOPOLOGIES):
@@ -113,23 +126,22 @@ def _write_series(path: Path, steps: list[dict]) -> None:
             counts = np.array([len(c) for c in cells[name]], np.int64)
             ids = np.array([c.size for c in cells[name]], np.int64)
             n_cells_step += counts
-            cell_offsets[1:, j], conn_offsets[1:, j] = np.cumsum(counts)[:-1], np.cumsum(ids)[:-1]
-            g.create_dataset("NumberOfCells", data=counts)
-            g.create_dataset("NumberOfConnectivityIds", data=ids)
-            g.create_dataset("Offsets", data=np.concatenate(
-                [np.arange(len(c) + 1, dtype=np.int64) * c.shape[1] for c in cells[name]]))
-            g.create_dataset("Connectivity", data=np.concatenate([c.reshape(-1) for c in cells[name]]).astype(np.int64))
-        st.create_dataset("CellOffsets", data=cell_offsets)
-        st.create_dataset("ConnectivityIdOffsets", data=conn_offsets)
-        for kind, counts in (("PointData", n_points), ("CellData", n_cells_step)):
-            key = "point_data" if kind == "PointData" else "cell_data"
+            cell_offsets[:, j], conn_offsets[:, j] = _starts(counts), _starts(ids)
+            _dataset(g, "NumberOfCells", counts)
+            _dataset(g, "NumberOfConnectivityIds", ids)
+            _dataset(g, "Offsets", np.concatenate([np.arange(len(c) + 1, dtype=np.int64) * c.shape[1]
+                                                   for c in cells[name]]))
+            _dataset(g, "Connectivity", np.concatenate([c.reshape(-1) for c in cells[name]]).astype(np.int64))
+        _dataset(st, "CellOffsets", cell_offsets)
+        _dataset(st, "ConnectivityIdOffsets", conn_offsets)
+        for key, group, offsets_group, counts in (("point_data", "PointData", "PointDataOffsets", n_points),
+                                                  ("cell_data", "CellData", "CellDataOffsets", n_cells_step)):
             names = list(steps[0].get(key, {}))
-            if not names:
-                continue
-            data, offsets = root.create_group(kind), st.create_group(kind[:-4] + "DataOffsets")
+            if names:
+                data, offsets = root.create_group(group), st.create_group(offsets_group)
             for name in names:
-                data.create_dataset(name, data=np.concatenate([np.asarray(s[key][name], np.float64) for s in steps]))
-                offsets.create_dataset(name, data=np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64))
+                _dataset(data, name, np.concatenate([np.asarray(s[key][name], np.float64) for s in steps]))
+                _dataset(offsets, name, _starts(counts))
 
 
 def export_run(path, to=None) -> list[Path]:
