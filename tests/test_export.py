@@ -7,12 +7,12 @@ import h5py
 import numpy as np
 import pytest
 
-vtk = pytest.importorskip("vtk")  # the `export` extra (part of `test`)
-from vtk.util.numpy_support import vtk_to_numpy  # noqa: E402
+import vtk  # the `export` extra, part of `test`
+from vtk.util.numpy_support import vtk_to_numpy
 
-from warpfiber.cli import main  # noqa: E402
-from warpfiber.config import load_config  # noqa: E402
-from warpfiber.recorder import Recorder, read_checkpoint  # noqa: E402
+from warpfiber.cli import main
+from warpfiber.config import load_config
+from warpfiber.recorder import Recorder, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # the demo with a short drag; a checkpoint at 1 d, where a bed snapshot is taken too
@@ -172,3 +172,8 @@ def test_file_without_snapshots_is_a_one_line_error(tmp_path, capsys):
         f["x"] = 1
     assert main(["export", str(other)]) == 2
     assert "not a warpfiber run file" in capsys.readouterr().err
+
+
+def test_to_names_a_directory(run_file, tmp_path, capsys):
+    assert main(["export", str(run_file), "--to", str(tmp_path / "run.vtkhdf")]) == 2
+    assert "give a directory" in capsys.readouterr().err and not (tmp_path / "run.vtkhdf").exists()

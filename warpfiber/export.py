@@ -150,6 +150,9 @@ def export_run(path, to=None) -> list[Path]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
+    out = Path(to) if to is not None else default_target(path)
+    if (out.exists() and not out.is_dir()) or out.suffix in (".vtkhdf", ".hdf", ".h5"):
+        raise ValueError(f"--to {out}: give a directory (the export is {len(FILES)} files: {', '.join(FILES)})")
     try:
         f = open_for_reading(path)
     except OSError as e:
@@ -199,13 +202,12 @@ def export_run(path, to=None) -> list[Path]:
         pts = np.array([[x, y, 0.0] for y in ys for x in (0.0, cfg.bed.length)])
         walls.append({"time": s["time"], "points": pts, "lines": np.arange(len(pts)).reshape(-1, 2)})
 
-    out = Path(to) if to is not None else default_target(path)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--to {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for name, steps in zip(FILES, (grains, fiber, walls)):
-        if steps:  # no fiber steps before the run's first sample
+        if steps:
             _write_series(out / name, steps)
             written.append(out / name)
+        else:  # no fiber steps before the run's first sample: no file, not an older export's
+            (out / name).unlink(missing_ok=True)
     return written
