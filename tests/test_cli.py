@@ -96,10 +96,10 @@ def test_every_argument_of_every_command_has_help():
         assert "SPEC" not in text and "§" not in text  # names no document a user does not have
 
 
-def test_version(capsys):
-    from warpfiber import __version__
+def test_version_is_the_installed_package_version(capsys):
+    from importlib.metadata import version
 
     with pytest.raises(SystemExit) as exit_:
         main(["--version"])
     assert exit_.value.code == 0
-    assert capsys.readouterr().out.strip() == f"warpfiber {__version__}"
+    assert capsys.readouterr().out.strip() == f"warpfiber {version('warpfiber')}"  # pyproject.toml's
