@@ -65,7 +65,7 @@ def test_runs_differ_in_size_and_time_step():
     from warpfiber.plan import plan_run
 
     a, b = (plan_run(load_config(None, RUNS[k])) for k in "ab")
-    assert a.fiber["n_seg"] != b.fiber["n_seg"] and a.dt != b.dt and a.steps_per_sample != b.steps_per_sample
+    assert a.fiber.n_seg != b.fiber.n_seg and a.dt != b.dt and a.steps_per_sample != b.steps_per_sample
 
 
 def test_a_run_in_a_heterogeneous_batch_equals_the_run_alone(lone, tmp_path):

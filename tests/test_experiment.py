@@ -15,7 +15,7 @@ from warpfiber import prepare
 from warpfiber.config import bed_cache_path, load_config
 from warpfiber.experiment import advance, frame, run
 from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
-from warpfiber.simulation import Simulation, SimulationError
+from warpfiber.simulation import SimulationError
 from simkit import make_sim
 
 ROOT = Path(__file__).resolve().parents[1]

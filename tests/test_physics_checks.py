@@ -12,7 +12,8 @@ import pytest
 from warpfiber.config import load_config
 from warpfiber.experiment import run
 from warpfiber.prepare import fiber_centre
-from warpfiber.scene import critical_steps, damped_critical_step, fiber_nodes
+from warpfiber.plan import critical_steps, damped_critical_step, time_steps
+from warpfiber.scene import fiber_nodes
 from simkit import make_sim, sphere_mass, straight_fiber
 
 
@@ -101,7 +102,7 @@ def test_top_wall_transmits_its_pressure_to_the_floor():
     and from the overlaps (sum of 2 E_c r delta). P L_x = 200 is 3x the weight, so a wall that
     did not transmit would be off by 75%; the tolerance is prep.weight_tolerance (1%), what a
     relaxed bed is held to (the wall then rings by ~5e-4)."""
-    from warpfiber.prepare import prep_dt, prepare_bed, relax
+    from warpfiber.prepare import prepare_bed, relax
     from warpfiber.scene import make_scene, physics_from_config
     from warpfiber.simulation import Simulation
 
@@ -111,7 +112,7 @@ def test_top_wall_transmits_its_pressure_to_the_floor():
     bed = prepare_bed(cfg, "cpu")
     scene = make_scene(cfg, bed.x, bed.r)
     scene.wall_y = bed.wall_y
-    dt = prep_dt(cfg)
+    dt = time_steps(cfg).prep
     sim = Simulation(scene, physics_from_config(cfg, dt, local_damping=cfg.prep.local_damping), device="cpu")
     relax(sim, cfg, "bed under the wall")  # the cached bed keeps no tangential springs: load them again
     sim.set_physics(local_damping=0.0)

@@ -226,9 +226,9 @@ def run_attrs(plan: RunPlan, sim: Simulation, world: int, phi: float, n_removed:
     return {
         "config": cfg.to_toml(), "version": __version__, "device": sim.device, "dt": plan.dt,
         "critical_dt": plan.critical_dt, "phi": phi, "rho": rho,
-        "chi": elastogranular_number(fc["E_f"], rho, g, h_eff, d_f, l_f) if not disk else 0.0,
+        "chi": elastogranular_number(fc.E_f, rho, g, h_eff, d_f, l_f) if not disk else 0.0,
         "n_grains": int(sim.m.grain_counts[world]), "n_nodes": int(sim.m.node_counts[world]), "fiber_length": l_f,
-        "fiber_diameter": d_f, "E_f": fc["E_f"], "gravity": g, "depth_effective": h_eff,
+        "fiber_diameter": d_f, "E_f": fc.E_f, "gravity": g, "depth_effective": h_eff,
         "steady_from": cfg.drag.steady_from, "steady_to": cfg.drag.distance, "bed_length": cfg.bed.length,
         "bed_height": cfg.bed.height, "driven_node": plan.driven_node, "grains_removed": n_removed,
         "prep_seconds": prep_seconds,

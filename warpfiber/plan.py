@@ -16,11 +16,149 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
+
 from .config import Config
 from .kernels.common import check_interval
 from .model import Physics
-from .prepare import prep_dt
-from .scene import choose_dt, driven_node, fiber_constants, physics_from_config
+from .scene import FiberConstants, driven_node, fiber_constants, physics_from_config
+
+
+# ---- time steps --------------------------------------------------------------------------------
+def damped_critical_step(k: float, m_eff: float, cfg: Config) -> float:
+    """Largest stable step of symplectic Euler on the contact spring k with its normal dashpot,
+    mass m_eff: (2/omega) (sqrt(1 + zeta^2) - zeta), omega = sqrt(k / m_eff), zeta =
+    contact.damping_ratio, or c_n / (2 sqrt(k m_eff)) for an absolute c_n = contact.gamma
+    (the update matrix of x'' = -omega^2 x - 2 zeta omega x' has trace 2 - a^2 - 2 zeta a and
+    determinant 1 - 2 zeta a, a = omega dt: an eigenvalue reaches -1 at a^2 + 4 zeta a = 4)."""
+    c = cfg.contact
+    zeta = c.damping_ratio if c.gamma is None else c.gamma / (2.0 * math.sqrt(k * m_eff))
+    return 2.0 * math.sqrt(m_eff / k) * (math.sqrt(1.0 + zeta * zeta) - zeta)
+
+
+def _count_below(band: list[list[float]], mass: np.ndarray, sigma: float) -> int:
+    """Eigenvalues of K x = lambda M x below sigma (K symmetric banded, band[k][i] = K[i, i + k];
+    M = diag(mass) > 0): the negative pivots of the LDL^T factorisation of K - sigma M (Sylvester's
+    law of inertia), in plain floating point, in a fixed order (the same on every machine)."""
+    n, b = len(mass), len(band) - 1
+    d = [0.0] * n
+    low = [[0.0] * (b + 1) for _ in range(n)]  # low[i][k] = L[i, i - k]
+    neg = 0
+    for i in range(n):
+        for k in range(b, 0, -1):  # L[i, j] for j = i - k, ..., i - 1
+            j = i - k
+            if j < 0:
+                continue
+            v = band[k][j]
+            for q in range(1, b - k + 1):  # - sum over m < j of L[i, m] L[j, m] d[m]
+                m = j - q
+                if m >= 0:
+                    v -= low[i][k + q] * low[j][q] * d[m]
+            low[i][k] = v / d[j]
+        v = band[0][i] - sigma * float(mass[i])
+        for k in range(1, b + 1):
+            if i - k >= 0:
+                v -= low[i][k] * low[i][k] * d[i - k]
+        d[i] = v if v != 0.0 else -1e-300
+        neg += d[i] < 0.0
+    return neg
+
+
+def largest_eigenvalue(band: list[list[float]], mass: np.ndarray) -> float:
+    """The largest lambda of K x = lambda M x (`_count_below`) by bisection to the last bit,
+    between 0 and the Gershgorin bound of M^-1 K."""
+    n = len(mass)
+    hi = max(sum(abs(band[abs(k)][min(i, i + k)]) for k in range(-len(band) + 1, len(band)) if 0 <= i + k < n)
+             / float(mass[i]) for i in range(n))
+    lo = 0.0
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            return hi
+        if _count_below(band, mass, mid) == n:
+            hi = mid
+        else:
+            lo = mid
+
+
+def chain_critical_step(fc: FiberConstants) -> float:
+    """Critical step 2/omega_max of the fiber's linearised free chain: the axial springs
+    (k_a (u_{j+1} - u_j)^2 / 2 each) and the bending springs on the transverse displacements
+    (theta_j ~ (u_{j+1} - 2 u_j + u_{j-1}) / l_f, k_b theta_j^2 / 2 each), each with the node
+    masses; the stiffer of the two. Exact integer stencils times the constants, and a bisection
+    in plain floating point: the same on every machine."""
+    n = len(fc.node_mass)
+    if n < 2 or (fc.k_axial <= 0 and fc.k_bend <= 0):
+        return math.inf
+    # D1^T D1 and D2^T D2 of the difference operators, as bands (diagonal, first, second off-diagonal)
+    axial = [[(1.0 if i in (0, n - 1) else 2.0) for i in range(n)], [-1.0] * (n - 1)]
+    edge = [1.0, 5.0] + [6.0] * (n - 4) + [5.0, 1.0] if n >= 4 else None
+    if n == 2:
+        omega2 = largest_eigenvalue([[fc.k_axial * v for v in row] for row in axial], fc.node_mass)
+        return 2.0 / math.sqrt(omega2)
+    if n == 3:
+        bend = [[1.0, 4.0, 1.0], [-2.0, -2.0], [1.0]]
+    else:
+        bend = [edge, [-2.0] + [-4.0] * (n - 3) + [-2.0], [1.0] * (n - 2)]
+    scale_b = fc.k_bend / (fc.rest_length * fc.rest_length)
+    omega2 = max(largest_eigenvalue([[fc.k_axial * v for v in row] for row in axial], fc.node_mass),
+                 largest_eigenvalue([[scale_b * v for v in row] for row in bend], fc.node_mass))
+    return 2.0 / math.sqrt(omega2)
+
+
+def critical_steps(cfg: Config) -> dict[str, float]:
+    """Critical time steps of the stiffest springs present: the damped limit
+    `damped_critical_step` of each contact spring with its smallest m_eff (smallest grains, the
+    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs."""
+    e = cfg.contact.young
+    r = 0.5 * (1.0 - cfg.bed.polydispersity)
+    m = cfg.bed.density * 4.0 / 3.0 * math.pi * r * r * r
+    fc = fiber_constants(cfg)
+    out = {
+        "grain-grain": damped_critical_step(e * r, 0.5 * m, cfg),
+        "grain-wall": damped_critical_step(2.0 * e * r, m, cfg),
+    }
+    rf = fc.radius
+    k_gf = 2.0 * e * r * rf / (r + rf)
+    m_end = float(fc.node_mass.min())
+    out["grain-fiber"] = damped_critical_step(k_gf, m * m_end / (m + m_end), cfg)
+    if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
+        out["fiber"] = chain_critical_step(fc)
+        out["fiber-fiber"] = damped_critical_step(e * rf, 0.5 * m_end, cfg)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeSteps:
+    """The time steps of a run (sqrt(d/g))."""
+
+    dt: float  # the drag's
+    critical: float  # the critical step of the stiffest spring of the drag
+    stiffest: str  # which spring that is (`critical_steps`' key)
+    prep: float  # the preparation's
+
+
+def time_steps(cfg: Config) -> TimeSteps:
+    """The one place a run's time steps are decided. The drag: time.dt, or time.safety x the
+    smallest critical step (`critical_steps`, damped) for dt = "auto"; a fixed dt above it is
+    refused (ValueError naming time.dt). The preparation: time.safety x the smallest critical step
+    of the grain contacts (the fiber is held rigid then, kinematic with infinite mass, so neither
+    its springs nor its light end nodes count: a grain against it is softer than against another
+    grain)."""
+    steps = critical_steps(cfg)
+    stiffest = min(steps, key=steps.get)
+    crit = steps[stiffest]
+    prep = cfg.time.safety * min(steps["grain-grain"], steps["grain-wall"])
+    if cfg.time.dt == "auto":
+        return TimeSteps(cfg.time.safety * crit, crit, stiffest, prep)
+    if cfg.time.dt > crit:
+        raise ValueError(
+            f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
+            f"({stiffest}, its damping included); use a smaller dt or dt = \"auto\"")
+    return TimeSteps(float(cfg.time.dt), crit, stiffest, prep)
+
+
+# ---- the plan ----------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +170,7 @@ class RunPlan:
     dt: float  # the drag's time step
     critical_dt: float  # critical step of the stiffest spring of the drag
     prep_dt: float  # the preparation's time step (fiber held rigid)
-    fiber: dict  # `scene.fiber_constants`: E_f, n_seg, rest_length, k_axial, k_bend, radius, node_mass
+    fiber: FiberConstants
     driven_node: int
     steps_per_sample: int  # steps of one output interval (sample_every of displacement)
     n_samples: int
@@ -65,18 +203,24 @@ class RunPlan:
                 check_interval(self.dt, skin))
 
 
+def relax_steps(cfg: Config, dt: float) -> int:
+    """Steps between two relaxation checks: prep.check_every of time at the step dt."""
+    return max(1, int(round(cfg.prep.check_every / dt)))
+
+
 def plan_run(cfg: Config) -> RunPlan:
     """Resolve a config (validated) into its run plan. Raises ValueError naming time.dt when a
     fixed dt exceeds the critical step."""
-    dt, critical = choose_dt(cfg)
+    ts = time_steps(cfg)
+    dt = ts.dt
     v = cfg.drag.velocity
     sps = max(1, int(round(cfg.output.sample_every / (v * dt))))
     sample_disp = sps * v * dt
     return RunPlan(
-        cfg=cfg, dt=dt, critical_dt=critical, prep_dt=prep_dt(cfg), fiber=fiber_constants(cfg),
+        cfg=cfg, dt=dt, critical_dt=ts.critical, prep_dt=ts.prep, fiber=fiber_constants(cfg),
         driven_node=driven_node(cfg), steps_per_sample=sps,
         n_samples=int(math.ceil(cfg.drag.distance / sample_disp - 1e-9)),
         snapshot_every=max(1, int(round(cfg.output.snapshot_every / sample_disp))),
         checkpoint_every=max(1, int(round(cfg.output.checkpoint_every / sample_disp))),
-        relax_steps=max(1, int(round(cfg.prep.check_every / prep_dt(cfg)))),
+        relax_steps=relax_steps(cfg, ts.prep),
     )

@@ -13,31 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
 
 import numpy as np
 
 from .config import Config, bed_cache_path
 from .progress import Progress, stop_point
-from .scene import (
-    critical_steps,
-    driven_node,
-    fiber_nodes,
-    geometric_deposit,
-    make_scene,
-    physics_from_config,
-    remove_overlapping,
-)
+from .plan import relax_steps, time_steps
+from .scene import driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, remove_overlapping
 from .simulation import Simulation, SimulationError
-
-
-def prep_dt(cfg: Config) -> float:
-    """Preparation time step: time.safety x the smallest (damped) critical step of the grain
-    contacts (`critical_steps`). The fiber is held rigid (kinematic, infinite mass) during
-    preparation, so neither its springs nor its light end nodes count: a grain against it is
-    softer than against another grain."""
-    crit = critical_steps(cfg)
-    return cfg.time.safety * min(crit["grain-grain"], crit["grain-wall"])
 
 
 @dataclasses.dataclass
@@ -101,8 +84,7 @@ class Relaxation:
 def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = None, fiber: bool = False) -> float:
     """Step a one-world simulation with local damping until static (`Relaxation`); returns the
     simulated time it took."""
-    r = Relaxation(sim, cfg, label, max(1, int(round(cfg.prep.check_every / sim.m.physics[0].dt))), fiber=fiber,
-                   progress=progress)
+    r = Relaxation(sim, cfg, label, relax_steps(cfg, sim.m.physics[0].dt), fiber=fiber, progress=progress)
     while True:
         sim.step(r.steps)
         stop_point()
@@ -118,8 +100,7 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
     if path.exists():
         z = np.load(path)
         return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
-    dt = prep_dt(cfg)
-    physics = physics_from_config(cfg, dt, local_damping=cfg.prep.local_damping)
+    physics = physics_from_config(cfg, time_steps(cfg).prep, local_damping=cfg.prep.local_damping)
     # geometric deposit with its surface a grain diameter above L_y everywhere, then dynamics
     x, r = geometric_deposit(cfg, cfg.bed.height + 1.0 + cfg.bed.polydispersity)
     sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), physics, device=device)

@@ -1,8 +1,9 @@
-"""Scene building from a config: grain bed geometry, the fiber (or disk), physical constants and
-the critical time step (SPEC §2)."""
+"""Scene building from a config: grain bed geometry (the geometric deposit), the fiber (or disk)
+and its constants, the physical constants of a world (SPEC §2)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,16 +12,30 @@ from .config import Config
 from .model import Physics, Scene
 
 
-def fiber_constants(cfg: Config) -> dict:
+@dataclasses.dataclass(frozen=True)
+class FiberConstants:
+    """The fiber's (or disk's) constants, in units of d, m and m g."""
+
+    E_f: float  # Young's modulus eta E_c (0 for a disk)
+    n_seg: int  # segments (a disk: one of zero length)
+    rest_length: float  # l_f (0 for a disk)
+    k_axial: float  # E_f A_f / l_f
+    k_bend: float  # E_f I_f / l_f
+    radius: float  # d_f / 2 (a disk: D / 2)
+    node_mass: np.ndarray  # (n_seg + 1,) masses of the nodes
+
+
+def fiber_constants(cfg: Config) -> FiberConstants:
     """Beam constants of the fiber: E_f = eta E_c, A_f = pi d_f^2/4, I_f = pi d_f^4/64,
-    k_a = E_f A_f / l_f, k_b = E_f I_f / l_f, node masses rho_f A_f l_f / 2 per adjacent segment."""
+    k_a = E_f A_f / l_f, k_b = E_f I_f / l_f, node masses rho_f A_f l_f / 2 per adjacent segment;
+    a disk of diameter D: two coincident nodes of half its sphere's mass each."""
     f = cfg.fiber
     rho = cfg.bed.density
     if f.kind == "disk":
         r = 0.5 * f.disk_diameter
-        mass = rho * 4.0 / 3.0 * math.pi * r**3
-        return dict(E_f=0.0, n_seg=1, rest_length=0.0, k_axial=0.0, k_bend=0.0, radius=r,
-                    node_mass=np.full(2, 0.5 * mass))
+        mass = rho * 4.0 / 3.0 * math.pi * r * r * r
+        return FiberConstants(E_f=0.0, n_seg=1, rest_length=0.0, k_axial=0.0, k_bend=0.0, radius=r,
+                              node_mass=np.full(2, 0.5 * mass))
     e_f = f.eta * cfg.contact.young
     area = math.pi * f.diameter**2 / 4.0
     inertia = math.pi * f.diameter**4 / 64.0
@@ -29,8 +44,8 @@ def fiber_constants(cfg: Config) -> dict:
     half = rho * area * l_f / 2.0
     node_mass = np.full(n + 1, 2.0 * half)
     node_mass[[0, -1]] = half
-    return dict(E_f=e_f, n_seg=n, rest_length=l_f, k_axial=e_f * area / l_f, k_bend=e_f * inertia / l_f,
-                radius=f.diameter / 2.0, node_mass=node_mass)
+    return FiberConstants(E_f=e_f, n_seg=n, rest_length=l_f, k_axial=e_f * area / l_f, k_bend=e_f * inertia / l_f,
+                          radius=f.diameter / 2.0, node_mass=node_mass)
 
 
 def fiber_nodes(cfg: Config, centre: tuple[float, float]) -> np.ndarray:
@@ -216,78 +231,14 @@ def make_scene(cfg: Config, grain_x: np.ndarray, grain_r: np.ndarray, node_x: np
     top = cfg.bed.height if bed_top is None else bed_top
     if node_x is None:
         node_x = np.array([[0.0, 10.0 * top + 100.0], [0.0, 10.0 * top + 100.0]])
-        fc = dict(fc, k_axial=0.0, k_bend=0.0, rest_length=0.0, node_mass=np.ones(2))
+        fc = dataclasses.replace(fc, k_axial=0.0, k_bend=0.0, rest_length=0.0, node_mass=np.ones(2))
         kinematic = np.ones(2, np.int32)
     wall_y = math.inf
     if cfg.bed.top_pressure > 0:
         wall_y = float((grain_x[:, 1] + grain_r).max())
     return Scene(
         box_length=cfg.bed.length, grain_x=grain_x, grain_radius=grain_r, grain_density=cfg.bed.density,
-        node_x=node_x, node_mass=fc["node_mass"], fiber_radius=fc["radius"], rest_length=fc["rest_length"],
-        k_axial=fc["k_axial"], k_bend=fc["k_bend"], node_kinematic=kinematic,
+        node_x=node_x, node_mass=fc.node_mass, fiber_radius=fc.radius, rest_length=fc.rest_length,
+        k_axial=fc.k_axial, k_bend=fc.k_bend, node_kinematic=kinematic,
         wall_y=wall_y, wall_mass=cfg.bed.length * cfg.bed.density * math.pi / 6.0, bed_top=top,
     )
-
-
-def chain_critical_step(node_mass: np.ndarray, k_axial: float, k_bend: float, rest_length: float) -> float:
-    """Critical step 2/omega_max of the linearised free chain (axial springs; bending springs on
-    the transverse displacements, theta_j ~ (u_{j+1} - 2 u_j + u_{j-1}) / l)."""
-    n = len(node_mass)
-    if n < 2 or (k_axial <= 0 and k_bend <= 0):
-        return math.inf
-    d1 = np.diff(np.eye(n), axis=0)  # (n-1, n): u_{j+1} - u_j
-    k_ax = k_axial * d1.T @ d1
-    d2 = np.diff(np.eye(n), 2, axis=0) / rest_length  # (n-2, n)
-    k_bd = k_bend * d2.T @ d2
-    s = 1.0 / np.sqrt(node_mass)
-    omega2 = max(np.linalg.eigvalsh(s[:, None] * k * s[None, :]).max() for k in (k_ax, k_bd))
-    return 2.0 / math.sqrt(omega2)
-
-
-def damped_critical_step(k: float, m_eff: float, cfg: Config) -> float:
-    """Largest stable step of symplectic Euler on the contact spring k with its normal dashpot,
-    mass m_eff: (2/omega) (sqrt(1 + zeta^2) - zeta), omega = sqrt(k / m_eff), zeta =
-    contact.damping_ratio, or c_n / (2 sqrt(k m_eff)) for an absolute c_n = contact.gamma
-    (the update matrix of x'' = -omega^2 x - 2 zeta omega x' has trace 2 - a^2 - 2 zeta a and
-    determinant 1 - 2 zeta a, a = omega dt: an eigenvalue reaches -1 at a^2 + 4 zeta a = 4)."""
-    c = cfg.contact
-    zeta = c.damping_ratio if c.gamma is None else c.gamma / (2.0 * math.sqrt(k * m_eff))
-    return 2.0 * math.sqrt(m_eff / k) * (math.sqrt(1.0 + zeta * zeta) - zeta)
-
-
-def critical_steps(cfg: Config) -> dict[str, float]:
-    """Critical time steps of the stiffest springs present (SPEC §2 Time): the damped limit
-    `damped_critical_step` of each contact spring with its smallest m_eff (smallest grains, the
-    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs."""
-    e = cfg.contact.young
-    rho = cfg.bed.density
-    r = 0.5 * (1.0 - cfg.bed.polydispersity)
-    m = rho * 4.0 / 3.0 * math.pi * r**3
-    fc = fiber_constants(cfg)
-    out = {
-        "grain-grain": damped_critical_step(e * r, 0.5 * m, cfg),
-        "grain-wall": damped_critical_step(2.0 * e * r, m, cfg),
-    }
-    rf = fc["radius"]
-    k_gf = 2.0 * e * r * rf / (r + rf)
-    m_end = float(fc["node_mass"].min())
-    out["grain-fiber"] = damped_critical_step(k_gf, m * m_end / (m + m_end), cfg)
-    if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
-        out["fiber"] = chain_critical_step(fc["node_mass"], fc["k_axial"], fc["k_bend"], fc["rest_length"])
-        out["fiber-fiber"] = damped_critical_step(e * rf, 0.5 * m_end, cfg)
-    return out
-
-
-def choose_dt(cfg: Config) -> tuple[float, float]:
-    """(dt, critical): time.dt, or time.safety x the smallest critical step (`critical_steps`,
-    damped) for dt = "auto". Raises ValueError naming time.dt when a fixed dt exceeds it."""
-    steps = critical_steps(cfg)
-    stiffest = min(steps, key=steps.get)
-    crit = steps[stiffest]
-    if cfg.time.dt == "auto":
-        return cfg.time.safety * crit, crit
-    if cfg.time.dt > crit:
-        raise ValueError(
-            f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
-            f"({stiffest}, its damping included); use a smaller dt or dt = \"auto\"")
-    return float(cfg.time.dt), crit
