@@ -53,10 +53,12 @@ def assert_same_file(a, b):
 
 @pytest.fixture(scope="module")
 def lone(tmp_path_factory):
-    """Each run alone."""
+    """Each run alone (on the bed cache of `bed_cache`, which the module's tests then use)."""
     d = tmp_path_factory.mktemp("lone")
-    for name, over in RUNS.items():
-        run(load_config(None, over), out=str(d / f"{name}.h5"), progress=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("WARPFIBER_CACHE", str(tmp_path_factory.getbasetemp() / "beds"))
+        for name, over in RUNS.items():
+            run(load_config(None, over), out=str(d / f"{name}.h5"), progress=False)
     return d
 
 

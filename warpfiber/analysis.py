@@ -13,6 +13,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .exact import fmean, fstd, fsum
+
 try:
     import tomllib
 except ImportError:  # Python 3.10
@@ -53,8 +55,8 @@ def fiber_extents(nodes, d_f):
 def gyration_radius(nodes):
     """R_g = sqrt(mean_i |r_i - r_cm|^2) [d] over the nodes; nodes: (..., n_nodes, 2)."""
     nodes = np.asarray(nodes, dtype=float)
-    r = nodes - nodes.mean(axis=-2, keepdims=True)
-    return np.sqrt((r ** 2).sum(axis=-1).mean(axis=-1))
+    r = nodes - np.expand_dims(fmean(nodes, axis=nodes.ndim - 2), -2)
+    return np.sqrt(fmean(r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1], axis=nodes.ndim - 2))
 
 
 def block_mean(values, displacement, block=1.0):
@@ -68,14 +70,14 @@ def block_mean(values, displacement, block=1.0):
     x = np.asarray(displacement, dtype=float)
     if v.size == 0:
         return math.nan, math.nan, math.nan
-    mean, std = float(v.mean()), float(v.std())
+    mean, std = fmean(v), fstd(v)
     dx = float(np.median(np.diff(x))) if x.size > 1 else 0.0
     n_blocks = int(math.floor((x[-1] - x[0] + dx) / block + 1e-9))
     idx = np.floor((x - x[0]) / block + 1e-9).astype(int)
-    means = [v[idx == b].mean() for b in range(n_blocks) if np.any(idx == b)]
+    means = [fmean(v[idx == b]) for b in range(n_blocks) if np.any(idx == b)]
     if len(means) < 2:
         return mean, std, math.nan
-    return mean, std, float(np.std(means, ddof=1) / math.sqrt(len(means)))
+    return mean, std, fstd(means, ddof=1) / math.sqrt(len(means))
 
 
 def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
@@ -98,7 +100,7 @@ def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
     fl = block_mean(np.asarray(lift, dtype=float)[:n][win], xw, block)
     nw = np.asarray(nodes, dtype=float)[:n][win]
     sx, sy = fiber_extents(nw, d_f)
-    Sx, Sy, Rg = float(sx.mean()), float(sy.mean()), float(gyration_radius(nw).mean())
+    Sx, Sy, Rg = fmean(sx), fmean(sy), fmean(gyration_radius(nw))
     lam = Sx * Sy / L_f
     p = rho * g * h  # hydrostatic pressure at the fiber [m g / d^2]
     out = dict(drag_mean=fd[0], drag_std=fd[1], drag_sem=fd[2],
@@ -206,7 +208,7 @@ def floor_slip(f, steady_from, steady_to):
     bottom = pos[0, :, 1] < 1.0
     dx = np.diff(pos[:, bottom, 0], axis=0)
     dx -= box * np.round(dx / box)
-    return float(dx.sum(axis=0).mean() / (t[rows[-1]] - t[rows[0]]) / v)
+    return float(fmean(fsum(dx, axis=0)) / (t[rows[-1]] - t[rows[0]]) / v)
 
 
 def format_summary(summary, reference=None):

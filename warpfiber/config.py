@@ -28,7 +28,7 @@ __all__ = [
     "load_config", "load_config_text", "parse_override", "describe_keys", "SECTIONS",
 ]
 
-BED_KEY_VERSION = 3  # bump when the prepared-bed format or preparation procedure changes
+BED_KEY_VERSION = 4  # bump when the prepared-bed format or preparation procedure changes
 
 
 class ConfigError(ValueError):

@@ -24,6 +24,7 @@ import numpy as np
 from . import __version__
 from .analysis import analyze_file, chi as elastogranular_number
 from .config import Config, load_config_text
+from .exact import fsum
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
 from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
@@ -152,7 +153,7 @@ class WorldRun:
         seg = sim.take_segment_force_sum([w])[w, :self.n_seg] / sps * (-1.0, 1.0)
         self.sample += 1
         disp = plan.displacement(self.sample)
-        drag, lift = seg.sum(axis=0)
+        drag, lift = fsum(seg, axis=0)
         t = disp / self.cfg.drag.velocity
         rec.append_sample(t, disp, float(drag), float(lift), sim.node_positions(w), seg)
         self.last_seg = seg

@@ -78,7 +78,8 @@ class Scene:
         return len(self.node_mass)
 
     def grain_mass(self) -> np.ndarray:
-        return 4.0 / 3.0 * np.pi * self.grain_radius**3 * self.grain_density
+        r = self.grain_radius
+        return 4.0 / 3.0 * np.pi * r * r * r * self.grain_density  # r * r * r: numpy's power differs by CPU
 
 
 def pad_stack(rows: list, n: int, fill: float) -> np.ndarray:

@@ -12,11 +12,13 @@ each bed once.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import numpy as np
 
 from .config import Config, bed_cache_path
+from .exact import fsum
 from .progress import Progress, stop_point
 from .plan import relax_steps, time_steps
 from .scene import driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, remove_overlapping
@@ -39,7 +41,7 @@ def solid_fraction(x: np.ndarray, r: np.ndarray, box_length: float, height: floa
     """Area fraction of the grain sections with centres in the bulk band 0.1 L_y < y < 0.9 L_y."""
     lo, hi = 0.1 * height, 0.9 * height
     inside = (x[:, 1] > lo) & (x[:, 1] < hi)
-    return float(np.pi * (r[inside] ** 2).sum() / (box_length * (hi - lo)))
+    return math.pi * fsum(r[inside] * r[inside]) / (box_length * (hi - lo))
 
 
 class Relaxation:
@@ -53,7 +55,7 @@ class Relaxation:
         self.progress = progress
         self.dt = sim.m.physics[world].dt
         mass = 1.0 / sim.m.grain_inv_mass.numpy()[world, :sim.m.grain_counts[world]]
-        self.weight = float(mass.sum() * cfg.gravity.g) + cfg.bed.top_pressure * cfg.bed.length
+        self.weight = fsum(mass) * cfg.gravity.g + cfg.bed.top_pressure * cfg.bed.length
         self.t = 0.0
         sim.take_floor_force_sum([world])
         sim.take_segment_force_sum([world])
@@ -64,7 +66,7 @@ class Relaxation:
         self.t += n * self.dt
         support = sim.take_floor_force_sum([w])[w] / n
         if self.fiber:
-            support -= sim.take_segment_force_sum([w])[w, :sim.m.node_counts[w] - 1, 1].sum() / n
+            support -= fsum(sim.take_segment_force_sum([w])[w, :sim.m.node_counts[w] - 1, 1]) / n
         ke = sim.kinetic_energy(w) / sim.m.grain_counts[w]
         err = support / self.weight - 1.0  # > 0: the supports carry more than the weight (still decelerating)
         line = f"{self.label}: t = {self.t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"

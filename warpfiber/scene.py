@@ -148,7 +148,7 @@ class _Deposit:
         idx = self.near(cs[0], 2)
         idx = idx[idx != s]
         d = np.stack([_periodic(self.x[idx, 0] - cs[0], self.L), self.x[idx, 1] - cs[1]], axis=1)
-        dist = np.hypot(d[:, 0], d[:, 1])
+        dist = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
         reach = r + self.r[idx]
         ok = (dist < big_r + reach) & (dist > np.abs(big_r - reach)) & (dist > 0)
         if ok.any():
@@ -158,7 +158,7 @@ class _Deposit:
             u = d / dist[:, None]
             for sign in (1.0, -1.0):  # the two points at distance big_r from s and reach from k
                 q = a[:, None] * u + sign * h[:, None] * np.stack([-u[:, 1], u[:, 0]], axis=1)
-                phi = np.arctan2(side * q[:, 0], q[:, 1])
+                phi = np.array([math.atan2(side * qx, qy) for qx, qy in q])  # libm's, not numpy's vectorised one
                 phi = np.where(phi > phi0 + 1e-9, phi, np.inf)
                 k = int(np.argmin(phi))
                 if phi[k] < best:
@@ -171,7 +171,7 @@ class _Deposit:
         n = []
         for j in (s, k):
             v = np.array([_periodic(p[0] - self.x[j, 0], self.L), p[1] - self.x[j, 1]])
-            n.append(v / np.hypot(*v))
+            n.append(v / math.hypot(v[0], v[1]))
         det = n[0][0] * n[1][1] - n[1][0] * n[0][1]
         if abs(det) < 1e-12:
             return False
@@ -214,12 +214,12 @@ def remove_overlapping(x: np.ndarray, r: np.ndarray, nodes: np.ndarray, r_f: flo
     segs = [(nodes[k], nodes[k + 1]) for k in range(len(nodes) - 1)]
     for p0, p1 in segs:
         seg = p1 - p0
-        l2 = float(seg @ seg)
+        l2 = float(seg[0] * seg[0] + seg[1] * seg[1])  # elementwise: no dot product of the CPU's choosing
         d = x - p0
         d[:, 0] = _periodic(d[:, 0], box_length)
-        t = np.clip(d @ seg / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(x))
+        t = np.clip((d[:, 0] * seg[0] + d[:, 1] * seg[1]) / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(x))
         gap = d - t[:, None] * seg
-        keep &= np.hypot(gap[:, 0], gap[:, 1]) >= r + r_f
+        keep &= np.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1]) >= r + r_f
     return keep
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .exact import fsum
 from .forward import Pipeline
 from .kernels import collision, step
 from .kernels.common import (
@@ -257,17 +258,17 @@ class Simulation:
         return self._take(self.d.seg_acc, worlds)
 
     def take_floor_force_sum(self, worlds=None) -> np.ndarray:
-        """Sum over the steps since the last call of the floor's normal force, (nworld,); the
-        accumulators of `worlds` are cleared."""
-        return self._take(self.d.floor_acc, worlds).sum(axis=1)
+        """Sum over the steps since the last call of the floor's normal force, (nworld,), exactly
+        rounded (`exact.fsum`); the accumulators of `worlds` are cleared."""
+        return fsum(self._take(self.d.floor_acc, worlds), axis=1)
 
     def kinetic_energy(self, world: int = 0) -> float:
-        """Translational + rotational kinetic energy of one world's grains (m g d)."""
+        """Translational + rotational kinetic energy of one world's grains (m g d), exactly rounded."""
         m = 1.0 / self._grains(self.m.grain_inv_mass, world)
         inertia = 1.0 / self._grains(self.m.grain_inv_inertia, world)
         v = self.grain_velocities(world)
-        w = self.grain_spins(world)
-        return float(0.5 * (m * (v**2).sum(axis=1)).sum() + 0.5 * (inertia * w**2).sum())
+        spin = self.grain_spins(world)
+        return 0.5 * fsum(np.concatenate([m * v[:, 0] * v[:, 0], m * v[:, 1] * v[:, 1], inertia * spin * spin]))
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
         """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
