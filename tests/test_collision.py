@@ -123,7 +123,7 @@ def test_every_overflow_flag_stops_the_run_naming_its_cause():
         sim.d.overflow.fill_(bit)
         with pytest.raises(SimulationError, match=re.escape(message)):
             sim.check()
-    assert "WARPFIBER_MULTI_STEP=0" in OVERFLOW_MESSAGES[int(common.OVERFLOW_BARRIER)]
+    assert "multi_step=False" in OVERFLOW_MESSAGES[int(common.OVERFLOW_BARRIER)]
 
 
 def bed_with_fiber():

@@ -25,6 +25,7 @@ from . import __version__
 from .analysis import analyze_file, chi as elastogranular_number
 from .config import Config, load_config_text
 from .exact import fsum
+from .frame import Frame
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
 from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
@@ -198,8 +199,6 @@ class WorldRun:
 def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0.0, t: float = 0.0):
     """Start a viewer frame of the current state (`Simulation.snapshot`); returns the function that
     finishes it as a Frame of plain numpy arrays."""
-    from .viewer.frames import Frame
-
     done = sim.snapshot()
     step, seg = sim.step_count, np.asarray(seg).copy()
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 
 import numpy as np
 import warp as wp
@@ -113,27 +112,25 @@ class Model:
         self.n_seg = self.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
         # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
-        # one advancing the grain: 2 on a GPU (H100, 10k grains, 64 threads a block: 12.9 us a step
-        # with 2, 17.8 with 1, 17.6 with 4), 1 on the CPU; a power of two, so that a grain's threads
-        # share a warp; 1 and 2 give bitwise the same result (`contact.grain_contacts`), more threads
-        # the same up to round-off
+        # one advancing the grain: 2 on a GPU (the fastest of 1, 2 and 4: docs/performance.md), 1 on
+        # the CPU; a power of two, so that a grain's threads share a warp; 1 and 2 give bitwise the
+        # same result (`contact.grain_contacts`), more threads the same up to round-off
         if slot_threads is None:
             slot_threads = CUDA_SLOT_THREADS if cuda else 1
         if slot_threads not in SLOT_THREADS:
             raise ValueError(f"slot_threads = {slot_threads}: must be one of {', '.join(map(str, SLOT_THREADS))}")
         self.slot_threads = slot_threads
         # consecutive grains per thread of the contact kernels: 1 on a GPU; CPU_ITEMS_PER_THREAD on
-        # the CPU, where each call of a large kernel costs ~45 ns before any work (the generated C++
-        # zero-initialises its vector locals at entry) and threads run one after the other anyway;
-        # bitwise the same result
+        # the CPU, where each call of a large kernel has a fixed cost before any work (the generated
+        # C++ zero-initialises its vector locals at entry) and threads run one after the other
+        # anyway; bitwise the same result
         if items_per_thread is None:
             items_per_thread = 1 if cuda else CPU_ITEMS_PER_THREAD
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
-        # CUDA threads per block of every launch: 256 by default (H100, 10k grains, one launch a step:
-        # 12.0-12.1 us a step against 12.7 with 128 and 12.9 with 64, the same at 40k grains and 16
-        # worlds; 20 steps a launch: 10.0 against 10.1 and 10.2); None (Warp's default) on the CPU
+        # CUDA threads per block of every launch: 256 by default (faster than 128 and 64 on an H100:
+        # docs/performance.md); None (Warp's default) on the CPU
         if block_dim is None and cuda:
             block_dim = BLOCK_DIM
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
@@ -149,9 +146,9 @@ class Model:
         # whether one launch holds all the steps between two list checks (`common.post_step`,
         # `await_step`): on CUDA when every block of the launch is resident at once; the step kernel
         # takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads,
-        # whatever else runs; WARPFIBER_MULTI_STEP=0 in the environment: one launch a step
+        # whatever else runs
         if multi_step is None:
-            multi_step = cuda and os.environ.get("WARPFIBER_MULTI_STEP", "1") != "0" and (
+            multi_step = cuda and (
                 256 // block_dim * wp.get_device(device).sm_count) >= (
                 self.nworld * self.n_blocks * slot_threads // block_dim)
         if multi_step and not cuda:

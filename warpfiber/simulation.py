@@ -30,7 +30,7 @@ OVERFLOW_MESSAGES = {
                           "(velocities far above physical: the run is unstable)"),
     int(OVERFLOW_BARRIER): ("the blocks of a launch holding several steps did not all run at once (another program "
                             "using the GPU?); the state is invalid: rerun with one launch a step "
-                            "(WARPFIBER_MULTI_STEP=0 in the environment, or Simulation(multi_step=False))"),
+                            "(Simulation(multi_step=False); warpfiber bench --one-step-launches)"),
 }
 
 
