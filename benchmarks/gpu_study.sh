@@ -39,4 +39,20 @@ for p in sorted(glob.glob("runs/fig2_fig4/*.h5")):
         print("skip", p, e)
 np.savez_compressed(sys.argv[1] + "/study_series.npz", **out)
 PY
+python - "$OUT" <<'PY'
+# a compact copy of the reference run (L_f = 20.5, eta = 0.1): everything but the bed snapshots
+# (only the last kept), gzip'd: the real state that `warpfiber bench` times by default
+import sys, h5py
+src = "runs/fig2_fig4/length=20.5,eta=0.1.h5"
+with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_state.h5", "w", libver="latest") as g:
+    g.attrs.update(dict(f.attrs))
+    def copy(name, obj):
+        if isinstance(obj, h5py.Group):
+            g.require_group(name).attrs.update(dict(obj.attrs))
+            return
+        data = obj[-1:] if name in ("bed/positions", "bed/snapshot_time") else obj[()]
+        kw = dict(compression="gzip", shuffle=True) if getattr(data, "size", 1) > 256 else {}
+        g.create_dataset(name, data=data, **kw).attrs.update(dict(obj.attrs))
+    f.visititems(copy)
+PY
 ls -la "$OUT"
