@@ -120,3 +120,21 @@ def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
     assert all(isinstance(r, dict) for r in results)
     for k, p in zip(names, paths):
         assert_same_file(lone / f"{k}.h5", p)
+
+
+def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):
+    """`warpfiber sweep` with batch = "auto" steps runs of one time step together (one batch) and
+    the others apart; every run gets its file and summary, and sweep.csv lists them all."""
+    from warpfiber.sweep import load_sweep, run_sweep
+
+    sweep_file = tmp_path / "s.toml"
+    sets = "\n".join(f'"{kv.split("=")[0]}" = {kv.split("=")[1]!s}' if not kv.split("=")[1][0].isalpha()
+                     else f'"{kv.split("=")[0]}" = "{kv.split("=")[1]}"' for kv in TINY if not kv.startswith("run."))
+    sweep_file.write_text(f'[sweep]\nname = "b"\nout_dir = "{tmp_path / "runs"}"\n\n[set]\n{sets}\n"run.device" = "cpu"\n\n'
+                          '[grid]\n"fiber.friction" = [0.0, 0.6]\n\n[[case]]\n"fiber.eta" = 3.0\n')
+    results = run_sweep(load_sweep(sweep_file))
+    out = capsys.readouterr().out
+    assert "in 2 batch(es) of 2, 1 run(s)" in out  # eta = 3 has another dt = "auto"
+    assert [r["status"] for r in results] == ["finished"] * 3
+    assert all(read_status(r["out"])[0] == STATUS_FINISHED and r["summary"]["n_samples"] > 0 for r in results)
+    assert (tmp_path / "runs" / "sweep.csv").read_text().count("\n") == 4
