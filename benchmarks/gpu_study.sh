@@ -1,18 +1,28 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
 #   bash benchmarks/gpu_study.sh OUT SECONDS
-# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz), 2. the main study's
-# sweep for at most SECONDS (SIGTERM: its runs keep their checkpoints; the next call resumes them),
-# 3. the report of what is finished, the sweep's CSV and a compact copy of every run's series.
+# Everything ends within SECONDS: 1. the CPU/CUDA agreement tests (CPU side from
+# .whl/cpu_reference.npz; once per machine), 2. the main study's sweep until 60 s before the end
+# (SIGTERM: its runs keep their checkpoints; the next call resumes them), 3. the report of what is
+# finished, the sweep's CSV and a compact copy of every run's series and of the reference run.
 set -u
-OUT=$1; BUDGET=${2:-420}
-export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=$PWD/.beds
-mkdir -p "$OUT"
+OUT=$1; END=$(( $(date +%s) + ${2:-540} ))
+export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=/root/runs/beds
+mkdir -p "$OUT" /root/runs/beds
+# the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp; the runs
+# stay in /root/runs of the warm machine between calls
+rm -rf /tmp/wf
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
+export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
+python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
+cp configs/sweeps/fig2_fig4_eta_length.toml /root/runs/ && cp configs/reference.toml /root/runs/
+cp -r tests /root/runs/ 2>/dev/null
+cd /root/runs
 { nvidia-smi --query-gpu=name,driver_version --format=csv; python -c "import warp; print('warp', warp.__version__)"; } > "$OUT/env.txt" 2>&1
 if [ ! -f .gpu_tests_done ]; then
-  WARPFIBER_CPU_REFERENCE=.whl/cpu_reference.npz timeout 240 python -m pytest -q -x tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
+  WARPFIBER_CPU_REFERENCE=$OLDPWD/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
 fi
-timeout -s TERM "$BUDGET" python -m warpfiber.cli sweep configs/sweeps/fig2_fig4_eta_length.toml > "$OUT/sweep.log" 2>&1
+timeout -s TERM $(( END - 60 - $(date +%s) )) python3 -P -m warpfiber.cli sweep fig2_fig4_eta_length.toml > "$OUT/sweep.log" 2>&1
 echo "sweep exit $?" >> "$OUT/sweep.log"
 python -m warpfiber.cli report runs/fig2_fig4 --out runs/report > "$OUT/report.log" 2>&1
 cp runs/fig2_fig4/sweep.csv "$OUT/" 2>/dev/null
