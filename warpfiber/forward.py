@@ -80,6 +80,6 @@ class Pipeline:
         """Advance every world by n time steps, within one interval between list checks; first,
         when `step` is given, the collider of that step if some world is flagged."""
         if step is not None:
-            wp.capture_if(self.d.rebuild, lambda: self.collide(step))
+            wp.capture_if(self.d.rebuild_any, lambda: self.collide(step))
         for _ in range(1 if self.m.multi_step else n):
             self.launch_steps(n if self.m.multi_step else 1)

@@ -306,6 +306,7 @@ class Data:
         self.node_x_build = zeros((nw, nn), wp.vec2d)
         # rebuild[0]: some world's lists are due; rebuild[1 + w]: world w's (built before its first step)
         self.rebuild = arr(np.ones(nw + 1, np.int32), wp.int32)
+        self.rebuild_any = self.rebuild[0:1]  # the condition of the collider's conditional launch
         # per world: threads (blocks on CUDA) done with the step; steps of the launch whose grains and wall,
         # whose nodes are written (`common.last_to_arrive`, `post_step`)
         self.barrier = zeros((nw, 3), wp.int32)
