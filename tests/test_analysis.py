@@ -68,16 +68,16 @@ def write_run(path, *, nodes, drag, lift, kind="fiber", L_f=20.5, d_f=D_F, eta=0
 
 @pytest.fixture
 def summary_writer(monkeypatch):
-    """warpfiber.recorder.write_summary, or an h5py stand-in while recorder.py is missing."""
+    """warpfiber.runfile.write_summary, or an h5py stand-in while recorder.py is missing."""
     try:
-        from warpfiber.recorder import write_summary  # noqa: F401
+        from warpfiber.runfile import write_summary  # noqa: F401
     except ImportError:
         def write_summary(path, summary):
             with h5py.File(path, "r+") as f:
                 f.require_group("summary").attrs.update(summary)
-        mod = types.ModuleType("warpfiber.recorder")
+        mod = types.ModuleType("warpfiber.runfile")
         mod.write_summary = write_summary
-        monkeypatch.setitem(sys.modules, "warpfiber.recorder", mod)
+        monkeypatch.setitem(sys.modules, "warpfiber.runfile", mod)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -213,7 +213,7 @@ def test_analyze_file_writes_summary(tmp_path, summary_writer):
 
 def test_analyze_file_of_a_running_run_returns_the_summary_unstored(tmp_path, monkeypatch, capsys):
     """A file its run is still writing (write_summary raises FileBusy) is analysed, not written."""
-    import warpfiber.recorder as recorder
+    import warpfiber.runfile as recorder
 
     p = write_run(tmp_path / "run.h5", nodes=straight(40), drag=lambda x: np.full_like(x, 7.0),
                   lift=np.zeros_like)

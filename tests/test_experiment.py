@@ -14,7 +14,7 @@ import pytest
 from warpfiber import prepare
 from warpfiber.config import bed_cache_path, load_config
 from warpfiber.experiment import advance, frame, run
-from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
+from warpfiber.runfile import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
 from warpfiber.simulation import Simulation, SimulationError
 from simkit import make_sim
 

@@ -1,4 +1,4 @@
-"""Tests for warpfiber.recorder (h5py only, no Warp)."""
+"""Tests for warpfiber.runfile (h5py only, no Warp)."""
 import os
 import signal
 import subprocess
@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from warpfiber.recorder import (FileBusy, Recorder, RecorderError, open_for_reading, read_checkpoint,
+from warpfiber.runfile import (STATUS_KILLED, DamagedFile, FileBusy, Recorder, RunFileError, open_run, read_checkpoint,
                                 read_status, write_summary)
 
 N_GRAINS, N_NODES, N_SEG = 7, 5, 4
@@ -83,13 +83,13 @@ def test_zero_segments(tmp_path):
                          checkpoint_template={}, checkpoint_scalars=["step"]) as rec:
         rec.append_sample(0.0, 0.0, 1.0, 0.0, np.zeros((1, 2)), np.zeros((0, 2)))
         rec.write_checkpoint({}, {"step": 1.0})
-    with open_for_reading(p) as f:
+    with open_run(p) as f:
         assert f["fiber/segment_force"].shape == (1, 0, 2)
     assert read_checkpoint(p) == ({}, {"step": 1.0})
 
 
 def test_missing_attrs_rejected(tmp_path):
-    with pytest.raises(RecorderError, match="chi"):
+    with pytest.raises(RunFileError, match="chi"):
         Recorder.create(tmp_path / "x.h5", attrs={"config": "", "device": "cpu", "dt": 1.0,
                                                   "phi": 1.0, "rho": 1.0},
                         radii=np.ones(2), n_nodes=2, n_segments=1, checkpoint_template={},
@@ -100,7 +100,7 @@ def test_live_reader_sees_rows(tmp_path):
     p = tmp_path / "live.h5"
     rec = make(p)
     sample(rec, 0)
-    f = open_for_reading(p)
+    f = open_run(p)
     try:
         assert f["series/time"].shape == (1,)
         for i in range(1, 4):
@@ -123,7 +123,7 @@ def test_live_reader_sees_rows(tmp_path):
 def test_checkpoint_slots(tmp_path):
     p = tmp_path / "cp.h5"
     with make(p) as rec:
-        with pytest.raises(RecorderError):
+        with pytest.raises(RunFileError):
             read_checkpoint(p)
         for k in range(1, 4):
             sample(rec, k)
@@ -133,7 +133,7 @@ def test_checkpoint_slots(tmp_path):
             for name, v in cp_arrays(k).items():
                 assert arrays[name].dtype == v.dtype
                 assert arrays[name].tobytes() == v.tobytes()
-        with pytest.raises(RecorderError, match="partners"):
+        with pytest.raises(RunFileError, match="partners"):
             rec.write_checkpoint({**cp_arrays(0), "partners": np.zeros((N_GRAINS, 3))},
                                  cp_scalars(0))
     with h5py.File(p, "r") as f:
@@ -164,7 +164,7 @@ def test_resume_truncates_and_appends(tmp_path):
         assert (rec.n_samples, rec.n_snapshots) == (5, 1)
         assert scalars == cp_scalars(7)
         assert arrays["pos"].tobytes() == cp_arrays(7)["pos"].tobytes()
-        with open_for_reading(p) as f:
+        with open_run(p) as f:
             assert f["series/lift"].shape == (5,) and f["fiber/nodes"].shape[0] == 5
             assert f["bed/positions"].shape[0] == 1 and f["bed/snapshot_time"].shape == (1,)
         sample(rec, 50)
@@ -185,7 +185,7 @@ def test_resume_without_checkpoint(tmp_path):
     p = tmp_path / "nocp.h5"
     with make(p) as rec:
         sample(rec, 0)
-    with pytest.raises(RecorderError, match="no valid checkpoint"):
+    with pytest.raises(RunFileError, match="no valid checkpoint"):
         Recorder.resume(p)
 
 
@@ -196,7 +196,7 @@ def test_write_summary(tmp_path):
         rec.mark_finished()
     write_summary(p, {"drag_mean": 1.5, "Cd": np.float32(2.0), "n_blocks": 4})
     write_summary(p, {"Cl": 0.25})
-    with open_for_reading(p) as f:
+    with open_run(p) as f:
         a = dict(f["summary"].attrs)
     assert a == {"drag_mean": 1.5, "Cd": 2.0, "n_blocks": 4.0, "Cl": 0.25}
 
@@ -218,9 +218,9 @@ WRITER = textwrap.dedent("""
 
 def rows_seen(p) -> int:
     try:
-        with open_for_reading(p) as f:
+        with open_run(p) as f:
             return f["series/time"].shape[0]
-    except (OSError, KeyError):
+    except (OSError, KeyError, DamagedFile):
         return 0
 
 
@@ -243,7 +243,7 @@ def test_sigkill_safety(tmp_path):
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    with open_for_reading(p) as f:
+    with open_run(p) as f:
         lengths = [f[f"series/{k}"].shape[0] for k in ("time", "displacement", "drag", "lift")]
         lengths += [f["fiber/nodes"].shape[0], f["fiber/segment_force"].shape[0]]
         # a kill inside a flush can leave one dataset a row ahead of the others
@@ -254,20 +254,19 @@ def test_sigkill_safety(tmp_path):
     k = int(scalars["step"])
     assert scalars == cp_scalars(k) and k % 3 == 2
     assert arrays["partners"].tobytes() == cp_arrays(k)["partners"].tobytes()
-    # a dead writer's file can be summarised and resumed
-    write_summary(p, {"drag_mean": 3.0})
+    # a dead writer's file says so, and resumes
+    assert read_status(p)[0] == STATUS_KILLED
     rec, _, scalars = Recorder.resume(p)
     assert rec.n_samples == k + 1 and rec.n_snapshots == (k + 1) // 3
     sample(rec, 1000)
     rec.close()
     with h5py.File(p, "r") as f:
         assert f["series/time"].shape == (k + 2,)
-        assert f["summary"].attrs["drag_mean"] == 3.0
 
 
 def test_a_live_writers_file_is_not_opened_for_writing(tmp_path):
-    """Summarising or resuming a file whose writer is alive on this machine is refused (clearing
-    the writer's SWMR flags would let two processes write one file); the writer goes on."""
+    """Summarising or resuming a file whose writer is alive is refused (its write lock: two
+    processes writing one file corrupt it); the writer goes on, readers follow it."""
     p = str(tmp_path / "live.h5")
     proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=os.path.dirname(__file__), path=p, n=N_GRAINS)])
     try:
@@ -280,46 +279,5 @@ def test_a_live_writers_file_is_not_opened_for_writing(tmp_path):
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    write_summary(p, {"drag_mean": 2.0})  # once it is dead, as before
-    with open_for_reading(p) as f:
-        assert f["summary"].attrs["drag_mean"] == 2.0
-
-
-def stretch_stored_eof(path, extra):
-    """Make the superblock (v2/v3) record an end of file `extra` bytes past the file's end, as a
-    writer killed between growing its file and writing the new bytes leaves it (a killed writer
-    may also leave the file longer than the recorded end, which HDF5 accepts)."""
-    from warpfiber.recorder import _edit_superblock
-
-    def stretch(sb, size):
-        at = 12 + 2 * size  # base address, extension address, then the end-of-file address
-        sb[at:at + size] = (os.path.getsize(path) + extra).to_bytes(size, "little")
-        return True
-
-    assert _edit_superblock(path, stretch)
-
-
-def test_a_file_cut_short_by_a_killed_writer_is_repaired(tmp_path, capsys):
-    """A writer SIGKILLed while its file grew can leave the file shorter than the end its
-    superblock records, which HDF5 refuses to open for writing ("truncated file"; a flaky
-    failure of the test above until this was handled). Summarising it extends the file with
-    zeros to that end (and clears the dead writer's flags); the rows written before read back
-    unchanged, and the run resumes."""
-    p = str(tmp_path / "cut.h5")
-    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=os.path.dirname(__file__), path=p, n=N_GRAINS)])
-    try:
-        wait_for_rows(proc, p, 5)
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    with open_for_reading(p) as f:
-        drag = f["series/drag"][...]
-    size = os.path.getsize(p)
-    stretch_stored_eof(p, 17)
-    with pytest.raises(OSError, match="truncated file"):
-        h5py.File(p, "r+", libver="latest")
-    write_summary(p, {"drag_mean": 2.0})
-    assert os.path.getsize(p) == size + 17 and "extended by 17 bytes" in capsys.readouterr().err
-    with open_for_reading(p) as f:
-        assert f["summary"].attrs["drag_mean"] == 2.0 and np.array_equal(f["series/drag"][...], drag)
+    assert read_status(p)[0] == STATUS_KILLED  # once it is dead, it resumes
     Recorder.resume(p)[0].close()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from warpfiber.config import ConfigError, load_config
-from warpfiber.recorder import (STATUS_FINISHED, STATUS_RUNNING, Recorder, read_status,
+from warpfiber.runfile import (STATUS_FINISHED, STATUS_KILLED, Recorder, read_status,
                                 write_summary)
 from warpfiber import sweep as sweep_mod
 from warpfiber.sweep import SweepError, exit_code, load_sweep, run_sweep
@@ -237,7 +237,7 @@ def test_a_run_still_going_elsewhere_is_not_restarted(in_tmp):
     (_, cfg, out), = s.runs
     s.out_dir.mkdir(parents=True)
     write_unfinished(out, cfg)
-    holder = subprocess.Popen([sys.executable, "-c", "import time; from warpfiber.recorder import Recorder; "
+    holder = subprocess.Popen([sys.executable, "-c", "import time; from warpfiber.runfile import Recorder; "
                                f"held = Recorder.resume({str(out)!r}); print('open', flush=True); time.sleep(120)"],
                               stdout=subprocess.PIPE, text=True)
     try:
@@ -272,7 +272,7 @@ def test_dry_run_runs_nothing(in_tmp, capsys):
     write_unfinished(s.runs[1][2], s.runs[1][1])
     res = run_sweep(s, dry_run=True, runner=fake_run)
     assert [r["status"] for r in res] == ["skip", "resume"]
-    assert read_status(s.runs[1][2])[0] == STATUS_RUNNING and not calls(s.runs[1][2])
+    assert read_status(s.runs[1][2])[0] == STATUS_KILLED and not calls(s.runs[1][2])
     assert not (s.out_dir / "sweep.csv").exists()
 
 

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import math
 import time
-import tomllib
-from pathlib import Path
 
-import h5py
 import numpy as np
 
+from ..runfile import open_run
 from .frames import Frame
 
 REFRESH_S = 1.0  # how often the file is re-read for new samples
@@ -25,24 +23,22 @@ class ReplaySource:
         self._file = None
         self._open()
         attrs = self._file.attrs
-        config = attrs.get("config", "")
-        cfg = tomllib.loads(config.decode() if isinstance(config, bytes) else str(config))
-        bed, fiber = cfg.get("bed", {}), cfg.get("fiber", {})
+        cfg = self._file.config()  # keys the file lacks: the config key table's defaults
         n_nodes = int(attrs["n_nodes"])
         self.dt = float(attrs.get("dt", 0.0))
         self.driven_node = int(attrs.get("driven_node", n_nodes // 2))
-        self.has_top_wall = float(bed.get("top_pressure", 0.0)) > 0
+        self.has_top_wall = cfg.bed.top_pressure > 0
         self.info = {
-            "name": cfg.get("run", {}).get("name", Path(self.path).stem),
-            "L_f": float(attrs.get("fiber_length", fiber.get("length", 20.5))),
-            "eta": float(fiber.get("eta", 0.1)),
+            "name": cfg.run.name,
+            "L_f": float(attrs.get("fiber_length", cfg.fiber.length)),
+            "eta": cfg.fiber.eta,
             "chi": float(attrs["chi"]) if "chi" in attrs else None,
-            "h": float(fiber.get("depth", 22.0)),
-            "L_x": float(attrs.get("bed_length", bed.get("length", 200.0))),
-            "L_y": float(attrs.get("bed_height", bed.get("height", 50.0))),
-            "d_f": float(attrs.get("fiber_diameter", fiber.get("diameter", 0.5))),
-            "steady_from": float(attrs.get("steady_from", 40.0)),
-            "steady_to": float(attrs.get("steady_to", 60.0)),
+            "h": cfg.fiber.depth,
+            "L_x": float(attrs.get("bed_length", cfg.bed.length)),
+            "L_y": float(attrs.get("bed_height", cfg.bed.height)),
+            "d_f": float(attrs.get("fiber_diameter", cfg.fiber.diameter)),
+            "steady_from": float(attrs.get("steady_from", cfg.drag.steady_from)),
+            "steady_to": float(attrs.get("steady_to", cfg.drag.distance)),
             "n_grains": int(attrs["n_grains"]),
             "n_nodes": n_nodes,
         }
@@ -62,23 +58,12 @@ class ReplaySource:
     def _open(self) -> None:
         if self._file is not None:
             self._file.close()
-        try:
-            self._file = h5py.File(self.path, "r", libver="latest", swmr=True)
-            self._swmr = True
-        except OSError:  # held open for writing without SWMR: read it without file locking
-            try:
-                self._file = h5py.File(self.path, "r", locking=False)
-            except OSError as e:
-                raise OSError(f"{self.path}: cannot be read while it is written without SWMR mode ({e})") from e
-            self._swmr = False
+        self._file = open_run(self.path)
+        self._swmr = self._file.swmr  # a file without SWMR is reopened to see new rows
 
     def _refresh(self) -> None:
         """Re-read the sample and snapshot tables (new rows appear while a run is being written)."""
-        if self._swmr:
-            for name in ("series/time", "series/displacement", "series/drag", "series/lift",
-                         "fiber/nodes", "fiber/segment_force", "bed/positions", "bed/snapshot_time"):
-                self._file[name].refresh()
-        else:
+        if not self._swmr:
             self._open()
         f = self._file
         columns = [f[f"series/{k}"] for k in ("time", "displacement", "drag", "lift")]

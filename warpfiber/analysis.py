@@ -1,37 +1,25 @@
 """Steady-state analysis of warpfiber runs (SPEC §3) and the paper's scaling laws.
 
 Units are those of the simulation: lengths in grain diameters d, forces in m g,
-densities in m / d^3, g = 1. Pure numpy/h5py; no Warp.
+densities in m / d^3, g = 1. Pure numpy/h5py; no Warp. Run files are read through
+`warpfiber.runfile.open_run`; config keys a file lacks take the config key table's defaults.
 """
 from __future__ import annotations
 
+import json
 import math
 import sys
 import warnings
 from pathlib import Path
 
-import h5py
 import numpy as np
 
-try:
-    import tomllib
-except ImportError:  # Python 3.10
-    import tomli as tomllib
+from .config import load_config_text
+from .runfile import STATUS_FINISHED, DamagedFile, FileBusy, RunFileError, open_run, status_name
 
 SUMMARY_KEYS = ("drag_mean", "drag_std", "drag_sem", "lift_mean", "lift_std", "lift_sem",
                 "Sx", "Sy", "lambda", "Rg", "chi", "Cd", "Cl")
-
-# Paper's reference values, used where a config section omits a key (SPEC §4).
-CONFIG_DEFAULTS = {
-    "fiber": {"kind": "fiber", "length": 20.5, "diameter": 0.5, "eta": 0.1, "depth": 22.0,
-              "angle": 90.0, "rigid": False, "friction": 0.6},
-    "bed": {"length": 200.0, "height": 50.0, "polydispersity": 0.1,
-            "density": 6.0 / math.pi, "top_pressure": 0.0},
-    "drag": {"velocity": 0.5, "distance": 60.0, "steady_from": 40.0},
-    "contact": {"young": 5e7, "friction": 0.6, "tangential_ratio": 2.0 / 7.0,
-                "damping_ratio": 0.3},
-    "gravity": {"g": 1.0},
-}
+BLOCK = 1.0  # d of displacement per block of the standard errors (SPEC §3)
 
 
 # ----------------------------------------------------------------------------- shape measures
@@ -57,7 +45,7 @@ def gyration_radius(nodes):
     return np.sqrt((r ** 2).sum(axis=-1).mean(axis=-1))
 
 
-def block_mean(values, displacement, block=1.0):
+def block_mean(values, displacement, block=BLOCK):
     """(mean, std, sem) of a series sampled along displacement [d].
 
     std is that of the raw samples (ddof=0); sem = std(block means, ddof=1)/sqrt(n_blocks)
@@ -79,7 +67,7 @@ def block_mean(values, displacement, block=1.0):
 
 
 def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
-              steady_from, steady_to, block=1.0):
+              steady_from, steady_to, block=BLOCK):
     """Steady-window summary (SPEC §3/§4 /summary keys, plus n_samples and the window).
 
     displacement, drag, lift: (samples,); nodes: (samples, n_nodes, 2). Lengths in d,
@@ -112,17 +100,29 @@ def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
     return out
 
 
+def window_warnings(summary, recorded_to):
+    """What makes a summary's steady window fall short (list of one-line texts): the window
+    lies partly beyond the recorded displacement `recorded_to` [d], or it holds fewer than two
+    blocks of BLOCK d (no standard error)."""
+    out = []
+    s0, s1 = summary["steady_from"], summary["steady_to"]
+    if s1 > recorded_to + 1e-6:
+        out.append(f"the steady window {s0:g}-{s1:g} d lies partly beyond the recorded data (up to "
+                   f"{recorded_to:.4g} d): the means cover {max(recorded_to - s0, 0):.4g} d only")
+    if not math.isfinite(summary["drag_sem"]):
+        out.append(f"the steady window {s0:g}-{min(s1, recorded_to):.4g} d holds fewer than 2 blocks of "
+                   f"{BLOCK:g} d: no standard errors (drag_sem, lift_sem are missing)")
+    return out
+
+
+def to_json(summary) -> str:
+    """A summary as strict JSON: a missing (nan) value is null."""
+    return json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v
+                       for k, v in summary.items()}, allow_nan=False)
+
+
 # ----------------------------------------------------------------------------- run files
-def _open(path):
-    """Open a run file read-only, also while another process is writing it."""
-    try:
-        return h5py.File(path, "r", libver="latest", swmr=True)
-    except (OSError, ValueError):
-        pass
-    try:
-        return h5py.File(path, "r")
-    except OSError:
-        return h5py.File(path, "r", locking=False)
+_open = open_run  # plots.py's name for it
 
 
 def _attr(f, key, default=None):
@@ -135,12 +135,10 @@ def _attr(f, key, default=None):
 
 
 def read_config(f):
-    """Resolved config (dict) of an open run file, with the paper's defaults filled in."""
-    text = _attr(f, "config", "") or ""
-    cfg = tomllib.loads(text) if text else {}
-    for sec, vals in CONFIG_DEFAULTS.items():
-        cfg[sec] = {**vals, **cfg.get(sec, {})}
-    return cfg
+    """Resolved config ({section: {key: value}}) of an open run file; keys the stored config
+    lacks take the config key table's defaults."""
+    name = getattr(f, "path", None) or getattr(f, "filename", "run file")
+    return load_config_text(_attr(f, "config", "") or "", source=f"{name}:/config").to_dict()
 
 
 def run_parameters(f):
@@ -152,7 +150,7 @@ def run_parameters(f):
     cfg = read_config(f)
     fib, bed = cfg["fiber"], cfg["bed"]
     disk = fib["kind"] == "disk"
-    D = fib.get("disk_diameter", fib["diameter"])
+    D = fib["disk_diameter"]
     g = _attr(f, "gravity", cfg["gravity"]["g"])
     rho = _attr(f, "rho", _attr(f, "phi", 0.81) * bed["density"])
     h = _attr(f, "depth_effective", fib["depth"] + bed["top_pressure"] / (rho * g))
@@ -165,25 +163,33 @@ def run_parameters(f):
 
 
 def analyze_file(path, write=True, steady_from=None, steady_to=None):
-    """Summarize one run file (SPEC §4 layout); if write, store it as /summary attrs.
+    """Summarize one run file (SPEC §4 layout); if write, store it as /summary attrs (only for
+    a finished run, through warpfiber.runfile.write_summary). A window that falls short of the
+    data (`window_warnings`) gives a UserWarning each."""
+    from . import runfile
 
-    Writing goes through warpfiber.recorder.write_summary(path, summary).
-    """
-    with _open(path) as f:
+    with open_run(path) as f:
         d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
-        ser = f["series"]
-        x, fd, fl = (ser[k][()] for k in ("displacement", "drag", "lift"))
-        nodes = f["fiber/nodes"][()]
+        n = f.n_samples
+        x, fd, fl, nodes = (f.read(k, slice(0, n)) for k in
+                            ("series/displacement", "series/drag", "series/lift", "fiber/nodes"))
         s0 = s0 if steady_from is None else float(steady_from)
         s1 = s1 if steady_to is None else float(steady_to)
         summary = summarize(x, fd, fl, nodes, d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h,
                             steady_from=s0, steady_to=s1)
         summary["floor_slip"] = floor_slip(f, s0, s1)
-    if write:
-        from warpfiber.recorder import FileBusy, write_summary
+        status, stored = f.status, f.summary
+    for text in window_warnings(summary, float(x.max())):
+        warnings.warn(f"{path}: {text}", stacklevel=2)
+    if stored.keys() == summary.keys() and all(np.isclose(stored[k], v, rtol=0, atol=0, equal_nan=True)
+                                               for k, v in summary.items()):
+        pass  # stored already
+    elif write and status not in (STATUS_FINISHED, None):
+        print(f"warpfiber: summary not stored: {path} is {status_name(status)}, not finished", file=sys.stderr)
+    elif write:
         try:
-            write_summary(path, summary)
-        except FileBusy as e:  # a run still writing the file: the summary is returned, not stored
+            runfile.write_summary(path, summary)
+        except FileBusy as e:  # another process writes the file: the summary is returned, not stored
             print(f"warpfiber: summary not stored: {e}", file=sys.stderr)
     return summary
 
@@ -278,7 +284,7 @@ def collect_runs(directory):
     records = []
     for path in sorted(Path(directory).rglob("*.h5")):
         try:
-            with _open(path) as f:
+            with open_run(path) as f:
                 cfg = read_config(f)
                 d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
                 rec = {"path": str(path)}
@@ -292,7 +298,7 @@ def collect_runs(directory):
                     if "summary" in f and len(f["summary"].attrs) else None
             if summ is None or "drag_mean" not in summ:
                 summ = analyze_file(path, write=False)
-        except (ValueError, OSError, KeyError) as e:
+        except (ValueError, OSError, KeyError, DamagedFile, RunFileError) as e:
             warnings.warn(f"skipping {path}: {e}")
             continue
         rec.update(summ)

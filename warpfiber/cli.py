@@ -6,6 +6,8 @@ import argparse
 import json
 import signal
 import sys
+import warnings
+from pathlib import Path
 
 from .progress import clear_stop, request_stop
 
@@ -34,7 +36,7 @@ def _run(args) -> int:
             apps.append(serve_live(buffer, host=args.host, port=args.port))
     try:
         summary = run(cfg, out=args.out, device=args.device, resume=args.resume, viewer=viewer,
-                      on_start=start if args.view else None)
+                      on_start=start if args.view else None, force=args.force)
         print(format_result(summary))
         if apps and args.keep_open:
             print(f"run finished; viewer still at {apps[0].url} (Ctrl-C to quit)")
@@ -72,12 +74,12 @@ def _view(args) -> int:
 
 
 def _analyze(args) -> int:
-    from .analysis import analyze_file
+    from .analysis import analyze_file, to_json
 
     summary = analyze_file(args.file, write=not args.no_write, steady_from=args.steady_from,
                            steady_to=args.steady_to)
     if args.json:
-        print(json.dumps(summary))
+        print(to_json(summary))
     else:
         print(format_result(summary))
     if args.plot:
@@ -96,6 +98,8 @@ def _sweep(args) -> int:
 def _report(args) -> int:
     from .plots import report
 
+    if not Path(args.directory).is_dir():
+        raise FileNotFoundError(f"{args.directory}: no such directory (give the directory of a sweep's run files)")
     for path in report(args.directory, args.out or args.directory):
         print(path)
     return 0
@@ -126,6 +130,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="HDF5 output file (default: run.out or <run.name>.h5)")
     r.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N" (overrides run.device)')
     r.add_argument("--resume", metavar="FILE", help="continue a killed run from its last checkpoint")
+    r.add_argument("--force", action="store_true", help="overwrite an output file that holds a finished run")
     r.add_argument("--view", action="store_true", help="serve the live browser viewer while running")
     r.add_argument("--host", default="127.0.0.1", help="viewer host (default 127.0.0.1)")
     r.add_argument("--port", type=int, default=8080, help="viewer port (default 8080, next free if busy)")
@@ -193,14 +198,17 @@ def _terminate(signum, frame):
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from .config import ConfigError
-    from .recorder import RecorderError
+    from .runfile import DamagedFile, RunFileError
     from .simulation import SimulationError
 
     clear_stop()
     previous = {sig: signal.signal(sig, _terminate) for sig in (signal.SIGTERM, signal.SIGINT)}
+    shown = warnings.showwarning
+    warnings.showwarning = lambda message, *_, **__: print(f"warpfiber {args.command}: warning: {message}",
+                                                          file=sys.stderr)
     try:
         return args.func(args)
-    except (ConfigError, SimulationError, RecorderError, ValueError, FileNotFoundError) as e:
+    except (ConfigError, SimulationError, RunFileError, DamagedFile, ValueError, OSError) as e:
         print(f"warpfiber {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -209,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        warnings.showwarning = shown
         clear_stop()
 
 

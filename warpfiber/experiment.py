@@ -16,11 +16,11 @@ import numpy as np
 
 from . import __version__
 from .analysis import analyze_file, chi as elastogranular_number
-from .config import Config, load_config_text
+from .config import Config
 from .model import STATE_VERSION
 from .prepare import Prepared, drag_kinematics, prepare_run
 from .progress import Progress, eta_text, stop_point
-from .recorder import Recorder, open_for_reading, read_checkpoint
+from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import choose_dt, driven_node, fiber_constants, make_scene, physics_from_config
 from .simulation import Simulation, SimulationError, resolve_device
 
@@ -164,7 +164,7 @@ def run_attrs(cfg: Config, prepared: Prepared | None, sim: Simulation, dt: float
     }
 
 
-def _start(cfg: Config, device: str, out: Path, progress: Progress | None):
+def _start(cfg: Config, device: str, out: Path, progress: Progress | None, lock):
     dt, critical = choose_dt(cfg)
     if progress:
         progress.note(f"time step dt = {dt:.3g} (critical step {critical:.3g}, ratio {dt / critical:.3f})")
@@ -178,7 +178,7 @@ def _start(cfg: Config, device: str, out: Path, progress: Progress | None):
     rec = Recorder.create(
         out, attrs=run_attrs(cfg, prepared, sim, dt, critical, prepared.bed.phi),
         radii=sim.m.grain_radius.numpy()[0], n_nodes=sim.m.n_nodes, n_segments=sim.m.n_seg,
-        checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS)
+        checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS, lock=lock)
     return sim, rec, dt, critical, 0
 
 
@@ -186,16 +186,16 @@ def checkpoint_simulation(path: Path, device: str | None = None, resume: bool = 
     """(cfg, sim, recorder, dt, critical, scalars): a Simulation in the state of the latest
     checkpoint of a run file, on `device` (None: the run's). With resume the file is reopened for
     writing (`Recorder.resume`), else only read (recorder None). options: Simulation's."""
-    with open_for_reading(path) as f:
-        cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
-        radii = f["bed/radii"][()]
+    with open_run(path) as f:
+        cfg = f.config()
+        radii = f.read("bed/radii")
         dt, critical = float(f.attrs["dt"]), float(f.attrs["critical_dt"])
         device = resolve_device(device or str(f.attrs["device"]))
+        if not resume:
+            arrays, scalars, _ = f.checkpoint()
     rec = None
     if resume:
         rec, arrays, scalars = Recorder.resume(path, device)
-    else:
-        arrays, scalars = read_checkpoint(path)
     if int(scalars["state_version"]) != STATE_VERSION:
         raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads layout "
                               f"{STATE_VERSION}: resume it with the warpfiber version that wrote it")
@@ -213,20 +213,32 @@ def _resume(path: Path, device: str | None, progress: Progress | None):
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,
-        progress: bool = True, viewer=None, on_start=None) -> dict:
+        progress: bool = True, viewer=None, on_start=None, force: bool = False) -> dict:
     """Prepare (or resume) and drag; write the HDF5 file; return the steady-state summary.
 
+    The output file is claimed before anything starts (runfile.claim_output): refused while
+    another process writes it, and if it holds a finished run unless force. Resuming a finished
+    run does nothing and returns its stored summary.
     viewer: a warpfiber.viewer.frames.FrameBuffer that receives frames and the force series;
     on_start(viewer) is called once its run info is set, before the drag (e.g. to serve it)."""
     prog = Progress(enabled=progress)
     if resume:
         path = Path(resume)
+        with open_run(path) as f:
+            if f.status == STATUS_FINISHED:
+                prog.note(f"{path} is finished: nothing to resume (its summary below)")
+                return f.summary or analyze_file(path, write=False)
         cfg, sim, rec, dt, critical, start = _resume(path, device, prog)
     else:
         path = Path(out) if out else cfg.out_path
         path.parent.mkdir(parents=True, exist_ok=True)
         dev = resolve_device(device or cfg.run.device)
-        sim, rec, dt, critical, start = _start(cfg, dev, path, prog)
+        lock = claim_output(path, force)
+        try:
+            sim, rec, dt, critical, start = _start(cfg, dev, path, prog, lock)
+        except BaseException:
+            lock.release(remove_empty=True)
+            raise
     if viewer is not None:
         viewer.info.update(run_info(cfg, path))
         if on_start is not None:
@@ -236,7 +248,7 @@ def run(cfg: Config | None = None, *, out: str | None = None, device: str | None
         try:
             drag.run()
         except KeyboardInterrupt:
-            rec.mark_failed("interrupted; continue with `warpfiber run --resume FILE`")
+            rec.mark_interrupted("interrupted; continue with `warpfiber run --resume FILE`")
             raise
         except Exception as e:
             rec.mark_failed(str(e))
@@ -252,7 +264,7 @@ def run(cfg: Config | None = None, *, out: str | None = None, device: str | None
 
 def run_info(cfg: Config, path: Path) -> dict:
     """Static run description for the viewer panels."""
-    with open_for_reading(path) as f:
+    with open_run(path) as f:
         a = dict(f.attrs)
     return dict(name=cfg.run.name, L_f=a["fiber_length"], eta=cfg.fiber.eta, chi=a["chi"], h=a["depth_effective"],
                 L_x=cfg.bed.length, L_y=cfg.bed.height, d_f=a["fiber_diameter"], steady_from=cfg.drag.steady_from,

@@ -1,42 +1,330 @@
-"""Incremental, crash-safe HDF5 recorder for one run (layout: SPEC §4).
+"""The run file (one HDF5 file per run): its schema, its one writer (`Recorder`) and its one
+reader (`open_run` -> `RunFile`). The layout is SPEC §4 and docs/output.md:
 
-The writer uses HDF5 SWMR: every object is created up front, then ``swmr_mode`` is switched
-on, so readers (``open_for_reading``) can follow a file that is still being written and the
-file stays readable if the writer is killed. A checkpoint for exact resume lives in two
-alternating fixed-shape slots ``/checkpoint/{a,b}``; a kill while writing one slot leaves
-the other intact.
+    root attrs   config (resolved TOML), version, device, dt, phi, rho, chi, n_grains, n_nodes,
+                 writer (host:pid), resume_log, and what analysis and the viewer read
+                 (run_attrs in experiment.py)
+    /series/{time, displacement, drag, lift}      (samples,)       one row per output interval
+    /fiber/nodes (samples, n_nodes, 2), /fiber/segment_force (samples, n_segments, 2)
+    /bed/radii (n_grains,), /bed/positions (snapshots, n_grains, 2), /bed/snapshot_time
+    /summary     attrs (analysis.SUMMARY_KEYS)
+    /checkpoint/{a,b}/...  two alternating slots for exact resume; _meta = valid, seq,
+                 n_samples, n_snapshots
+    /status      STATUS_RUNNING, STATUS_FINISHED, STATUS_FAILED, STATUS_INTERRUPTED;
+                 /status_message says why
+
+The writer uses HDF5 SWMR: every object is created up front, then SWMR mode is switched on, so
+readers follow a file that is still being written and the file stays readable if the writer is
+killed; a kill while one checkpoint slot is written leaves the other intact.
+
+Who writes: a process that writes a run file (a run, a resume, analyze storing /summary) holds the
+file's write lock (`WriteLock`: an fcntl lock on the file itself, released by the kernel when the
+process ends, however it ends). A second writer is refused (`FileBusy`); a reader asks the lock
+whether a writer is alive, so a file whose /status still says running with nobody holding the lock
+is reported as STATUS_KILLED (never stored). Readers never change a file. Damaged files are
+`h5check`'s business.
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import os
-import re
 import socket
-import sys
+import struct
 from datetime import datetime, timezone
 
 import h5py
 import numpy as np
 
-__all__ = ["RecorderError", "Recorder", "read_checkpoint", "read_status",
-           "open_for_reading", "write_summary",
-           "STATUS_RUNNING", "STATUS_FINISHED", "STATUS_FAILED"]
+from . import h5check
+from .h5check import DamagedFile
 
-STATUS_RUNNING, STATUS_FINISHED, STATUS_FAILED = 0, 1, 2
+__all__ = ["RunFileError", "FileBusy", "DamagedFile", "WriteLock", "RunFile", "open_run", "claim_output",
+           "Recorder", "read_checkpoint", "read_status", "write_summary", "status_name",
+           "STATUS_RUNNING", "STATUS_FINISHED", "STATUS_FAILED", "STATUS_INTERRUPTED", "STATUS_KILLED"]
+
+# ----------------------------------------------------------------------------- schema
+STATUS_RUNNING, STATUS_FINISHED, STATUS_FAILED, STATUS_INTERRUPTED = 0, 1, 2, 3
+STATUS_KILLED = 4  # reported, never stored: /status says running and no process holds the write lock
+_STATUS_NAMES = {STATUS_RUNNING: "running", STATUS_FINISHED: "finished", STATUS_FAILED: "failed",
+                 STATUS_INTERRUPTED: "interrupted", STATUS_KILLED: "killed (its writer died)"}
+SERIES = ("time", "displacement", "drag", "lift")
+SAMPLE_DATASETS = tuple(f"series/{n}" for n in SERIES) + ("fiber/nodes", "fiber/segment_force")
+SNAPSHOT_DATASETS = ("bed/positions", "bed/snapshot_time")
+REQUIRED_ATTRS = ("config", "device", "dt", "phi", "rho", "chi")
 _MSG_LEN = 512
-_SERIES = ("time", "displacement", "drag", "lift")
 _SLOTS = ("a", "b")
-_REQUIRED_ATTRS = ("config", "device", "dt", "phi", "rho", "chi")
 
 
-class RecorderError(RuntimeError):
-    """Raised for a malformed file, a missing checkpoint, or misuse of the recorder."""
+def status_name(status: int | None) -> str:
+    """"running", "finished", ... for a status code (None: a file without /status)."""
+    return _STATUS_NAMES.get(status, "unknown (no /status)" if status is None else f"status {status}")
 
 
-class FileBusy(RecorderError):
-    """Raised when a file is to be opened for writing while its writer is still alive."""
+class RunFileError(RuntimeError):
+    """A run file that cannot be used as asked (no checkpoint, finished, misuse of the writer)."""
 
 
-# --------------------------------------------------------------------------- helpers
+class FileBusy(RunFileError):
+    """Another process holds the file's write lock (it is writing the file)."""
+
+
+# ----------------------------------------------------------------------------- lock
+# struct flock: l_type, l_whence, l_start, l_len (0: to the end of file), l_pid, padding
+_FLOCK = "hhqqi4x"
+# Linux open-file-description locks: owned by the open file (not the process), so a reader of the
+# same file in the writer's process cannot release them, and they do not mix with the flock()
+# locks HDF5 takes. Elsewhere POSIX record locks (released when the process closes any copy).
+_SETLK = getattr(fcntl, "F_OFD_SETLK", fcntl.F_SETLK)
+_GETLK = getattr(fcntl, "F_OFD_GETLK", fcntl.F_GETLK)
+
+
+def _flock(kind: int) -> bytes:
+    return struct.pack(_FLOCK, kind, os.SEEK_SET, 0, 0, 0)
+
+
+def writer_alive(path) -> bool:
+    """Whether a process holds the write lock of `path` (is writing it)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        return struct.unpack(_FLOCK, fcntl.fcntl(fd, _GETLK, _flock(fcntl.F_WRLCK)))[0] != fcntl.F_UNLCK
+    finally:
+        os.close(fd)
+
+
+def _busy(path) -> FileBusy:
+    who = "another process"
+    try:
+        layout = h5check.inspect(path)
+        with h5check.open_read(path, layout, h5check.LIVE_ATTEMPTS) as f:
+            host, _, pid = str(f.attrs.get("writer", "")).rpartition(":")
+        if pid.isdigit():
+            who = f"process {pid}" + ("" if host == socket.gethostname() else f" on {host}")
+    except Exception:  # still empty (the run prepares), or unreadable: the lock is what counts
+        pass
+    return FileBusy(f"{path} is being written by {who} (a run still going?): wait for it, stop it, or choose another "
+                    "output; `warpfiber view` and `warpfiber analyze --no-write` read it meanwhile")
+
+
+class WriteLock:
+    """The exclusive write lock of one run file, held from before the file is written until the
+    writer closes it. create: make an empty file if there is none (a new run's output, claimed
+    before the run prepares its bed)."""
+
+    def __init__(self, path, create: bool = False):
+        self.path = str(path)
+        self.created = create and not os.path.exists(self.path)
+        self._fd = os.open(self.path, os.O_RDWR | (os.O_CREAT if create else 0), 0o666)
+        try:
+            fcntl.fcntl(self._fd, _SETLK, _flock(fcntl.F_WRLCK))
+        except OSError as e:
+            os.close(self._fd)
+            self._fd = None
+            if e.errno in (errno.EAGAIN, errno.EACCES):
+                raise _busy(self.path) from None
+            raise
+
+    def release(self, remove_empty: bool = False) -> None:
+        """Give the lock up (idempotent); remove_empty: also delete the file this lock created if
+        nothing was written into it."""
+        if self._fd is None:
+            return
+        if remove_empty and self.created and os.fstat(self._fd).st_size == 0:
+            os.unlink(self.path)
+        os.close(self._fd)
+        self._fd = None
+
+
+def claim_output(path, force: bool = False) -> WriteLock:
+    """The write lock of a new run's output file, taken before the run starts: FileBusy while
+    another process writes the file; RunFileError for a finished run's file or a file that is
+    no run file, unless force (then it is overwritten)."""
+    lock = WriteLock(path, create=True)
+    if lock.created or force or os.path.getsize(path) == 0:
+        return lock
+    try:
+        h5check.inspect(path)
+    except DamagedFile as e:
+        lock.release()
+        raise RunFileError(f"{e}; it exists: give --force to overwrite it, or choose another output") from None
+    try:
+        with RunFile(path, attempts=1) as rf:
+            finished = rf.status == STATUS_FINISHED
+    except DamagedFile:
+        finished = False  # a damaged run file: nothing in it to keep
+    if finished:
+        lock.release()
+        raise RunFileError(f"{path} holds a finished run: give --force to overwrite it, or choose another output")
+    return lock
+
+
+# ----------------------------------------------------------------------------- reader
+def _text(v) -> str:
+    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+
+
+class RunFile:
+    """A run file open for reading (`open_run`): checked before HDF5 reads it (h5check), opened
+    read-only with bounded metadata retries, never changed. Also while a writer appends to it:
+    ``rf[name]`` returns the object refreshed to the rows written so far (lengths of different
+    datasets may differ by a row while the writer appends; `n_samples` is the minimum).
+
+    attempts: metadata read attempts (None: `h5check.LIVE_ATTEMPTS` while a writer holds the
+    file's lock, else 1)."""
+
+    def __init__(self, path, attempts: int | None = None):
+        self.path = str(path)
+        self.layout = h5check.inspect(self.path)
+        self.writer_alive = writer_alive(self.path)
+        if attempts is None:
+            attempts = h5check.LIVE_ATTEMPTS if self.writer_alive else 1
+        self.h5 = h5check.open_read(self.path, self.layout, attempts)
+        self.swmr = self.layout.version >= 2
+        try:
+            # visiting every object reads every object header (damage shows here, not later);
+            # a writer's file may reach past its end until the writer's next write
+            self.lost = h5check.beyond_end(self.h5, self.layout.size)
+            if self.lost and not self.writer_alive:
+                raise self.cut_short(self.lost, "copy it again, or continue its run with `warpfiber run --resume`")
+            missing = [n for n in ("series/drag", "series/displacement", "fiber/nodes") if n not in self.h5]
+            if missing:
+                raise DamagedFile(f"{self.path} is not a warpfiber run file (no /{missing[0]}): give a file written "
+                                  "by `warpfiber run`")
+        except DamagedFile:
+            self.h5.close()
+            raise
+        except (OSError, RuntimeError, KeyError, ValueError) as e:
+            self.h5.close()
+            raise h5check.damaged(self.path, e, None if self.writer_alive else self.layout) from None
+
+    def cut_short(self, lost: dict, advice: str) -> DamagedFile:
+        """The DamagedFile for datasets `lost` ({name: first row}) that reach past the file's end."""
+        names = sorted(lost)
+        more = f" and {len(names) - 1} more" if len(names) > 1 else ""
+        return h5check.cut_short(self.path, self.layout, f"/{names[0]}{more} reach past its end", advice)
+
+    # ---- objects
+    def __getitem__(self, name):
+        try:
+            obj = self.h5[name]
+            if self.swmr and isinstance(obj, h5py.Dataset):
+                obj.refresh()
+        except KeyError:
+            raise
+        except (OSError, RuntimeError, ValueError) as e:
+            raise h5check.damaged(self.path, e) from None
+        return obj
+
+    def __contains__(self, name) -> bool:
+        return name in self.h5
+
+    @property
+    def attrs(self):
+        return self.h5.attrs
+
+    def read(self, name, rows=slice(None)) -> np.ndarray:
+        """The rows `rows` of dataset `name` as numpy (h5py's errors as DamagedFile)."""
+        ds = self[name]
+        try:
+            return ds[rows] if ds.shape else ds[()]
+        except (OSError, RuntimeError, ValueError) as e:
+            raise h5check.damaged(self.path, e) from None
+
+    @property
+    def n_samples(self) -> int:
+        """Rows present in every sample dataset (/series, /fiber)."""
+        return min(self[n].shape[0] for n in SAMPLE_DATASETS if n in self.h5)
+
+    # ---- run
+    def config(self):
+        """The run's Config (the stored TOML, keys it lacks from the config key table)."""
+        from .config import load_config_text
+
+        return load_config_text(_text(self.attrs.get("config", "")), source=f"{self.path}:/config")
+
+    @property
+    def status(self) -> int | None:
+        """STATUS_* of the run; STATUS_KILLED for a running file whose writer is gone; None
+        for a file without /status."""
+        if "status" not in self.h5:
+            return None
+        status = int(self.read("status"))
+        return STATUS_KILLED if status == STATUS_RUNNING and not self.writer_alive else status
+
+    @property
+    def message(self) -> str:
+        return _text(bytes(self.read("status_message"))).rstrip("\0") if "status_message" in self.h5 else ""
+
+    @property
+    def summary(self) -> dict:
+        """The /summary attrs (numbers as Python floats)."""
+        g = self.h5.get("summary")
+        return {} if g is None else {k: (v.item() if hasattr(v, "item") else _text(v)) for k, v in g.attrs.items()}
+
+    def checkpoint(self) -> tuple[dict, dict, list]:
+        """(arrays, scalars, meta) of the latest valid checkpoint slot; re-checks meta so that a
+        slot the writer rewrites meanwhile is not taken. RunFileError if there is none."""
+        if "checkpoint" not in self.h5:
+            raise RunFileError(f"{self.path} has no /checkpoint: it cannot be resumed")
+        names = [_text(n) for n in self.h5["checkpoint"].attrs["scalar_names"]]
+        for _ in range(5):
+            metas = {s: [int(v) for v in self.read(f"checkpoint/{s}/_meta")] for s in _SLOTS}
+            for seq, s in sorted(((m[1], s) for s, m in metas.items() if m[0]), reverse=True):
+                g = self[f"checkpoint/{s}"]
+                arrays = {k: self.read(f"checkpoint/{s}/{k}") for k in g if not k.startswith("_")}
+                scalars = dict(zip(names, (float(v) for v in self.read(f"checkpoint/{s}/_scalars"))))
+                meta = [int(v) for v in self.read(f"checkpoint/{s}/_meta")]
+                if meta[0] and meta[1] == seq:
+                    return arrays, scalars, meta + [s]
+        raise RunFileError(f"{self.path}: no valid checkpoint (the run never wrote one): run it again")
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def open_run(path) -> RunFile:
+    """Open a run file for reading: the one way the package opens a run file (see `RunFile`).
+    DamagedFile (one line: what is wrong, what to do) for a missing, damaged or foreign file."""
+    return RunFile(path)
+
+
+def read_checkpoint(path) -> tuple[dict, dict]:
+    """(arrays, scalars) of the latest valid checkpoint slot; RunFileError if none."""
+    with open_run(path) as rf:
+        arrays, scalars, _ = rf.checkpoint()
+    return arrays, scalars
+
+
+def read_status(path) -> tuple[int | None, str]:
+    """(status, message) of a run file: STATUS_* (STATUS_KILLED when its writer died)."""
+    with open_run(path) as rf:
+        return rf.status, rf.message
+
+
+def write_summary(path, summary: dict) -> None:
+    """Set ``/summary`` attrs (floats; strings kept as is), holding the file's write lock
+    (FileBusy while another process writes it)."""
+    lock = WriteLock(path)
+    try:
+        with h5py.File(path, "r+") as f:
+            g = f.require_group("summary")
+            for k, v in summary.items():
+                g.attrs[k] = v if isinstance(v, str) else float(v)
+    finally:
+        lock.release()
+
+
+# ----------------------------------------------------------------------------- writer
 def _rows_per_chunk(row_shape, itemsize=8, cap=64, max_bytes=1 << 20):
     row_bytes = max(1, int(np.prod(row_shape, dtype=np.int64)) * itemsize)
     return max(1, min(cap, max_bytes // row_bytes))
@@ -50,261 +338,70 @@ def _extendable(group, name, row_shape, rows=None, **kw):
                                 **kw)
 
 
-def _rot(x, k):
-    return ((x << k) | (x >> (32 - k))) & 0xFFFFFFFF
-
-
-def _lookup3(data: bytes, initval: int = 0) -> int:
-    """Bob Jenkins' lookup3 ``hashlittle``, the checksum HDF5 puts on its superblock."""
-    m = 0xFFFFFFFF
-    n = len(data)
-    a = b = c = (0xDEADBEEF + n + initval) & m
-    i = 0
-
-    def word(j):
-        return int.from_bytes(data[j:j + 4].ljust(4, b"\0"), "little")
-
-    while n - i > 12:
-        a, b, c = (a + word(i)) & m, (b + word(i + 4)) & m, (c + word(i + 8)) & m
-        a = (a - c) & m; a ^= _rot(c, 4); c = (c + b) & m
-        b = (b - a) & m; b ^= _rot(a, 6); a = (a + c) & m
-        c = (c - b) & m; c ^= _rot(b, 8); b = (b + a) & m
-        a = (a - c) & m; a ^= _rot(c, 16); c = (c + b) & m
-        b = (b - a) & m; b ^= _rot(a, 19); a = (a + c) & m
-        c = (c - b) & m; c ^= _rot(b, 4); b = (b + a) & m
-        i += 12
-    if n - i == 0:
-        return c
-    tail = data[i:].ljust(12, b"\0")
-    a = (a + int.from_bytes(tail[0:4], "little")) & m
-    b = (b + int.from_bytes(tail[4:8], "little")) & m
-    c = (c + int.from_bytes(tail[8:12], "little")) & m
-    c ^= b; c = (c - _rot(b, 14)) & m
-    a ^= c; a = (a - _rot(c, 11)) & m
-    b ^= a; b = (b - _rot(a, 25)) & m
-    c ^= b; c = (c - _rot(b, 16)) & m
-    a ^= c; a = (a - _rot(c, 4)) & m
-    b ^= a; b = (b - _rot(a, 14)) & m
-    c ^= b; c = (c - _rot(b, 24)) & m
-    return c
-
-
-def _edit_superblock(path, edit) -> bool:
-    """Rewrite the file's (version >= 2) superblock through ``edit(sb, size_of_offsets)``, which
-    changes the bytearray in place and returns whether it did; a change is written only over an
-    intact checksum, which is recomputed. Returns what ``edit`` returned (False for a version 0/1
-    superblock)."""
-    with open(path, "r+b") as fh:
-        for base in (0, 512, 1024, 2048, 4096, 8192):
-            fh.seek(base)
-            head = fh.read(12)
-            if head[:8] == b"\x89HDF\r\n\x1a\n":
-                break
-        else:
-            raise RecorderError(f"{path}: no HDF5 superblock found")
-        version, size_off = head[8], head[9]
-        if version < 2:
-            return False
-        n = 12 + 4 * size_off
-        fh.seek(base)
-        sb = bytearray(fh.read(n + 4))
-        intact = _lookup3(bytes(sb[:n])) == int.from_bytes(sb[n:n + 4], "little")
-        if not edit(sb, size_off):
-            return False
-        if not intact:
-            raise RecorderError(f"{path}: superblock checksum mismatch, not touching it")
-        sb[n:n + 4] = _lookup3(bytes(sb[:n])).to_bytes(4, "little")
-        fh.seek(base)
-        fh.write(sb)
-    return True
-
-
-def _clear_status_flags(path) -> bool:
-    """Clear the superblock "open for (SWMR) write" flags a killed writer leaves behind.
-
-    Equivalent to ``h5clear -s``. Only call this when no writer is alive. Returns True if
-    flags were cleared.
-    """
-
-    def clear(sb, _):
-        cleared, sb[11] = sb[11] != 0, 0
-        return cleared
-
-    return _edit_superblock(path, clear)
-
-
 def _writer_id() -> str:
     """host:pid of this process, stored in the file by its writer (root attr `writer`)."""
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _live_writer(path) -> int | None:
-    """PID of the process on this host that the file names as its writer, if it is alive."""
-    with open_for_reading(path) as f:
-        host, _, pid = str(f.attrs.get("writer", "")).rpartition(":")
-    if host != socket.gethostname() or not pid.isdigit():
-        return None  # another machine's (or an older file's) writer: cannot tell, taken as dead
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return None
-    except PermissionError:
-        pass
-    return int(pid)
-
-
-def _extend_truncated(path, message: str) -> bool:
-    """A writer killed while its file grew can leave the file shorter than the end of file that
-    its superblock records (HDF5's "truncated file", which only SWMR readers tolerate): the last
-    bytes it had not written yet. Extend the file with zeros to that length (at most 64 MiB more),
-    so that it opens for writing again; whatever those bytes held (the newest rows) reads as 0.
-    Returns False if the message is not such a case. Only call this when no writer is alive."""
-    m = re.search(r"truncated file: eof = (\d+), sblock->base_addr = 0, stored_eof = (\d+)", message)
-    if not m:
-        return False
-    eof, stored = int(m[1]), int(m[2])
-    if not eof == os.path.getsize(path) < stored <= eof + 64 * 2**20:
-        return False
-    os.truncate(path, stored)
-    print(f"warning: {path} was cut short by its killed writer; extended by {stored - eof} bytes of zeros "
-          "to open it", file=sys.stderr)
-    return True
-
-
-def _open_rw(path) -> h5py.File:
-    """Open r+ (libver latest); repairs what a dead SWMR writer left (its status flags, a file
-    cut short), and raises FileBusy if the writer is alive (clearing its flags would let two
-    writers corrupt the file)."""
-    for _ in range(2):  # a dead writer may have left both
-        try:
-            return h5py.File(path, "r+", libver="latest")
-        except OSError as exc:
-            error = exc
-        message = str(error)
-        if "already open for write" not in message and "truncated file" not in message:
-            raise error
-        pid = _live_writer(path)
-        if pid is not None:
-            raise FileBusy(f"{path} is being written by process {pid} on this machine (a run still going?); "
-                           "read it with `warpfiber analyze --no-write` or `warpfiber view`, or stop that process")
-        if "truncated file" not in message:
-            _clear_status_flags(path)
-        elif not _extend_truncated(path, message):
-            raise error
-    return h5py.File(path, "r+", libver="latest")
-
-
-def _refreshed(ds):
-    """``ds`` after ``refresh()`` where the file is open SWMR (no-op otherwise)."""
-    try:
-        ds.refresh()
-    except Exception:
-        pass
-    return ds
-
-
-def _slot_meta(f, slot):
-    return [int(v) for v in _refreshed(f[f"checkpoint/{slot}/_meta"])[...]]
-
-
-def _latest_slot(f):
-    """(slot, seq) of the valid slot with the highest seq, or (None, 0)."""
-    best, best_seq = None, 0
-    for s in _SLOTS:
-        valid, seq = _slot_meta(f, s)[:2]
-        if valid and (best is None or seq > best_seq):
-            best, best_seq = s, seq
-    return best, best_seq
-
-
-def _read_slot(f, slot):
-    g = f[f"checkpoint/{slot}"]
-    names = [n.decode() if isinstance(n, bytes) else str(n)
-             for n in f["checkpoint"].attrs["scalar_names"]]
-    arrays = {k: _refreshed(g[k])[...] for k in g if not k.startswith("_")}
-    scalars = dict(zip(names, (float(v) for v in _refreshed(g["_scalars"])[...])))
-    return arrays, scalars
-
-
-def _read_latest(f):
-    """(arrays, scalars, meta) of the latest valid slot; re-checks meta to avoid torn reads."""
-    if "checkpoint" not in f:
-        raise RecorderError(f"{f.filename}: no /checkpoint group")
-    for _ in range(5):
-        metas = {s: _slot_meta(f, s) for s in _SLOTS}
-        valid = sorted(((m[1], s) for s, m in metas.items() if m[0]), reverse=True)
-        for seq, s in valid:
-            arrays, scalars = _read_slot(f, s)
-            meta = _slot_meta(f, s)
-            if meta[0] and meta[1] == seq:
-                return arrays, scalars, meta
-    raise RecorderError(f"{f.filename}: no valid checkpoint (the run never wrote one)")
-
-
-# --------------------------------------------------------------------------- public API
-def open_for_reading(path) -> h5py.File:
-    """Open read-only; SWMR-aware, works for finished files and files still being written.
-
-    Call ``ds.refresh()`` on a dataset to see rows appended since the open. Lengths of
-    different datasets may momentarily differ by a row while the writer appends; use the
-    minimum.
-    """
-    try:
-        return h5py.File(path, "r", libver="latest", swmr=True)
-    except OSError:
-        return h5py.File(path, "r")
-
-
-def read_checkpoint(path) -> tuple[dict, dict]:
-    """(arrays, scalars) of the latest valid checkpoint slot; RecorderError if none."""
-    with open_for_reading(path) as f:
-        arrays, scalars, _ = _read_latest(f)
-    return arrays, scalars
-
-
-def read_status(path) -> tuple[int, str]:
-    """(status, message): 0 running (or writer died), 1 finished, 2 failed."""
-    with open_for_reading(path) as f:
-        status = int(_refreshed(f["status"])[()])
-        return status, bytes(_refreshed(f["status_message"])[()]).decode("utf-8", "replace")
-
-
-def write_summary(path, summary: dict) -> None:
-    """Set ``/summary`` attrs (floats; strings kept as is) on a file no writer has open."""
-    with _open_rw(path) as f:
-        g = f.require_group("summary")
-        for k, v in summary.items():
-            g.attrs[k] = v if isinstance(v, str) else float(v)
+def _resumable(path) -> tuple[h5check.Layout, dict, dict, list]:
+    """(layout, arrays, scalars, meta) of the latest checkpoint of a file to resume, checked
+    read-only before anything is written (call it holding the write lock): not finished, a valid
+    checkpoint, and the rows it needs all present (a killed writer may leave the newest rows,
+    past the checkpoint, beyond the file's end; nothing else)."""
+    with RunFile(path, attempts=1) as rf:  # the lock is ours: no other writer
+        if rf.status == STATUS_FINISHED:
+            raise RunFileError(f"{path} is finished: nothing to resume")
+        arrays, scalars, meta = rf.checkpoint()
+        needs = {**dict.fromkeys(SAMPLE_DATASETS, meta[2]), **dict.fromkeys(SNAPSHOT_DATASETS, meta[3])}
+        for name in needs:
+            if rf[name].shape[0] < needs[name]:
+                raise DamagedFile(f"{path}: /{name} has {rf[name].shape[0]} rows, its checkpoint needs {needs[name]}: "
+                                  "run it again (--force)")
+        lost = {n: row for n, row in rf.lost.items() if row < needs.get(n, 1) and not n.startswith(
+            f"checkpoint/{'b' if meta[4] == 'a' else 'a'}/")}  # the older slot is rewritten anyway
+        if lost:
+            raise rf.cut_short(lost, "its checkpoint needs them: run it again (--force)")
+        return rf.layout, arrays, scalars, meta
 
 
 class Recorder:
-    """Append-only SWMR writer for one run's HDF5 file."""
+    """Append-only SWMR writer of one run file; holds the file's write lock until `close`."""
 
-    def __init__(self, f: h5py.File, n_samples: int, n_snapshots: int):
+    def __init__(self, f: h5py.File, n_samples: int, n_snapshots: int, lock: WriteLock):
         self._f = f
+        self._lock = lock
         self._path = f.filename
         self._n_samples = n_samples
         self._n_snapshots = n_snapshots
-        self._scalar_names = [n.decode() if isinstance(n, bytes) else str(n)
-                              for n in f["checkpoint"].attrs["scalar_names"]]
+        self._scalar_names = [_text(n) for n in f["checkpoint"].attrs["scalar_names"]]
         self._template = {k: (ds.shape, ds.dtype) for k, ds in f["checkpoint/a"].items()
                           if not k.startswith("_")}
-        self._latest, self._seq = _latest_slot(f)
+        self._latest, self._seq = None, 0  # (slot, seq) of the valid slot with the highest seq
+        for s in _SLOTS:
+            valid, seq = (int(v) for v in f[f"checkpoint/{s}/_meta"][:2])
+            if valid and (self._latest is None or seq > self._seq):
+                self._latest, self._seq = s, seq
 
     # ---- construction
     @classmethod
     def create(cls, path, *, attrs: dict, radii: np.ndarray, n_nodes: int, n_segments: int,
-               checkpoint_template: dict, checkpoint_scalars: list) -> "Recorder":
-        """Create (overwrite) ``path`` with the full SPEC §4 layout and switch SWMR on."""
-        missing = [k for k in _REQUIRED_ATTRS if k not in attrs]
+               checkpoint_template: dict, checkpoint_scalars: list, lock: WriteLock | None = None) -> "Recorder":
+        """Create (overwrite) ``path`` with the full layout and switch SWMR on. lock: the file's
+        write lock (`claim_output`), else taken here (FileBusy while another process writes it)."""
+        missing = [k for k in REQUIRED_ATTRS if k not in attrs]
         if missing:
-            raise RecorderError(f"missing root attrs: {', '.join(missing)}")
+            raise RunFileError(f"missing root attrs: {', '.join(missing)}")
         bad = [k for k in checkpoint_template if k.startswith("_") or "/" in k]
         if bad:
-            raise RecorderError(f"invalid checkpoint array names: {bad}")
+            raise RunFileError(f"invalid checkpoint array names: {bad}")
         radii = np.asarray(radii, dtype=np.float64).reshape(-1)
         n_grains = radii.shape[0]
-        f = h5py.File(path, "w", libver="latest")
+        lock = lock or WriteLock(path, create=True)
+        try:
+            f = h5py.File(path, "w", libver="latest")
+        except BaseException:
+            lock.release()
+            raise
         try:
             from . import __version__
             f.attrs["version"] = __version__
@@ -314,7 +411,7 @@ class Recorder:
             f.attrs["n_nodes"] = int(n_nodes)
 
             s = f.create_group("series")
-            for name in _SERIES:
+            for name in SERIES:
                 _extendable(s, name, (), rows=64)
             fib = f.create_group("fiber")
             _extendable(fib, "nodes", (int(n_nodes), 2))
@@ -342,42 +439,48 @@ class Recorder:
             f.swmr_mode = True
         except BaseException:
             f.close()
+            lock.release()
             raise
-        return cls(f, 0, 0)
+        return cls(f, 0, 0, lock)
 
     @classmethod
     def resume(cls, path, device: str = "") -> tuple["Recorder", dict, dict]:
         """Reopen for appending at the latest valid checkpoint.
 
-        Truncates series/fiber rows to the checkpoint's n_samples and bed snapshots to its
-        n_snapshots, sets status back to running, adds a line (UTC time, sample, device) to the
-        root attribute `resume_log`, switches SWMR on, and returns ``(recorder, arrays, scalars)``.
-        The previous writer must be dead.
+        Takes the write lock (FileBusy while another process writes the file), checks the file
+        read-only (`RunFileError` for a finished run or one without checkpoint, DamagedFile when
+        the rows the checkpoint needs are damaged), then makes a killed writer's file writable
+        again (h5check.open_write), truncates series/fiber rows to the checkpoint's n_samples
+        and bed snapshots to its n_snapshots, sets status back to running, adds a line (UTC time,
+        sample, device) to the root attribute `resume_log`, switches SWMR on, and returns
+        ``(recorder, arrays, scalars)``.
         """
-        f = _open_rw(path)
+        lock = WriteLock(path)
         try:
-            arrays, scalars, meta = _read_latest(f)
+            layout, arrays, scalars, meta = _resumable(path)
+            f = h5check.open_write(path, layout)
+        except BaseException:
+            lock.release()
+            raise
+        try:
             n_samples, n_snapshots = meta[2], meta[3]
-            rows = [f[f"series/{n}"] for n in _SERIES] + [f["fiber/nodes"], f["fiber/segment_force"]]
-            snaps = [f["bed/positions"], f["bed/snapshot_time"]]
-            for group, n in ((rows, n_samples), (snaps, n_snapshots)):
-                for ds in group:
-                    if ds.shape[0] < n:
-                        raise RecorderError(f"{path}: {ds.name} has {ds.shape[0]} rows, "
-                                            f"checkpoint needs {n}")
-                    ds.resize(n, axis=0)
+            rec = cls(f, n_samples, n_snapshots, lock)
+            for names, n in ((SAMPLE_DATASETS, n_samples), (SNAPSHOT_DATASETS, n_snapshots)):
+                for name in names:
+                    f[name].resize(n, axis=0)
             f["status"][()] = STATUS_RUNNING
             f["status_message"][()] = b""
             when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-            f.attrs["resume_log"] = (f.attrs.get("resume_log", "")
+            f.attrs["resume_log"] = (_text(f.attrs.get("resume_log", ""))
                                      + f"{when} resumed at sample {n_samples} on {device or '?'}\n")
             f.attrs["writer"] = _writer_id()
             f.flush()
             f.swmr_mode = True
         except BaseException:
             f.close()
+            lock.release()
             raise
-        return cls(f, n_samples, n_snapshots), arrays, scalars
+        return rec, arrays, scalars
 
     # ---- state
     @property
@@ -394,7 +497,7 @@ class Recorder:
 
     def _file(self) -> h5py.File:
         if self._f is None:
-            raise RecorderError("recorder is closed")
+            raise RunFileError("recorder is closed")
         return self._f
 
     # ---- appending
@@ -407,9 +510,9 @@ class Recorder:
         nodes = np.asarray(nodes, dtype=np.float64)
         segment_force = np.asarray(segment_force, dtype=np.float64)
         if nodes.shape != nodes_ds.shape[1:] or segment_force.shape != seg_ds.shape[1:]:
-            raise RecorderError(f"nodes {nodes.shape} / segment_force {segment_force.shape} "
+            raise RunFileError(f"nodes {nodes.shape} / segment_force {segment_force.shape} "
                                 f"do not match {nodes_ds.shape[1:]} / {seg_ds.shape[1:]}")
-        for name, v in zip(_SERIES, (time, displacement, drag, lift)):
+        for name, v in zip(SERIES, (time, displacement, drag, lift)):
             ds = f[f"series/{name}"]
             ds.resize(i + 1, axis=0)
             ds[i] = v
@@ -426,7 +529,7 @@ class Recorder:
         pos_ds, t_ds = f["bed/positions"], f["bed/snapshot_time"]
         positions = np.asarray(positions, dtype=np.float64)
         if positions.shape != pos_ds.shape[1:]:
-            raise RecorderError(f"positions {positions.shape} != {pos_ds.shape[1:]}")
+            raise RunFileError(f"positions {positions.shape} != {pos_ds.shape[1:]}")
         pos_ds.resize(i + 1, axis=0)
         pos_ds[i] = positions
         t_ds.resize(i + 1, axis=0)
@@ -439,17 +542,17 @@ class Recorder:
         """Write into the slot that is not the latest valid one (invalidate, write, validate)."""
         f = self._file()
         if set(arrays) != set(self._template):
-            raise RecorderError(f"checkpoint arrays {sorted(arrays)} != template "
+            raise RunFileError(f"checkpoint arrays {sorted(arrays)} != template "
                                 f"{sorted(self._template)}")
         if set(scalars) != set(self._scalar_names):
-            raise RecorderError(f"checkpoint scalars {sorted(scalars)} != "
+            raise RunFileError(f"checkpoint scalars {sorted(scalars)} != "
                                 f"{sorted(self._scalar_names)}")
         checked = {}
         for k, v in arrays.items():
             shape, dtype = self._template[k]
             v = np.asarray(v)
             if v.shape != shape or v.dtype != dtype:
-                raise RecorderError(f"checkpoint array {k!r}: got {v.shape} {v.dtype}, "
+                raise RunFileError(f"checkpoint array {k!r}: got {v.shape} {v.dtype}, "
                                     f"template {shape} {dtype}")
             checked[k] = v
         slot = "b" if self._latest == "a" else "a"
@@ -474,20 +577,25 @@ class Recorder:
         f.flush()
 
     def mark_finished(self) -> None:
-        """Set /status = 1 (finished)."""
+        """Set /status = finished."""
         self._set_status(STATUS_FINISHED, "")
 
     def mark_failed(self, message: str) -> None:
-        """Set /status = 2 (failed) with a message (truncated to 512 bytes)."""
+        """Set /status = failed with a message (truncated to 512 bytes)."""
         self._set_status(STATUS_FAILED, str(message))
 
+    def mark_interrupted(self, message: str) -> None:
+        """Set /status = interrupted (a signal stopped the run) with a message."""
+        self._set_status(STATUS_INTERRUPTED, str(message))
+
     def close(self) -> None:
-        """Flush and close; idempotent."""
+        """Flush and close, then give the write lock up; idempotent."""
         if self._f is not None:
             try:
                 self._f.close()
             finally:
                 self._f = None
+                self._lock.release()
 
     def __enter__(self):
         return self
@@ -496,7 +604,8 @@ class Recorder:
         if exc is not None and self._f is not None:
             try:
                 if int(self._f["status"][()]) == STATUS_RUNNING:
-                    self.mark_failed(f"{exc_type.__name__}: {exc}")
+                    mark = self.mark_interrupted if issubclass(exc_type, KeyboardInterrupt) else self.mark_failed
+                    mark(f"{exc_type.__name__}: {exc}")
             except Exception:
                 pass
         self.close()

@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import Config, ConfigError, bed_cache_path, load_config, tomllib
-from .recorder import FileBusy
+from .runfile import STATUS_FINISHED, FileBusy, open_run, read_status
 
 __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
            "CSV_SUMMARY_KEYS"]
@@ -230,12 +230,9 @@ def _flat_cfg(cfg: Config) -> dict[str, Any]:
 
 def _stored_mismatch(path: Path, cfg: Config) -> list[str]:
     """Keys (outside [run]) where the config stored in ``path`` differs from ``cfg``."""
-    from .config import load_config_text
-    from .recorder import open_for_reading
     try:
-        with open_for_reading(path) as f:
-            text = f.attrs["config"]
-        stored = load_config_text(text.decode() if isinstance(text, bytes) else str(text))
+        with open_run(path) as f:
+            stored = f.config()
     except Exception:
         return []
     a, b = _flat_cfg(stored), _flat_cfg(cfg)
@@ -244,7 +241,6 @@ def _stored_mismatch(path: Path, cfg: Config) -> list[str]:
 
 def _plan(cfg: Config, out: Path) -> tuple[str, str]:
     """("new" | "resume" | "skip" | "conflict", message) for one run's output file."""
-    from .recorder import STATUS_FINISHED, read_status
     if not out.exists():
         return "new", ""
     diff = _stored_mismatch(out, cfg)
@@ -260,10 +256,9 @@ def _plan(cfg: Config, out: Path) -> tuple[str, str]:
 
 def _read_summary(out: Path) -> dict:
     """The /summary attrs of a finished file (computed if absent; {} if unreadable)."""
-    from .recorder import open_for_reading
     try:
-        with open_for_reading(out) as f:
-            s = {k: (v.item() if hasattr(v, "item") else v) for k, v in f["summary"].attrs.items()}
+        with open_run(out) as f:
+            s = f.summary
         if "drag_mean" not in s:
             from .analysis import analyze_file
             s = analyze_file(out, write=False)
@@ -457,9 +452,25 @@ def write_csv(sweep: Sweep, results: list[dict], path=None) -> Path:
         for r in results:
             s = r["summary"]
             w.writerow([r["name"], *(_value_text(r["params"][k]) for k in sweep.varied),
-                        r["status"], *(s.get(k, "") for k in CSV_SUMMARY_KEYS), r["out"],
+                        r["status"], *(_missing(s.get(k, "")) for k in CSV_SUMMARY_KEYS), r["out"],
                         r["error"]])
     return path
+
+
+def _missing(v: Any) -> Any:
+    """A summary value for the table and CSV: "n/a" where it is missing (nan)."""
+    return "n/a" if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _gaps(results: list[dict]) -> list[str]:
+    """One line per run whose summary misses values (the steady window too short for them)."""
+    out = []
+    for r in results:
+        keys = [k for k in CSV_SUMMARY_KEYS if _missing(r["summary"].get(k)) == "n/a"]
+        if keys:
+            out.append(f"warning: {r['name']}: {', '.join(keys)} n/a (missing): its steady window is too short "
+                       "for them (`warpfiber analyze` says why)")
+    return out
 
 
 def _table(results: list[dict]) -> str:
@@ -469,8 +480,8 @@ def _table(results: list[dict]) -> str:
     lines = [head, "-" * len(head)]
 
     def num(s, k, w, fmt=".4g"):
-        v = s.get(k)
-        return f"{v:>{w}{fmt}}" if isinstance(v, (int, float)) else f"{'':>{w}}"
+        v = _missing(s.get(k))
+        return f"{v:>{w}{fmt}}" if isinstance(v, (int, float)) else f"{v or '':>{w}}"
 
     for r in results:
         s = r["summary"]
@@ -567,6 +578,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     csv_path = write_csv(sweep, final)
     say("")
     say(_table(final))
+    for line in _gaps(final):
+        say(line)
     failed = [r for r in final if r["status"] == "failed"]
     for r in failed:
         say(f"FAILED {r['name']}: {r['error']}")
