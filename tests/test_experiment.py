@@ -14,7 +14,7 @@ import pytest
 from warpfiber import prepare
 from warpfiber.config import bed_cache_path, load_config
 from warpfiber.experiment import advance, frame, run
-from warpfiber.runfile import STATUS_FAILED, STATUS_FINISHED, read_checkpoint, read_status
+from warpfiber.runfile import STATUS_FAILED, STATUS_FINISHED, STATUS_INTERRUPTED, read_checkpoint, read_status
 from warpfiber.simulation import Simulation, SimulationError
 from simkit import make_sim
 
@@ -157,7 +157,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
 
 def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed_cache):
     """SIGTERM (a scheduler's time limit) ends `warpfiber run` like Ctrl-C: exit code 130, the file
-    closed and marked failed with a message that says how to continue, and `--resume` finishes it
+    closed and marked interrupted with a message that says how to continue, and `--resume` finishes it
     to bitwise the uninterrupted result."""
     ref = tmp_path / "ref.h5"
     run(load_config(None, LONGER), out=str(ref), progress=False)
@@ -175,7 +175,7 @@ def test_sigterm_marks_the_file_interrupted_and_resume_finishes_it(tmp_path, bed
     assert child.returncode == 130, err
     assert "interrupted" in err
     status, message = read_status(out)
-    assert status == STATUS_FAILED and "--resume" in message
+    assert status == STATUS_INTERRUPTED and "--resume" in message
     run(None, resume=str(out), progress=False)
     assert read_status(out)[0] == STATUS_FINISHED
     assert_same_series(ref, out)
@@ -204,7 +204,7 @@ def test_stop_requested_by_a_lost_interrupt_still_stops_the_drag(tmp_path, monke
     finally:
         progress.clear_stop()
     status, message = read_status(out)
-    assert status == STATUS_FAILED and "--resume" in message
+    assert status == STATUS_INTERRUPTED and "--resume" in message
     assert len(series(out)["series/displacement"]) < 20  # 1 d at 0.05 d per sample
 
 

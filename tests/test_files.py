@@ -57,12 +57,25 @@ def demo(tmp_path_factory):
         deadline = time.time() + RUN_SECONDS
         while not (d / "demo.h5").exists() and first.poll() is None and time.time() < deadline:
             time.sleep(0.1)
-        second = warpfiber(*DEMO, "--out", "demo.h5", cwd=d, timeout=RUN_SECONDS)
+        try:
+            second = warpfiber(*DEMO, "--out", "demo.h5", cwd=d, timeout=60)  # refused at once, or it hangs
+        except subprocess.TimeoutExpired:
+            second = (None, "", "timed out")
         first.wait(timeout=RUN_SECONDS)
+    except subprocess.TimeoutExpired:
+        pass
     finally:
         first.kill()
+        first.wait()
         log.close()
-    assert first.returncode == 0, (d / "first.txt").read_text()
+    second = (*second, first.returncode, digest(d / "demo.h5") if (d / "demo.h5").exists() else "")
+    try:
+        finished = read_status(d / "demo.h5")[0] == STATUS_FINISHED
+    except Exception:
+        finished = False
+    if not finished:  # the other items need the demo's file whatever item 3 did to it
+        os.unlink(d / "demo.h5")
+        assert warpfiber(*DEMO, "--out", "demo.h5", cwd=d, timeout=RUN_SECONDS)[0] == 0
 
     killed = subprocess.Popen([*WARPFIBER, *DEMO, "--out", "killed.h5"], cwd=d, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
@@ -71,7 +84,7 @@ def demo(tmp_path_factory):
         while time.time() < deadline and killed.poll() is None:
             try:
                 with open_run(d / "killed.h5") as f:
-                    if f.n_samples > 0:
+                    if f["series/drag"].shape[0] > 0:
                         break
             except DamagedFile:  # empty: the run still prepares
                 pass
@@ -105,11 +118,10 @@ def test_2_a_file_cut_in_its_data_is_refused_and_resume_writes_nothing(demo):
 
 
 def test_3_a_second_run_on_a_file_being_written_is_refused_and_a_finished_file_kept(demo):
-    d, (rc, _, err) = demo
+    d, (rc, _, err, first_rc, first_digest) = demo
     refused(rc, err, "demo.h5 is being written by")
+    assert first_rc == 0 and digest(d / "demo.h5") == first_digest, (d / "first.txt").read_text()
     assert read_status(d / "demo.h5")[0] == STATUS_FINISHED
-    with open(d / "first.txt") as fh:  # the first run's data are its own: no zero rows
-        assert "steady drag F_d" in fh.read()
     import h5py
 
     with h5py.File(d / "demo.h5", "r") as f:

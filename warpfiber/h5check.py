@@ -109,10 +109,14 @@ def _library() -> ctypes.CDLL:
     return _library.lib
 
 
-def _fapl(attempts: int | None = None, clear_flags: bool = False) -> h5py.h5p.PropFAID:
+def _fapl(attempts: int, clear_flags: bool = False) -> h5py.h5p.PropFAID:
+    """File access properties of a run file: libver latest, no HDF5 file locks (the run file's
+    own write lock says who writes; HDF5 wants the same locking setting for every open of one
+    file in a process), `attempts` metadata reads, and h5clear's flag clearing if asked."""
     fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
     fapl.set_libver_bounds(h5py.h5f.LIBVER_LATEST, h5py.h5f.LIBVER_LATEST)
-    if attempts is not None and _library().H5Pset_metadata_read_attempts(fapl.id, attempts) < 0:
+    fapl.set_file_locking(False, True)
+    if _library().H5Pset_metadata_read_attempts(fapl.id, attempts) < 0:
         raise DamagedFile("HDF5 refused to bound its metadata read attempts")
     if clear_flags and _library().H5Pset(fapl.id, b"clear_status_flags", ctypes.byref(ctypes.c_bool(True))) < 0:
         raise DamagedFile("HDF5 refused to clear a file's status flags")
@@ -143,9 +147,7 @@ def open_read(path, layout: Layout, attempts: int) -> h5py.File:
     try:
         if layout.version < 2:
             return h5py.File(path, "r", locking=False)
-        fapl = _fapl(attempts)
-        fapl.set_file_locking(False, True)
-        fid = h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ, fapl=fapl)
+        fid = h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ, fapl=_fapl(attempts))
         return h5py.File(fid)
     except (OSError, RuntimeError, ValueError, KeyError) as e:
         raise damaged(path, e, layout if attempts == 1 else None) from None

@@ -212,9 +212,7 @@ class RunFile:
             obj = self.h5[name]
             if self.swmr and isinstance(obj, h5py.Dataset):
                 obj.refresh()
-        except KeyError:
-            raise
-        except (OSError, RuntimeError, ValueError) as e:
+        except (OSError, RuntimeError, ValueError) as e:  # a KeyError (no such object) stays one
             raise h5check.damaged(self.path, e) from None
         return obj
 
@@ -316,7 +314,7 @@ def write_summary(path, summary: dict) -> None:
     (FileBusy while another process writes it)."""
     lock = WriteLock(path)
     try:
-        with h5py.File(path, "r+") as f:
+        with h5py.File(path, "r+", locking=False) as f:
             g = f.require_group("summary")
             for k, v in summary.items():
                 g.attrs[k] = v if isinstance(v, str) else float(v)
@@ -398,7 +396,7 @@ class Recorder:
         n_grains = radii.shape[0]
         lock = lock or WriteLock(path, create=True)
         try:
-            f = h5py.File(path, "w", libver="latest")
+            f = h5py.File(path, "w", libver="latest", locking=False)  # the write lock says who writes
         except BaseException:
             lock.release()
             raise
