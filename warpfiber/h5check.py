@@ -109,13 +109,13 @@ def _library() -> ctypes.CDLL:
     return _library.lib
 
 
-def _fapl(attempts: int, clear_flags: bool = False) -> h5py.h5p.PropFAID:
+def _fapl(attempts: int, clear_flags: bool = False, locking: bool = False) -> h5py.h5p.PropFAID:
     """File access properties of a run file: libver latest, no HDF5 file locks (the run file's
-    own write lock says who writes; HDF5 wants the same locking setting for every open of one
-    file in a process), `attempts` metadata reads, and h5clear's flag clearing if asked."""
+    own write lock says who writes), `attempts` metadata reads, and h5clear's flag clearing if
+    asked."""
     fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
     fapl.set_libver_bounds(h5py.h5f.LIBVER_LATEST, h5py.h5f.LIBVER_LATEST)
-    fapl.set_file_locking(False, True)
+    fapl.set_file_locking(locking, True)
     if _library().H5Pset_metadata_read_attempts(fapl.id, attempts) < 0:
         raise DamagedFile("HDF5 refused to bound its metadata read attempts")
     if clear_flags and _library().H5Pset(fapl.id, b"clear_status_flags", ctypes.byref(ctypes.c_bool(True))) < 0:
@@ -144,13 +144,15 @@ def open_read(path, layout: Layout, attempts: int) -> h5py.File:
     times (1: no writer, a failed read is damage). HDF5's own file locks are not taken (the
     run file's write lock says who writes). A file without a SWMR-capable superblock (version
     < 2) is opened plainly (HDF5 retries only under SWMR)."""
-    try:
-        if layout.version < 2:
-            return h5py.File(path, "r", locking=False)
-        fid = h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ, fapl=_fapl(attempts))
-        return h5py.File(fid)
-    except (OSError, RuntimeError, ValueError, KeyError) as e:
-        raise damaged(path, e, layout if attempts == 1 else None) from None
+    for locking in (False, True):  # HDF5 wants one locking setting for all opens of a file in a process:
+        try:                        # with locks where this process opened it with them (plain h5py)
+            if layout.version < 2:
+                return h5py.File(path, "r", locking=locking)
+            flags = h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ
+            return h5py.File(h5py.h5f.open(os.fsencode(path), flags, fapl=_fapl(attempts, locking=locking)))
+        except (OSError, RuntimeError, ValueError, KeyError) as e:
+            if locking or "locking flag values don't match" not in str(e):
+                raise damaged(path, e, layout if attempts == 1 else None) from None
 
 
 def beyond_end(f: h5py.File, size: int) -> dict[str, int]:
