@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import pytest
 
 from warpfiber.runfile import STATUS_FINISHED, STATUS_KILLED, DamagedFile, open_run, read_status
@@ -122,8 +123,6 @@ def test_3_a_second_run_on_a_file_being_written_is_refused_and_a_finished_file_k
     refused(rc, err, "demo.h5 is being written by")
     assert first_rc == 0 and digest(d / "demo.h5") == first_digest, (d / "first.txt").read_text()
     assert read_status(d / "demo.h5")[0] == STATUS_FINISHED
-    import h5py
-
     with h5py.File(d / "demo.h5", "r") as f:
         drag = f["series/drag"][()]
     assert len(drag) == 60 and (drag != 0).all()
