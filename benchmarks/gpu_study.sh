@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
-#   bash benchmarks/gpu_study.sh OUT SECONDS
+#   bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]   (SWEEP: configs/sweeps/NAME.toml, default the main study)
 # Everything ends within SECONDS: 1. the CPU/CUDA agreement tests (CPU side from
 # .whl/cpu_reference.npz; once per machine), 2. the main study's sweep until 60 s before the end
 # (SIGTERM: its runs keep their checkpoints; the next call resumes them), 3. the report of what is
 # finished, the sweep's CSV and a compact copy of every run's series and of the reference run.
 set -u
-OUT=$1; END=$(( $(date +%s) + ${2:-540} ))
+OUT=$1; END=$(( $(date +%s) + ${2:-540} )); SWEEP=${3:-configs/sweeps/fig2_fig4_eta_length.toml}
+NAME=$(basename "$SWEEP" .toml); RUNS=runs/$(python3 -c "import tomllib,sys; print(tomllib.load(open(sys.argv[1],'rb'))['sweep']['out_dir'].split('/')[-1])" "$SWEEP")
 export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=/root/runs/beds
 mkdir -p "$OUT" /root/runs/beds
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp; the runs
@@ -15,22 +16,22 @@ rm -rf /tmp/wf
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
-cp configs/sweeps/fig2_fig4_eta_length.toml /root/runs/ && cp configs/reference.toml /root/runs/
+cp "$SWEEP" /root/runs/
 cp -r tests /root/runs/ 2>/dev/null
 cd /root/runs
 { nvidia-smi --query-gpu=name,driver_version --format=csv; python -c "import warp; print('warp', warp.__version__)"; } > "$OUT/env.txt" 2>&1
-if [ ! -f .gpu_tests_done ]; then
+if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   WARPFIBER_CPU_REFERENCE=$OLDPWD/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
 fi
-timeout -s TERM $(( END - 60 - $(date +%s) )) python3 -P -m warpfiber.cli sweep fig2_fig4_eta_length.toml > "$OUT/sweep.log" 2>&1
+timeout -s TERM $(( END - 60 - $(date +%s) )) python3 -P -m warpfiber.cli sweep "$NAME.toml" > "$OUT/sweep.log" 2>&1
 echo "sweep exit $?" >> "$OUT/sweep.log"
-python -m warpfiber.cli report runs/fig2_fig4 --out runs/report > "$OUT/report.log" 2>&1
-cp runs/fig2_fig4/sweep.csv "$OUT/" 2>/dev/null
+python -m warpfiber.cli report "$RUNS" --out runs/report > "$OUT/report.log" 2>&1
+cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
 tar czf "$OUT/report.tgz" runs/report 2>/dev/null
-python - "$OUT" <<'PY'
+python - "$OUT" "$RUNS" <<'PY'
 import sys, glob, json, h5py, numpy as np
 out = {}
-for p in sorted(glob.glob("runs/fig2_fig4/*.h5")):
+for p in sorted(glob.glob(sys.argv[2] + "/*.h5")):
     try:
         with h5py.File(p, "r", swmr=True) as f:
             d = {k: f[k][()] for k in ("series/displacement", "series/drag", "series/lift")}
@@ -49,11 +50,12 @@ for p in sorted(glob.glob("runs/fig2_fig4/*.h5")):
         print("skip", p, e)
 np.savez_compressed(sys.argv[1] + "/study_series.npz", **out)
 PY
-python - "$OUT" <<'PY'
+python - "$OUT" "$RUNS" <<'PY'
 # a compact copy of the reference run (L_f = 20.5, eta = 0.1): everything but the bed snapshots
 # (only the last kept), gzip'd: the real state that `warpfiber bench` times by default
 import sys, h5py
-src = "runs/fig2_fig4/length=20.5,eta=0.1.h5"
+import os
+src = next(p for p in (sys.argv[2] + "/length=20.5,eta=0.1.h5", sys.argv[2] + "/eta=0.1.h5") if os.path.exists(p))
 with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_state.h5", "w", libver="latest") as g:
     g.attrs.update(dict(f.attrs))
     def copy(name, obj):

@@ -8,7 +8,7 @@ import pytest
 
 from warpfiber.config import load_config
 from warpfiber.experiment import run, run_batch
-from warpfiber.recorder import STATUS_FAILED, STATUS_FINISHED, read_status
+from warpfiber.runfile import STATUS_FAILED, STATUS_FINISHED, read_status
 from warpfiber.simulation import SimulationError
 from test_experiment import TINY, bed_cache, poison_after  # noqa: F401 (the module's bed cache fixture)
 

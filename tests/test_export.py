@@ -12,7 +12,7 @@ from vtk.util.numpy_support import vtk_to_numpy
 
 from warpfiber.cli import main
 from warpfiber.config import load_config
-from warpfiber.recorder import Recorder, read_checkpoint
+from warpfiber.runfile import Recorder, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # the demo with a short drag; a checkpoint at 1 d, where a bed snapshot is taken too

@@ -276,5 +276,5 @@ def test_report_writes_fits_csv_and_markdown(tmp_path):
 
 def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):
     assert cli.main(["report", str(tmp_path / "nope")]) == 2
-    assert capsys.readouterr().err.strip() == \
-        f"warpfiber report: error: {tmp_path / 'nope'}: no such directory of runs"
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"warpfiber report: error: {tmp_path / 'nope'}: no such directory") and "\n" not in err

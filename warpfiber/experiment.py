@@ -23,14 +23,14 @@ import numpy as np
 
 from . import __version__
 from .analysis import analyze_file, chi as elastogranular_number
-from .config import Config, load_config_text
+from .config import Config
 from .exact import fsum
 from .frame import Frame
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
 from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
 from .progress import Progress, eta_text, stop_point
-from .recorder import Recorder, open_for_reading, read_checkpoint
+from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import driven_node, make_scene
 from .simulation import Simulation, SimulationError, resolve_device
 
@@ -72,11 +72,12 @@ class WorldRun:
 
     def __init__(self, plan: RunPlan, sim: Simulation, world: int, path: Path, progress: Progress | None = None,
                  bed=None, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
-                 recorder: Recorder | None = None):
+                 recorder: Recorder | None = None, lock=None):
         self.plan, self.cfg, self.sim, self.world, self.path = plan, plan.cfg, sim, world, path
         self.progress = progress
         self.bed, self.n_removed, self.t_start = bed, n_removed, t_start
         self.rec = recorder
+        self.lock = lock  # the claim on a new run's file (`runfile.claim_output`), until the file is created
         self.error = ""
         self.summary: dict | None = None
         self.last_seg = np.zeros((sim.m.node_counts[world] - 1, 2))
@@ -110,7 +111,9 @@ class WorldRun:
         self.rec = Recorder.create(
             self.path, attrs=run_attrs(plan, sim, w, self.bed.phi, self.n_removed, time.perf_counter() - self.t_start),
             radii=sim.grain_radii(w), n_nodes=int(sim.m.node_counts[w]), n_segments=self.n_seg,
-            checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS)
+            checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS,
+            lock=self.lock)
+        self.lock = None
         self.rec.append_snapshot(0.0, sim.grain_positions(w))
         self.resume_drag(0)
 
@@ -189,11 +192,20 @@ class WorldRun:
         if self.rec is not None:
             self.rec.mark_failed(message)
             self.rec.close()
+        self.release()
 
-    def interrupt(self, message: str) -> None:
+    def interrupt(self, message: str, interrupted: bool) -> None:
+        """The batch stops (Ctrl-C, SIGTERM: `interrupted`; an error of the batch: failed)."""
         if self.rec is not None and self.live:
-            self.rec.mark_failed(message)
+            (self.rec.mark_interrupted if interrupted else self.rec.mark_failed)(message)
             self.rec.close()
+        self.release()
+
+    def release(self) -> None:
+        """Give up the claim on a file never created (the run ended before its drag)."""
+        if self.lock is not None:
+            self.lock.release(remove_empty=True)
+            self.lock = None
 
 
 def frame(sim: Simulation, cfg: Config, seg: np.ndarray, displacement: float = 0.0, t: float = 0.0):
@@ -235,9 +247,25 @@ def run_attrs(plan: RunPlan, sim: Simulation, world: int, phi: float, n_removed:
     }
 
 
-def _fresh_batch(plans: list[RunPlan], paths: list[Path], device: str, progress: Progress | None):
-    """The batch's simulation from each run's (cached) bed with its fiber inserted, and its worlds."""
+def _fresh_batch(plans: list[RunPlan], paths: list[Path], device: str, progress: Progress | None, force: bool):
+    """The batch's simulation from each run's (cached) bed with its fiber inserted, and its worlds.
+    Every output file is claimed first (`runfile.claim_output`: refused while another process
+    writes it, and if it holds a finished run unless force)."""
     t0 = time.perf_counter()
+    locks = []
+    try:
+        for path in paths:
+            locks.append(claim_output(path, force))
+        return _prepared_batch(plans, paths, device, progress, locks, t0)
+    except BaseException:
+        for lock in locks:
+            lock.release(remove_empty=True)
+        raise
+
+
+def _prepared_batch(plans, paths, device, progress, locks, t0):
+    for dt, crit in dict.fromkeys((p.dt, p.critical_dt) for p in plans):
+        progress.note(f"time step dt = {dt:.3g} (critical step {crit:.3g}, ratio {dt / crit:.3f})")
     beds, scenes, removed = [], [], []
     for plan in plans:
         bed = prepare_bed(plan.cfg, device, progress)
@@ -248,8 +276,8 @@ def _fresh_batch(plans: list[RunPlan], paths: list[Path], device: str, progress:
         scenes.append(scene)
         removed.append(n_removed)
     sim = Simulation(scenes, [p.prep_physics() for p in plans], device=device)
-    worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed, n, t0)
-              for w, (p, path, bed, n) in enumerate(zip(plans, paths, beds, removed))]
+    worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed, n, t0, lock=lock)
+              for w, (p, path, bed, n, lock) in enumerate(zip(plans, paths, beds, removed, locks))]
     return sim, worlds
 
 
@@ -261,15 +289,16 @@ def checkpoint_simulation(paths, device: str | None = None, resume: bool = False
     paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     plans, loaded, recs, scenes = [], [], [], []
     for path in paths:
-        with open_for_reading(path) as f:
-            cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
-            radii = f["bed/radii"][()]
+        with open_run(path) as f:
+            cfg = f.config()
+            radii = f.read("bed/radii")
             if device is None:
                 device = str(f.attrs["device"])
+            if not resume:
+                arrays, scalars, _ = f.checkpoint()
+        rec = None
         if resume:
             rec, arrays, scalars = Recorder.resume(path, resolve_device(device))
-        else:
-            rec, (arrays, scalars) = None, read_checkpoint(path)
         recs.append(rec)
         if int(scalars["state_version"]) != STATE_VERSION:
             raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads "
@@ -363,17 +392,31 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
 
 
 def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None = None, resume=None,
-              progress: bool = True, viewer=None, on_start=None) -> list[dict | Exception]:
+              progress: bool = True, viewer=None, on_start=None, force: bool = False) -> list[dict | Exception]:
     """Prepare (or resume) and drag several runs as the worlds of one simulation; write each
     run's HDF5 file; return each run's steady-state summary, or the error it failed with.
 
     cfgs and outs: the runs' configs and files (outs None: each config's run.out); resume: run
-    files to continue instead. Any runs can share a batch (each world has its own time step,
+    files to continue instead (a finished one is left as it is: its stored summary). A new run's
+    file is refused while another process writes it, and if it holds a finished run unless
+    force. Any runs can share a batch (each world has its own time step,
     list checks and sizes); runs of a similar size and time step waste the least. viewer (one run only): a warpfiber.viewer.frames.FrameBuffer that receives
     frames and the force series; on_start(viewer) is called once its run info is set."""
     prog = Progress(enabled=progress)
     if resume:
         paths = [Path(p) for p in ([resume] if isinstance(resume, (str, Path)) else resume)]
+        finished = {}
+        for path in paths:
+            with open_run(path) as f:
+                if f.status == STATUS_FINISHED:
+                    prog.note(f"{path} is finished: nothing to resume (its summary below)")
+                    finished[path] = f.summary or analyze_file(path, write=False)
+        todo = [p for p in paths if p not in finished]
+        if not todo:
+            return [finished[p] for p in paths]
+        if finished:
+            results = dict(zip(todo, run_batch(resume=todo, device=device, progress=progress)))
+            return [finished.get(p) or results[p] for p in paths]
         sim, worlds = _resumed_batch(paths, device, prog)
     else:
         plans = [plan_run(c) for c in cfgs]
@@ -381,9 +424,7 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
         for path in paths:
             path.parent.mkdir(parents=True, exist_ok=True)
         dev = resolve_device(device or cfgs[0].run.device)
-        p0 = plans[0]
-        prog.note(f"time step dt = {p0.dt:.3g} (critical step {p0.critical_dt:.3g}, ratio {p0.dt / p0.critical_dt:.3f})")
-        sim, worlds = _fresh_batch(plans, paths, dev, prog)
+        sim, worlds = _fresh_batch(plans, paths, dev, prog, force)
     if viewer is not None and len(worlds) != 1:
         raise ValueError("the live viewer shows one run: run a batch without it")
     try:
@@ -395,11 +436,11 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
         _drive(sim, worlds, prog, viewer)
     except KeyboardInterrupt:
         for w in worlds:
-            w.interrupt("interrupted; continue with `warpfiber run --resume FILE`")
+            w.interrupt("interrupted; continue with `warpfiber run --resume FILE`", interrupted=True)
         raise
     except Exception as e:
         for w in worlds:
-            w.interrupt(str(e))
+            w.interrupt(str(e), interrupted=False)
         raise
     results = []
     for w in worlds:
@@ -416,14 +457,16 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,
-        progress: bool = True, viewer=None, on_start=None) -> dict:
+        progress: bool = True, viewer=None, on_start=None, force: bool = False) -> dict:
     """Prepare (or resume) and drag one run; write its HDF5 file; return the steady-state summary
-    (a batch of one: `run_batch`). Raises SimulationError if the run fails.
+    (a batch of one: `run_batch`). Raises SimulationError if the run fails. The output file is
+    refused while another process writes it, and if it holds a finished run unless force;
+    resuming a finished run does nothing and returns its stored summary.
 
     viewer: a warpfiber.viewer.frames.FrameBuffer that receives frames and the force series;
     on_start(viewer) is called once its run info is set, before the drag (e.g. to serve it)."""
     result = run_batch(None if resume else [cfg], None if resume else [out], device=device, resume=resume,
-                       progress=progress, viewer=viewer, on_start=on_start)[0]
+                       progress=progress, viewer=viewer, on_start=on_start, force=force)[0]
     if isinstance(result, Exception):
         raise result
     return result
@@ -431,7 +474,7 @@ def run(cfg: Config | None = None, *, out: str | None = None, device: str | None
 
 def run_info(cfg: Config, path: Path) -> dict:
     """Static run description for the viewer panels."""
-    with open_for_reading(path) as f:
+    with open_run(path) as f:
         a = dict(f.attrs)
     return dict(name=cfg.run.name, L_f=a["fiber_length"], eta=cfg.fiber.eta, chi=a["chi"], h=a["depth_effective"],
                 L_x=cfg.bed.length, L_y=cfg.bed.height, d_f=a["fiber_diameter"], steady_from=cfg.drag.steady_from,

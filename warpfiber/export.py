@@ -28,8 +28,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .config import load_config_text
-from .recorder import RecorderError, open_for_reading
+from .h5check import DamagedFile
+from .runfile import RunFileError, open_run
 
 __all__ = ["export_run", "default_target", "FILES"]
 
@@ -68,8 +68,8 @@ def _checkpoint_state(path) -> dict | None:
     from .simulation import SimulationError
 
     try:
-        _, sim, _, _, _, scalars = checkpoint_simulation(path, device="cpu")
-    except (RecorderError, SimulationError, KeyError) as e:  # KeyError: a file without the run attrs
+        _, sim, _, (scalars,) = checkpoint_simulation(path, device="cpu")
+    except (RunFileError, DamagedFile, SimulationError, KeyError) as e:  # KeyError: a file without the run attrs
         print(f"warpfiber export: note: no velocities or contact forces ({e})", file=sys.stderr)
         return None
     state = {"displacement": float(scalars["displacement"]), "positions": sim.grain_positions().copy(),
@@ -146,26 +146,22 @@ def _write_series(path: Path, steps: list[dict]) -> None:
 
 def export_run(path, to=None) -> list[Path]:
     """Write the ParaView time series of run file ``path`` into directory ``to`` (default
-    `default_target`); returns the paths written. RecorderError for a file without bed snapshots."""
+    `default_target`); returns the paths written. RunFileError for a file without bed snapshots."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     out = Path(to) if to is not None else default_target(path)
     if (out.exists() and not out.is_dir()) or out.suffix in (".vtkhdf", ".hdf", ".h5"):
         raise ValueError(f"--to {out}: give a directory (the export is {len(FILES)} files: {', '.join(FILES)})")
-    try:
-        f = open_for_reading(path)
-    except OSError as e:
-        raise RecorderError(f"{path}: not a readable HDF5 file ({e})") from None
-    with f:
+    with open_run(path) as f:
         missing = [n for n in ("bed/radii", "bed/positions", "bed/snapshot_time", "series/time",
                                "series/displacement", "fiber/nodes", "fiber/segment_force") if n not in f]
         if missing or "config" not in f.attrs:
-            raise RecorderError(f"{path}: not a warpfiber run file (no {', '.join(missing) or 'config'})")
+            raise RunFileError(f"{path}: not a warpfiber run file (no {', '.join(missing) or 'config'})")
         n_snap = _rows(f, "bed/positions", "bed/snapshot_time")
         if n_snap == 0:
-            raise RecorderError(f"{path}: no bed snapshots to export (the run wrote none yet)")
-        cfg = load_config_text(f.attrs["config"], source=f"{path}:/config")
+            raise RunFileError(f"{path}: no bed snapshots to export (the run wrote none yet)")
+        cfg = f.config()
         n = _rows(f, "series/time", "series/displacement", "fiber/nodes", "fiber/segment_force")
         radii = f["bed/radii"][()]
         positions = f["bed/positions"][:n_snap]

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.optimize import OptimizeWarning, curve_fit
 from scipy.stats import chi2 as chi2_dist
 
+from .config import Config
 from . import analysis as an
 
 # The paper's fitted constants, one row per law (lengths in d, angles in degrees).
@@ -121,8 +122,8 @@ def is_flexible(r) -> bool:
 def _reference_friction(r) -> bool:
     """Grain and fiber friction at the paper's 0.6: C_d depends on them (Fig. 2b inset), so the
     friction study stays out of the fits; the other side studies collapse on the laws."""
-    ref = an.CONFIG_DEFAULTS
-    return all(float(r.get(f"{sec}.friction", ref[sec]["friction"])) == ref[sec]["friction"]
+    ref = Config()  # the key table's defaults
+    return all(float(r.get(f"{sec}.friction", getattr(ref, sec).friction)) == getattr(ref, sec).friction
                for sec in ("contact", "fiber"))
 
 

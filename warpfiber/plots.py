@@ -353,7 +353,7 @@ def report(directory, out_dir):
     Only figures with data are drawn. Returns the written paths (fits.csv, report.md last).
     """
     if not Path(directory).is_dir():
-        raise FileNotFoundError(f"{directory}: no such directory of runs")
+        raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
     recs = an.collect_runs(directory)
     runs = _Runs(recs)
     out = Path(out_dir)
