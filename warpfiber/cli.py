@@ -7,7 +7,6 @@ import json
 import signal
 import sys
 import warnings
-from pathlib import Path
 
 from .progress import clear_stop, request_stop
 
