@@ -123,7 +123,6 @@ def to_json(summary) -> str:
 
 
 # ----------------------------------------------------------------------------- run files
-_open = open_run  # plots.py's name for it
 
 
 def _attr(f, key, default=None):

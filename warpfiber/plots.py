@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from . import analysis as an  # noqa: E402
 from . import fits  # noqa: E402
+from .runfile import open_run  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- one run
@@ -37,7 +38,7 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
     2.5 d on top), Fig. 1b (superposed steady shapes) and Fig. 7b,c (local f_d, f_l vs arc
     length, averaged over 10 d displacement intervals) of one run file. The steady window is the
     run's unless steady_from/steady_to (d) are given. Returns out_png."""
-    with an._open(path) as f:
+    with open_run(path) as f:
         d_f, L_f, E_f, rho, g, h, s0, s1 = an.run_parameters(f)
         s0 = s0 if steady_from is None else float(steady_from)
         s1 = s1 if steady_to is None else float(steady_to)

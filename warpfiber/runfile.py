@@ -336,6 +336,14 @@ def _extendable(group, name, row_shape, rows=None, **kw):
                                 **kw)
 
 
+def _go_live(f: h5py.File) -> None:
+    """The file written from here on by this process: its writer noted, flushed, SWMR on (readers
+    see each appended row)."""
+    f.attrs["writer"] = _writer_id()
+    f.flush()
+    f.swmr_mode = True
+
+
 def _writer_id() -> str:
     """host:pid of this process, stored in the file by its writer (root attr `writer`)."""
     return f"{socket.gethostname()}:{os.getpid()}"
@@ -432,9 +440,7 @@ class Recorder:
 
             f.create_dataset("status", data=np.int64(STATUS_RUNNING))
             f.create_dataset("status_message", data=np.bytes_(b""), dtype=f"S{_MSG_LEN}")
-            f.attrs["writer"] = _writer_id()
-            f.flush()
-            f.swmr_mode = True
+            _go_live(f)
         except BaseException:
             f.close()
             lock.release()
@@ -471,9 +477,7 @@ class Recorder:
             when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
             f.attrs["resume_log"] = (_text(f.attrs.get("resume_log", ""))
                                      + f"{when} resumed at sample {n_samples} on {device or '?'}\n")
-            f.attrs["writer"] = _writer_id()
-            f.flush()
-            f.swmr_mode = True
+            _go_live(f)
         except BaseException:
             f.close()
             lock.release()
