@@ -1,0 +1,156 @@
+"""The YADE cross-validation's exporter (validation/yade/export.py): the JSON it writes holds
+warpfiber's state and constants exactly, and warpfiber's side of the comparison starts from it
+exactly. With YADE installed, the YADE scene built from it carries the bed's weight."""
+
+import importlib.util
+import json
+import math
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpfiber.config import load_config
+from warpfiber.prepare import drag_kinematics
+from warpfiber.scene import choose_dt, fiber_constants, fiber_nodes, geometric_deposit, make_scene, physics_from_config
+from warpfiber.simulation import Simulation
+
+HARNESS = Path(__file__).resolve().parents[1] / "validation" / "yade"
+TINY = ["run.device=cpu", "bed.length=16", "bed.height=8", "fiber.length=3.5", "fiber.depth=4", "fiber.eta=0.3",
+        "contact.young=1e5", "drag.distance=1.0", "drag.steady_from=0.5", "time.dt=auto"]
+
+
+def _module(name):
+    spec = importlib.util.spec_from_file_location(f"yade_harness_{name}", HARNESS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+export = _module("export")
+
+
+@pytest.fixture(autouse=True)
+def bed_cache(tmp_path_factory, monkeypatch):
+    """The session's bed cache (test_experiment's tiny bed is the same bed)."""
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path_factory.getbasetemp() / "beds"))
+
+
+def test_export_holds_warpfiber_state_and_constants_exactly(tmp_path):
+    """Parse the JSON back: grains, radii and nodes equal the simulation's arrays bitwise (floats
+    are written by repr), the constants equal warpfiber's own (fiber_constants, choose_dt), and
+    the simulation warpfiber's side builds from the file starts in exactly that state."""
+    cfg = load_config(None, TINY)
+    x, r = geometric_deposit(cfg, cfg.bed.height)
+    x, r = x[x[:, 1] + r <= cfg.bed.height], r[x[:, 1] + r <= cfg.bed.height]
+    nodes = fiber_nodes(cfg, (4.0, cfg.bed.height - cfg.fiber.depth))
+    kin = np.ones(len(nodes), np.int32)
+    sim = Simulation(make_scene(cfg, x, r, nodes, kinematic=kin), physics_from_config(cfg, 1e-4), device="cpu")
+    path = tmp_path / "bed.json"
+    export.write(path, export.bed_data(cfg, sim, phi=0.8125))
+    cfg2, data = export.load(path)
+
+    assert cfg2 == cfg
+    np.testing.assert_array_equal(data["grain_x"], sim.grain_positions())
+    np.testing.assert_array_equal(data["grain_r"], r)
+    np.testing.assert_array_equal(data["node_x"], nodes)
+    fc = fiber_constants(cfg)
+    np.testing.assert_array_equal(data["node_mass"], fc["node_mass"])
+    np.testing.assert_array_equal(data["node_kinematic"], drag_kinematics(cfg, len(nodes)))
+    dt, critical = choose_dt(cfg)
+    for key, value in [("dt", dt), ("critical_dt", critical), ("E_f", cfg.fiber.eta * cfg.contact.young),
+                       ("k_axial", fc["k_axial"]), ("k_bend", fc["k_bend"]), ("rest_length", fc["rest_length"]),
+                       ("fiber_radius", fc["radius"]), ("young", cfg.contact.young),
+                       ("kt_ratio", cfg.contact.tangential_ratio), ("damping_ratio", cfg.contact.damping_ratio),
+                       ("mu_grain", cfg.contact.friction), ("mu_fiber", cfg.fiber.friction),
+                       ("velocity", cfg.drag.velocity), ("gravity", cfg.gravity.g), ("phi", 0.8125),
+                       ("box_length", cfg.bed.length), ("grain_density", cfg.bed.density)]:
+        assert data[key] == value, key
+    # the output interval: a whole number of steps that is the 0.05 d asked for, up to one step
+    assert abs(data["sample_disp"] - cfg.output.sample_every) <= 0.5 * cfg.drag.velocity * dt
+    assert data["sample_disp"] == data["steps_per_sample"] * cfg.drag.velocity * dt
+
+    again = export.warpfiber_simulation(cfg2, data)
+    np.testing.assert_array_equal(again.grain_positions(), sim.grain_positions())
+    np.testing.assert_array_equal(again.node_positions(), nodes)
+    assert not again.grain_velocities().any() and again.m.physics[0].dt == dt
+    # the drive is on: the middle node moves at v along +x, the others are free
+    v = again.node_velocities()
+    mid = data["driven_node"]
+    assert v[mid].tolist() == [cfg.drag.velocity, 0.0] and not np.delete(v, mid, axis=0).any()
+
+
+def test_export_refuses_what_the_yade_model_lacks():
+    """gamma (an absolute c_n), a top wall and a rigid fiber have no counterpart in yade_run.py."""
+    for override, key in [("contact.gamma=0.3", "contact.gamma"), ("bed.top_pressure=10", "bed.top_pressure"),
+                          ("fiber.rigid=true", "fiber.rigid")]:
+        with pytest.raises(ValueError, match=key):
+            export.check_supported(load_config(None, TINY + [override]))
+
+
+needs_yade = pytest.mark.skipif(shutil.which("yade") is None,
+                                reason="YADE is not installed (validation/yade/install.sh; CI has no YADE)")
+
+
+def yade(bed: Path, out: Path, *mode: str) -> dict:
+    subprocess.run(["yade", "-n", "-x", str(HARNESS / "yade_run.py"), str(bed), str(out), *mode],
+                   check=True, capture_output=True, timeout=300)
+    z = np.load(out)
+    return {k: z[k] for k in z.files}
+
+
+@pytest.fixture
+def relaxed_bed(tmp_path):
+    """The tiny bed prepared by warpfiber (fiber inserted, relaxed), exported."""
+    path = tmp_path / "bed.json"
+    export.write(path, export.export_prepared(load_config(None, TINY)))
+    return path, json.loads(path.read_text())
+
+
+@needs_yade
+def test_yade_scene_has_the_paper_constants(relaxed_bed, tmp_path):
+    """The constants YADE computed for each kind of contact (its Ip2 functors, gridConnection)
+    are warpfiber's: k_n = 2 E_c r_i r_j / (r_i + r_j) (a floor: 2 E_c r_i), k_t = (2/7) k_n,
+    c_n = 2 zeta sqrt(k_n m_eff) between grains and with the floor, the fiber's k_a = E_f A_f / l_f
+    and k_b = E_f I_f / l_f, and its node masses; the grain-fiber law is YADE's undamped one."""
+    path, data = relaxed_bed
+    z = yade(path, tmp_path / "inspect.npz", "inspect")
+    rep = json.loads(str(z["report"]))
+    E, kt, zeta = data["young"], data["kt_ratio"], data["damping_ratio"]
+    for kind, law in [("Sphere-Sphere", "Law2_ScGeom_FrictViscoPhys_CundallStrackVisco"),
+                      ("Box-Sphere", "Law2_ScGeom_FrictViscoPhys_CundallStrackVisco"),
+                      ("Sphere-GridConnection", "Law2_ScGridCoGeom_FrictPhys_CundallStrack")]:
+        c = rep[kind]
+        r1, r2 = c["radii"]
+        m1, m2 = c["masses"]
+        kn = 2 * E * r2 if math.isinf(r1) else 2 * E * r1 * r2 / (r1 + r2)
+        m_eff = m2 if math.isinf(m1) else m1 if math.isinf(m2) else m1 * m2 / (m1 + m2)
+        assert c["law"] == law, kind
+        assert c["kn"] == pytest.approx(kn, rel=1e-9), kind  # the floor's is 2 E r (1 - 1e-12)
+        assert c["ks"] == pytest.approx(kt * c["kn"], rel=1e-12), kind
+        if kind != "Sphere-GridConnection":  # YADE's grain-connection law has no dashpot
+            assert c["cn"] == pytest.approx(2 * zeta * math.sqrt(kn * m_eff), rel=1e-9), kind
+    bond = rep["GridNode-GridNode"]
+    l_f, d_f = data["rest_length"], 2 * data["fiber_radius"]
+    assert bond["kn"] == pytest.approx(data["k_axial"], rel=1e-9)
+    assert bond["kr"] == pytest.approx(data["k_bend"], rel=1e-9)
+    assert bond["ks"] == pytest.approx(12 * data["E_f"] * math.pi * d_f**4 / 64 / l_f**3, rel=1e-9)
+    np.testing.assert_allclose(z["node_mass"], data["node_mass"], rtol=1e-12)
+
+
+@needs_yade
+def test_yade_scene_floor_carries_the_weight(relaxed_bed, tmp_path):
+    """YADE on the exported relaxed bed, fiber held rigid, 1000 steps (0.2 time units): the floor
+    plus the fiber carry the grains' weight within 2%. warpfiber relaxed the bed to 1% and YADE
+    starts it without tangential history, so it settles a little (the time average of that
+    transient stays inside the other 1%); missing floor contacts or grains lost from the
+    scene would be off by far more."""
+    path, data = relaxed_bed
+    z = yade(path, tmp_path / "static.npz", "static", "1000")
+    weight = sum(4.0 / 3.0 * math.pi * r**3 * data["grain_density"] for r in data["grain_r"]) * data["gravity"]
+    assert float(z["weight"]) == pytest.approx(weight, rel=1e-12)
+    assert int(z["steps"]) == 1000
+    support = float(z["floor"]) - float(z["fiber_up"])  # the fiber pushes down what the grains push up
+    assert support / weight - 1.0 == pytest.approx(0.0, abs=0.02)

@@ -1,0 +1,226 @@
+"""Run warpfiber and YADE on the same exported bed, same dt and drag, on the CPU; compare them.
+
+    python validation/yade/compare.py validation/yade/bed.toml --out OUT [--set key=value ...]
+        [--reuse] [--time-steps 2000] [--threads 1 2]
+
+Writes into OUT: bed.json (the exported bed, `export.py`), warpfiber.h5 and yade.h5 (both in
+warpfiber's run-file layout, SPEC §4, summarised by warpfiber's own `analyze_file`, floor_slip
+included), table.md (steady means ± standard errors of blocks of 1 d, the deviation in % and in
+combined standard errors, the wall time per step of both codes on the same state), compare.png
+(F_d and F_l against displacement, the fiber shapes at the end) and summary.json.
+--reuse keeps runs whose files are already there (only the table and the plot are redone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import export  # noqa: E402  (this folder's exporter)
+
+from warpfiber.analysis import analyze_file, block_mean, fiber_extents, gyration_radius  # noqa: E402
+from warpfiber.config import load_config  # noqa: E402
+from warpfiber.experiment import SCALARS, Drag, run_attrs  # noqa: E402
+from warpfiber.progress import Progress  # noqa: E402
+from warpfiber.recorder import Recorder, open_for_reading  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+YADE_SCRIPT = HERE / "yade_run.py"
+WARM_UP = 500  # steps before a timing (yade_run.py's `time` mode uses the same)
+
+
+def yade_command(threads: int, *args) -> list[str]:
+    exe = shutil.which("yade")
+    if exe is None:
+        raise SystemExit("compare: `yade` is not on PATH; run validation/yade/install.sh")
+    return [exe, "-n", "-j", str(threads), "-x", str(YADE_SCRIPT), *map(str, args)]
+
+
+def create_run_file(path: Path, cfg, data: dict, sim, device: str) -> Recorder:
+    """A run file of warpfiber's layout for a drag of the exported bed (attrs as a run's)."""
+    attrs = run_attrs(cfg, None, sim, data["dt"], data["critical_dt"], data["phi"])
+    attrs["device"] = device
+    state = sim.state()
+    return Recorder.create(path, attrs=attrs, radii=data["grain_r"], n_nodes=sim.m.n_nodes, n_segments=sim.m.n_seg,
+                           checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()},
+                           checkpoint_scalars=SCALARS)
+
+
+def run_warpfiber(cfg, data: dict, path: Path) -> None:
+    sim = export.warpfiber_simulation(cfg, data)
+    rec = create_run_file(path, cfg, data, sim, "warpfiber cpu")
+    with rec:
+        Drag(cfg, sim, rec, data["dt"], data["critical_dt"], progress=Progress()).run()
+        rec.mark_finished()
+
+
+def run_yade(cfg, data: dict, bed_json: Path, path: Path, threads: int) -> None:
+    """YADE's drag (yade_run.py), its series written into a run file of warpfiber's layout."""
+    npz = path.with_suffix(".npz")
+    with open(path.with_suffix(".log"), "w") as log:
+        subprocess.run(yade_command(threads, bed_json, npz, "drag"), check=True, stdout=log, stderr=subprocess.STDOUT)
+    z = np.load(npz)
+    sim = export.warpfiber_simulation(cfg, data)  # only for the run file's attrs and sizes
+    rec = create_run_file(path, cfg, data, sim, f"yade {z['yade_version']} cpu, {int(z['threads'])} thread(s)")
+    nan_seg = np.full((sim.m.n_seg, 2), np.nan)  # YADE's per-segment forces are not recorded
+    v = data["velocity"]
+    with rec:  # the same rows as warpfiber's Drag writes: snapshot 0, then one every snapshot_every samples
+        snaps = zip(z["snapshot_time"], z["snapshots"])
+        rec.append_snapshot(*next(snaps))
+        for s, (disp, fd, fl, nodes) in enumerate(zip(z["displacement"], z["drag"], z["lift"], z["nodes"]), 1):
+            rec.append_sample(disp / v, disp, fd, fl, nodes, nan_seg)
+            if s % data["snapshot_every"] == 0:
+                rec.append_snapshot(*next(snaps))
+        rec.mark_finished()
+
+
+def time_warpfiber(cfg, data: dict, steps: int) -> float:
+    """Wall seconds per step of warpfiber on the CPU, from the exported state with the drive on."""
+    sim = export.warpfiber_simulation(cfg, data)
+    sim.step(WARM_UP)
+    sim.synchronize()
+    t0 = time.perf_counter()
+    sim.step(steps)
+    sim.synchronize()
+    return (time.perf_counter() - t0) / steps
+
+
+def time_yade(bed_json: Path, out: Path, steps: int, threads: int) -> float:
+    npz = out / f"yade-time-j{threads}.npz"
+    subprocess.run(yade_command(threads, bed_json, npz, "time", steps), check=True, capture_output=True)
+    return float(np.load(npz)["seconds_per_step"])
+
+
+# ----------------------------------------------------------------------------- comparison
+def steady(path: Path) -> dict:
+    """warpfiber's summary of a run file, plus block standard errors (1 d) of the shape measures
+    (lambda from the per-sample S_x S_y / L_f, R_g per sample) and of C_l by propagation."""
+    s = analyze_file(path, write=True)
+    with open_for_reading(path) as f:
+        x = f["series/displacement"][()]
+        nodes = f["fiber/nodes"][()]
+        d_f, L_f = float(f.attrs["fiber_diameter"]), float(f.attrs["fiber_length"])
+    win = (x >= s["steady_from"] - 1e-9) & (x <= s["steady_to"] + 1e-9)
+    sx, sy = fiber_extents(nodes[win], d_f)
+    s["lambda_sem"] = block_mean(sx * sy / L_f, x[win])[2]
+    s["Rg_sem"] = block_mean(gyration_radius(nodes[win]), x[win])[2]
+    rel = [s["lift_sem"] / s["lift_mean"], s["Rg_sem"] / s["Rg"], 2.0 * s["lambda_sem"] / s["lambda"]]
+    s["Cl_sem"] = abs(s["Cl"]) * math.sqrt(sum(r * r for r in rel))
+    s["Cd_sem"] = abs(s["Cd"]) * math.hypot(s["drag_sem"] / s["drag_mean"], s["lambda_sem"] / s["lambda"])
+    return s
+
+
+ROWS = [("F_d [m g]", "drag_mean", "drag_sem"), ("F_l [m g]", "lift_mean", "lift_sem"),
+        ("λ [d]", "lambda", "lambda_sem"), ("R_g [d]", "Rg", "Rg_sem"), ("C_d", "Cd", "Cd_sem"),
+        ("C_l", "Cl", "Cl_sem")]
+
+
+def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
+    lines = [f"Steady window {wf['steady_from']:g}–{wf['steady_to']:g} d ({wf['n_samples']} samples, blocks of "
+             "1 d); ± is the standard error of the block means; Δ = YADE − warpfiber.", "",
+             "| quantity | warpfiber | YADE | Δ [%] | Δ / combined s.e. |", "|---|---|---|---|---|"]
+    for name, k, e in ROWS:
+        a, b = wf[k], yd[k]
+        se = math.hypot(wf[e], yd[e])
+        lines.append(f"| {name} | {a:.4g} ± {wf[e]:.2g} | {b:.4g} ± {yd[e]:.2g} | {100 * (b - a) / a:+.1f} | "
+                     f"{(b - a) / se:+.1f} |")
+    lines.append(f"| floor_slip [v] | {wf['floor_slip']:.3f} | {yd['floor_slip']:.3f} | | |")
+    lines += ["", f"Bed: {len(data['grain_r'])} grains, {len(data['node_x'])} fiber nodes, dt = {data['dt']:.4g} "
+              f"(critical {data['critical_dt']:.4g}), χ = {wf['chi']:.3f}.", "",
+              "Wall time per step on the same state (the exported bed with the drive on, "
+              f"{WARM_UP} steps of warm-up, then {timing['steps']} steps), this machine's CPU:", "",
+              "| code | µs / step | YADE / warpfiber |", "|---|---|---|"]
+    w = timing["warpfiber"]
+    lines.append(f"| warpfiber (CPU) | {1e6 * w:.0f} | 1 |")
+    for j, t in sorted(timing["yade"].items()):
+        lines.append(f"| YADE -j{j} | {1e6 * t:.0f} | {t / w:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(paths: dict, out: Path, window: tuple) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), gridspec_kw={"width_ratios": [2, 2, 1]})
+    colours = {"warpfiber": "C0", "YADE": "C3"}
+    for label, path in paths.items():
+        with open_for_reading(path) as f:
+            x = f["series/displacement"][()]
+            series = {"drag": f["series/drag"][()], "lift": f["series/lift"][()]}
+            end = f["fiber/nodes"][-1]
+            mid = int(f.attrs["driven_node"])
+        per_d = max(1, int(round(1.0 / float(np.median(np.diff(x))))))  # samples per d: running mean over 1 d
+        for a, key in zip(ax[:2], ("drag", "lift")):
+            v = series[key]
+            a.plot(x, v, color=colours[label], alpha=0.25, lw=0.6)
+            a.plot(x[per_d - 1:], np.convolve(v, np.ones(per_d) / per_d, "valid"), color=colours[label], label=label)
+        ax[2].plot(end[:, 0] - end[mid, 0], end[:, 1], "o-", ms=3, color=colours[label], label=label)
+    for a, name in zip(ax[:2], ("F_d [m g]", "F_l [m g]")):
+        a.axvspan(*window, color="0.9", zorder=0)
+        a.set_xlabel("displacement [d]")
+        a.set_ylabel(name)
+        a.legend(fontsize=8)
+    ax[2].set_aspect("equal")
+    ax[2].set_xlabel("x − x_driven [d]")
+    ax[2].set_ylabel("y [d]")
+    ax[2].set_title("fiber at the end", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--set", action="append", default=[], metavar="section.key=value")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--reuse", action="store_true", help="keep the runs already in OUT")
+    ap.add_argument("--time-steps", type=int, default=2000)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="YADE's -j values to time")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bed_json, wf_h5, yd_h5 = out / "bed.json", out / "warpfiber.h5", out / "yade.h5"
+    try:
+        cfg = load_config(a.config, a.set)
+        if not (a.reuse and bed_json.exists()):
+            export.write(bed_json, export.export_prepared(cfg, progress=Progress()))
+        cfg, data = export.load(bed_json)
+    except ValueError as e:
+        print(f"compare: {e}", file=sys.stderr)
+        return 2
+    if not (a.reuse and wf_h5.exists()):
+        run_warpfiber(cfg, data, wf_h5)
+    if not (a.reuse and yd_h5.exists()):
+        run_yade(cfg, data, bed_json, yd_h5, threads=1)
+    timing_path = out / "timing.json"
+    if a.reuse and timing_path.exists():
+        timing = json.loads(timing_path.read_text())
+        timing["yade"] = {int(k): v for k, v in timing["yade"].items()}
+    else:  # one after the other, on the same state
+        timing = {"steps": a.time_steps, "warpfiber": time_warpfiber(cfg, data, a.time_steps),
+                  "yade": {j: time_yade(bed_json, out, a.time_steps, j) for j in a.threads},
+                  "cpu": os.cpu_count()}
+        timing_path.write_text(json.dumps(timing, indent=1))
+    wf, yd = steady(wf_h5), steady(yd_h5)
+    text = table(wf, yd, timing, data)
+    (out / "table.md").write_text(text)
+    (out / "summary.json").write_text(json.dumps({"warpfiber": wf, "yade": yd, "timing": timing}, indent=1))
+    plot({"warpfiber": wf_h5, "YADE": yd_h5}, out / "compare.png", (wf["steady_from"], wf["steady_to"]))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

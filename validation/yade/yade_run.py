@@ -1,0 +1,263 @@
+"""The paper's model in YADE 2023.02a, on a bed exported by `export.py` (run by YADE's Python).
+
+    yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N]
+
+MODE drag: the drag experiment; OUT.npz holds per output interval the displacement, the drag
+  F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes, averaged over
+  the interval's steps exactly as warpfiber does (SPEC §3), the node positions at its end, and the
+  grain positions every snapshot interval (for floor_slip).
+MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force, the mean upward
+  force of the grains on the fiber and the grains' weight (a check that the bed is the relaxed one).
+MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
+  constants, and the node masses (the model mapping, checked by tests/test_yade_export.py).
+MODE time N: the drag, 500 steps of warm-up then N timed steps, nothing recorded; OUT.npz holds
+  the wall time per step.
+
+Model (docs/yade.md has the table against warpfiber's parameters):
+- spheres in a periodic cell (x period L_x), all DOFs but x, y and the rotation about z blocked;
+- FrictViscoMat / Law2_ScGeom_FrictViscoPhys_CundallStrackVisco between grains and with the
+  floor: k_n = 2 E_c r_i r_j / (r_i + r_j), k_s = (2/7) k_n (poisson is k_s/k_n here),
+  mu = tan(frictionAngle) = 0.6, c_n = betan 2 sqrt(k_n m_eff) with betan = damping_ratio;
+- the floor: a fixed box whose top face is warpfiber's y = 0 (shifted by Y0 inside the cell),
+  FLOOR_SPAN periods long, so that every grain sees its top face whatever its (unwrapped) x. YADE
+  gives a sphere-box contact r_1 = r_2 = r_i, so the box's Young's modulus is FLOOR_STIFFER x E_c,
+  which makes k_n = 2 E_c E_w r_i / (E_c + E_w) = 2 E_c r_i (1 - 1e-12). A body longer than the
+  period needs InsertionSortCollider.allowBiggerThanPeriod, which skips the overlap test along
+  such an axis; the collider's bounds of such a body are wrapped into one period, so contacts are
+  found by sorting along y (sortAxis=1), where the floor is thin. (A Wall's infinite bounds hang
+  the periodic collider.)
+- the fiber: GridNode / GridConnection (yade.gridpfacet), node material CohFrictMat with
+  young = E_f: gridConnection sets k_n = E_f A_f / l_f, k_r = E_f I_f / l_f (bending between node
+  rotations), k_s = 12 E_f I_f / l_f^3; the bond never breaks (cohesion 1e300); grain-connection
+  contacts by Law2_ScGridCoGeom_FrictPhys_CundallStrack (YADE has no damped law for them);
+- the middle node moves at v along +x (y fixed, rotation about z free); gravity -g along y;
+  NewtonIntegrator without numerical damping, O.dt = the exported dt.
+"""
+
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import yade
+import yade.config
+from yade import Matrix3, O, Vector3
+from yade.gridpfacet import gridConnection, gridNode
+from yade.utils import box, sphere
+from yade.wrapper import (
+    Bo1_Box_Aabb, Bo1_GridConnection_Aabb, Bo1_Sphere_Aabb, CohFrictMat, ForceResetter, FrictViscoMat,
+    Ig2_GridNode_GridNode_GridNodeGeom6D,
+    Ig2_Sphere_GridConnection_ScGridCoGeom, Ig2_Box_Sphere_ScGeom, Ig2_Sphere_Sphere_ScGeom, InsertionSortCollider, InteractionLoop,
+    Ip2_CohFrictMat_CohFrictMat_CohFrictPhys, Ip2_FrictViscoMat_FrictViscoMat_FrictViscoPhys,
+    Law2_ScGeom6D_CohFrictPhys_CohesionMoment,
+    Law2_ScGeom_FrictViscoPhys_CundallStrackVisco, Law2_ScGridCoGeom_FrictPhys_CundallStrack, NewtonIntegrator,
+    PyRunner,
+)
+
+Y0 = 2.0  # height of warpfiber's y = 0 (the floor's top face) inside the periodic cell
+Z0 = 2.5  # the plane of the layer, mid-height of the cell's z period
+FLOOR_STIFFER = 1e12  # the floor's Young's modulus / E_c (see the docstring)
+FLOOR_SPAN = 10.0  # the floor box's half length, in periods
+NEVER = 1e300  # cohesion of the fiber's node bonds: they never break
+
+
+class Scene:
+    """The YADE scene of an exported bed: body ids of grains, nodes and floor."""
+
+    def __init__(self, bed: dict):
+        self.bed = bed
+        if bed["mu_fiber"] > bed["mu_grain"]:  # YADE takes the smaller of the two materials' friction
+            raise SystemExit("yade_run.py: fiber.friction above contact.friction is not modelled")
+        L, H = bed["box_length"], bed["bed_height"]
+        O.reset()
+        O.periodic = True
+        O.cell.hSize = Matrix3(L, 0, 0, 0, 3.0 * H + 20.0, 0, 0, 0, 2.0 * Z0)
+        E, kt, zeta, rho = bed["young"], bed["kt_ratio"], bed["damping_ratio"], bed["grain_density"]
+        grain = O.materials.append(FrictViscoMat(young=E, poisson=kt, frictionAngle=math.atan(bed["mu_grain"]),
+                                                 density=rho, betan=zeta, label="grain"))
+        floor = O.materials.append(FrictViscoMat(young=FLOOR_STIFFER * E, poisson=kt, density=rho, betan=zeta,
+                                                 frictionAngle=math.atan(bed["mu_grain"]), label="floor"))
+        skin = O.materials.append(FrictViscoMat(young=E, poisson=kt, frictionAngle=math.atan(bed["mu_fiber"]),
+                                                density=rho, betan=zeta, label="fiber-surface"))
+        core = O.materials.append(CohFrictMat(young=bed["E_f"], poisson=kt, density=rho, frictionAngle=0.0,
+                                              normalCohesion=NEVER, shearCohesion=NEVER, momentRotationLaw=True,
+                                              label="fiber-core"))
+        O.engines = [
+            ForceResetter(),
+            InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb(), Bo1_GridConnection_Aabb()],
+                                  allowBiggerThanPeriod=True, sortAxis=1),  # the floor: see the docstring
+            InteractionLoop(
+                [Ig2_Sphere_Sphere_ScGeom(), Ig2_Box_Sphere_ScGeom(), Ig2_GridNode_GridNode_GridNodeGeom6D(),
+                 Ig2_Sphere_GridConnection_ScGridCoGeom()],
+                [Ip2_FrictViscoMat_FrictViscoMat_FrictViscoPhys(),
+                 Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(setCohesionNow=True, setCohesionOnNewContacts=False)],
+                [Law2_ScGeom_FrictViscoPhys_CundallStrackVisco(), Law2_ScGeom6D_CohFrictPhys_CohesionMoment(),
+                 Law2_ScGridCoGeom_FrictPhys_CundallStrack()],
+                label="loop",
+            ),
+            NewtonIntegrator(gravity=(0.0, -bed["gravity"], 0.0), damping=0.0, label="newton"),
+        ]
+        O.dt = bed["dt"]
+        self.floor = O.bodies.append(box(center=(0.5 * L, Y0 - 0.5, Z0), extents=(FLOOR_SPAN * L, 0.5, FLOOR_SPAN * Z0),
+                                         fixed=True, material=floor))
+        self.grains = []
+        for (x, y), r in zip(bed["grain_x"], bed["grain_r"]):
+            b = sphere((x, y + Y0, Z0), r, material=grain)
+            b.state.blockedDOFs = "zXY"
+            self.grains.append(O.bodies.append(b))
+        rf = bed["fiber_radius"]
+        self.nodes = []
+        for x, y in bed["node_x"]:
+            b = gridNode((x, y + Y0, Z0), rf, material=core)
+            b.state.blockedDOFs = "zXY"
+            self.nodes.append(O.bodies.append(b))
+        for a, b in zip(self.nodes[:-1], self.nodes[1:]):
+            O.bodies.append(gridConnection(a, b, rf, material=skin))
+        self.weight = sum(O.bodies[i].state.mass for i in self.grains) * bed["gravity"]
+
+    def drive(self) -> None:
+        """The drag: the exported kinematic nodes (the middle one) move at v along +x, y fixed,
+        rotation about z free; the others are free in x, y and the rotation about z."""
+        for i, kin in zip(self.nodes, self.bed["node_kinematic"]):
+            s = O.bodies[i].state
+            s.blockedDOFs = "xyzXY" if kin else "zXY"
+            s.vel = Vector3(self.bed["velocity"] if kin else 0.0, 0.0, 0.0)
+
+    def hold(self) -> None:
+        """The fiber held rigid and at rest (preparation's state)."""
+        for i in self.nodes:
+            O.bodies[i].state.blockedDOFs = "xyzXYZ"
+            O.bodies[i].state.vel = Vector3(0, 0, 0)
+            O.bodies[i].state.angVel = Vector3(0, 0, 0)
+
+    def fiber_force(self) -> tuple:
+        """(F_x, F_y) on the fiber's nodes from grains: the sum over nodes of their resultant (the
+        node-node bonds cancel in it; gravity is not in O.forces)."""
+        fx = fy = 0.0
+        for i in self.nodes:
+            f = O.forces.f(i)
+            fx += f[0]
+            fy += f[1]
+        return fx, fy
+
+    def node_positions(self) -> np.ndarray:
+        return np.array([[O.bodies[i].state.pos[0], O.bodies[i].state.pos[1] - Y0] for i in self.nodes])
+
+    def grain_positions(self) -> np.ndarray:
+        return np.array([[O.bodies[i].state.pos[0], O.bodies[i].state.pos[1] - Y0] for i in self.grains])
+
+
+class Accumulator:
+    """Per-step sums of the fiber force and the floor force, read after NewtonIntegrator (the
+    forces of the step just taken, synchronised over threads)."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.reset()
+
+    def reset(self) -> None:
+        self.fx = self.fy = self.floor = 0.0
+        self.n = 0
+
+    def __call__(self) -> None:
+        fx, fy = self.scene.fiber_force()
+        self.fx += fx
+        self.fy += fy
+        self.floor -= O.forces.f(self.scene.floor)[1]  # the grains push the floor down
+        self.n += 1
+
+
+def record(scene: Scene):
+    acc = Accumulator(scene)
+    sys.modules["__main__"].yade_harness_acc = acc  # PyRunner runs its command in __main__
+    O.engines = O.engines + [PyRunner(command="yade_harness_acc()", iterPeriod=1, initRun=True, label="recorder")]
+    return acc
+
+
+def drag(scene: Scene) -> dict:
+    bed = scene.bed
+    scene.drive()
+    acc = record(scene)
+    n, k = bed["n_samples"], bed["steps_per_sample"]
+    out = {k_: [] for k_ in ("displacement", "drag", "lift", "floor")}
+    nodes, snaps, snap_t = [], [scene.grain_positions()], [0.0]
+    t0 = time.perf_counter()
+    for s in range(1, n + 1):
+        acc.reset()
+        O.run(k, True)
+        disp = s * bed["sample_disp"]
+        out["displacement"].append(disp)
+        out["drag"].append(-acc.fx / acc.n)
+        out["lift"].append(acc.fy / acc.n)
+        out["floor"].append(acc.floor / acc.n)
+        nodes.append(scene.node_positions())
+        if s % bed["snapshot_every"] == 0:
+            snaps.append(scene.grain_positions())
+            snap_t.append(disp / bed["velocity"])
+        if s % 20 == 0 or s == n:
+            rate = s * k / (time.perf_counter() - t0)
+            print(f"yade drag: {disp:7.2f} / {bed['distance']:g} d  F_d = {out['drag'][-1]:9.2f}  "
+                  f"F_l = {out['lift'][-1]:9.2f}  {rate:7.0f} steps/s", flush=True)
+    res = {k_: np.array(v) for k_, v in out.items()}
+    res.update(nodes=np.array(nodes), snapshots=np.array(snaps), snapshot_time=np.array(snap_t),
+               weight=scene.weight, seconds=time.perf_counter() - t0)
+    return res
+
+
+def static(scene: Scene, steps: int) -> dict:
+    scene.hold()
+    acc = record(scene)
+    O.run(steps, True)
+    return dict(floor=acc.floor / acc.n, fiber_up=acc.fy / acc.n, weight=scene.weight, steps=acc.n)
+
+
+def timing(scene: Scene, steps: int, warm: int = 500) -> dict:
+    scene.drive()
+    O.run(warm, True)
+    t0 = time.perf_counter()
+    O.run(steps, True)
+    dt = time.perf_counter() - t0
+    return dict(seconds_per_step=dt / steps, steps=steps, threads=O.numThreads)
+
+
+def inspect(scene: Scene) -> dict:
+    """One step, then for the first contact of each kind (the two shapes' names): the law functor
+    YADE dispatched and its constants, the two radii (inf for the floor) and masses (inf where
+    the body is not dynamic); and the fiber's node masses."""
+    scene.drive()
+    O.run(1, True)
+    loop = O.engines[2]
+    seen = {}
+    for i in O.interactions:
+        b = [O.bodies[i.id1], O.bodies[i.id2]]
+        kind = "-".join(type(x.shape).__name__ for x in b)
+        if kind in seen:
+            continue
+        seen[kind] = dict(law=type(loop.lawDispatcher.dispFunctor(i.geom, i.phys)).__name__,
+                          kn=i.phys.kn, ks=i.phys.ks, cn=getattr(i.phys, "cn", 0.0), kr=getattr(i.phys, "kr", 0.0),
+                          radii=[x.shape.radius if hasattr(x.shape, "radius") else math.inf for x in b],
+                          masses=[x.state.mass if x.dynamic else math.inf for x in b])
+    return dict(report=json.dumps(seen), node_mass=np.array([O.bodies[i].state.mass for i in scene.nodes]))
+
+
+def main(argv) -> None:
+    bed_path, out_path, mode = argv[1], argv[2], argv[3]
+    scene = Scene(json.loads(open(bed_path, encoding="utf-8").read()))
+    if mode == "drag":
+        res = drag(scene)
+    elif mode == "static":
+        res = static(scene, int(argv[4]))
+    elif mode == "inspect":
+        res = inspect(scene)
+    elif mode == "time":
+        res = timing(scene, int(argv[4]))
+    else:
+        raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag | static N | time N)")
+    res["yade_version"] = yade.config.version
+    res["threads"] = O.numThreads
+    np.savez(out_path, **res)
+    print(f"yade_run.py: wrote {out_path}", flush=True)
+
+
+main(sys.argv)
