@@ -3,9 +3,10 @@
     python validation/yade/compare.py validation/yade/bed.toml --out OUT [--set key=value ...]
         [--reuse] [--time-steps 2000] [--threads 1 2]
 
-Writes into OUT: bed.json (the exported bed, `export.py`), warpfiber.h5 and yade.h5 (both in
+Writes into OUT: bed.json (the exported bed, `export.py`), warpfiber-0.h5 and yade-0.h5 (both in
 warpfiber's run-file layout, SPEC §4, summarised by warpfiber's own `analyze_file`, floor_slip
-included), table.md (steady means ± standard errors of blocks of 1 d, the deviation in % and in
+included; with --realisations N also bed-rK.json, warpfiber-K.h5, yade-K.h5 for K < N on copies
+of the bed whose grains moved by up to 1e-9 d), table.md (steady means ± standard errors of blocks of 1 d, the deviation in % and in
 combined standard errors, the wall time per step of both codes on the same state), compare.png
 (F_d and F_l against displacement, the fiber shapes at the end) and summary.json.
 --reuse keeps runs whose files are already there (only the table and the plot are redone).
@@ -20,6 +21,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -37,6 +39,7 @@ from warpfiber.recorder import Recorder, open_for_reading  # noqa: E402
 HERE = Path(__file__).resolve().parent
 YADE_SCRIPT = HERE / "yade_run.py"
 WARM_UP = 500  # steps before a timing (yade_run.py's `time` mode uses the same)
+TIMING_REPEATS = 3  # timings per code, interleaved; the table gives the best of them
 
 
 def yade_command(threads: int, *args) -> list[str]:
@@ -64,11 +67,14 @@ def run_warpfiber(cfg, data: dict, path: Path) -> None:
         rec.mark_finished()
 
 
-def run_yade(cfg, data: dict, bed_json: Path, path: Path, threads: int) -> None:
-    """YADE's drag (yade_run.py), its series written into a run file of warpfiber's layout."""
-    npz = path.with_suffix(".npz")
-    with open(path.with_suffix(".log"), "w") as log:
+def yade_drag(bed_json: Path, npz: Path, threads: int = 1) -> None:
+    """YADE's drag (yade_run.py) on an exported bed, its series into npz (log beside it)."""
+    with open(npz.with_suffix(".log"), "w") as log:
         subprocess.run(yade_command(threads, bed_json, npz, "drag"), check=True, stdout=log, stderr=subprocess.STDOUT)
+
+
+def yade_run_file(cfg, data: dict, npz: Path, path: Path) -> None:
+    """YADE's series (yade_drag) written into a run file of warpfiber's layout."""
     z = np.load(npz)
     sim = export.warpfiber_simulation(cfg, data)  # only for the run file's attrs and sizes
     rec = create_run_file(path, cfg, data, sim, f"yade {z['yade_version']} cpu, {int(z['threads'])} thread(s)")
@@ -82,6 +88,20 @@ def run_yade(cfg, data: dict, bed_json: Path, path: Path, threads: int) -> None:
             if s % data["snapshot_every"] == 0:
                 rec.append_snapshot(*next(snaps))
         rec.mark_finished()
+
+
+def perturbed(data: dict, seed: int, size: float) -> dict:
+    """The bed with every grain moved by uniform(-size, size) d along x and y: a realisation that
+    differs from the original only at the round-off level (the drag is chaotic, so it shows the
+    scatter of the steady means between runs that should be alike)."""
+    out = dict(data)
+    rng = np.random.default_rng(seed)
+    x = data["grain_x"] + rng.uniform(-size, size, data["grain_x"].shape)
+    x[:, 0] %= data["box_length"]  # positions stay wrapped into the period
+    out["grain_x"] = x.tolist()
+    for k in ("grain_r", "node_x", "node_mass", "node_kinematic"):
+        out[k] = np.asarray(data[k]).tolist()
+    return out
 
 
 def time_warpfiber(cfg, data: dict, steps: int) -> float:
@@ -138,7 +158,8 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
     lines += ["", f"Bed: {len(data['grain_r'])} grains, {len(data['node_x'])} fiber nodes, dt = {data['dt']:.4g} "
               f"(critical {data['critical_dt']:.4g}), χ = {wf['chi']:.3f}.", "",
               "Wall time per step on the same state (the exported bed with the drive on, "
-              f"{WARM_UP} steps of warm-up, then {timing['steps']} steps), this machine's CPU:", "",
+              f"{WARM_UP} steps of warm-up, then {timing['steps']} steps; the best of {timing['repeats']} interleaved "
+              f"timings), this machine's CPU ({timing['cpu']} cores, shared):", "",
               "| code | µs / step | YADE / warpfiber |", "|---|---|---|"]
     w = timing["warpfiber"]
     lines.append(f"| warpfiber (CPU) | {1e6 * w:.0f} | 1 |")
@@ -180,6 +201,27 @@ def plot(paths: dict, out: Path, window: tuple) -> None:
     fig.savefig(out, dpi=90)
 
 
+def realisations_table(runs: list[tuple[str, dict, dict]]) -> str:
+    """Per realisation F_d, F_l, lambda, R_g, C_l of both codes; then, with several, their means
+    over the realisations with the standard error from the spread between them, and the
+    deviation in % and in combined standard errors."""
+    keys = [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("λ", "lambda"), ("R_g", "Rg"), ("C_l", "Cl")]
+    lines = ["| realisation | " + " | ".join(f"{n} wf | {n} YADE" for n, _ in keys) + " |",
+             "|" + "---|" * (1 + 2 * len(keys))]
+    for tag, wf, yd in runs:
+        lines.append(f"| {tag} | " + " | ".join(f"{wf[k]:.4g} | {yd[k]:.4g}" for _, k in keys) + " |")
+    n = len(runs)
+    if n > 1:
+        lines += ["", f"Means over the {n} realisations (± the standard error from their spread):", "",
+                  "| quantity | warpfiber | YADE | Δ [%] | Δ / combined s.e. |", "|---|---|---|---|---|"]
+        for name, k in keys:
+            (a, ea), (b, eb) = [(float(np.mean(v)), float(np.std(v, ddof=1) / math.sqrt(n)))
+                                for v in ([r[1][k] for r in runs], [r[2][k] for r in runs])]
+            lines.append(f"| {name} | {a:.4g} ± {ea:.2g} | {b:.4g} ± {eb:.2g} | {100 * (b - a) / a:+.1f} | "
+                         f"{(b - a) / math.hypot(ea, eb):+.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
@@ -188,10 +230,12 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true", help="keep the runs already in OUT")
     ap.add_argument("--time-steps", type=int, default=2000)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="YADE's -j values to time")
+    ap.add_argument("--realisations", type=int, default=1,
+                    help="runs per code: the bed, then copies with grains moved by 1e-9 d (chaos spread)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    bed_json, wf_h5, yd_h5 = out / "bed.json", out / "warpfiber.h5", out / "yade.h5"
+    bed_json = out / "bed.json"
     try:
         cfg = load_config(a.config, a.set)
         if not (a.reuse and bed_json.exists()):
@@ -200,24 +244,46 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"compare: {e}", file=sys.stderr)
         return 2
-    if not (a.reuse and wf_h5.exists()):
-        run_warpfiber(cfg, data, wf_h5)
-    if not (a.reuse and yd_h5.exists()):
-        run_yade(cfg, data, bed_json, yd_h5, threads=1)
+    beds = [(bed_json, data)]
+    for k in range(1, a.realisations):
+        path = out / f"bed-r{k}.json"
+        if not (a.reuse and path.exists()):
+            export.write(path, perturbed(data, k, 1e-9))
+        beds.append((path, export.load(path)[1]))
+    # YADE's drags in a thread (each a subprocess) beside warpfiber's in this process: two cores
+    todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds)]
+    todo = [(p, z) for p, z in todo if not (a.reuse and z.exists())]
+    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z) for p, z in todo])
+    yade_thread.start()
+    paths = []
+    for k, (bed, d) in enumerate(beds):
+        wf_h5, yd_h5 = out / f"warpfiber-{k}.h5", out / f"yade-{k}.h5"
+        if not (a.reuse and wf_h5.exists()):
+            run_warpfiber(cfg, d, wf_h5)
+        paths.append((bed.stem, wf_h5, yd_h5, d))
+    yade_thread.join()
+    for tag, wf_h5, yd_h5, d in paths:
+        if not (a.reuse and yd_h5.exists()):
+            yade_run_file(cfg, d, yd_h5.with_suffix(".npz"), yd_h5)
     timing_path = out / "timing.json"
     if a.reuse and timing_path.exists():
         timing = json.loads(timing_path.read_text())
         timing["yade"] = {int(k): v for k, v in timing["yade"].items()}
-    else:  # one after the other, on the same state
-        timing = {"steps": a.time_steps, "warpfiber": time_warpfiber(cfg, data, a.time_steps),
-                  "yade": {j: time_yade(bed_json, out, a.time_steps, j) for j in a.threads},
-                  "cpu": os.cpu_count()}
+    else:  # one after the other, on the same state, nothing else of ours running
+        timing = {"steps": a.time_steps, "repeats": TIMING_REPEATS, "cpu": os.cpu_count(), "warpfiber": math.inf,
+                  "yade": {j: math.inf for j in a.threads}}
+        for _ in range(TIMING_REPEATS):  # interleaved; the best of each (the machine is shared)
+            timing["warpfiber"] = min(timing["warpfiber"], time_warpfiber(cfg, data, a.time_steps))
+            for j in a.threads:
+                timing["yade"][j] = min(timing["yade"][j], time_yade(bed_json, out, a.time_steps, j))
         timing_path.write_text(json.dumps(timing, indent=1))
-    wf, yd = steady(wf_h5), steady(yd_h5)
+    runs = [(tag, steady(wf_h5), steady(yd_h5)) for tag, wf_h5, yd_h5, _ in paths]
+    wf, yd = runs[0][1], runs[0][2]
     text = table(wf, yd, timing, data)
+    text += "\nRealisations (the bed, and copies with every grain moved by up to 1e-9 d):\n\n" + realisations_table(runs)
     (out / "table.md").write_text(text)
-    (out / "summary.json").write_text(json.dumps({"warpfiber": wf, "yade": yd, "timing": timing}, indent=1))
-    plot({"warpfiber": wf_h5, "YADE": yd_h5}, out / "compare.png", (wf["steady_from"], wf["steady_to"]))
+    (out / "summary.json").write_text(json.dumps({"runs": runs, "timing": timing}, indent=1))
+    plot({"warpfiber": paths[0][1], "YADE": paths[0][2]}, out / "compare.png", (wf["steady_from"], wf["steady_to"]))
     print(text)
     return 0
 
