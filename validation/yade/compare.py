@@ -67,10 +67,12 @@ def run_warpfiber(cfg, data: dict, path: Path) -> None:
         rec.mark_finished()
 
 
-def yade_drag(bed_json: Path, npz: Path, threads: int = 1) -> None:
-    """YADE's drag (yade_run.py) on an exported bed, its series into npz (log beside it)."""
+def yade_drag(bed_json: Path, npz: Path, dashpot: bool = False, threads: int = 1) -> None:
+    """YADE's drag (yade_run.py) on an exported bed, its series into npz (log beside it);
+    dashpot: with warpfiber's normal dashpot added to the grain-fiber contacts."""
+    cmd = yade_command(threads, bed_json, npz, "drag", *(["damped"] if dashpot else []))
     with open(npz.with_suffix(".log"), "w") as log:
-        subprocess.run(yade_command(threads, bed_json, npz, "drag"), check=True, stdout=log, stderr=subprocess.STDOUT)
+        subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
 
 
 def yade_run_file(cfg, data: dict, npz: Path, path: Path) -> None:
@@ -230,6 +232,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true", help="keep the runs already in OUT")
     ap.add_argument("--time-steps", type=int, default=2000)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="YADE's -j values to time")
+    ap.add_argument("--yade-fiber-dashpot", action="store_true",
+                    help="give YADE's grain-fiber contacts warpfiber's normal dashpot (yade_run.py drag damped)")
     ap.add_argument("--realisations", type=int, default=1,
                     help="runs per code: the bed, then copies with grains moved by 1e-9 d (chaos spread)")
     a = ap.parse_args(argv)
@@ -253,7 +257,7 @@ def main(argv=None) -> int:
     # YADE's drags in a thread (each a subprocess) beside warpfiber's in this process: two cores
     todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds)]
     todo = [(p, z) for p, z in todo if not (a.reuse and z.exists())]
-    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z) for p, z in todo])
+    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z, a.yade_fiber_dashpot) for p, z in todo])
     yade_thread.start()
     paths = []
     for k, (bed, d) in enumerate(beds):
@@ -280,6 +284,8 @@ def main(argv=None) -> int:
     runs = [(tag, steady(wf_h5), steady(yd_h5)) for tag, wf_h5, yd_h5, _ in paths]
     wf, yd = runs[0][1], runs[0][2]
     text = table(wf, yd, timing, data)
+    if a.yade_fiber_dashpot:
+        text = "YADE with warpfiber's normal dashpot on its grain-fiber contacts (yade_run.py drag damped).\n\n" + text
     text += "\nRealisations (the bed, and copies with every grain moved by up to 1e-9 d):\n\n" + realisations_table(runs)
     (out / "table.md").write_text(text)
     (out / "summary.json").write_text(json.dumps({"runs": runs, "timing": timing}, indent=1))

@@ -1,11 +1,12 @@
 """The paper's model in YADE 2023.02a, on a bed exported by `export.py` (run by YADE's Python).
 
-    yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N]
+    yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N | damped]
 
 MODE drag: the drag experiment; OUT.npz holds per output interval the displacement, the drag
   F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes, averaged over
   the interval's steps exactly as warpfiber does (SPEC §3), the node positions at its end, and the
-  grain positions every snapshot interval (for floor_slip).
+  grain positions every snapshot interval (for floor_slip). `drag damped` adds warpfiber's normal
+  dashpot to the grain-fiber contacts (FiberDashpot), which YADE's own law leaves undamped.
 MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force, the mean upward
   force of the grains on the fiber and the grains' weight (a check that the bed is the relaxed one).
 MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
@@ -112,8 +113,8 @@ class Scene:
             b = gridNode((x, y + Y0, Z0), rf, material=core)
             b.state.blockedDOFs = "zXY"
             self.nodes.append(O.bodies.append(b))
-        for a, b in zip(self.nodes[:-1], self.nodes[1:]):
-            O.bodies.append(gridConnection(a, b, rf, material=skin))
+        self.connections = [O.bodies.append(gridConnection(a, b, rf, material=skin))
+                            for a, b in zip(self.nodes[:-1], self.nodes[1:])]
         self.weight = sum(O.bodies[i].state.mass for i in self.grains) * bed["gravity"]
 
     def drive(self) -> None:
@@ -166,6 +167,39 @@ class Accumulator:
         self.fy += fy
         self.floor -= O.forces.f(self.scene.floor)[1]  # the grains push the floor down
         self.n += 1
+
+
+class FiberDashpot:
+    """Optional (MODE drag damped): the normal dashpot warpfiber puts on grain-fiber contacts,
+    added to YADE's undamped sphere-GridConnection contacts after its InteractionLoop. On the
+    sphere: -c_n d(delta)/dt n, bounded so that the normal force stays >= 0 (as warpfiber's law),
+    with c_n = 2 zeta sqrt(k_n m_eff), 1/m_eff = 1/m_i + (1 - t)/m_0 + t/m_1 (warpfiber's
+    kernels/common.py node_inv_mass_at; a kinematic node counts as infinitely heavy); the reaction
+    is shared (1 - t, t) by the segment's nodes, as YADE shares the elastic force."""
+
+    def __init__(self, scene: Scene):
+        self.two_zeta = 2.0 * scene.bed["damping_ratio"]
+        self.connections = scene.connections
+        self.state = {i: O.bodies[i].state for i in scene.grains + scene.nodes}
+        self.inv_mass = {i: 0.0 if kin else 1.0 / O.bodies[i].state.mass
+                         for i, kin in zip(scene.nodes, scene.bed["node_kinematic"])}
+        self.inv_mass.update({i: 1.0 / O.bodies[i].state.mass for i in scene.grains})
+
+    def __call__(self) -> None:
+        state, inv_mass, add = self.state, self.inv_mass, O.forces.addF
+        for c in self.connections:
+            for i in O.interactions.withBody(c):
+                g = i.geom
+                if g.isDuplicate and i.id2 != g.trueInt:
+                    continue  # YADE's law skips it: the contact is counted by the other connection
+                a, n0, n1, t, n = i.id1, g.id3, g.id4, g.relPos, g.normal
+                rate = (state[a].vel - (1.0 - t) * state[n0].vel - t * state[n1].vel).dot(n)  # d(overlap)/dt
+                kn = i.phys.kn
+                m_eff = 1.0 / (inv_mass[a] + (1.0 - t) * inv_mass[n0] + t * inv_mass[n1])
+                fn = max(self.two_zeta * math.sqrt(kn * m_eff) * rate, -kn * g.penetrationDepth)
+                add(a, -fn * n)  # n points from the sphere to the fiber
+                add(n0, (1.0 - t) * fn * n)
+                add(n1, t * fn * n)
 
 
 def record(scene: Scene):
@@ -245,6 +279,10 @@ def main(argv) -> None:
     bed_path, out_path, mode = argv[1], argv[2], argv[3]
     scene = Scene(json.loads(open(bed_path, encoding="utf-8").read()))
     if mode == "drag":
+        if argv[4:] == ["damped"]:  # before NewtonIntegrator, which applies the forces
+            sys.modules["__main__"].yade_harness_dashpot = FiberDashpot(scene)
+            O.engines = O.engines[:-1] + [PyRunner(command="yade_harness_dashpot()", iterPeriod=1, initRun=True),
+                                          O.engines[-1]]
         res = drag(scene)
     elif mode == "static":
         res = static(scene, int(argv[4]))
@@ -253,7 +291,7 @@ def main(argv) -> None:
     elif mode == "time":
         res = timing(scene, int(argv[4]))
     else:
-        raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag | static N | time N)")
+        raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag [damped] | static N | inspect | time N)")
     res["yade_version"] = yade.config.version
     res["threads"] = O.numThreads
     np.savez(out_path, **res)
