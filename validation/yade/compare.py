@@ -117,10 +117,13 @@ def time_warpfiber(cfg, data: dict, steps: int) -> float:
     return (time.perf_counter() - t0) / steps
 
 
-def time_yade(bed_json: Path, out: Path, steps: int, threads: int) -> float:
+def time_yade(bed_json: Path, out: Path, steps: int, threads: int) -> dict:
+    """Wall seconds per step of YADE: {"every": collider every step (as the drag runs), "verlet":
+    YADE's usual Verlet distance}."""
     npz = out / f"yade-time-j{threads}.npz"
     subprocess.run(yade_command(threads, bed_json, npz, "time", steps), check=True, capture_output=True)
-    return float(np.load(npz)["seconds_per_step"])
+    z = np.load(npz)
+    return {"every": float(z["seconds_per_step"]), "verlet": float(z["seconds_per_step_verlet"])}
 
 
 # ----------------------------------------------------------------------------- comparison
@@ -165,8 +168,9 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
               "| code | µs / step | YADE / warpfiber |", "|---|---|---|"]
     w = timing["warpfiber"]
     lines.append(f"| warpfiber (CPU) | {1e6 * w:.0f} | 1 |")
-    for j, t in sorted(timing["yade"].items()):
-        lines.append(f"| YADE -j{j} | {1e6 * t:.0f} | {t / w:.2f} |")
+    for kind, name in (("verlet", "YADE's usual Verlet distance"), ("every", "collider every step, as compared")):
+        for j, t in sorted(timing["yade"].items()):
+            lines.append(f"| YADE -j{j}, {name} | {1e6 * t[kind]:.0f} | {t[kind] / w:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -275,11 +279,12 @@ def main(argv=None) -> int:
         timing["yade"] = {int(k): v for k, v in timing["yade"].items()}
     else:  # one after the other, on the same state, nothing else of ours running
         timing = {"steps": a.time_steps, "repeats": TIMING_REPEATS, "cpu": os.cpu_count(), "warpfiber": math.inf,
-                  "yade": {j: math.inf for j in a.threads}}
+                  "yade": {j: {"every": math.inf, "verlet": math.inf} for j in a.threads}}
         for _ in range(TIMING_REPEATS):  # interleaved; the best of each (the machine is shared)
             timing["warpfiber"] = min(timing["warpfiber"], time_warpfiber(cfg, data, a.time_steps))
             for j in a.threads:
-                timing["yade"][j] = min(timing["yade"][j], time_yade(bed_json, out, a.time_steps, j))
+                t = time_yade(bed_json, out, a.time_steps, j)
+                timing["yade"][j] = {k: min(timing["yade"][j][k], t[k]) for k in t}
         timing_path.write_text(json.dumps(timing, indent=1))
     runs = [(tag, steady(wf_h5), steady(yd_h5)) for tag, wf_h5, yd_h5, _ in paths]
     wf, yd = runs[0][1], runs[0][2]

@@ -12,7 +12,7 @@ MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force
 MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
   constants, and the node masses (the model mapping, checked by tests/test_yade_export.py).
 MODE time N: the drag, 500 steps of warm-up then N timed steps, nothing recorded; OUT.npz holds
-  the wall time per step.
+  the wall time per step, with the collider every step and with YADE's usual Verlet distance.
 
 Model (docs/yade.md has the table against warpfiber's parameters):
 - spheres in a periodic cell (x period L_x), all DOFs but x, y and the rotation about z blocked;
@@ -32,7 +32,11 @@ Model (docs/yade.md has the table against warpfiber's parameters):
   rotations), k_s = 12 E_f I_f / l_f^3; the bond never breaks (cohesion 1e300); grain-connection
   contacts by Law2_ScGridCoGeom_FrictPhys_CundallStrack (YADE has no damped law for them);
 - the middle node moves at v along +x (y fixed, rotation about z free); gravity -g along y;
-  NewtonIntegrator without numerical damping, O.dt = the exported dt.
+  NewtonIntegrator without numerical damping, O.dt = the exported dt;
+- the collider runs every step (verletDist = 0), as warpfiber checks its lists: with YADE's
+  usual Verlet distance the GridConnections' bounds are not swept (a connection's own position
+  never moves, only its nodes'), so a grain the fiber runs into can be found some steps late, its
+  contact starting with a deeper overlap (seen: 3e-3 d, against ~1e-4 d per step of approach).
 """
 
 import json
@@ -66,7 +70,7 @@ NEVER = 1e300  # cohesion of the fiber's node bonds: they never break
 class Scene:
     """The YADE scene of an exported bed: body ids of grains, nodes and floor."""
 
-    def __init__(self, bed: dict):
+    def __init__(self, bed: dict, verlet: bool = False):
         self.bed = bed
         if bed["mu_fiber"] > bed["mu_grain"]:  # YADE takes the smaller of the two materials' friction
             raise SystemExit("yade_run.py: fiber.friction above contact.friction is not modelled")
@@ -87,7 +91,8 @@ class Scene:
         O.engines = [
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb(), Bo1_GridConnection_Aabb()],
-                                  allowBiggerThanPeriod=True, sortAxis=1),  # the floor: see the docstring
+                                  allowBiggerThanPeriod=True, sortAxis=1,  # the floor: see the docstring
+                                  verletDist=-0.5 if verlet else 0.0),  # 0: the collider runs every step
             InteractionLoop(
                 [Ig2_Sphere_Sphere_ScGeom(), Ig2_Box_Sphere_ScGeom(), Ig2_GridNode_GridNode_GridNodeGeom6D(),
                  Ig2_Sphere_GridConnection_ScGridCoGeom()],
@@ -246,13 +251,18 @@ def static(scene: Scene, steps: int) -> dict:
     return dict(floor=acc.floor / acc.n, fiber_up=acc.fy / acc.n, weight=scene.weight, steps=acc.n)
 
 
-def timing(scene: Scene, steps: int, warm: int = 500) -> dict:
-    scene.drive()
-    O.run(warm, True)
-    t0 = time.perf_counter()
-    O.run(steps, True)
-    dt = time.perf_counter() - t0
-    return dict(seconds_per_step=dt / steps, steps=steps, threads=O.numThreads)
+def timing(bed: dict, steps: int, warm: int = 500) -> dict:
+    """Wall seconds per step of the drag, with the collider every step (as the drag runs) and with
+    YADE's usual Verlet distance (-0.5: half the smallest radius)."""
+    out = dict(steps=steps, threads=O.numThreads)
+    for verlet in (False, True):
+        scene = Scene(bed, verlet)
+        scene.drive()
+        O.run(warm, True)
+        t0 = time.perf_counter()
+        O.run(steps, True)
+        out["seconds_per_step_verlet" if verlet else "seconds_per_step"] = (time.perf_counter() - t0) / steps
+    return out
 
 
 def inspect(scene: Scene) -> dict:
@@ -276,20 +286,21 @@ def inspect(scene: Scene) -> dict:
 
 
 def main(argv) -> None:
-    bed_path, out_path, mode = argv[1], argv[2], argv[3]
-    scene = Scene(json.loads(open(bed_path, encoding="utf-8").read()))
-    if mode == "drag":
-        if argv[4:] == ["damped"]:  # before NewtonIntegrator, which applies the forces
+    bed_path, out_path, mode, rest = argv[1], argv[2], argv[3], argv[4:]
+    bed = json.loads(open(bed_path, encoding="utf-8").read())
+    if mode == "time":
+        res = timing(bed, int(rest[0]))
+    elif mode == "drag":
+        scene = Scene(bed)
+        if rest == ["damped"]:  # before NewtonIntegrator, which applies the forces
             sys.modules["__main__"].yade_harness_dashpot = FiberDashpot(scene)
             O.engines = O.engines[:-1] + [PyRunner(command="yade_harness_dashpot()", iterPeriod=1, initRun=True),
                                           O.engines[-1]]
         res = drag(scene)
     elif mode == "static":
-        res = static(scene, int(argv[4]))
+        res = static(Scene(bed), int(rest[0]))
     elif mode == "inspect":
-        res = inspect(scene)
-    elif mode == "time":
-        res = timing(scene, int(argv[4]))
+        res = inspect(Scene(bed))
     else:
         raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag [damped] | static N | inspect | time N)")
     res["yade_version"] = yade.config.version
