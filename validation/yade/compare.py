@@ -67,10 +67,10 @@ def run_warpfiber(cfg, data: dict, path: Path) -> None:
         rec.mark_finished()
 
 
-def yade_drag(bed_json: Path, npz: Path, dashpot: bool = False, threads: int = 1) -> None:
+def yade_drag(bed_json: Path, npz: Path, options: list[str], threads: int = 1) -> None:
     """YADE's drag (yade_run.py) on an exported bed, its series into npz (log beside it);
-    dashpot: with warpfiber's normal dashpot added to the grain-fiber contacts."""
-    cmd = yade_command(threads, bed_json, npz, "drag", *(["damped"] if dashpot else []))
+    options: yade_run.py's drag options (damped, every-step)."""
+    cmd = yade_command(threads, bed_json, npz, "drag", *options)
     with open(npz.with_suffix(".log"), "w") as log:
         subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
 
@@ -168,7 +168,7 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
               "| code | µs / step | YADE / warpfiber |", "|---|---|---|"]
     w = timing["warpfiber"]
     lines.append(f"| warpfiber (CPU) | {1e6 * w:.0f} | 1 |")
-    for kind, name in (("verlet", "YADE's usual Verlet distance"), ("every", "collider every step, as compared")):
+    for kind, name in (("verlet", "Verlet distance (YADE's default)"), ("every", "collider every step")):
         for j, t in sorted(timing["yade"].items()):
             lines.append(f"| YADE -j{j}, {name} | {1e6 * t[kind]:.0f} | {t[kind] / w:.2f} |")
     return "\n".join(lines) + "\n"
@@ -238,6 +238,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="YADE's -j values to time")
     ap.add_argument("--yade-fiber-dashpot", action="store_true",
                     help="give YADE's grain-fiber contacts warpfiber's normal dashpot (yade_run.py drag damped)")
+    ap.add_argument("--yade-collider-every-step", action="store_true",
+                    help="YADE's collider every step instead of its Verlet distance (yade_run.py drag every-step)")
     ap.add_argument("--realisations", type=int, default=1,
                     help="runs per code: the bed, then copies with grains moved by 1e-9 d (chaos spread)")
     a = ap.parse_args(argv)
@@ -261,7 +263,8 @@ def main(argv=None) -> int:
     # YADE's drags in a thread (each a subprocess) beside warpfiber's in this process: two cores
     todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds)]
     todo = [(p, z) for p, z in todo if not (a.reuse and z.exists())]
-    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z, a.yade_fiber_dashpot) for p, z in todo])
+    options = ["damped"] * a.yade_fiber_dashpot + ["every-step"] * a.yade_collider_every_step
+    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z, options) for p, z in todo])
     yade_thread.start()
     paths = []
     for k, (bed, d) in enumerate(beds):
@@ -289,8 +292,8 @@ def main(argv=None) -> int:
     runs = [(tag, steady(wf_h5), steady(yd_h5)) for tag, wf_h5, yd_h5, _ in paths]
     wf, yd = runs[0][1], runs[0][2]
     text = table(wf, yd, timing, data)
-    if a.yade_fiber_dashpot:
-        text = "YADE with warpfiber's normal dashpot on its grain-fiber contacts (yade_run.py drag damped).\n\n" + text
+    if options:
+        text = f"YADE's drag options: {' '.join(options)} (yade_run.py).\n\n" + text
     text += "\nRealisations (the bed, and copies with every grain moved by up to 1e-9 d):\n\n" + realisations_table(runs)
     (out / "table.md").write_text(text)
     (out / "summary.json").write_text(json.dumps({"runs": runs, "timing": timing}, indent=1))

@@ -1,12 +1,13 @@
 """The paper's model in YADE 2023.02a, on a bed exported by `export.py` (run by YADE's Python).
 
-    yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N | damped]
+    yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N | damped every-step]
 
 MODE drag: the drag experiment; OUT.npz holds per output interval the displacement, the drag
   F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes, averaged over
   the interval's steps exactly as warpfiber does (SPEC §3), the node positions at its end, and the
   grain positions every snapshot interval (for floor_slip). `drag damped` adds warpfiber's normal
-  dashpot to the grain-fiber contacts (FiberDashpot), which YADE's own law leaves undamped.
+  dashpot to the grain-fiber contacts (FiberDashpot), which YADE's own law leaves undamped;
+  `drag every-step` runs the collider every step.
 MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force, the mean upward
   force of the grains on the fiber and the grains' weight (a check that the bed is the relaxed one).
 MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
@@ -33,10 +34,9 @@ Model (docs/yade.md has the table against warpfiber's parameters):
   contacts by Law2_ScGridCoGeom_FrictPhys_CundallStrack (YADE has no damped law for them);
 - the middle node moves at v along +x (y fixed, rotation about z free); gravity -g along y;
   NewtonIntegrator without numerical damping, O.dt = the exported dt;
-- the collider runs every step (verletDist = 0), as warpfiber checks its lists: with YADE's
-  usual Verlet distance the GridConnections' bounds are not swept (a connection's own position
-  never moves, only its nodes'), so a grain the fiber runs into can be found some steps late, its
-  contact starting with a deeper overlap (seen: 3e-3 d, against ~1e-4 d per step of approach).
+- the collider with YADE's usual Verlet distance (half the smallest radius; a GridConnection's
+  bounds are swept too), or every step (`drag every-step`: verletDist = 0, contacts found
+  exactly when they start; the two settings give equivalent runs up to the drag's chaos).
 """
 
 import json
@@ -70,7 +70,7 @@ NEVER = 1e300  # cohesion of the fiber's node bonds: they never break
 class Scene:
     """The YADE scene of an exported bed: body ids of grains, nodes and floor."""
 
-    def __init__(self, bed: dict, verlet: bool = False):
+    def __init__(self, bed: dict, verlet: bool = True):
         self.bed = bed
         if bed["mu_fiber"] > bed["mu_grain"]:  # YADE takes the smaller of the two materials' friction
             raise SystemExit("yade_run.py: fiber.friction above contact.friction is not modelled")
@@ -92,7 +92,7 @@ class Scene:
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb(), Bo1_GridConnection_Aabb()],
                                   allowBiggerThanPeriod=True, sortAxis=1,  # the floor: see the docstring
-                                  verletDist=-0.5 if verlet else 0.0),  # 0: the collider runs every step
+                                  verletDist=-0.5 if verlet else 0.0),  # YADE's default, or 0: every step
             InteractionLoop(
                 [Ig2_Sphere_Sphere_ScGeom(), Ig2_Box_Sphere_ScGeom(), Ig2_GridNode_GridNode_GridNodeGeom6D(),
                  Ig2_Sphere_GridConnection_ScGridCoGeom()],
@@ -252,8 +252,8 @@ def static(scene: Scene, steps: int) -> dict:
 
 
 def timing(bed: dict, steps: int, warm: int = 500) -> dict:
-    """Wall seconds per step of the drag, with the collider every step (as the drag runs) and with
-    YADE's usual Verlet distance (-0.5: half the smallest radius)."""
+    """Wall seconds per step of the drag, with YADE's usual Verlet distance (-0.5: half the
+    smallest radius; as the drag runs by default) and with the collider every step."""
     out = dict(steps=steps, threads=O.numThreads)
     for verlet in (False, True):
         scene = Scene(bed, verlet)
@@ -291,8 +291,8 @@ def main(argv) -> None:
     if mode == "time":
         res = timing(bed, int(rest[0]))
     elif mode == "drag":
-        scene = Scene(bed)
-        if rest == ["damped"]:  # before NewtonIntegrator, which applies the forces
+        scene = Scene(bed, verlet="every-step" not in rest)
+        if "damped" in rest:  # before NewtonIntegrator, which applies the forces
             sys.modules["__main__"].yade_harness_dashpot = FiberDashpot(scene)
             O.engines = O.engines[:-1] + [PyRunner(command="yade_harness_dashpot()", iterPeriod=1, initRun=True),
                                           O.engines[-1]]
@@ -302,7 +302,8 @@ def main(argv) -> None:
     elif mode == "inspect":
         res = inspect(Scene(bed))
     else:
-        raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag [damped] | static N | inspect | time N)")
+        raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag [damped] [every-step] | static N | inspect | "
+                         "time N)")
     res["yade_version"] = yade.config.version
     res["threads"] = O.numThreads
     np.savez(out_path, **res)
