@@ -264,7 +264,17 @@ def main(argv=None) -> int:
     todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds)]
     todo = [(p, z) for p, z in todo if not (a.reuse and z.exists())]
     options = ["damped"] * a.yade_fiber_dashpot + ["every-step"] * a.yade_collider_every_step
-    yade_thread = threading.Thread(target=lambda: [yade_drag(p, z, options) for p, z in todo])
+    failed = []
+
+    def yade_drags():
+        for p, z in todo:
+            try:
+                yade_drag(p, z, options)
+            except subprocess.CalledProcessError as e:
+                failed.append(f"YADE's drag failed (exit {e.returncode}); see {z.with_suffix('.log')}")
+                return
+
+    yade_thread = threading.Thread(target=yade_drags)
     yade_thread.start()
     paths = []
     for k, (bed, d) in enumerate(beds):
@@ -273,6 +283,9 @@ def main(argv=None) -> int:
             run_warpfiber(cfg, d, wf_h5)
         paths.append((bed.stem, wf_h5, yd_h5, d))
     yade_thread.join()
+    if failed:
+        print(f"compare: {failed[0]}", file=sys.stderr)
+        return 1
     for tag, wf_h5, yd_h5, d in paths:
         if not (a.reuse and yd_h5.exists()):
             yade_run_file(cfg, d, yd_h5.with_suffix(".npz"), yd_h5)
