@@ -14,7 +14,8 @@ import pytest
 
 from warpfiber.config import load_config
 from warpfiber.prepare import drag_kinematics
-from warpfiber.scene import choose_dt, fiber_constants, fiber_nodes, geometric_deposit, make_scene, physics_from_config
+from warpfiber.plan import time_steps
+from warpfiber.scene import fiber_constants, fiber_nodes, geometric_deposit, make_scene, physics_from_config
 from warpfiber.simulation import Simulation
 
 HARNESS = Path(__file__).resolve().parents[1] / "validation" / "yade"
@@ -40,7 +41,7 @@ def bed_cache(tmp_path_factory, monkeypatch):
 
 def test_export_holds_warpfiber_state_and_constants_exactly(tmp_path):
     """Parse the JSON back: grains, radii and nodes equal the simulation's arrays bitwise (floats
-    are written by repr), the constants equal warpfiber's own (fiber_constants, choose_dt), and
+    are written by repr), the constants equal warpfiber's own (fiber_constants, time_steps), and
     the simulation warpfiber's side builds from the file starts in exactly that state."""
     cfg = load_config(None, TINY)
     x, r = geometric_deposit(cfg, cfg.bed.height)
@@ -57,12 +58,13 @@ def test_export_holds_warpfiber_state_and_constants_exactly(tmp_path):
     np.testing.assert_array_equal(data["grain_r"], r)
     np.testing.assert_array_equal(data["node_x"], nodes)
     fc = fiber_constants(cfg)
-    np.testing.assert_array_equal(data["node_mass"], fc["node_mass"])
+    np.testing.assert_array_equal(data["node_mass"], fc.node_mass)
     np.testing.assert_array_equal(data["node_kinematic"], drag_kinematics(cfg, len(nodes)))
-    dt, critical = choose_dt(cfg)
+    ts = time_steps(cfg)
+    dt, critical = ts.dt, ts.critical
     for key, value in [("dt", dt), ("critical_dt", critical), ("E_f", cfg.fiber.eta * cfg.contact.young),
-                       ("k_axial", fc["k_axial"]), ("k_bend", fc["k_bend"]), ("rest_length", fc["rest_length"]),
-                       ("fiber_radius", fc["radius"]), ("young", cfg.contact.young),
+                       ("k_axial", fc.k_axial), ("k_bend", fc.k_bend), ("rest_length", fc.rest_length),
+                       ("fiber_radius", fc.radius), ("young", cfg.contact.young),
                        ("kt_ratio", cfg.contact.tangential_ratio), ("damping_ratio", cfg.contact.damping_ratio),
                        ("mu_grain", cfg.contact.friction), ("mu_fiber", cfg.fiber.friction),
                        ("velocity", cfg.drag.velocity), ("gravity", cfg.gravity.g), ("phi", 0.8125),

@@ -71,11 +71,11 @@ class WorldRun:
     interval); `event()` does what is due then."""
 
     def __init__(self, plan: RunPlan, sim: Simulation, world: int, path: Path, progress: Progress | None = None,
-                 bed=None, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
+                 phi: float = math.nan, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
                  recorder: Recorder | None = None, lock=None):
         self.plan, self.cfg, self.sim, self.world, self.path = plan, plan.cfg, sim, world, path
         self.progress = progress
-        self.bed, self.n_removed, self.t_start = bed, n_removed, t_start
+        self.phi, self.n_removed, self.t_start = phi, n_removed, t_start
         self.rec = recorder
         self.lock = lock  # the claim on a new run's file (`runfile.claim_output`), until the file is created
         self.error = ""
@@ -107,9 +107,15 @@ class WorldRun:
                            world=w)
         sim.take_segment_force_sum([w])
         sim.take_floor_force_sum([w])
+        self.record_from_here()
+
+    def record_from_here(self) -> None:
+        """The run file created (its layout, attributes, the state as its checkpoint template),
+        the bed's snapshot 0 written, the drag's output intervals counted from this step."""
+        sim, w, plan = self.sim, self.world, self.plan
         state = sim.state(w)
         self.rec = Recorder.create(
-            self.path, attrs=run_attrs(plan, sim, w, self.bed.phi, self.n_removed, time.perf_counter() - self.t_start),
+            self.path, attrs=run_attrs(plan, sim, w, self.phi, self.n_removed, time.perf_counter() - self.t_start),
             radii=sim.grain_radii(w), n_nodes=int(sim.m.node_counts[w]), n_segments=self.n_seg,
             checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()}, checkpoint_scalars=SCALARS,
             lock=self.lock)
@@ -276,7 +282,7 @@ def _prepared_batch(plans, paths, device, progress, locks, t0):
         scenes.append(scene)
         removed.append(n_removed)
     sim = Simulation(scenes, [p.prep_physics() for p in plans], device=device)
-    worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed, n, t0, lock=lock)
+    worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed.phi, n, t0, lock=lock)
               for w, (p, path, bed, n, lock) in enumerate(zip(plans, paths, beds, removed, locks))]
     return sim, worlds
 
@@ -454,6 +460,18 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
         else:
             results.append(SimulationError(w.error))
     return results
+
+
+def drag(plan: RunPlan, sim: Simulation, out, phi: float = math.nan, progress: bool = True) -> dict:
+    """Drag a one-world simulation that the caller built (its drive on, at the plan's dt: e.g. a
+    bed given from outside) from its current state, recorded into a new run file `out` exactly as
+    a run's drag; returns the steady-state summary. Raises SimulationError if the world fails."""
+    world = WorldRun(plan, sim, 0, Path(out), Progress(enabled=progress), phi=phi, lock=claim_output(out, force=True))
+    world.record_from_here()
+    _drive(sim, [world], world.progress)
+    if world.phase != "done":
+        raise SimulationError(world.error)
+    return world.summary
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,

@@ -142,6 +142,18 @@ def insert_fiber(cfg: Config, bed: Bed) -> tuple:
     return scene, int((~keep).sum())
 
 
+def prepare_run(cfg: Config, device: str, progress: Progress | None = None) -> tuple[Simulation, Bed, int]:
+    """(sim, bed, n_removed): one run's preparation alone, as a batch does it for each of its
+    worlds: the (cached) bed, the fiber inserted, relaxed with the fiber held rigid."""
+    from .plan import plan_run
+
+    bed = prepare_bed(cfg, device, progress)
+    scene, n_removed = insert_fiber(cfg, bed)
+    sim = Simulation(scene, plan_run(cfg).prep_physics(), device=device)
+    relax(sim, cfg, "fiber inserted (held rigid)", progress, fiber=True)
+    return sim, bed, n_removed
+
+
 def drag_kinematics(cfg: Config, n_nodes: int) -> np.ndarray:
     """Kinematic flags for the drag: the middle node (flexible fiber) or every node (rigid, disk)."""
     kin = np.zeros(n_nodes, np.int32)

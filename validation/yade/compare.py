@@ -32,9 +32,10 @@ import export  # noqa: E402  (this folder's exporter)
 
 from warpfiber.analysis import analyze_file, block_mean, fiber_extents, gyration_radius  # noqa: E402
 from warpfiber.config import load_config  # noqa: E402
-from warpfiber.experiment import SCALARS, Drag, run_attrs  # noqa: E402
+from warpfiber.experiment import SCALARS, drag, run_attrs  # noqa: E402
+from warpfiber.plan import plan_run  # noqa: E402
 from warpfiber.progress import Progress  # noqa: E402
-from warpfiber.recorder import Recorder, open_for_reading  # noqa: E402
+from warpfiber.runfile import Recorder, open_run  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 YADE_SCRIPT = HERE / "yade_run.py"
@@ -51,20 +52,16 @@ def yade_command(threads: int, *args) -> list[str]:
 
 def create_run_file(path: Path, cfg, data: dict, sim, device: str) -> Recorder:
     """A run file of warpfiber's layout for a drag of the exported bed (attrs as a run's)."""
-    attrs = run_attrs(cfg, None, sim, data["dt"], data["critical_dt"], data["phi"])
+    attrs = run_attrs(plan_run(cfg), sim, 0, data["phi"], -1, -1.0)
     attrs["device"] = device
-    state = sim.state()
+    state = sim.state(0)
     return Recorder.create(path, attrs=attrs, radii=data["grain_r"], n_nodes=sim.m.n_nodes, n_segments=sim.m.n_seg,
                            checkpoint_template={k: (v.shape, v.dtype) for k, v in state.items()},
                            checkpoint_scalars=SCALARS)
 
 
 def run_warpfiber(cfg, data: dict, path: Path) -> None:
-    sim = export.warpfiber_simulation(cfg, data)
-    rec = create_run_file(path, cfg, data, sim, "warpfiber cpu")
-    with rec:
-        Drag(cfg, sim, rec, data["dt"], data["critical_dt"], progress=Progress()).run()
-        rec.mark_finished()
+    drag(plan_run(cfg), export.warpfiber_simulation(cfg, data), path, phi=data["phi"])
 
 
 def yade_drag(bed_json: Path, npz: Path, options: list[str], threads: int = 1) -> None:
@@ -131,7 +128,7 @@ def steady(path: Path) -> dict:
     """warpfiber's summary of a run file, plus block standard errors (1 d) of the shape measures
     (lambda from the per-sample S_x S_y / L_f, R_g per sample) and of C_l by propagation."""
     s = analyze_file(path, write=True)
-    with open_for_reading(path) as f:
+    with open_run(path) as f:
         x = f["series/displacement"][()]
         nodes = f["fiber/nodes"][()]
         d_f, L_f = float(f.attrs["fiber_diameter"]), float(f.attrs["fiber_length"])
@@ -183,7 +180,7 @@ def plot(paths: dict, out: Path, window: tuple) -> None:
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), gridspec_kw={"width_ratios": [2, 2, 1]})
     colours = {"warpfiber": "C0", "YADE": "C3"}
     for label, path in paths.items():
-        with open_for_reading(path) as f:
+        with open_run(path) as f:
             x = f["series/displacement"][()]
             series = {"drag": f["series/drag"][()], "lift": f["series/lift"][()]}
             end = f["fiber/nodes"][-1]

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from warpfiber.config import Config, load_config, load_config_text
-from warpfiber.experiment import Drag
 from warpfiber.prepare import drag_kinematics, prepare_run
-from warpfiber.scene import choose_dt, driven_node, fiber_constants, make_scene, physics_from_config
+from warpfiber.plan import plan_run
+from warpfiber.scene import make_scene
 from warpfiber.simulation import Simulation
 
 FORMAT = "warpfiber-yade-bed/1"
@@ -44,9 +44,8 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
     """The JSON-ready description of the state of sim (one world) and of cfg's model, with the
     drag's time step and output intervals (floats are written by repr, so they read back exact)."""
     check_supported(cfg)
-    dt, critical = choose_dt(cfg)
-    fc = fiber_constants(cfg)
-    drag = Drag(cfg, sim, None, dt, critical)  # its sample and snapshot intervals (one rule)
+    plan = plan_run(cfg)  # the time step, the fiber's constants, the output intervals (one rule)
+    fc = plan.fiber
     grain_x, node_x = sim.grain_positions(), sim.node_positions()
     c, f = cfg.contact, cfg.fiber
     return {
@@ -58,15 +57,15 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
         "grain_x": np.asarray(grain_x, np.float64).tolist(),
         "grain_r": sim.m.grain_radius.numpy()[0].tolist(),
         "node_x": np.asarray(node_x, np.float64).tolist(),
-        "node_mass": fc["node_mass"].tolist(),
-        "driven_node": driven_node(cfg),
+        "node_mass": fc.node_mass.tolist(),
+        "driven_node": plan.driven_node,
         "node_kinematic": drag_kinematics(cfg, len(node_x)).tolist(),
-        "fiber_radius": fc["radius"],
+        "fiber_radius": fc.radius,
         "fiber_length": f.length,
-        "rest_length": fc["rest_length"],
-        "E_f": fc["E_f"],
-        "k_axial": fc["k_axial"],
-        "k_bend": fc["k_bend"],
+        "rest_length": fc.rest_length,
+        "E_f": fc.E_f,
+        "k_axial": fc.k_axial,
+        "k_bend": fc.k_bend,
         "young": c.young,
         "kt_ratio": c.tangential_ratio,
         "damping_ratio": c.damping_ratio,
@@ -76,12 +75,12 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
         "velocity": cfg.drag.velocity,
         "distance": cfg.drag.distance,
         "steady_from": cfg.drag.steady_from,
-        "dt": dt,
-        "critical_dt": critical,
-        "steps_per_sample": drag.steps_per_sample,
-        "n_samples": drag.n_samples,
-        "sample_disp": drag.sample_disp,
-        "snapshot_every": drag.snapshot_every,
+        "dt": plan.dt,
+        "critical_dt": plan.critical_dt,
+        "steps_per_sample": plan.steps_per_sample,
+        "n_samples": plan.n_samples,
+        "sample_disp": plan.sample_disp,
+        "snapshot_every": plan.snapshot_every,
         "phi": phi,
     }
 
@@ -90,8 +89,8 @@ def export_prepared(cfg: Config, device: str = "cpu", progress=None) -> dict:
     """Prepare cfg's bed with warpfiber (cached bed, fiber inserted and relaxed rigid) and
     return its bed_data."""
     check_supported(cfg)
-    prepared = prepare_run(cfg, device, progress)
-    return bed_data(cfg, prepared.sim, prepared.bed.phi)
+    sim, bed, _ = prepare_run(cfg, device, progress)
+    return bed_data(cfg, sim, bed.phi)
 
 
 def write(path: str | Path, data: dict) -> None:
@@ -114,7 +113,7 @@ def warpfiber_simulation(cfg: Config, data: dict, device: str = "cpu") -> Simula
     exported positions, at rest, no contact history, the drive on (the kinematic node moves at v
     along +x), the force accumulators cleared; dt is the exported one."""
     scene = make_scene(cfg, data["grain_x"], data["grain_r"], data["node_x"], kinematic=data["node_kinematic"])
-    sim = Simulation(scene, physics_from_config(cfg, data["dt"]), device=device)
+    sim = Simulation(scene, plan_run(cfg).drag_physics(), device=device)
     sim.set_fiber_mode(data["node_kinematic"], drive_v=(data["velocity"], 0.0))
     sim.take_segment_force_sum()
     sim.take_floor_force_sum()
