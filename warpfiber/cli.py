@@ -13,8 +13,17 @@ from .progress import clear_stop, request_stop
 
 def _run(args) -> int:
     from .config import load_config
-    from .experiment import run
+    from .experiment import run, run_batch
 
+    if args.resume and len(args.resume) > 1:  # several runs resumed as the worlds of one batch
+        if args.view:
+            raise ValueError("--view shows one run: resume one file, or several without the viewer")
+        code = 0
+        for path, result in zip(args.resume, run_batch(resume=args.resume, device=args.device)):
+            print(f"{path}: {result}" if isinstance(result, Exception) else f"{path}:\n{format_result(result)}")
+            code = 1 if isinstance(result, Exception) else code
+        return code
+    args.resume = args.resume[0] if args.resume else None
     if args.resume:
         cfg = None
     else:
@@ -137,7 +146,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a config key (repeatable)")
     r.add_argument("--out", help="HDF5 output file (default: run.out or <run.name>.h5)")
     r.add_argument("--device", help='"auto", "cpu", "cuda" or "cuda:N" (overrides run.device)')
-    r.add_argument("--resume", metavar="FILE", help="continue a killed run from its last checkpoint")
+    r.add_argument("--resume", metavar="FILE", nargs="+",
+                   help="continue a killed run from its last checkpoint (several: as the worlds of one batch)")
     r.add_argument("--force", action="store_true", help="overwrite an output file that holds a finished run")
     r.add_argument("--view", action="store_true", help="serve the live browser viewer while running")
     r.add_argument("--host", default="127.0.0.1", help="viewer host (default 127.0.0.1)")
