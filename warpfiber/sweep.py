@@ -580,23 +580,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     """
     say = (lambda *a: print(*a, flush=True)) if progress else (lambda *a: None)
     runner = _runner_spec(runner)
-    results: list[dict | None] = [None] * len(sweep.runs)
-    tasks = []
-    for i, (name, cfg, out) in enumerate(sweep.runs):
-        plan, msg = _plan(cfg, out)
-        base = {"name": name, "out": str(out), "params": _params(sweep, cfg), "summary": {},
-                "error": "", "note": "", "device": "", "seconds": 0.0}
-        if plan == "conflict":
-            results[i] = {**base, "status": "failed", "error": msg}
-        elif plan == "skip":
-            results[i] = {**base, "status": "skip" if dry_run else "skipped",
-                          "summary": _read_summary(out)}
-        elif dry_run:
-            results[i] = {**base, "status": plan}
-        else:
-            tasks.append({"index": i, "name": name, "cfg": cfg, "out": str(out), "plan": plan,
-                          "runner": runner, "device": None, "progress": False,
-                          "bed": cfg.bed_key()})
+    results, tasks = _triage(sweep, dry_run, runner)
     n = len(sweep.runs)
     where = sweep.scheduler or f"{sweep.workers} local worker(s)"
     if dry_run:
@@ -654,18 +638,45 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             t["device"] = sweep.devices[0] if sweep.devices else None
             t["progress"] = progress
             done(_execute_task(t))
+    _conclude(sweep, results, t_start, say)
+    return results  # type: ignore[return-value]
 
-    final: list[dict] = results  # type: ignore[assignment]
-    csv_path = write_csv(sweep, final)
+
+def _triage(sweep: Sweep, dry_run: bool, runner: str | None) -> tuple[list[dict | None], list[dict]]:
+    """(results, tasks): a result for each run that needs no running (a config conflict, finished,
+    or all of them with dry_run), a task for each run to run or resume."""
+    results: list[dict | None] = [None] * len(sweep.runs)
+    tasks = []
+    for i, (name, cfg, out) in enumerate(sweep.runs):
+        plan, msg = _plan(cfg, out)
+        base = {"name": name, "out": str(out), "params": _params(sweep, cfg), "summary": {},
+                "error": "", "note": "", "device": "", "seconds": 0.0}
+        if plan == "conflict":
+            results[i] = {**base, "status": "failed", "error": msg}
+        elif plan == "skip":
+            results[i] = {**base, "status": "skip" if dry_run else "skipped",
+                          "summary": _read_summary(out)}
+        elif dry_run:
+            results[i] = {**base, "status": plan}
+        else:
+            tasks.append({"index": i, "name": name, "cfg": cfg, "out": str(out), "plan": plan,
+                          "runner": runner, "device": None, "progress": False,
+                          "bed": cfg.bed_key()})
+    return results, tasks
+
+
+def _conclude(sweep: Sweep, results: list[dict], t_start: float, say) -> None:
+    """sweep.csv, the table of the runs, their missing values and failures, the closing line."""
+    n = len(results)
+    csv_path = write_csv(sweep, results)
     say("")
-    say(_table(final))
-    for line in _gaps(final):
+    say(_table(results))
+    for line in _gaps(results):
         say(line)
-    failed = [r for r in final if r["status"] == "failed"]
+    failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         say(f"FAILED {r['name']}: {r['error']}")
     say(f"{n - len(failed)}/{n} run(s) ok in {_duration(time.time() - t_start)}; wrote {csv_path}")
-    return final
 
 
 def exit_code(results: list[dict]) -> int:
