@@ -88,6 +88,32 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
     return {pipe.step_launch.kernel.key: 1e6 * (time.perf_counter() - t0) / (repeats * steps)}
 
 
+def _run_file_bed(path, worlds: int, device, options):
+    """(sim, cfg, dt, label): `worlds` copies of a run file's latest checkpoint, at its dt."""
+    from .experiment import checkpoint_simulation
+
+    plans, sim, _, scalars = checkpoint_simulation([path] * worlds, device, **options)
+    return sim, plans[0].cfg, plans[0].dt, f"{path}, checkpoint at step {int(scalars[0]['step'])}"
+
+
+def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, options):
+    """(sim, cfg, dt): `worlds` copies of the lattice bed with the reference fiber (at most 0.8 of
+    the bed's height) at depth min(22, 0.45 L_y), its middle node driven, dt = 2e-6."""
+    x, r, box, height = lattice_bed(n_grains)
+    depth = min(22.0, 0.45 * height)
+    cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}",
+                             f"fiber.length={min(fiber_length, 0.8 * height)}", f"fiber.depth={depth}"])
+    nodes = fiber_nodes(cfg, (0.25 * box, height - depth))
+    keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
+    scene = make_scene(cfg, x[keep], r[keep], nodes)
+    dt = 2e-6
+    sim = Simulation([scene] * worlds, [physics_from_config(cfg, dt)] * worlds, device=device, **options)
+    kin = np.zeros(scene.n_nodes, np.int32)
+    kin[driven_node(cfg)] = 1
+    sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
+    return sim, cfg, dt
+
+
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
@@ -108,25 +134,11 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         raise ValueError(f"--view-repeats: {view_repeats} must be at least 1")
     options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
     if from_run is not None:
-        from .experiment import checkpoint_simulation
-
-        plans, sim, _, scalars = checkpoint_simulation([from_run] * worlds, device, **options)  # copies of its state
-        scalars = scalars[0]
-        cfg, dt = plans[0].cfg, plans[0].dt
-        box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
+        sim, cfg, dt, bed = _run_file_bed(from_run, worlds, device, options)
     else:
-        x, r, box, height = lattice_bed(n_grains)
-        depth = min(22.0, 0.45 * height)
-        cfg = load_config(None, [f"bed.length={box}", f"bed.height={height}",
-                                 f"fiber.length={min(fiber_length, 0.8 * height)}", f"fiber.depth={depth}"])
-        nodes = fiber_nodes(cfg, (0.25 * box, height - depth))
-        keep = remove_overlapping(x, r, nodes, cfg.fiber.diameter / 2, box)
-        scene = make_scene(cfg, x[keep], r[keep], nodes)
-        dt = 2e-6
-        sim = Simulation([scene] * worlds, [physics_from_config(cfg, dt)] * worlds, device=device, **options)
-        kin = np.zeros(scene.n_nodes, np.int32)
-        kin[driven_node(cfg)] = 1
-        sim.set_fiber_mode(kin, drive_v=(cfg.drag.velocity, 0.0))
+        sim, cfg, dt = _lattice_sim(n_grains, fiber_length, worlds, device, options)
+        bed = "lattice"
+    box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
     sim.step(2 * sim.chunk)  # compile, capture, first list build
@@ -172,7 +184,7 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
         "dt": dt,
-        "bed": "lattice" if from_run is None else f"{from_run}, checkpoint at step {int(scalars['step'])}",
+        "bed": bed,
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
         "items_per_thread": sim.m.items_per_thread,
