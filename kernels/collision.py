@@ -9,8 +9,8 @@ contact). Each grain keeps its own copy of the tangential history of each of its
 across a rebuild by partner id.
 
 Each world of a batch is rebuilt only when it is flagged itself and checks its lists now, at
-its own check interval counted in its own steps (`due`), so a world's lists never depend on the
-other worlds; the arrays are sized for the batch's largest
+its own check interval counted in its own steps (`mark_due`), so a world's lists never depend on
+the other worlds; the arrays are sized for the batch's largest
 world and the items past a world's own grain and node counts are skipped.
 """
 
@@ -43,31 +43,33 @@ def cell_of(x: wp.vec2d, prm: Params, nx: int, ny: int):
     return wp.vec2i(cx, cy)
 
 
-@wp.func
-def checks_now(active: wp.array(dtype=wp.int32), check_every: wp.array(dtype=wp.int32),
-               check_offset: wp.array(dtype=wp.int32), w: int, step: int):
-    """Whether world w checks its lists before step `step` of the batch: it is stepped, and its own
-    step count (step + check_offset[w]) is a multiple of its check interval."""
-    return active[w] != 0 and (step + check_offset[w]) % check_every[w] == 0
-
-
-@wp.func
-def due(active: wp.array(dtype=wp.int32), check_every: wp.array(dtype=wp.int32),
-        check_offset: wp.array(dtype=wp.int32), rebuild: wp.array(dtype=wp.int32), w: int, step: int):
-    """Whether world w's lists are rebuilt now: it checks them now and is flagged (rebuild[1 + w])."""
-    return rebuild[1 + w] != 0 and checks_now(active, check_every, check_offset, w, step)
-
-
 @wp.kernel
-def save_build_state(
+def mark_due(
     # Model:
-    grain_count: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
     check_every: wp.array(dtype=wp.int32),
     check_offset: wp.array(dtype=wp.int32),
     step: int,
     # Data in:
     rebuild: wp.array(dtype=wp.int32),
+    # Data out:
+    due: wp.array(dtype=wp.int32),
+):
+    """Which worlds rebuild their lists before step `step` of the batch: those stepped now whose
+    own step count (step + check_offset[w]) is a multiple of their check interval and that are
+    flagged (rebuild[1 + w])."""
+    w = wp.tid()
+    due[w] = 0
+    if active[w] != 0 and rebuild[1 + w] != 0 and (step + check_offset[w]) % check_every[w] == 0:
+        due[w] = 1
+
+
+@wp.kernel
+def save_build_state(
+    # Model:
+    grain_count: wp.array(dtype=wp.int32),
+    # Data in:
+    due: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     nbr: wp.array3d(dtype=wp.int32),
     nbr_hist: wp.array3d(dtype=wp.float64),
@@ -80,7 +82,7 @@ def save_build_state(
 ):
     """Keep the positions at build time and the old lists (for the history carry-over)."""
     w, i = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step) or i >= grain_count[w]:
+    if due[w] == 0 or i >= grain_count[w]:
         return
     grain_x_build[w, i] = grain_x[w, i]
     nbr_count_old[w, i] = nbr_count[w, i]
@@ -93,36 +95,27 @@ def save_build_state(
 def save_node_build_state(
     # Model:
     node_count: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
     # Data in:
-    rebuild: wp.array(dtype=wp.int32),
+    due: wp.array(dtype=wp.int32),
     node_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
     node_x_build: wp.array2d(dtype=wp.vec2d),
 ):
     w, i = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step) or i >= node_count[w]:
+    if due[w] == 0 or i >= node_count[w]:
         return
     node_x_build[w, i] = node_x[w, i]
 
 
 @wp.kernel
 def clear_cells(
-    # Model:
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
     # Data in:
-    rebuild: wp.array(dtype=wp.int32),
+    due: wp.array(dtype=wp.int32),
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
 ):
     w, cy, cx = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step):
+    if due[w] == 0:
         return
     cell_count[w, cy, cx] = 0
 
@@ -132,14 +125,10 @@ def bin_grains(
     # Model:
     params: wp.array(dtype=Params),
     grain_count: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
     nx: int,
     ny: int,
     # Data in:
-    rebuild: wp.array(dtype=wp.int32),
+    due: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
@@ -147,7 +136,7 @@ def bin_grains(
     overflow: wp.array(dtype=wp.int32),
 ):
     w, i = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step) or i >= grain_count[w]:
+    if due[w] == 0 or i >= grain_count[w]:
         return
     c = cell_of(grain_x[w, i], params[w], nx, ny)
     slot = wp.atomic_add(cell_count, w, c[1], c[0], 1)
@@ -163,14 +152,10 @@ def build_neighbours(
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_count: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
     nx: int,
     ny: int,
     # Data in:
-    rebuild: wp.array(dtype=wp.int32),
+    due: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     cell_count: wp.array3d(dtype=wp.int32),
     cell_items: wp.array4d(dtype=wp.int32),
@@ -186,7 +171,7 @@ def build_neighbours(
     """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping grain i's
     history of each pair that was listed before."""
     w, i = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step) or i >= grain_count[w]:
+    if due[w] == 0 or i >= grain_count[w]:
         return
     prm = params[w]
     xi = grain_x[w, i]
@@ -242,12 +227,8 @@ def build_segment_candidates(
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_count: wp.array(dtype=wp.int32),
     node_count: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
     # Data in:
-    rebuild: wp.array(dtype=wp.int32),
+    due: wp.array(dtype=wp.int32),
     grain_x: wp.array2d(dtype=wp.vec2d),
     node_x: wp.array2d(dtype=wp.vec2d),
     # Data out:
@@ -257,7 +238,7 @@ def build_segment_candidates(
 ):
     """List the fiber segments whose axis lies within r_i + r_f + skin of grain i."""
     w, i = wp.tid()
-    if not due(active, check_every, check_offset, rebuild, w, step) or i >= grain_count[w]:
+    if due[w] == 0 or i >= grain_count[w]:
         return
     n_seg = node_count[w] - 1
     prm = params[w]
@@ -278,18 +259,16 @@ def build_segment_candidates(
 def clear_flags(
     # Model:
     nworld: int,
-    active: wp.array(dtype=wp.int32),
-    check_every: wp.array(dtype=wp.int32),
-    check_offset: wp.array(dtype=wp.int32),
-    step: int,
+    # Data in:
+    due: wp.array(dtype=wp.int32),
     # Data out:
     rebuild: wp.array(dtype=wp.int32),
 ):
-    """After a rebuild (one thread): the flags of the worlds that checked now are cleared;
-    rebuild[0] stays set while another world's flag waits for that world's own check."""
+    """After a rebuild (one thread): the flags of the worlds rebuilt are cleared; rebuild[0] stays
+    set while another world's flag waits for that world's own check."""
     pending = int(0)
     for w in range(nworld):
-        if checks_now(active, check_every, check_offset, w, step):
+        if due[w] != 0:
             rebuild[1 + w] = 0
         pending = pending | rebuild[1 + w]
     rebuild[0] = pending

@@ -29,26 +29,21 @@ class Pipeline:
 
         def collide_launches(gx):
             return [
+                rec(collision.mark_due, nw, [m.active, m.check_every, m.check_offset, 0, d.rebuild, d.due]),
                 rec(collision.save_build_state, (nw, ng),
-                    [m.grain_count, m.active, m.check_every, m.check_offset, 0, d.rebuild, gx, d.nbr, d.nbr_hist,
-                     d.nbr_count, d.grain_x_build, d.nbr_old, d.nbr_hist_old, d.nbr_count_old]),
-                rec(collision.save_node_build_state, (nw, nn),
-                    [m.node_count, m.active, m.check_every, m.check_offset, 0, d.rebuild, d.node_x, d.node_x_build]),
-                rec(collision.clear_cells, (nw, m.ny, m.nx),
-                    [m.active, m.check_every, m.check_offset, 0, d.rebuild, d.cell_count]),
+                    [m.grain_count, d.due, gx, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old,
+                     d.nbr_hist_old, d.nbr_count_old]),
+                rec(collision.save_node_build_state, (nw, nn), [m.node_count, d.due, d.node_x, d.node_x_build]),
+                rec(collision.clear_cells, (nw, m.ny, m.nx), [d.due, d.cell_count]),
                 rec(collision.bin_grains, (nw, ng),
-                    [m.params, m.grain_count, m.active, m.check_every, m.check_offset, 0, m.nx, m.ny, d.rebuild, gx,
-                     d.cell_count, d.cell_items, d.overflow]),
+                    [m.params, m.grain_count, m.nx, m.ny, d.due, gx, d.cell_count, d.cell_items, d.overflow]),
                 rec(collision.build_neighbours, (nw, ng),
-                    [m.params, m.grain_radius, m.grain_count, m.active, m.check_every, m.check_offset, 0, m.nx, m.ny,
-                     d.rebuild, gx, d.cell_count,
-                     d.cell_items, d.nbr_old, d.nbr_hist_old, d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count,
-                     d.overflow]),
+                    [m.params, m.grain_radius, m.grain_count, m.nx, m.ny, d.due, gx, d.cell_count, d.cell_items,
+                     d.nbr_old, d.nbr_hist_old, d.nbr_count_old, d.nbr, d.nbr_hist, d.nbr_count, d.overflow]),
                 rec(collision.build_segment_candidates, (nw, ng),
-                    [m.params, m.grain_radius, m.grain_count, m.node_count, m.active, m.check_every, m.check_offset, 0,
-                     d.rebuild, gx, d.node_x,
-                     d.seg_cand, d.seg_count, d.overflow]),
-                rec(collision.clear_flags, 1, [nw, m.active, m.check_every, m.check_offset, 0, d.rebuild]),
+                    [m.params, m.grain_radius, m.grain_count, m.node_count, d.due, gx, d.node_x, d.seg_cand,
+                     d.seg_count, d.overflow]),
+                rec(collision.clear_flags, 1, [nw, d.due, d.rebuild]),
             ]
 
         self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
@@ -65,8 +60,10 @@ class Pipeline:
         """Collider before step `step` of the batch (modulo the checks' common period): rebuild the
         Verlet lists (binning, grain and segment candidates, history carry-over) of the worlds
         that check them now and are flagged."""
-        for launch in self.collide_sets[self.d.parity]:
-            launch.set_param_by_name("step", step)
+        due, *rebuild = self.collide_sets[self.d.parity]
+        due.set_param_by_name("step", step)
+        due.launch()
+        for launch in rebuild:
             launch.launch()
 
     def launch_steps(self, n: int) -> None:

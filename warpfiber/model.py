@@ -307,6 +307,7 @@ class Data:
         # rebuild[0]: some world's lists are due; rebuild[1 + w]: world w's (built before its first step)
         self.rebuild = arr(np.ones(nw + 1, np.int32), wp.int32)
         self.rebuild_any = self.rebuild[0:1]  # the condition of the collider's conditional launch
+        self.due = zeros(nw, wp.int32)  # per world: 1 if the collider rebuilds its lists now (`collision.mark_due`)
         # per world: threads (blocks on CUDA) done with the step; steps of the launch whose grains and wall,
         # whose nodes are written (`common.last_to_arrive`, `post_step`)
         self.barrier = zeros((nw, 3), wp.int32)
