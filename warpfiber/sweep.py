@@ -593,31 +593,30 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
     say(f"sweep {sweep.name}: {n} run(s), {len(tasks)} to run, {where} -> {sweep.out_dir}")
     t_start = time.time()
-    count = {"done": 0, "ran": 0, "run_seconds": 0.0}
-    parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
+    # the ETA counts tasks (a run, or a batch of runs stepped together), of the mean task's time
+    count = {"done": 0, "tasks": 0, "task_seconds": 0.0}
     index_of = {t["name"]: t["index"] for t in tasks}
 
-    def report(r: dict) -> None:
+    def report(r: dict, eta: float) -> None:
         count["done"] += 1
-        if r["status"] != "skipped":
-            count["ran"] += 1
-            count["run_seconds"] += r["seconds"]
-        left = n - count["done"]
-        mean = count["run_seconds"] / count["ran"] if count["ran"] else math.nan
-        eta = mean * math.ceil(left / parallel) if left else 0.0
         extra = "".join(f" ({r[k]})" for k in ("note", "error") if r.get(k))
         say(f"[{count['done']}/{n}] {r['name']}: {r['status']} in {_duration(r['seconds'])}; "
             f"elapsed {_duration(time.time() - t_start)}, ETA {_duration(eta)}{extra}")
 
     for r in results:
         if r is not None:
-            report(r)
+            report(r, math.nan)
 
-    def done(batch_results: list[dict]) -> None:
-        for res in batch_results:
+    def done(task_results: list[dict]) -> None:
+        count["tasks"] += 1
+        count["task_seconds"] += max(r["seconds"] for r in task_results)
+        left = len(tasks) - count["tasks"]
+        parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
+        eta = count["task_seconds"] / count["tasks"] * math.ceil(left / parallel)
+        for res in task_results:
             i = index_of[res["name"]]
             results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
-            report(results[i])
+            report(results[i], eta)
 
     if tasks:
         sweep.out_dir.mkdir(parents=True, exist_ok=True)
