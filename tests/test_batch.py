@@ -93,6 +93,11 @@ def test_a_failing_world_fails_alone(lone, tmp_path, monkeypatch):
         assert f["series/drag"].shape[0] == 3
     for k in ("a", "c"):
         assert_same_file(lone / f"{k}.h5", tmp_path / f"{k}.h5")
+    # the report's runs leave the failed one out, saying so
+    from warpfiber.analysis import collect_runs
+
+    with pytest.warns(UserWarning, match=r"b\.h5: its run is failed"):
+        assert sorted(r["path"].rsplit("/", 1)[-1] for r in collect_runs(tmp_path)) == ["a.h5", "c.h5"]
 
 
 def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):

@@ -279,12 +279,16 @@ def collect_runs(directory):
     Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
     at the fiber, m g/d^2) and the /summary values (computed, not written, when absent).
-    Files too short for the steady window, or unreadable, are skipped with a warning.
+    Files of failed or unfinished runs, too short for the steady window, or unreadable, are
+    skipped with a warning.
     """
     records = []
     for path in sorted(Path(directory).rglob("*.h5")):
         try:
             with open_run(path) as f:
+                if f.status not in (STATUS_FINISHED, None):  # None: a file without /status (not a run of ours)
+                    warnings.warn(f"skipping {path}: its run is {status_name(f.status)} ({f.message or 'no message'})")
+                    continue
                 cfg = read_config(f)
                 d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
                 rec = {"path": str(path)}
