@@ -19,9 +19,6 @@ from warpfiber.config import config_markdown, tomllib
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 DEMO = "$ .venv/bin/warpfiber run configs/quick.toml"
-# pages that other parts of the project write; a link to one of them is skipped while the page does
-# not exist in this checkout yet (every other relative link must resolve)
-PAGES_OF_OTHERS = {"output.md", "export.md", "cluster.md", "fits.md", "damping.md", "yade.md"}
 
 
 def code_blocks(text: str, lang: bool = False) -> list:
@@ -90,11 +87,10 @@ def sweep_out_dirs() -> set[str]:
     return {tomllib.loads(p.read_text())["sweep"]["out_dir"] for p in (ROOT / "configs" / "sweeps").glob("*.toml")}
 
 
-OWN_PAGES = ["README.md"] + sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob("docs/*.md")
-                                   if p.name not in PAGES_OF_OTHERS)
+PAGES = ["README.md"] + sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob("docs/**/*.md"))
 
 
-@pytest.mark.parametrize("page", OWN_PAGES)
+@pytest.mark.parametrize("page", PAGES)
 def test_commands_parse(page):
     """Each command names a subcommand and options that the CLI accepts (parsed, not run); a config
     it names exists, and `report` names a directory that a sweep of configs/sweeps writes (or the
@@ -114,13 +110,11 @@ def test_commands_parse(page):
             assert args.directory in sweep_out_dirs(), f"{command}: no sweep writes {args.directory}"
 
 
-@pytest.mark.parametrize("page", ["README.md"] + sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob("docs/*.md")))
+@pytest.mark.parametrize("page", PAGES)
 def test_relative_links_resolve(page):
     path = ROOT / page
     for target in re.findall(r"\]\(([^)\s]+)\)", path.read_text()):
         if re.match(r"[a-z]+:", target) or target.startswith("#"):
             continue
         file = (path.parent / target.split("#")[0]).resolve()
-        if not file.exists() and file.name in PAGES_OF_OTHERS and file.parent == ROOT / "docs":
-            continue  # written elsewhere in the project; not merged into this checkout yet
         assert file.exists(), f"{page}: link to {target}, which does not exist"
