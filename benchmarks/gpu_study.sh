@@ -5,6 +5,12 @@
 # .whl/cpu_reference.npz; once per machine), 2. the main study's sweep until 60 s before the end
 # (SIGTERM: its runs keep their checkpoints; the next call resumes them), 3. the report of what is
 # finished, the sweep's CSV and a compact copy of every run's series and of the reference run.
+# Here, before: `bash ../shared/device-kit/stage.sh`, `rm -f .whl/warpfiber-*.whl && pip wheel
+# --no-deps . -w .whl && python tests/test_gpu.py .whl/cpu_reference.npz` (the kit has no CPU
+# compiler); then device call 1 `bash .kit1/recv1.sh` (carry .kit1), call 2 `bash .kit2/recv2.sh &&
+# export PYTHONPATH=/root/kit/site && [BENCH=1] bash benchmarks/gpu_study.sh $OUT 540 [SWEEP]`
+# (carry .kit2 and .whl); later calls on the warm machine: the same without recv2 (the runs are
+# kept in /root/runs and resumed).
 set -u
 OUT=$1; END=$(( $(date +%s) + ${2:-540} )); SWEEP=${3:-configs/sweeps/fig2_fig4_eta_length.toml}
 NAME=$(basename "$SWEEP" .toml); RUNS=runs/$(python3 -c "import tomllib,sys; print(tomllib.load(open(sys.argv[1],'rb'))['sweep']['out_dir'].split('/')[-1])" "$SWEEP")
