@@ -15,6 +15,7 @@ CPU; a world that fails is held still and its file marked failed, and the others
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -102,7 +103,7 @@ class WorldRun:
     def start_drag(self) -> None:
         """The fiber released (drive on, drag physics), the run file created, sample 0 written."""
         sim, w, plan = self.sim, self.world, self.plan
-        sim.set_physics(w, dt=plan.dt, local_damping=0.0)
+        sim.set_physics(w, **dataclasses.asdict(plan.drag_physics()))
         sim.set_fiber_mode(drag_kinematics(self.cfg, sim.m.node_counts[w]), drive_v=(self.cfg.drag.velocity, 0.0),
                            world=w)
         sim.take_segment_force_sum([w])
@@ -294,25 +295,33 @@ def checkpoint_simulation(paths, device: str | None = None, resume: bool = False
     else only read (recorders None). options: Simulation's."""
     paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     plans, loaded, recs, scenes = [], [], [], []
-    for path in paths:
-        with open_run(path) as f:
-            cfg = f.config()
-            radii = f.read("bed/radii")
-            if device is None:
-                device = str(f.attrs["device"])
-            if not resume:
-                arrays, scalars, _ = f.checkpoint()
-        rec = None
-        if resume:
-            rec, arrays, scalars = Recorder.resume(path, resolve_device(device))
-        recs.append(rec)
-        if int(scalars["state_version"]) != STATE_VERSION:
-            raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber reads "
-                                  f"layout {STATE_VERSION}: resume it with the warpfiber version that wrote it")
-        plans.append(plan_run(cfg))
-        loaded.append((arrays, scalars))
-        scenes.append(make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0],
-                                 kinematic=arrays["node_kinematic"][0]))
+    try:
+        for path in paths:
+            with open_run(path) as f:
+                cfg = f.config()
+                radii = f.read("bed/radii")
+                if device is None:
+                    device = str(f.attrs["device"])
+                if not resume:
+                    arrays, scalars, _ = f.checkpoint()
+            rec = None
+            if resume:
+                rec, arrays, scalars = Recorder.resume(path, resolve_device(device))
+            recs.append(rec)
+            if int(scalars["state_version"]) != STATE_VERSION:
+                raise SimulationError(f"{path}: checkpoint layout {int(scalars['state_version'])}, this warpfiber "
+                                      f"reads layout {STATE_VERSION}: resume it with the warpfiber version that "
+                                      "wrote it")
+            plans.append(plan_run(cfg))
+            loaded.append((arrays, scalars))
+            scenes.append(make_scene(cfg, arrays["grain_x"][0], radii, arrays["node_x"][0],
+                                     kinematic=arrays["node_kinematic"][0]))
+    except BaseException as e:  # the files reopened so far go back to interrupted, unchanged otherwise
+        for rec in recs:
+            if rec is not None:
+                rec.mark_interrupted(f"not resumed ({e}); continue with `warpfiber run --resume FILE`")
+                rec.close()
+        raise
     sim = Simulation(scenes, [p.drag_physics() for p in plans], device=resolve_device(device), **options)
     for w, (arrays, _) in enumerate(loaded):
         sim.load_state(arrays, world=w)
@@ -405,9 +414,10 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
     cfgs and outs: the runs' configs and files (outs None: each config's run.out); resume: run
     files to continue instead (a finished one is left as it is: its stored summary). A new run's
     file is refused while another process writes it, and if it holds a finished run unless
-    force. Any runs can share a batch (each world has its own time step,
-    list checks and sizes); runs of a similar size and time step waste the least. viewer (one run only): a warpfiber.viewer.frames.FrameBuffer that receives
-    frames and the force series; on_start(viewer) is called once its run info is set."""
+    force. Any runs can share a batch (each world has its own time step, list checks and sizes);
+    runs of a similar size and time step waste the least. viewer (one run only): a
+    warpfiber.viewer.frames.FrameBuffer that receives frames and the force series; on_start(viewer)
+    is called once its run info is set."""
     prog = Progress(enabled=progress)
     if resume:
         paths = [Path(p) for p in ([resume] if isinstance(resume, (str, Path)) else resume)]

@@ -265,19 +265,21 @@ class Data:
         def zeros(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
 
-        def stack(attr, n, shape):
-            return pad_stack([np.zeros((len(s.grain_radius) if n == ng else s.n_nodes,) + shape)
-                              if getattr(s, attr) is None else getattr(s, attr) for s in scenes], n, 0.0)
+        def stack(attr, nodes, shape):
+            """The scenes' per-grain (or, with nodes, per-node) arrays `attr` (zeros where None), padded."""
+            rows = [getattr(s, attr) if getattr(s, attr) is not None else
+                    np.zeros(((s.n_nodes if nodes else s.n_grains),) + shape) for s in scenes]
+            return pad_stack(rows, nn if nodes else ng, 0.0)
 
         # the grains' state, double-buffered: a step reads [parity] and writes [1 - parity]
-        x0 = stack("grain_x", ng, (2,))
+        x0 = stack("grain_x", False, (2,))
         self.grain_x_buf = arr(np.stack([x0, np.zeros_like(x0)]), wp.vec2d)  # (2, nworld, n_grains)
-        self.grain_v_buf = arr(np.stack([stack("grain_v", ng, (2,)), np.zeros((nw, ng, 2))]), wp.vec2d)
-        self.grain_w_buf = arr(np.stack([stack("grain_w", ng, ()), np.zeros((nw, ng))]), wp.float64)
+        self.grain_v_buf = arr(np.stack([stack("grain_v", False, (2,)), np.zeros((nw, ng, 2))]), wp.vec2d)
+        self.grain_w_buf = arr(np.stack([stack("grain_w", False, ()), np.zeros((nw, ng))]), wp.float64)
         self.parity = 0  # which buffer holds the current state
         self.grain_f = zeros((nw, ng), wp.vec2d)
-        self.node_x = arr(stack("node_x", nn, (2,)), wp.vec2d)
-        self.node_v = arr(stack("node_v", nn, (2,)), wp.vec2d)
+        self.node_x = arr(stack("node_x", True, (2,)), wp.vec2d)
+        self.node_v = arr(stack("node_v", True, (2,)), wp.vec2d)
         self.node_f = zeros((nw, nn), wp.vec2d)
         self.node_f_ext = zeros((nw, nn), wp.vec2d)  # external load on the nodes (tests, pulling studies)
         self.wall_y = arr([s.wall_y if math.isfinite(s.wall_y) else 1e30 for s in scenes], wp.float64)

@@ -276,7 +276,7 @@ class Simulation:
         s = self.d.state(world)
         kin = self.m.node_kinematic.numpy()
         s["node_kinematic"] = kin.copy() if world is None else kin[world:world + 1, :self.m.node_counts[world]].copy()
-        s["step_count"] = np.array([self.world_step(0 if world is None else world)], np.int64)
+        s["step_count"] = np.array([self.step_count if world is None else self.world_step(world)], np.int64)
         return s
 
     def world_step(self, world: int) -> int:
@@ -292,5 +292,7 @@ class Simulation:
             self.step_count = int(arrays["step_count"][0])
         else:
             self.m.set_kinematic(arrays["node_kinematic"][0], world=world)
-            self.m.set_check_offset(world, int(arrays["step_count"][0]) - self.step_count)
-        self._graphs = {}
+            offset = int(arrays["step_count"][0]) - self.step_count
+            if offset != self.m.check_offsets[world]:  # the captured steps check this world's lists elsewhere
+                self.m.set_check_offset(world, offset)
+                self._graphs = {}
