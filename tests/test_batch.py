@@ -138,8 +138,9 @@ def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):
     sweep_file.write_text(f'[sweep]\nname = "b"\nout_dir = "{tmp_path / "runs"}"\n\n[set]\n{sets}\n"run.device" = "cpu"\n\n'
                           '[grid]\n"fiber.friction" = [0.0, 0.6]\n\n[[case]]\n"fiber.eta" = 3.0\n')
     results = run_sweep(load_sweep(sweep_file))
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert "in 2 batch(es) of 2, 1 run(s)" in out  # eta = 3 has another dt = "auto"
+    assert err.count("time step dt =") == 2  # each task's progress shown, the batch of one's too
     assert [r["status"] for r in results] == ["finished"] * 3
     assert all(read_status(r["out"])[0] == STATUS_FINISHED and r["summary"]["n_samples"] > 0 for r in results)
     assert (tmp_path / "runs" / "sweep.csv").read_text().count("\n") == 4

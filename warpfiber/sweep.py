@@ -304,8 +304,7 @@ def _execute(task: dict) -> dict:
     if task.get("dask") and "warp" not in sys.modules:
         os.environ.setdefault("WARP_CACHE_PATH", str(_cache_root() / f"warp-dask-{os.getpid()}"))
     t0 = time.time()
-    res = {"name": task["name"], "out": task["out"], "status": "failed", "summary": {},
-           "error": "", "note": "", "device": task["device"] or "", "seconds": 0.0}
+    res = _result(task, task["device"], "failed")
     cfg, out, dev, prog = task["cfg"], task["out"], task["device"], task["progress"]
     try:
         run = _load_runner(task["runner"])
@@ -336,10 +335,10 @@ def _execute_batch(task: dict) -> list[dict]:
     from .experiment import run_batch
 
     members = task["members"]
-    if len(members) == 1:
-        return [_execute(members[0])]
-    t0 = time.time()
     dev = task["device"]
+    if len(members) == 1:
+        return [_execute({**members[0], "device": dev, "progress": task["progress"]})]
+    t0 = time.time()
     cfgs = [m["cfg"].replace(**{"run.device": dev}) if dev else m["cfg"] for m in members]
     outs = [m["out"] for m in members]
     try:
@@ -354,15 +353,18 @@ def _execute_batch(task: dict) -> list[dict]:
         print(f"warpfiber sweep: batch of {len(members)} failed to run together ({_error_text(e)}); "
               "running its runs one by one", file=sys.stderr)
         return [_execute({**m, "device": dev, "progress": task["progress"]}) for m in members]
-    seconds = time.time() - t0
-    out = []
-    for m, r in zip(members, results):
-        ok = isinstance(r, dict)
-        out.append({"name": m["name"], "out": m["out"], "status": ("resumed" if task["plan"] == "resume" else
-                                                                   "finished") if ok else "failed",
-                    "summary": dict(r) if ok else {}, "error": "" if ok else _error_text(r),
-                    "note": f"in a batch of {len(members)}", "device": dev or "", "seconds": seconds})
-    return out
+    seconds, note = time.time() - t0, f"in a batch of {len(members)}"
+    done = "resumed" if task["plan"] == "resume" else "finished"
+    return [_result(m, dev, done, summary=dict(r), note=note, seconds=seconds) if isinstance(r, dict) else
+            _result(m, dev, "failed", error=_error_text(r), note=note, seconds=seconds)
+            for m, r in zip(members, results)]
+
+
+def _result(run: dict, device: str | None, status: str, summary: dict | None = None, error: str = "",
+            note: str = "", seconds: float = 0.0) -> dict:
+    """The result of one run of a task (name, out, status, summary, error, note, device, seconds)."""
+    return {"name": run["name"], "out": run["out"], "status": status, "summary": summary or {}, "error": error,
+            "note": note, "device": device or "", "seconds": seconds}
 
 
 def _execute_task(task: dict) -> list[dict]:
@@ -407,8 +409,7 @@ def _child(task: dict, conn) -> None:
 # ----------------------------------------------------------------------------- executors
 def _failure(task: dict, error: str, seconds: float = 0.0) -> list[dict]:
     """The failed results of a task's runs (one run's, or each of a batch's)."""
-    return [{"name": t["name"], "out": t["out"], "status": "failed", "summary": {}, "error": error, "note": "",
-             "device": task["device"] or "", "seconds": seconds} for t in task.get("members", [task])]
+    return [_result(t, task["device"], "failed", error=error, seconds=seconds) for t in task.get("members", [task])]
 
 
 def _bed_cached(task: dict) -> bool:
