@@ -29,13 +29,8 @@ cd /root/runs
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   WARPFIBER_CPU_REFERENCE=$OLDPWD/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
 fi
-if [ -n "${BENCH:-}" ]; then  # the engine's speed, 1 / 4 / 16 / 64 worlds of the 10k-grain lattice, one JSON line each
-  for n in 1 4 16 64; do
-    timeout 60 python3 -P -m warpfiber.cli bench --device cuda --json --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) --worlds $n \
-      2>>"$OUT/bench.err" | tail -1 >> "$OUT/bench.jsonl"
-  done
-fi
-timeout -s TERM $(( END - 60 - $(date +%s) )) python3 -P -m warpfiber.cli sweep "$NAME.toml" > "$OUT/sweep.log" 2>&1
+RESERVE=$(( ${BENCH:+150} + 60 ))  # seconds kept for the report, the copies and the bench
+timeout -s TERM $(( END - RESERVE - $(date +%s) )) python3 -P -m warpfiber.cli sweep "$NAME.toml" > "$OUT/sweep.log" 2>&1
 echo "sweep exit $?" >> "$OUT/sweep.log"
 python -m warpfiber.cli report "$RUNS" --out runs/report > "$OUT/report.log" 2>&1
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
@@ -79,4 +74,13 @@ with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_st
         g.create_dataset(name, data=data, **kw).attrs.update(dict(obj.attrs))
     f.visititems(copy)
 PY
+if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
+  for bed in "--from-run $OUT/reference_state.h5" --lattice; do
+    for n in 1 4 16 64; do
+      [ $(( END - $(date +%s) )) -gt 25 ] || break
+      timeout $(( END - 10 - $(date +%s) )) python3 -P -m warpfiber.cli bench --device cuda --json $bed --worlds $n \
+        --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) 2>>"$OUT/bench.err" | tail -1 >> "$OUT/bench.jsonl"
+    done
+  done
+fi
 ls -la "$OUT"
