@@ -54,6 +54,35 @@ def test_cantilever_tip_deflection():
     assert 1.0 < -tip[1] / continuum < (1 + 1 / m) * (1 + 0.5 / m) + 2e-3
 
 
+def test_fiber_held_at_middle_under_uniform_load():
+    """The drag's loading, small deflection: a free fiber of 2M segments held at its middle node
+    (kinematic), a uniform transverse load q lumped on the nodes as their masses (q l_f, q l_f / 2
+    at the ends). The lumped loads give each joint the continuum's moment M_i = q (x_M - x_i)^2 / 2;
+    joint i turns by M_i / k_b, the middle joint by twice a half's slope (M_0 / (2 k_b) per half),
+    so each end moves sum_i M_i / K_i (M - i) l_f = q l^4 / (2 E I) [M^3 / 2 + (M - 1)^2 M^2 / 4]
+    = q (M l_f)^4 / (8 E I) (1 + 1/M^2): 6.25% above the continuum at the YADE bed's M = 4."""
+    n_seg = 8
+    half = n_seg // 2
+    l_f = 0.5005
+    q = 8e-3 * E_F * I_F / (half * l_f) ** 3  # end deflection ~1e-3 L/2: geometric nonlinearity ~1e-6
+    kin = np.zeros(n_seg + 1, np.int32)
+    kin[half] = 1
+    fiber = straight_fiber((2.0, 10.0), (1.0, 0.0), n_seg, eta_young=E_F, kinematic=kin)
+    sim = make_sim([[30.0, 0.5]], [0.5], fiber=fiber, box_length=60.0, dt=5e-4, gravity=(0.0, 0.0),
+                   local_damping=0.8)
+    ext = np.zeros((1, n_seg + 1, 2))
+    ext[0, :, 1] = -q * l_f
+    ext[0, [0, -1], 1] *= 0.5
+    sim.d.node_f_ext.assign(ext)
+    run_static(sim)
+    ends = fiber["node_x"][[0, -1], 1] - sim.node_positions()[[0, -1], 1]
+    m = half
+    discrete = q * l_f**4 / (2 * E_F * I_F) * (m**3 / 2 + (m - 1) ** 2 * m**2 / 4)
+    assert discrete == pytest.approx(q * (m * l_f) ** 4 / (8 * E_F * I_F) * (1 + 1 / m**2), rel=1e-12)
+    # the static answer to 1e-4: run_static leaves speeds < 1e-8 against deflections ~2e-3
+    np.testing.assert_allclose(ends, discrete, rtol=1e-4)
+
+
 def test_axial_stiffness():
     """Tip force along the axis: each free segment stretches F / k_a, k_a = E_f A_f / l_f."""
     n_seg = 10

@@ -7,6 +7,7 @@ import json
 import math
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ TINY = ["run.device=cpu", "bed.length=16", "bed.height=8", "fiber.length=3.5", "
 def _module(name):
     spec = importlib.util.spec_from_file_location(f"yade_harness_{name}", HARNESS / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
@@ -156,3 +158,30 @@ def test_yade_scene_floor_carries_the_weight(relaxed_bed, tmp_path):
     assert int(z["steps"]) == 1000
     support = float(z["floor"]) - float(z["fiber_up"])  # the fiber pushes down what the grains push up
     assert support / weight - 1.0 == pytest.approx(0.0, abs=0.02)
+
+
+bending = _module("bending")
+
+
+@needs_yade
+def test_yade_cantilever_is_the_beam(tmp_path):
+    """YADE's GridNode / GridConnection fiber of the YADE bed (8 segments, E_f = 3e4), clamped
+    (position and rotation) at node 0, and at nodes 0 and 1, a small tip load (deflection ~1e-3
+    of the beam): the tip moves F L^3 / (3 E I) with L = 8 l_f and 7 l_f. Our reading of YADE's
+    bond (k_r = E I / l on the relative rotation, k_s = 12 E I / l^3 between the nodes with lever
+    arms l / 2) makes each connection the exact cubic beam element, so node loads give beam theory
+    up to geometric nonlinearity (~1e-6) and the convergence test (1e-7 of the deflection). 1e-4
+    is far inside what a discretisation error would show: warpfiber's hinge chain with the nodes
+    0, 1 clamp deflects 22% more than the beam of 7 l_f, and a node-load error of order 1/M^2 at
+    M = 7 or 8 is 1.5-2%."""
+    fib = bending.make_fiber(*bending.FIBERS[0])
+    assert fib.n_seg == 8
+    cases = [c for c in bending.cases(fib) if c.name.startswith("cantilever")]
+    assert [c.hold[:2] for c in cases] == [["clamp", "free"], ["clamp", "clamp"]]
+    assert bending.run_yade(cases, tmp_path).wait(timeout=120) == 0
+    z = np.load(tmp_path / "yade.npz")
+    for k, (case, free) in enumerate(zip(cases, (8, 7))):
+        force = -case.force[-1, 1]
+        tip = fib.nodes[-1, 1] - z[f"nodes_{k}"][-1, 1]
+        assert int(z[f"steps_{k}"]) < bending.MAX_STEPS
+        assert tip == pytest.approx(force * (free * fib.l_f) ** 3 / (3 * fib.EI), rel=1e-4), case.name

@@ -1,6 +1,7 @@
 """The paper's model in YADE 2023.02a, on a bed exported by `export.py` (run by YADE's Python).
 
     yade -n -x [-j THREADS] validation/yade/yade_run.py BED.json OUT.npz MODE [N | damped every-step]
+    yade -n -x validation/yade/yade_run.py CASES.json OUT.npz beam
 
 MODE drag: the drag experiment; OUT.npz holds per output interval the displacement, the drag
   F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes, averaged over
@@ -12,6 +13,12 @@ MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force
   force of the grains on the fiber and the grains' weight (a check that the bed is the relaxed one).
 MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
   constants, and the node masses (the model mapping, checked by tests/test_yade_export.py).
+MODE beam: quasi-static fibers without grains (CASES.json, written by `bending.py`: {"cases": [...]},
+  each case a bed dict with no grains and gravity 0, plus per node `hold` ("clamp": position and
+  rotation blocked, "pin": position blocked and rotation about z free, "free") and a constant
+  `node_force` (N x 2), the NewtonIntegrator's local damping `local_damping`, `tol`, `max_steps`);
+  each case is stepped until no node moves faster than tol; OUT.npz holds per case K the node
+  positions nodes_K, the steps taken steps_K and the last maximum node speed speed_K.
 MODE time N: the drag, 500 steps of warm-up then N timed steps, nothing recorded; OUT.npz holds
   the wall time per step, with the collider every step and with YADE's usual Verlet distance.
 
@@ -285,6 +292,27 @@ def inspect(scene: Scene) -> dict:
     return dict(report=json.dumps(seen), node_mass=np.array([O.bodies[i].state.mass for i in scene.nodes]))
 
 
+HOLD_DOFS = {"clamp": "xyzXYZ", "pin": "xyzXY", "free": "zXY"}  # blockedDOFs of a beam case's node holds
+BEAM_CHUNK = 2000  # steps between the beam mode's convergence checks
+
+
+def beam(case: dict) -> dict:
+    """One quasi-static beam case (MODE beam): the fiber of the case's Scene, no grains and no
+    gravity, its nodes held as case["hold"] says, constant node forces (permanent forces, so
+    they act every step), NewtonIntegrator's (Cundall's local) damping; stepped in chunks until
+    the largest node speed is below case["tol"]."""
+    scene = Scene(case)
+    O.engines[-1].damping = case["local_damping"]
+    for i, hold, (fx, fy) in zip(scene.nodes, case["hold"], case["node_force"]):
+        O.bodies[i].state.blockedDOFs = HOLD_DOFS[hold]
+        O.forces.setPermF(i, Vector3(fx, fy, 0.0))
+    speed = math.inf
+    while O.iter < case["max_steps"] and speed >= case["tol"]:
+        O.run(BEAM_CHUNK, True)
+        speed = max(O.bodies[i].state.vel.norm() for i in scene.nodes)
+    return dict(nodes=scene.node_positions(), steps=O.iter, speed=speed)
+
+
 def main(argv) -> None:
     bed_path, out_path, mode, rest = argv[1], argv[2], argv[3], argv[4:]
     bed = json.loads(open(bed_path, encoding="utf-8").read())
@@ -301,9 +329,11 @@ def main(argv) -> None:
         res = static(Scene(bed), int(rest[0]))
     elif mode == "inspect":
         res = inspect(Scene(bed))
+    elif mode == "beam":
+        res = {f"{k}_{n}": v for n, case in enumerate(bed["cases"]) for k, v in beam(case).items()}
     else:
         raise SystemExit(f"yade_run.py: unknown mode {mode!r} (drag [damped] [every-step] | static N | inspect | "
-                         "time N)")
+                         "time N | beam)")
     res["yade_version"] = yade.config.version
     res["threads"] = O.numThreads
     np.savez(out_path, **res)
