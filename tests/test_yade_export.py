@@ -183,5 +183,5 @@ def test_yade_cantilever_is_the_beam(tmp_path):
     for k, (case, free) in enumerate(zip(cases, (8, 7))):
         force = -case.force[-1, 1]
         tip = fib.nodes[-1, 1] - z[f"nodes_{k}"][-1, 1]
-        assert int(z[f"steps_{k}"]) < bending.MAX_STEPS
+        assert float(z[f"speed_{k}"]) < case.tol  # static
         assert tip == pytest.approx(force * (free * fib.l_f) ** 3 / (3 * fib.EI), rel=1e-4), case.name

@@ -12,9 +12,11 @@ off; Cundall's local damping, stepped until no node moves), with the fibers of t
 (configs/reference.toml: 40 segments, with the bed's E_f: a static shape depends on the load
 through q / E_f only):
 
-1. cantilever, tip load F, small deflection: warpfiber clamped by nodes 0 and 1 (kinematic);
-   YADE clamped by node 0 (position and rotation), and by nodes 0 and 1 (warpfiber's clamp:
-   segment 0 held, the free beam starts at node 1);
+1. cantilever, tip load F, small deflection: warpfiber clamped by nodes 0 and 1 (kinematic),
+   which puts a full hinge at node 1: its chain is the beam clamped at the middle of segment 0,
+   L = (M + 1/2) l_f (M = N - 1 free segments), to O(1/M^2); YADE clamped by node 0 (position
+   and rotation: the beam of N l_f) and by nodes 0 and 1 (the beam of M l_f). No YADE clamp is
+   warpfiber's beam exactly: case 2 is the clean comparison;
 2. the drag's loading: the fiber held at its middle node (position fixed, rotation free), a
    uniform transverse load q per length lumped on the nodes as their masses are (q l_f, q l_f / 2
    at the ends), small deflection: end deflection against q (L/2)^4 / (8 E I);
@@ -42,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import yade_command  # noqa: E402  (this folder's YADE command line)
 
 from warpfiber.analysis import fiber_extents, gyration_radius  # noqa: E402
-from warpfiber.config import load_config  # noqa: E402
+from warpfiber.config import Config, load_config  # noqa: E402
 from warpfiber.plan import chain_critical_step  # noqa: E402
 from warpfiber.scene import fiber_constants, fiber_nodes, make_scene, physics_from_config  # noqa: E402
 from warpfiber.simulation import Simulation  # noqa: E402
@@ -54,7 +56,9 @@ FIBERS = (("bed", ROOT / "validation" / "yade" / "bed.toml", []),
 SMALL = 1e-3  # small-deflection loads: deflection ~1e-3 of the beam's length (nonlinearity ~1e-6)
 LARGE_Q = (3.0, 5.0)  # case 3's loads q (L/2)^3 / (E I): end deflection ~0.35 and ~0.5 of L/2
 LOCAL_DAMPING = 0.7  # Cundall's local damping of both codes (the static answer does not depend on it)
-SAFETY = 0.25  # dt / the chain's critical step (warpfiber's chain_critical_step; YADE's rotations are slower)
+# dt / warpfiber's chain_critical_step (4e-3 here); YADE's node rotations (inertia 2/5 m r_f^2 per
+# half segment) have a critical step of the same order (~3e-3), so dt stays well below both
+SAFETY = 0.25
 TOL = 1e-7  # converged when no node moves faster than TOL x (the case's deflection scale) x omega_1
 CHUNK = 2000  # warpfiber steps between convergence checks (yade_run.py's BEAM_CHUNK is the same)
 MAX_STEPS = 4_000_000
@@ -65,7 +69,7 @@ class Fiber:
     """A fiber of the comparison: its config, constants and straight nodes along x."""
 
     name: str
-    cfg: object
+    cfg: Config
     n_seg: int
     l_f: float
     EI: float
@@ -96,12 +100,16 @@ class Case:
     force: np.ndarray  # (n_nodes, 2) constant node forces
     kinematic: np.ndarray  # warpfiber: 1 = node held in place
     hold: list[str]  # YADE: "clamp" | "pin" | "free" per node (yade_run.py HOLD_DOFS)
-    scale: float  # the deflection it produces, for the convergence test [d]
-
+    scale: float  # the deflection it produces [d]
 
     @property
     def small(self) -> bool:
         return self.Q < 1.0
+
+    @property
+    def tol(self) -> float:
+        """Static when no node moves faster than this: what is left of the motion is ~tol / omega_1."""
+        return TOL * self.scale * self.fiber.omega_1
 
     @property
     def label(self) -> str:
@@ -159,7 +167,6 @@ def warpfiber_static(case: Case) -> tuple[np.ndarray, int]:
     physics = replace(physics_from_config(cfg, fib.dt, LOCAL_DAMPING), gravity=(0.0, 0.0))
     sim = Simulation(scene, physics, device="cpu")
     sim.d.node_f_ext.assign(case.force[None])
-    tol = TOL * case.scale * fib.omega_1
     steps = 0
     while steps < MAX_STEPS:
         sim.step(CHUNK)
@@ -167,7 +174,7 @@ def warpfiber_static(case: Case) -> tuple[np.ndarray, int]:
         speed = float(np.abs(sim.node_velocities()).max())
         if not math.isfinite(speed):
             raise RuntimeError(f"warpfiber: {fib.name} {case.label} blew up")
-        if speed < tol:
+        if speed < case.tol:
             return sim.node_positions(), steps
     raise RuntimeError(f"warpfiber: {fib.name} {case.label} not static after {MAX_STEPS} steps")
 
@@ -181,14 +188,15 @@ def yade_case(case: Case) -> dict:
                 E_f=cfg.fiber.eta * c.young, young=c.young, kt_ratio=c.tangential_ratio, damping_ratio=c.damping_ratio,
                 mu_grain=c.friction, mu_fiber=cfg.fiber.friction, gravity=0.0, dt=fib.dt, hold=case.hold,
                 node_force=case.force.tolist(), local_damping=LOCAL_DAMPING,
-                tol=TOL * case.scale * fib.omega_1, max_steps=MAX_STEPS)
+                tol=case.tol, max_steps=MAX_STEPS)
 
 
 def run_yade(all_cases: list[Case], out: Path) -> subprocess.Popen:
     path = out / "cases.json"
     path.write_text(json.dumps({"cases": [yade_case(c) for c in all_cases]}))
-    log = open(out / "yade.log", "w")
-    return subprocess.Popen(yade_command(1, path, out / "yade.npz", "beam"), stdout=log, stderr=subprocess.STDOUT)
+    with open(out / "yade.log", "w") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(yade_command(1, path, out / "yade.npz", "beam"), stdout=log,
+                                stderr=subprocess.STDOUT)
 
 
 # ----------------------------------------------------------------------------- beam theory
@@ -331,7 +339,7 @@ def main(argv=None) -> int:
     rows, shapes = [], {}
     for k, (c, wf_nodes) in enumerate(zip(all_cases, wf)):
         yd_nodes = z[f"nodes_{k}"]
-        if int(z[f"steps_{k}"]) >= MAX_STEPS:
+        if not float(z[f"speed_{k}"]) < c.tol:
             print(f"bending: YADE's {c.fiber.name} {c.label} did not converge", file=sys.stderr)
             return 1
         half = c.fiber.n_seg // 2 * c.fiber.l_f
