@@ -189,3 +189,39 @@ def test_fiber_self_contact_between_segments_sharing_no_node():
     np.testing.assert_allclose(v[0], (0.0, -impulse / m[0]), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(v[3], (0.0, impulse / m[3]), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(v[1:3], 0.0, atol=1e-15)
+
+
+def test_self_contact_across_a_node_folded_beyond_90_degrees():
+    """Segments 0 and 2 (sharing no node) at a node folded by 120 degrees: node 1, the end of
+    segment 0, lies at l sin 60 < 2 r_f from the middle of segment 2, and that contact must act
+    from its first touch (the junction of segments 0 and 1 must not hand it to segment 1, whose
+    pair with segment 2 is never evaluated). Force k_n delta on node 1, shared (1 - t, t) = (1/2,
+    1/2) between nodes 2 and 3; at rest, no springs, no gravity: one step gives v = dt F / m. A
+    straight fiber whose middle segment is shorter than 2 r_f has no contact: the end nodes of
+    segment 1 are segment 1's, not a fold."""
+    rf, l_f, dt = 0.25, 0.5005, 1e-5
+    u = np.array([math.cos(math.radians(120)), math.sin(math.radians(120))])
+    n1 = np.array([5.0, 5.0])
+    nodes = np.stack([n1 - (l_f, 0.0), n1, n1 + (l_f, 0.0), n1 + (l_f, 0.0) + l_f * u])
+    pb = nodes[2] + 0.5 * l_f * u  # n1's projection on segment 2: t = cos 60 = 1/2
+    dist = np.linalg.norm(n1 - pb)
+    assert dist == pytest.approx(l_f * math.sin(math.radians(60)))
+    n = (n1 - pb) / dist
+    force = 1e5 * rf * (2 * rf - dist) * n
+    fiber = straight_fiber(nodes[0], (1, 0), 3)
+    fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[15.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), dt=dt)
+    sim.step(1)
+    v, m = sim.node_velocities(), fiber["node_mass"]
+    np.testing.assert_allclose(v[0], 0.0, atol=1e-15)
+    np.testing.assert_allclose(v[1], dt * force / m[1], rtol=1e-9)
+    np.testing.assert_allclose(v[2], -0.5 * dt * force / m[2], rtol=1e-9)
+    np.testing.assert_allclose(v[3], -0.5 * dt * force / m[3], rtol=1e-9)
+
+    straight = straight_fiber((5.0, 5.0), (1, 0), 3)
+    short = straight["node_x"].copy()
+    short[2:] -= (0.02, 0.0)  # segment 1 is 0.4805 < 2 r_f long
+    straight.update(node_x=short, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[15.0, 0.5]], [0.5], fiber=straight, gravity=(0.0, 0.0), dt=dt)
+    sim.step(1)
+    np.testing.assert_allclose(sim.node_velocities(), 0.0, atol=1e-15)
