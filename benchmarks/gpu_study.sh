@@ -62,7 +62,8 @@ python - "$OUT" "$RUNS" <<'PY'
 # (only the last kept), gzip'd: the real state that `warpfiber bench` times by default
 import sys, h5py
 import os
-src = next(p for p in (sys.argv[2] + "/length=20.5,eta=0.1.h5", sys.argv[2] + "/eta=0.1.h5") if os.path.exists(p))
+src = next(p for p in (sys.argv[2] + "/length=20.5,eta=0.1.h5", sys.argv[2] + "/eta=0.1.h5", sys.argv[2] + "/seed=0.h5")
+           if os.path.exists(p))
 with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_state.h5", "w", libver="latest") as g:
     g.attrs.update(dict(f.attrs))
     def copy(name, obj):
