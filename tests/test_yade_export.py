@@ -156,3 +156,22 @@ def test_yade_scene_floor_carries_the_weight(relaxed_bed, tmp_path):
     assert int(z["steps"]) == 1000
     support = float(z["floor"]) - float(z["fiber_up"])  # the fiber pushes down what the grains push up
     assert support / weight - 1.0 == pytest.approx(0.0, abs=0.02)
+
+
+# ---- compare.py's code selection and realisation statistics (no drags) ----------------------
+def test_compare_codes_option_and_realisation_means():
+    """--codes takes warpfiber and/or yade (anything else: exit 2, as argparse does). The means
+    over realisations carry the standard error of their spread, s / sqrt(n): F_l of 50, 54, 58
+    gives 54 ± 4/sqrt(3) = 54 ± 2.3; one code has no deviation columns, two codes give
+    Δ = (b − a) / a (a YADE 10% above warpfiber: +10.0%)."""
+    compare = _module("compare")
+    with pytest.raises(SystemExit) as e:
+        compare.main(["bed.toml", "--out", "unused", "--codes", "lammps"])
+    assert e.value.code == 2
+    keys = ("drag_mean", "lift_mean", "lambda", "Rg", "Cl")
+    wf = [dict.fromkeys(keys, x) for x in (50.0, 54.0, 58.0)]
+    one = compare.realisations_table([(f"r{k}", s) for k, s in enumerate(wf)], ["warpfiber"])
+    assert "| F_l | 54 ± 2.3 |\n" in one and "Δ" not in one
+    yd = [{k: 1.1 * v for k, v in s.items()} for s in wf]
+    two = compare.realisations_table([(f"r{k}", a, b) for k, (a, b) in enumerate(zip(wf, yd))], ["warpfiber", "yade"])
+    assert "| F_l | 54 ± 2.3 | 59.4 ± 2.5 | +10.0 | +1.6 |\n" in two  # 5.4 / hypot(2.31, 2.54)

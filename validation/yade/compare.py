@@ -1,7 +1,7 @@
 """Run warpfiber and YADE on the same exported bed, same dt and drag, on the CPU; compare them.
 
     python validation/yade/compare.py validation/yade/bed.toml --out OUT [--set key=value ...]
-        [--reuse] [--time-steps 2000] [--threads 1 2]
+        [--reuse] [--time-steps 2000] [--threads 1 2] [--codes warpfiber yade]
 
 Writes into OUT: bed.json (the exported bed, `export.py`), warpfiber-0.h5 and yade-0.h5 (both in
 warpfiber's run-file layout, SPEC §4, summarised by warpfiber's own `analyze_file`, floor_slip
@@ -10,6 +10,9 @@ of the bed whose grains moved by up to 1e-9 d), table.md (steady means ± standa
 combined standard errors, the wall time per step of both codes on the same state), compare.png
 (F_d and F_l against displacement, the fiber shapes at the end) and summary.json.
 --reuse keeps runs whose files are already there (only the table and the plot are redone).
+--codes warpfiber (or yade) runs that code alone: its realisations, table and plot, no timing
+(an A/B of one code on the same exported bed, e.g. --set time.dt=...: the preparation's time step
+does not depend on time.dt, so the bed is the same; only the drag's dt changes).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ HERE = Path(__file__).resolve().parent
 YADE_SCRIPT = HERE / "yade_run.py"
 WARM_UP = 500  # steps before a timing (yade_run.py's `time` mode uses the same)
 TIMING_REPEATS = 3  # timings per code, interleaved; the table gives the best of them
+CODES = {"warpfiber": ("warpfiber", "wf"), "yade": ("YADE", "YADE")}  # code: its name, its short label
 
 
 def yade_command(threads: int, *args) -> list[str]:
@@ -123,6 +127,25 @@ def time_yade(bed_json: Path, out: Path, steps: int, threads: int) -> dict:
     return {"every": float(z["seconds_per_step"]), "verlet": float(z["seconds_per_step_verlet"])}
 
 
+def timings(cfg, data: dict, bed_json: Path, out: Path, steps: int, threads: list[int], reuse: bool) -> dict:
+    """Wall seconds per step of both codes on the exported state, one after the other, nothing
+    else of ours running (timing.json in out; kept with reuse)."""
+    path = out / "timing.json"
+    if reuse and path.exists():
+        timing = json.loads(path.read_text())
+        timing["yade"] = {int(k): v for k, v in timing["yade"].items()}
+        return timing
+    timing = {"steps": steps, "repeats": TIMING_REPEATS, "cpu": os.cpu_count(), "warpfiber": math.inf,
+              "yade": {j: {"every": math.inf, "verlet": math.inf} for j in threads}}
+    for _ in range(TIMING_REPEATS):  # interleaved; the best of each (the machine is shared)
+        timing["warpfiber"] = min(timing["warpfiber"], time_warpfiber(cfg, data, steps))
+        for j in threads:
+            t = time_yade(bed_json, out, steps, j)
+            timing["yade"][j] = {k: min(timing["yade"][j][k], t[k]) for k in t}
+    path.write_text(json.dumps(timing, indent=1))
+    return timing
+
+
 # ----------------------------------------------------------------------------- comparison
 def steady(path: Path) -> dict:
     """warpfiber's summary of a run file, plus block standard errors (1 d) of the shape measures
@@ -157,8 +180,7 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
         lines.append(f"| {name} | {a:.4g} ± {wf[e]:.2g} | {b:.4g} ± {yd[e]:.2g} | {100 * (b - a) / a:+.1f} | "
                      f"{(b - a) / se:+.1f} |")
     lines.append(f"| floor_slip [v] | {wf['floor_slip']:.3f} | {yd['floor_slip']:.3f} | | |")
-    lines += ["", f"Bed: {len(data['grain_r'])} grains, {len(data['node_x'])} fiber nodes, dt = {data['dt']:.4g} "
-              f"(critical {data['critical_dt']:.4g}), χ = {wf['chi']:.3f}.", "",
+    lines += ["", bed_line(wf, data), "",
               "Wall time per step on the same state (the exported bed with the drive on, "
               f"{WARM_UP} steps of warm-up, then {timing['steps']} steps; the best of {timing['repeats']} interleaved "
               f"timings), this machine's CPU ({timing['cpu']} cores, shared):", "",
@@ -169,6 +191,12 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
         for j, t in sorted(timing["yade"].items()):
             lines.append(f"| YADE -j{j}, {name} | {1e6 * t[kind]:.0f} | {t[kind] / w:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def bed_line(s: dict, data: dict) -> str:
+    """The bed's size, time steps and the fiber's chi (s: a run's summary)."""
+    return (f"Bed: {len(data['grain_r'])} grains, {len(data['node_x'])} fiber nodes, dt = {data['dt']:.4g} "
+            f"(critical {data['critical_dt']:.4g}), χ = {s['chi']:.3f}.")
 
 
 def plot(paths: dict, out: Path, window: tuple) -> None:
@@ -204,24 +232,31 @@ def plot(paths: dict, out: Path, window: tuple) -> None:
     fig.savefig(out, dpi=90)
 
 
-def realisations_table(runs: list[tuple[str, dict, dict]]) -> str:
-    """Per realisation F_d, F_l, lambda, R_g, C_l of both codes; then, with several, their means
-    over the realisations with the standard error from the spread between them, and the
-    deviation in % and in combined standard errors."""
+def realisations_table(runs: list[tuple], codes: list[str]) -> str:
+    """Per realisation F_d, F_l, lambda, R_g, C_l of each code (a run: its tag, then one summary
+    per code of codes); then, with several, their means over the realisations with the standard
+    error from the spread between them, and with two codes the deviation of the second from the
+    first in % and in combined standard errors."""
     keys = [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("λ", "lambda"), ("R_g", "Rg"), ("C_l", "Cl")]
-    lines = ["| realisation | " + " | ".join(f"{n} wf | {n} YADE" for n, _ in keys) + " |",
-             "|" + "---|" * (1 + 2 * len(keys))]
-    for tag, wf, yd in runs:
-        lines.append(f"| {tag} | " + " | ".join(f"{wf[k]:.4g} | {yd[k]:.4g}" for _, k in keys) + " |")
+    lines = ["| realisation | " + " | ".join(f"{n} {CODES[c][1]}" for n, _ in keys for c in codes) + " |",
+             "|" + "---|" * (1 + len(codes) * len(keys))]
+    for tag, *s in runs:
+        lines.append(f"| {tag} | " + " | ".join(f"{r[k]:.4g}" for _, k in keys for r in s) + " |")
     n = len(runs)
     if n > 1:
+        delta = len(codes) == 2
         lines += ["", f"Means over the {n} realisations (± the standard error from their spread):", "",
-                  "| quantity | warpfiber | YADE | Δ [%] | Δ / combined s.e. |", "|---|---|---|---|---|"]
+                  "| quantity | " + " | ".join(CODES[c][0] for c in codes)
+                  + " | Δ [%] | Δ / combined s.e." * delta + " |",
+                  "|---|" + "---|" * (len(codes) + 2 * delta)]
         for name, k in keys:
-            (a, ea), (b, eb) = [(float(np.mean(v)), float(np.std(v, ddof=1) / math.sqrt(n)))
-                                for v in ([r[1][k] for r in runs], [r[2][k] for r in runs])]
-            lines.append(f"| {name} | {a:.4g} ± {ea:.2g} | {b:.4g} ± {eb:.2g} | {100 * (b - a) / a:+.1f} | "
-                         f"{(b - a) / math.hypot(ea, eb):+.1f} |")
+            m = [(float(np.mean(v)), float(np.std(v, ddof=1) / math.sqrt(n)))
+                 for v in ([r[1 + i][k] for r in runs] for i in range(len(codes)))]
+            row = f"| {name} | " + " | ".join(f"{a:.4g} ± {ea:.2g}" for a, ea in m) + " |"
+            if delta:
+                (a, ea), (b, eb) = m
+                row += f" {100 * (b - a) / a:+.1f} | {(b - a) / math.hypot(ea, eb):+.1f} |"
+            lines.append(row)
     return "\n".join(lines) + "\n"
 
 
@@ -239,7 +274,10 @@ def main(argv=None) -> int:
                     help="YADE's collider every step instead of its Verlet distance (yade_run.py drag every-step)")
     ap.add_argument("--realisations", type=int, default=1,
                     help="runs per code: the bed, then copies with grains moved by 1e-9 d (chaos spread)")
+    ap.add_argument("--codes", nargs="+", choices=list(CODES), default=list(CODES),
+                    help="the codes to run (default both; the timing needs both)")
     a = ap.parse_args(argv)
+    codes = [c for c in CODES if c in a.codes]  # warpfiber first, as the tables have it
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     bed_json = out / "bed.json"
@@ -258,7 +296,7 @@ def main(argv=None) -> int:
             export.write(path, perturbed(data, k, 1e-9))
         beds.append((path, export.load(path)[1]))
     # YADE's drags in a thread (each a subprocess) beside warpfiber's in this process: two cores
-    todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds)]
+    todo = [(p, out / f"yade-{k}.npz") for k, (p, _) in enumerate(beds) if "yade" in codes]
     todo = [(p, z) for p, z in todo if not (a.reuse and z.exists())]
     options = ["damped"] * a.yade_fiber_dashpot + ["every-step"] * a.yade_collider_every_step
     failed = []
@@ -273,41 +311,34 @@ def main(argv=None) -> int:
 
     yade_thread = threading.Thread(target=yade_drags)
     yade_thread.start()
-    paths = []
+    paths = []  # per realisation: its tag, {code: run file}
     for k, (bed, d) in enumerate(beds):
-        wf_h5, yd_h5 = out / f"warpfiber-{k}.h5", out / f"yade-{k}.h5"
-        if not (a.reuse and wf_h5.exists()):
-            run_warpfiber(cfg, d, wf_h5)
-        paths.append((bed.stem, wf_h5, yd_h5, d))
+        files = {c: out / f"{c}-{k}.h5" for c in codes}
+        if "warpfiber" in files and not (a.reuse and files["warpfiber"].exists()):
+            run_warpfiber(cfg, d, files["warpfiber"])
+        paths.append((bed.stem, files))
     yade_thread.join()
     if failed:
         print(f"compare: {failed[0]}", file=sys.stderr)
         return 1
-    for tag, wf_h5, yd_h5, d in paths:
-        if not (a.reuse and yd_h5.exists()):
-            yade_run_file(cfg, d, yd_h5.with_suffix(".npz"), yd_h5)
-    timing_path = out / "timing.json"
-    if a.reuse and timing_path.exists():
-        timing = json.loads(timing_path.read_text())
-        timing["yade"] = {int(k): v for k, v in timing["yade"].items()}
-    else:  # one after the other, on the same state, nothing else of ours running
-        timing = {"steps": a.time_steps, "repeats": TIMING_REPEATS, "cpu": os.cpu_count(), "warpfiber": math.inf,
-                  "yade": {j: {"every": math.inf, "verlet": math.inf} for j in a.threads}}
-        for _ in range(TIMING_REPEATS):  # interleaved; the best of each (the machine is shared)
-            timing["warpfiber"] = min(timing["warpfiber"], time_warpfiber(cfg, data, a.time_steps))
-            for j in a.threads:
-                t = time_yade(bed_json, out, a.time_steps, j)
-                timing["yade"][j] = {k: min(timing["yade"][j][k], t[k]) for k in t}
-        timing_path.write_text(json.dumps(timing, indent=1))
-    runs = [(tag, steady(wf_h5), steady(yd_h5)) for tag, wf_h5, yd_h5, _ in paths]
-    wf, yd = runs[0][1], runs[0][2]
-    text = table(wf, yd, timing, data)
-    if options:
+    for (_, files), (_, d) in zip(paths, beds):
+        if "yade" in files and not (a.reuse and files["yade"].exists()):
+            yade_run_file(cfg, d, files["yade"].with_suffix(".npz"), files["yade"])
+    runs = [(tag, *(steady(files[c]) for c in codes)) for tag, files in paths]
+    summary = {"codes": codes, "runs": runs}
+    if len(codes) == 2:
+        summary["timing"] = timings(cfg, data, bed_json, out, a.time_steps, a.threads, a.reuse)
+        text = table(runs[0][1], runs[0][2], summary["timing"], data)
+    else:
+        text = f"{codes[0]} only. " + bed_line(runs[0][1], data) + "\n"
+    if options and "yade" in codes:
         text = f"YADE's drag options: {' '.join(options)} (yade_run.py).\n\n" + text
-    text += "\nRealisations (the bed, and copies with every grain moved by up to 1e-9 d):\n\n" + realisations_table(runs)
+    text += ("\nRealisations (the bed, and copies with every grain moved by up to 1e-9 d):\n\n"
+             + realisations_table(runs, codes))
     (out / "table.md").write_text(text)
-    (out / "summary.json").write_text(json.dumps({"runs": runs, "timing": timing}, indent=1))
-    plot({"warpfiber": paths[0][1], "YADE": paths[0][2]}, out / "compare.png", (wf["steady_from"], wf["steady_to"]))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    window = (runs[0][1]["steady_from"], runs[0][1]["steady_to"])
+    plot({CODES[c][0]: h5 for c, h5 in paths[0][1].items()}, out / "compare.png", window)
     print(text)
     return 0
 
