@@ -76,7 +76,7 @@ with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_st
     f.visititems(copy)
 PY
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
-  for bed in "--from-run $OUT/reference_state.h5" --lattice; do
+  for bed in "--from-run $OUT/reference_state.h5" ""; do
     for n in 1 4 16 64; do
       [ $(( END - $(date +%s) )) -gt 25 ] || break
       timeout $(( END - 10 - $(date +%s) )) python3 -P -m warpfiber.cli bench --device cuda --json $bed --worlds $n \

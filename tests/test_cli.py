@@ -64,7 +64,7 @@ def test_bench_view_times_both_runs_from_the_same_state(monkeypatch):
         return timed(sim, steps, block, viewer, cfg)
 
     monkeypatch.setattr(bench_module, "timed_blocks", recording)
-    out = bench_module.bench("cpu", n_grains=400, lattice=True, steps=400, view=True, view_client="socket", view_repeats=2)
+    out = bench_module.bench("cpu", n_grains=400, steps=400, view=True, view_client="socket", view_repeats=2)
     assert viewed == [False, True, False, True]
     assert all(s[0] == starts[0][0] and np.array_equal(s[1], starts[0][1]) for s in starts)
     assert len(out["view_overheads"]) == 2 and out["view_overhead"] == np.median(out["view_overheads"])

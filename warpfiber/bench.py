@@ -1,11 +1,6 @@
 """`warpfiber bench`: steps/s of the engine on a reference-size bed with a dragged fiber.
 
-By default it times the reference run's own state (`REFERENCE_STATE`, shipped with the package: the
-reference case, L_f = 20.5, eta = 0.1, dt = 2e-5, dragged on a GPU into its steady state, its bed,
-fiber, contact lists and tangential histories as the run left them), so that its µs a step is
-what a user's reference run costs. `--from-run FILE` times any other run file's checkpoint.
-
-The lattice (`--lattice`, `--grains N`) is a triangular lattice of grains of diameter 1 (+1e-6 jitter) at pitch 1, so every
+The bed is a triangular lattice of grains of diameter 1 (+1e-6 jitter) at pitch 1, so every
 grain has its six neighbours in contact (overlaps ~1e-6 d, forces of the order of the weight at
 depth 50): a dense, slightly denser than random, contact network. A 41-node fiber (eta = 0.1,
 paper constants) stands across the bed with its middle node dragged at v = 0.5 and the paper's
@@ -21,14 +16,9 @@ import time
 import numpy as np
 import warp as wp
 
-from pathlib import Path
-
 from .config import load_config
 from .scene import driven_node, fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from .simulation import Simulation
-
-
-REFERENCE_STATE = Path(__file__).parent / "data" / "reference_state.h5"
 
 
 def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
@@ -127,7 +117,7 @@ def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, option
 def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
-          multi_step: bool | None = None, from_run: str | None = None, lattice: bool = False) -> dict:
+          multi_step: bool | None = None, from_run: str | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
@@ -135,21 +125,19 @@ def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None,
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
     slot_threads, block_dim, multi_step: see `Model` (None: the device's default). from_run: a run
-    file whose latest checkpoint is timed (its bed, fiber and contacts as the run left them, its
-    dt; the file is only read; `worlds` copies of it): what a step of that run costs; default
-    `REFERENCE_STATE`. lattice: time the lattice bed of n_grains instead."""
+    file whose latest checkpoint is timed instead of the lattice (its bed, fiber and contacts as
+    the run left them, its dt; the file is only read; `worlds` copies of it): what a step of that
+    run costs."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
         raise ValueError(f"--view-repeats: {view_repeats} must be at least 1")
     options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
-    if lattice:
+    if from_run is not None:
+        sim, cfg, dt, bed = _run_file_bed(from_run, worlds, device, options)
+    else:
         sim, cfg, dt = _lattice_sim(n_grains, fiber_length, worlds, device, options)
         bed = "lattice"
-    else:
-        if from_run is None and not REFERENCE_STATE.exists():
-            raise FileNotFoundError(f"{REFERENCE_STATE}: the reference state is not installed; time --lattice or --from-run FILE")
-        sim, cfg, dt, bed = _run_file_bed(from_run or REFERENCE_STATE, worlds, device, options)
     box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
