@@ -55,25 +55,6 @@ def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, 
 
 
 @wp.func
-def self_owns(
-    nodes: wp.array2d(dtype=wp.vec2d), world: int, s: int, other: int, n_seg: int, t: wp.float64, p: wp.vec2d,
-    box_length: wp.float64,
-):
-    """Whether segment s owns its self-contact with segment `other` at point p (clamped parameter t):
-    `fiber_owns`, except that a contact clamped at a junction stays with s where the neighbouring
-    segment that would own it shares a node with `other`. That pair is never evaluated, so handing
-    the contact to it would drop it: at a node folded by more than ~90 degrees, the end of segment
-    s - 1 touches segment s + 1 beyond their junctions, and the contact must hold from its first
-    touch on, not switch on later, a fiber radius deep, when the closest points leave the junction."""
-    owns = fiber_owns(nodes, world, s, n_seg, t, p, box_length)
-    if t <= ZERO and s - 1 == other + 1:
-        owns = True
-    if t >= ONE and s + 1 == other - 1:
-        owns = True
-    return owns
-
-
-@wp.func
 def self_contact(
     prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
@@ -104,12 +85,18 @@ def self_contact(
         dist = wp.length(dx)
         delta = TWO * rf - dist
         if delta > ZERO:
-            owned = self_owns(node_x, w, a, b, n_seg, tt[0], pb, prm.box_length) and self_owns(
-                node_x, w, b, a, n_seg, tt[1], pa, prm.box_length
+            # a contact clamped at a junction belongs to the neighbouring segment (`fiber_owns`),
+            # except at the ends of segment a + 1 when b = a + 2: that neighbour shares a node with
+            # the other segment, so its pair is never evaluated. There the contact stays with this
+            # pair (a node folded beyond ~90 degrees: it must act from the first touch, not switch
+            # on a fiber radius deep when the closest points leave the junction), unless both
+            # points are the ends of segment a + 1 itself, which is not a contact.
+            at_a = b == a + 2 and tt[0] >= ONE
+            at_b = b == a + 2 and tt[1] <= ZERO
+            owned = (at_a or fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length)) and (
+                at_b or fiber_owns(node_x, w, b, n_seg, tt[1], pa, prm.box_length)
             )
-            if b == a + 2 and tt[0] >= ONE and tt[1] <= ZERO:
-                owned = False  # the two ends of segment a + 1, which lies between them: not a contact
-            if owned:
+            if owned and not (at_a and at_b):
                 n = dx / dist
                 t = perp(n)
                 l = rf - HALF * delta
