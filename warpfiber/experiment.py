@@ -73,7 +73,7 @@ class WorldRun:
 
     def __init__(self, plan: RunPlan, sim: Simulation, world: int, path: Path, progress: Progress | None = None,
                  phi: float = math.nan, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
-                 recorder: Recorder | None = None, lock=None):
+                 recorder: Recorder | None = None, lock=None, relax: bool = True):
         self.plan, self.cfg, self.sim, self.world, self.path = plan, plan.cfg, sim, world, path
         self.progress = progress
         self.phi, self.n_removed, self.t_start = phi, n_removed, t_start
@@ -85,6 +85,9 @@ class WorldRun:
         self.drag_now = self.lift_now = math.nan
         if resume_sample is not None:
             self.resume_drag(resume_sample)
+            return
+        if not relax:  # a simulation already set up for its drag (`drag`): the file from this step on
+            self.record_from_here()
             return
         self.phase = "relax"
         self.relaxation = Relaxation(sim, self.cfg, "fiber inserted (held rigid)", plan.relax_steps, world=world,
@@ -106,14 +109,15 @@ class WorldRun:
         sim.set_physics(w, **dataclasses.asdict(plan.drag_physics()))
         sim.set_fiber_mode(drag_kinematics(self.cfg, sim.m.node_counts[w]), drive_v=(self.cfg.drag.velocity, 0.0),
                            world=w)
-        sim.take_segment_force_sum([w])
-        sim.take_floor_force_sum([w])
         self.record_from_here()
 
     def record_from_here(self) -> None:
-        """The run file created (its layout, attributes, the state as its checkpoint template),
-        the bed's snapshot 0 written, the drag's output intervals counted from this step."""
+        """The force accumulators cleared, the run file created (its layout, attributes, the state
+        as its checkpoint template), the bed's snapshot 0 written, the drag's output intervals
+        counted from this step."""
         sim, w, plan = self.sim, self.world, self.plan
+        sim.take_segment_force_sum([w])
+        sim.take_floor_force_sum([w])
         state = sim.state(w)
         self.rec = Recorder.create(
             self.path, attrs=run_attrs(plan, sim, w, self.phi, self.n_removed, time.perf_counter() - self.t_start),
@@ -476,8 +480,8 @@ def drag(plan: RunPlan, sim: Simulation, out, phi: float = math.nan, progress: b
     """Drag a one-world simulation that the caller built (its drive on, at the plan's dt: e.g. a
     bed given from outside) from its current state, recorded into a new run file `out` exactly as
     a run's drag; returns the steady-state summary. Raises SimulationError if the world fails."""
-    world = WorldRun(plan, sim, 0, Path(out), Progress(enabled=progress), phi=phi, lock=claim_output(out, force=True))
-    world.record_from_here()
+    world = WorldRun(plan, sim, 0, Path(out), Progress(enabled=progress), phi=phi, lock=claim_output(out, force=True),
+                     relax=False)
     _drive(sim, [world], world.progress)
     if world.phase != "done":
         raise SimulationError(world.error)
