@@ -1,87 +1,94 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
-#   bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]   (SWEEP: configs/sweeps/NAME.toml, default the main study)
-# Everything ends within SECONDS: 1. the CPU/CUDA agreement tests (CPU side from
-# .whl/cpu_reference.npz; once per machine), 2. the main study's sweep until 60 s before the end
-# (SIGTERM: its runs keep their checkpoints; the next call resumes them), 3. the report of what is
-# finished, the sweep's CSV and a compact copy of every run's series and of the reference run.
+#   [BATCH=N] [BENCH=1] bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]
+# (SWEEP: configs/sweeps/NAME.toml, default the main study). Everything ends within SECONDS:
+# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine),
+# 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
+# call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
+# so that a batch ends within a call), 3. the report of what is finished and compact copies of the
+# finished runs (`runfile.compact_copy`: what `warpfiber report` reads) in runs.tgz.aa, .ab, ...
+# (15 MiB parts), the reference run's state (reference_state.h5: what `bench --from-run` reads),
+# 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
+# YADE comparison's bed (bench.jsonl). At most 8 files come back: log.txt (everything printed),
+# sweep.csv, bench.jsonl, reference_state.h5, report.tgz, runs.tgz.* .
 # Here, before: `bash ../shared/device-kit/stage.sh`, `rm -f .whl/warpfiber-*.whl && pip wheel
 # --no-deps . -w .whl && python tests/test_gpu.py .whl/cpu_reference.npz` (the kit has no CPU
-# compiler); then device call 1 `bash .kit1/recv1.sh` (carry .kit1), call 2 `bash .kit2/recv2.sh &&
-# export PYTHONPATH=/root/kit/site && [BENCH=1] bash benchmarks/gpu_study.sh $OUT 540 [SWEEP]`
-# (carry .kit2 and .whl); later calls on the warm machine: the same without recv2 (the runs are
-# kept in /root/runs and resumed).
+# compiler); then device call 1 `bash .kit1/recv1.sh` (carry .kit1), call 2 at once `bash
+# .kit2/recv2.sh && export PYTHONPATH=/root/kit/site && BATCH=9 bash benchmarks/gpu_study.sh $OUT 560`
+# (carry .kit2 and .whl); later calls on the warm machine: the same without recv2.
 set -u
 OUT=$1; END=$(( $(date +%s) + ${2:-540} )); SWEEP=${3:-configs/sweeps/fig2_fig4_eta_length.toml}
 NAME=$(basename "$SWEEP" .toml); RUNS=runs/$(python3 -c "import tomllib,sys; print(tomllib.load(open(sys.argv[1],'rb'))['sweep']['out_dir'].split('/')[-1])" "$SWEEP")
 export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=/root/runs/beds
 mkdir -p "$OUT" /root/runs/beds
+LOG=$OUT/log.txt
+say() { echo "== $(date -u +%H:%M:%S) $*" >> "$LOG"; }
+left() { echo $(( END - $(date +%s) )); }
 # the package (built here with `pip wheel --no-deps . -w .whl`) on top of the kit's warp; the runs
 # stay in /root/runs of the warm machine between calls
 rm -rf /tmp/wf
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
-cp "$SWEEP" /root/runs/
+if [ -n "${BATCH:-}" ]; then sed "s/^\[sweep\]/[sweep]\nbatch = $BATCH/" "$SWEEP" > "/root/runs/$NAME.toml"; else cp "$SWEEP" /root/runs/; fi
 cp -r tests /root/runs/ 2>/dev/null
+REPO=$PWD
 cd /root/runs
-{ nvidia-smi --query-gpu=name,driver_version --format=csv; python -c "import warp; print('warp', warp.__version__)"; } > "$OUT/env.txt" 2>&1
+say "start: $(left) s; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader); $(python -c 'import warp; print("warp", warp.__version__)' 2>&1 | tail -1)"
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
-  WARPFIBER_CPU_REFERENCE=$OLDPWD/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py > "$OUT/gpu_tests.txt" 2>&1 && touch .gpu_tests_done
+  say "CPU/CUDA agreement tests"
+  WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
-RESERVE=$(( ${BENCH:+150} + 60 ))  # seconds kept for the report, the copies and the bench
-timeout -s TERM $(( END - RESERVE - $(date +%s) )) python3 -P -m warpfiber.cli sweep "$NAME.toml" > "$OUT/sweep.log" 2>&1
-echo "sweep exit $?" >> "$OUT/sweep.log"
-python -m warpfiber.cli report "$RUNS" --out runs/report > "$OUT/report.log" 2>&1
+RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
+say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
+timeout -s TERM $(( $(left) - RESERVE )) python -m warpfiber.cli sweep "$NAME.toml" >> "$LOG" 2>&1
+say "sweep exit $?"
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
-tar czf "$OUT/report.tgz" runs/report 2>/dev/null
-python - "$OUT" "$RUNS" <<'PY'
-import sys, glob, json, h5py, numpy as np
-out = {}
-for p in sorted(glob.glob(sys.argv[2] + "/*.h5")):
+python - "$RUNS" compact "$OUT/reference_state.h5" >> "$LOG" 2>&1 <<'PY'
+# compact copies of the finished runs; the first finished reference run's state
+import glob, os, shutil, sys
+from warpfiber.runfile import STATUS_FINISHED, compact_copy, read_status
+runs, dest, state = sys.argv[1:]
+shutil.rmtree(dest, ignore_errors=True)
+os.makedirs(dest)
+done = []
+for p in sorted(glob.glob(runs + "/*.h5")):
     try:
-        with h5py.File(p, "r", swmr=True) as f:
-            d = {k: f[k][()] for k in ("series/displacement", "series/drag", "series/lift")}
-            nodes = f["fiber/nodes"]
-            d["nodes_every_50"] = nodes[::50]
-            d["segment_force_last"] = f["fiber/segment_force"][-100:] if nodes.shape[0] else nodes[:0]
-            d["status"] = np.array(int(f["status"][()]))
-            d["summary"] = np.array(json.dumps({k: float(v) for k, v in f["summary"].attrs.items()}))
-            d["attrs"] = np.array(json.dumps({k: (v if isinstance(v, str) else float(v)) for k, v in f.attrs.items()
-                                              if k not in ("config",)}, default=str))
-            d["config"] = np.array(f.attrs["config"])
-        name = p.split("/")[-1][:-3]
-        for k, v in d.items():
-            out[f"{name}/{k}"] = v
+        if read_status(p)[0] == STATUS_FINISHED:
+            compact_copy(p, os.path.join(dest, os.path.basename(p)))
+            done.append(os.path.basename(p)[:-3])
     except Exception as e:
         print("skip", p, e)
-np.savez_compressed(sys.argv[1] + "/study_series.npz", **out)
+print(f"{len(done)} finished: {', '.join(done)}")
+ref = [n for n in ("length=20.5,eta=0.1", "length=20.5,eta=0.1,seed=1", "length=20.5,eta=0.1,seed=2", "eta=0.1",
+                   "seed=0") if n in done]
+if ref:
+    compact_copy(f"{runs}/{ref[0]}.h5", state, state=True)
+    print("reference state:", ref[0])
 PY
-python - "$OUT" "$RUNS" <<'PY'
-# a compact copy of the reference run (L_f = 20.5, eta = 0.1): everything but the bed snapshots
-# (only the last kept), gzip'd: the real state that `warpfiber bench` times by default
-import sys, h5py
-import os
-src = next(p for p in (sys.argv[2] + "/length=20.5,eta=0.1.h5", sys.argv[2] + "/eta=0.1.h5", sys.argv[2] + "/seed=0.h5")
-           if os.path.exists(p))
-with h5py.File(src, "r", swmr=True) as f, h5py.File(sys.argv[1] + "/reference_state.h5", "w", libver="latest") as g:
-    g.attrs.update(dict(f.attrs))
-    def copy(name, obj):
-        if isinstance(obj, h5py.Group):
-            g.require_group(name).attrs.update(dict(obj.attrs))
-            return
-        data = obj[-1:] if name in ("bed/positions", "bed/snapshot_time") else obj[()]
-        kw = dict(compression="gzip", shuffle=True) if getattr(data, "size", 1) > 256 else {}
-        g.create_dataset(name, data=data, **kw).attrs.update(dict(obj.attrs))
-    f.visititems(copy)
-PY
+rm -f "$OUT"/runs.tgz.*
+tar czf - compact | split -b 15M - "$OUT/runs.tgz."
+say "report"
+timeout $(( $(left) - ${BENCH:+150} - 5 )) python -m warpfiber.cli report "$RUNS" --out report >> "$LOG" 2>&1 && tar czf "$OUT/report.tgz" report
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
-  for bed in "--from-run $OUT/reference_state.h5" ""; do
+  beds=""; [ -f "$OUT/reference_state.h5" ] && beds="--from-run=$OUT/reference_state.h5"
+  for bed in $beds lattice; do
     for n in 1 4 16 64; do
-      [ $(( END - $(date +%s) )) -gt 25 ] || break
-      timeout $(( END - 10 - $(date +%s) )) python3 -P -m warpfiber.cli bench --device cuda --json $bed --worlds $n \
-        --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) 2>>"$OUT/bench.err" | tail -1 >> "$OUT/bench.jsonl"
+      [ "$(left)" -gt 25 ] || break
+      say "bench $bed $n"
+      timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json ${bed#lattice} --worlds $n \
+        --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) 2>>"$LOG" | tail -1 >> "$OUT/bench.jsonl"
     done
   done
+  # the GPU column of docs/yade.md's speed table: the YADE comparison's exported bed (1173 grains)
+  [ "$(left)" -gt 20 ] && timeout $(( $(left) - 5 )) python - "$REPO" >> "$OUT/bench.jsonl" 2>>"$LOG" <<'PY'
+import json, sys
+sys.path.insert(0, sys.argv[1] + "/validation/yade")
+import compare, export
+cfg, data = export.load(sys.argv[1] + "/validation/yade/yade-bed.json")
+print(json.dumps({"bed": "validation/yade/yade-bed.json", "device": "cuda", "steps": 20000,
+                  "us_per_step": [1e6 * compare.time_warpfiber(cfg, data, 20000, "cuda") for _ in range(3)]}))
+PY
 fi
-ls -la "$OUT"
+say "end: $(left) s left"
+ls -la "$OUT" >> "$LOG"

@@ -144,3 +144,16 @@ def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):
     assert [r["status"] for r in results] == ["finished"] * 3
     assert all(read_status(r["out"])[0] == STATUS_FINISHED and r["summary"]["n_samples"] > 0 for r in results)
     assert (tmp_path / "runs" / "sweep.csv").read_text().count("\n") == 4
+
+
+def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path):
+    """Five runs of one time step with batch = 2: three batches of 2, 2 and 1, the runs dealt
+    out in turn (0 and 3, 1 and 4, 2), so that each batch spans the grid."""
+    from warpfiber.sweep import _batches, _triage, load_sweep
+
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(f'[sweep]\nname = "d"\nout_dir = "{tmp_path / "runs"}"\nbatch = 2\n\n[set]\n'
+                          '"run.device" = "cpu"\n\n[grid]\n"fiber.friction" = [0.0, 0.1, 0.2, 0.3, 0.4]\n')
+    _, tasks = _triage(load_sweep(sweep_file), False, None)
+    batches = _batches(tasks, 2, ["cpu"])
+    assert [[t["index"] for t in b["members"]] for b in batches] == [[0, 3], [1, 4], [2]]

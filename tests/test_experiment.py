@@ -111,6 +111,32 @@ def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tm
     assert "none.h5" in capsys.readouterr().err
 
 
+def test_a_compact_copy_reads_as_its_run(tmp_path):
+    """`runfile.compact_copy`: the copy's summary, series and status are the run's, its shapes
+    the run's to float32 round-off, and it is smaller; with state=True its checkpoint is the
+    run's, bitwise, so `bench --from-run` and `--resume` read it as they read the run."""
+    from warpfiber.analysis import analyze_file, collect_runs
+    from warpfiber.runfile import compact_copy
+
+    (tmp_path / "runs").mkdir()
+    path, small, state = tmp_path / "run.h5", tmp_path / "runs" / "small.h5", tmp_path / "state.h5"
+    run(load_config(None, TINY + ["output.snapshot_every=0.25"]), out=str(path), progress=False)
+    compact_copy(path, small)
+    compact_copy(path, state, state=True)
+    assert small.stat().st_size < 0.5 * path.stat().st_size
+    assert read_status(small) == read_status(path)
+    with h5py.File(path, "r") as f, h5py.File(small, "r") as g:
+        np.testing.assert_equal(dict(g["summary"].attrs), dict(f["summary"].attrs))  # NaN equal to NaN
+        assert "checkpoint" not in g
+        for k in ("series/drag", "series/lift", "series/displacement", "bed/radii"):
+            assert np.array_equal(g[k][()], f[k][()])
+        assert np.array_equal(g["bed/positions"][()], f["bed/positions"][-1:])
+        assert np.allclose(g["fiber/nodes"][()], f["fiber/nodes"][()], rtol=1e-7, atol=0)
+    assert collect_runs(tmp_path / "runs")[0]["drag_mean"] == analyze_file(path, write=False)["drag_mean"]
+    (a, sa), (b, sb) = read_checkpoint(path), read_checkpoint(state)
+    assert sa == sb and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def wait_for_checkpoint(child, path, sample=5, timeout=120.0):
     """Wait (at most timeout s) until the file of a running child holds a checkpoint at >= sample."""
     deadline = time.time() + timeout

@@ -40,7 +40,7 @@ from . import h5check
 from .h5check import DamagedFile
 
 __all__ = ["RunFileError", "FileBusy", "DamagedFile", "WriteLock", "RunFile", "open_run", "claim_output",
-           "Recorder", "read_checkpoint", "read_status", "write_summary", "status_name",
+           "Recorder", "compact_copy", "read_checkpoint", "read_status", "write_summary", "status_name",
            "STATUS_RUNNING", "STATUS_FINISHED", "STATUS_FAILED", "STATUS_INTERRUPTED", "STATUS_KILLED"]
 
 # ----------------------------------------------------------------------------- schema
@@ -320,6 +320,33 @@ def write_summary(path, summary: dict) -> None:
                 g.attrs[k] = v if isinstance(v, str) else float(v)
     finally:
         lock.release()
+
+
+def compact_copy(src, dst, *, state: bool = False) -> None:
+    """A small copy of the run file `src` at `dst`, to carry finished runs off a machine: the root
+    attributes, /status, /summary and the series as they are, the bed's radii and its last
+    snapshot, the fiber's shapes and segment forces in float32 (relative round-off 6e-8: what
+    `warpfiber report`, `plot` and `analyze` read), no checkpoint, so it cannot be resumed. With
+    state=True the checkpoints are kept and the shapes stay float64 instead (what `warpfiber bench
+    --from-run` and `--resume` read). Root attribute `compact` says which; gzip-compressed."""
+    with open_run(src) as rf, h5py.File(dst, "w", libver="latest") as out:
+        out.attrs.update(dict(rf.attrs))
+        out.attrs["compact"] = "checkpoints kept, older bed snapshots dropped" if state else \
+            "fiber shapes and segment forces in float32, older bed snapshots and checkpoints dropped"
+
+        def copy(name, obj):
+            if name.startswith("checkpoint") and not state:
+                return
+            if isinstance(obj, h5py.Group):
+                out.require_group(name).attrs.update(dict(obj.attrs))
+                return
+            data = obj[-1:] if name in SNAPSHOT_DATASETS else obj[()]
+            if name in SAMPLE_DATASETS[len(SERIES):] and not state:
+                data = data.astype(np.float32)
+            kw = {"compression": "gzip", "shuffle": True} if np.size(data) > 256 else {}
+            out.create_dataset(name, data=data, **kw).attrs.update(dict(obj.attrs))
+
+        rf.h5.visititems(copy)
 
 
 # ----------------------------------------------------------------------------- writer

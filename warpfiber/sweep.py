@@ -375,7 +375,9 @@ def _execute_task(task: dict) -> list[dict]:
 def _batches(tasks: list[dict], batch, devices) -> list[dict]:
     """The sweep's tasks packed into batch tasks: runs of the same plan (new or resume), bed size
     and time steps (`RunPlan.batch_key`), at most `batch` of them ("auto": BATCH_LIMIT of the
-    device kind) each."""
+    device kind) each. A group larger than that is dealt out over as few batches as hold it, of
+    sizes differing by at most one, in turn (run k to batch k mod n): a batch steps until its
+    slowest run is done, and each batch then holds runs from the whole grid, not one corner."""
     from .plan import plan_run
 
     groups: dict[tuple, list[dict]] = {}
@@ -386,8 +388,9 @@ def _batches(tasks: list[dict], batch, devices) -> list[dict]:
     out = []
     for (plan, kind, _), members in groups.items():
         size = BATCH_LIMIT[kind] if batch == "auto" else batch
-        for k in range(0, len(members), size):
-            chunk = members[k:k + size]
+        n = -(-len(members) // size)
+        for k in range(n):
+            chunk = members[k::n]
             out.append({"members": chunk, "name": chunk[0]["name"], "out": chunk[0]["out"], "plan": plan,
                         "device": None, "progress": False, "bed": chunk[0]["bed"],
                         "index": chunk[0]["index"]})

@@ -107,9 +107,9 @@ def perturbed(data: dict, seed: int, size: float) -> dict:
     return out
 
 
-def time_warpfiber(cfg, data: dict, steps: int) -> float:
-    """Wall seconds per step of warpfiber on the CPU, from the exported state with the drive on."""
-    sim = export.warpfiber_simulation(cfg, data)
+def time_warpfiber(cfg, data: dict, steps: int, device: str = "cpu") -> float:
+    """Wall seconds per step of warpfiber on `device`, from the exported state with the drive on."""
+    sim = export.warpfiber_simulation(cfg, data, device)
     sim.step(WARM_UP)
     sim.synchronize()
     t0 = time.perf_counter()
