@@ -162,3 +162,12 @@ def test_error_pickles_and_docs():
     table = describe_keys()
     assert table.startswith("| section | key |") and "| fiber | `eta` |" in table
     assert table.count("\n") == 2 + sum(len(v) for v in Config().to_dict().values())
+
+
+def test_config_differences_name_what_changes_a_result():
+    """`Config.differences`: the keys whose values differ, run.seed among them (another bed), but
+    not run.name, run.out or run.device (where a run is and what it is called)."""
+    a = load_config(None)
+    b = a.replace(**{"run.name": "x", "run.out": "x.h5", "run.device": "cpu", "run.seed": 3, "fiber.eta": 1.0})
+    assert a.differences(b) == ["run.seed", "fiber.eta"] and b.differences(a) == ["run.seed", "fiber.eta"]
+    assert a.differences(a) == []

@@ -204,3 +204,15 @@ def test_compare_codes_option_and_realisation_means():
     yd = [{k: 1.1 * v for k, v in s.items()} for s in wf]
     two = compare.realisations_table([(f"r{k}", a, b) for k, (a, b) in enumerate(zip(wf, yd))], ["warpfiber", "yade"])
     assert "| F_l | 54 ± 2.3 | 59.4 ± 2.5 | +10.0 | +1.6 |\n" in two  # 5.4 / hypot(2.31, 2.54)
+
+
+def test_compare_reuse_refuses_a_bed_exported_with_another_config(tmp_path, capsys):
+    """--reuse keeps OUT/bed.json; asked for another config than the one it was exported with (a
+    --set that the kept bed would silently ignore), compare stops at once with exit 2 naming the
+    keys, before any drag. With the same config it is the committed YADE bed's (no error)."""
+    compare = _module("compare")
+    shutil.copy(HARNESS / "yade-bed.json", tmp_path / "bed.json")
+    config = str(HARNESS / "bed.toml")
+    assert compare.main([config, "--out", str(tmp_path), "--reuse", "--set", "time.dt=1e-4", "--codes", "warpfiber"]) == 2
+    err = capsys.readouterr().err
+    assert "time.dt" in err and "--reuse" in err and len(err.strip().splitlines()) == 1

@@ -371,6 +371,13 @@ class Config:
         """Nested plain dict ``{section: {key: value}}`` (contact.gamma is None when unset)."""
         return {s: dataclasses.asdict(getattr(self, s)) for s in SECTIONS}
 
+    def differences(self, other: "Config") -> list[str]:
+        """The "section.key" names whose values differ from other's, but for run.name, run.out and
+        run.device (where a run is and what it is called, not what it computes)."""
+        a, b = self.to_dict(), other.to_dict()
+        return [f"{s}.{k}" for s in SECTIONS for k in b[s]
+                if a[s].get(k) != b[s][k] and f"{s}.{k}" not in ("run.name", "run.out", "run.device")]
+
     def _explicit(self) -> dict[str, dict[str, Any]]:
         """to_dict() without the unused one of contact.gamma / contact.damping_ratio."""
         d = self.to_dict()

@@ -236,14 +236,13 @@ def _flat_cfg(cfg: Config) -> dict[str, Any]:
 
 
 def _stored_mismatch(path: Path, cfg: Config) -> list[str]:
-    """Keys (outside [run]) where the config stored in ``path`` differs from ``cfg``."""
+    """Keys where the config stored in ``path`` differs from ``cfg`` (`Config.differences`)."""
     try:
         with open_run(path) as f:
             stored = f.config()
     except Exception:
         return []
-    a, b = _flat_cfg(stored), _flat_cfg(cfg)
-    return [k for k in b if not k.startswith("run.") and a.get(k) != b[k]]
+    return stored.differences(cfg)
 
 
 def _plan(cfg: Config, out: Path) -> tuple[str, str]:
