@@ -72,11 +72,11 @@ say "report"
 timeout $(( $(left) - ${BENCH:+150} - 5 )) python -m warpfiber.cli report "$RUNS" --out report >> "$LOG" 2>&1 && tar czf "$OUT/report.tgz" report
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
   beds=""; [ -f "$OUT/reference_state.h5" ] && beds="--from-run=$OUT/reference_state.h5"
-  for bed in $beds lattice; do
+  for bed in $beds --lattice; do
     for n in 1 4 16 64; do
       [ "$(left)" -gt 25 ] || break
       say "bench $bed $n"
-      timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json ${bed#lattice} --worlds $n \
+      timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $bed --worlds $n \
         --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) 2>>"$LOG" | tail -1 >> "$OUT/bench.jsonl"
     done
   done

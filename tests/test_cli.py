@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from warpfiber.cli import main
@@ -46,6 +47,29 @@ def test_bench_counts_the_grain_steps_of_every_world(capsys):
     assert "--worlds" in capsys.readouterr().err
     assert main(["bench", "--device", "cpu", "--view", "--view-repeats", "0"]) == 2
     assert "--view-repeats" in capsys.readouterr().err
+
+
+def test_bench_times_the_shipped_reference_state_by_default(capsys):
+    """Without --lattice or --from-run, `warpfiber bench` steps the shipped reference run's state:
+    the reference bed (L_x = 200, ~10k grains) at the run's dt, its 41-node fiber bent by the drag
+    and touching grains (what makes a real step cost more than the lattice's). --lattice with
+    --from-run is refused in one line."""
+    from warpfiber.bench import REFERENCE_STATE
+    from warpfiber.runfile import open_run, read_checkpoint
+
+    arrays, scalars = read_checkpoint(REFERENCE_STATE)
+    with open_run(REFERENCE_STATE) as f:
+        cfg, dt = f.config(), float(f.attrs["dt"])
+    assert (cfg.bed.length, cfg.fiber.length, cfg.fiber.eta) == (200.0, 20.5, 0.1)
+    nodes = arrays["node_x"][0]
+    assert np.ptp(nodes[:, 1]) < 0.9 * cfg.fiber.length  # bent away from the vertical it was inserted at
+    assert (arrays["fc_seg"][0, :, 0] >= 0).sum() >= 20  # grains in contact with the fiber
+    assert main(["bench", "--device", "cpu", "--steps", "10", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["n_grains"] == arrays["grain_x"].shape[1] > 9000 and out["n_nodes"] == 41 and out["dt"] == dt
+    assert out["bed"].startswith(str(REFERENCE_STATE)) and out["steps"] == 10
+    assert main(["bench", "--device", "cpu", "--lattice", "--from-run", str(REFERENCE_STATE)]) == 2
+    assert "--from-run" in capsys.readouterr().err
 
 
 def test_bench_view_times_both_runs_from_the_same_state(monkeypatch):

@@ -1,6 +1,11 @@
 """`warpfiber bench`: steps/s of the engine on a reference-size bed with a dragged fiber.
 
-The bed is a triangular lattice of grains of diameter 1 (+1e-6 jitter) at pitch 1, so every
+By default the bed is the paper's reference run in its drag (`REFERENCE_STATE`, shipped with the
+package: its latest checkpoint, the fiber bent and its grain contacts as the run left them, the
+run's dt), so that the time of a step is what a user's run costs. `--from-run FILE` times another
+run file's checkpoint the same way.
+
+With --lattice (or --grains N) the bed is a triangular lattice of grains of diameter 1 (+1e-6 jitter) at pitch 1, so every
 grain has its six neighbours in contact (overlaps ~1e-6 d, forces of the order of the weight at
 depth 50): a dense, slightly denser than random, contact network. A 41-node fiber (eta = 0.1,
 paper constants) stands across the bed with its middle node dragged at v = 0.5 and the paper's
@@ -16,9 +21,16 @@ import time
 import numpy as np
 import warp as wp
 
+from pathlib import Path
+
 from .config import load_config
 from .scene import driven_node, fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from .simulation import Simulation
+
+
+# the reference case (L_f = 20.5, eta = 0.1, seed 0, dt = 2e-5) in its drag:
+# `runfile.compact_copy(..., state=True)` of its run file (docs/performance.md says how it was made)
+REFERENCE_STATE = Path(__file__).resolve().parent / "data" / "reference_state.h5"
 
 
 def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
@@ -114,30 +126,33 @@ def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, option
     return sim, cfg, dt
 
 
-def bench(device: str = "auto", n_grains: int = 10000, steps: int | None = None, fiber_length: float = 20.5,
+def bench(device: str = "auto", n_grains: int | None = None, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
-          multi_step: bool | None = None, from_run: str | None = None) -> dict:
+          multi_step: bool | None = None, from_run: str | None = None, lattice: bool = False) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim, multi_step: see `Model` (None: the device's default). from_run: a run
-    file whose latest checkpoint is timed instead of the lattice (its bed, fiber and contacts as
-    the run left them, its dt; the file is only read; `worlds` copies of it): what a step of that
-    run costs."""
+    slot_threads, block_dim, multi_step: see `Model` (None: the device's default). The bed: the
+    latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
+    its dt; the file is only read; `worlds` copies of it), by default `REFERENCE_STATE`'s; with
+    lattice (or n_grains given) the lattice of n_grains (default 10000) grains."""
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
         raise ValueError(f"--view-repeats: {view_repeats} must be at least 1")
+    lattice = lattice or n_grains is not None
+    if lattice and from_run is not None:
+        raise ValueError("--from-run times a run's state, --lattice and --grains the lattice: give one of them")
     options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step)
-    if from_run is not None:
-        sim, cfg, dt, bed = _run_file_bed(from_run, worlds, device, options)
-    else:
-        sim, cfg, dt = _lattice_sim(n_grains, fiber_length, worlds, device, options)
+    if lattice:
+        sim, cfg, dt = _lattice_sim(n_grains or 10000, fiber_length, worlds, device, options)
         bed = "lattice"
+    else:
+        sim, cfg, dt, bed = _run_file_bed(from_run or REFERENCE_STATE, worlds, device, options)
     box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000

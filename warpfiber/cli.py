@@ -117,7 +117,7 @@ def _bench(args) -> int:
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
                    block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
-                   from_run=args.from_run)
+                   from_run=args.from_run, lattice=args.lattice)
     if args.json:
         print(json.dumps(result))
     else:
@@ -181,9 +181,11 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", help="output directory (default: the run directory)")
     rp.set_defaults(func=_report)
 
-    b = sub.add_parser("bench", help="engine speed on a reference-size bed")
+    b = sub.add_parser("bench", help="engine speed on the reference run's state (or a lattice, or a run file)")
     b.add_argument("--device", default="auto", help='"auto", "cpu", "cuda" or "cuda:N" (default auto)')
-    b.add_argument("--grains", type=int, default=10000, help="grains of the lattice bed (default 10000)")
+    b.add_argument("--lattice", action="store_true",
+                   help="time a lattice bed of --grains grains (few fiber contacts) instead of the reference run's state")
+    b.add_argument("--grains", type=int, help="grains of the lattice bed (default 10000; implies --lattice)")
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
     b.add_argument("--worlds", type=int, default=1, help="copies of the bed stepped together in one batch (default 1)")
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
@@ -199,8 +201,9 @@ def parser() -> argparse.ArgumentParser:
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")
     b.add_argument("--from-run", metavar="FILE",
-                   help="time the latest checkpoint of a run file instead of the lattice (its bed, fiber and contacts "
-                        "as the run left them, its dt; the file is only read; --worlds copies of it)")
+                   help="time the latest checkpoint of this run file (its bed, fiber and contacts as the run left "
+                        "them, its dt; the file is only read; --worlds copies of it); default: the reference run's "
+                        "state shipped with warpfiber")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
 
