@@ -146,10 +146,10 @@ def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):
     assert (tmp_path / "runs" / "sweep.csv").read_text().count("\n") == 4
 
 
-def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path):
+def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path, capsys):
     """Five runs of one time step with batch = 2: three batches of 2, 2 and 1, the runs dealt
-    out in turn (0 and 3, 1 and 4, 2), so that each batch spans the grid."""
-    from warpfiber.sweep import _batches, _triage, load_sweep
+    out in turn (0 and 3, 1 and 4, 2), so that each batch spans the grid; the dry run says so."""
+    from warpfiber.sweep import _batches, _triage, load_sweep, run_sweep
 
     sweep_file = tmp_path / "s.toml"
     sweep_file.write_text(f'[sweep]\nname = "d"\nout_dir = "{tmp_path / "runs"}"\nbatch = 2\n\n[set]\n'
@@ -157,3 +157,5 @@ def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path):
     _, tasks = _triage(load_sweep(sweep_file), False, None)
     batches = _batches(tasks, 2, ["cpu"])
     assert [[t["index"] for t in b["members"]] for b in batches] == [[0, 3], [1, 4], [2]]
+    assert [r["status"] for r in run_sweep(load_sweep(sweep_file), dry_run=True)] == ["new"] * 5
+    assert "would run in 3 batch(es) of 2, 2, 1 run(s)" in capsys.readouterr().out

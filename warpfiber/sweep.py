@@ -396,6 +396,11 @@ def _batches(tasks: list[dict], batch, devices) -> list[dict]:
     return out
 
 
+def _batch_line(batches: list[dict]) -> str:
+    """'N batch(es) of a, b, ... run(s)'."""
+    return f"{len(batches)} batch(es) of {', '.join(str(len(t['members'])) for t in batches)} run(s)"
+
+
 def _cuda_available() -> bool:
     import warp as wp
 
@@ -591,6 +596,9 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             f"{sweep.devices or 'from each config'})")
         for r in results:
             say(f"  {r['status']:<7} {r['out']}" + (f"  ({r['error']})" if r["error"] else ""))
+        todo = _triage(sweep, False, runner)[1]
+        if runner is None and sweep.batch != 1 and todo:
+            say(f"would run in {_batch_line(_batches(todo, sweep.batch, sweep.devices))}")
         return results  # type: ignore[return-value]
 
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
@@ -629,7 +637,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             t["cfg"] = t["cfg"].replace(**{"run.out": t["out"]})
     if runner is None and sweep.batch != 1 and tasks:
         tasks = _batches(tasks, sweep.batch, sweep.devices)
-        say(f"in {len(tasks)} batch(es) of {', '.join(str(len(t['members'])) for t in tasks)} run(s)")
+        say(f"in {_batch_line(tasks)}")
     if client is not None:
         with client:
             _run_dask(tasks, client, sweep.devices, done)
