@@ -3,8 +3,8 @@ kernels/step.py in one module with one part switched off (the fiber contacts, th
 passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
 nodes and wall, or the arrival count that finds that block (then with one launch a step); or every
 item, leaving the launch and its barriers alone), imported as its own Warp module; on the
-10k-grain bench bed, dragged a little with the shipped kernels (or on the latest checkpoint of a
-run file, RUN.h5, only read), each variant's launch is timed alone by `bench.kernel_times` (on
+bench's bed (the shipped reference run's state, `bench.REFERENCE_STATE`, or the latest checkpoint
+of a run file, RUN.h5, only read), stepped a little with the shipped kernels, each variant's launch is timed alone by `bench.kernel_times` (on
 CUDA a graph of 200 launches, as `bench --profile`), also at other block sizes ("base:64") and
 thread counts. It writes the variants into the installed package, so run it on an installed
 copy, not the source tree:
@@ -92,7 +92,7 @@ def time_variants(sim, labels) -> None:
 
 
 def run(slot_threads, labels) -> None:
-    """Time each variant on the bench bed after STEPS dragged steps."""
+    """Time each variant on the bench's bed after STEPS dragged steps."""
     made = []
     init = Simulation.__init__
 
