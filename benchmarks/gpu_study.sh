@@ -51,6 +51,8 @@ from warpfiber.runfile import STATUS_FINISHED, compact_copy, read_status
 runs, dest, state = sys.argv[1:]
 shutil.rmtree(dest, ignore_errors=True)
 os.makedirs(dest)
+if os.path.exists(runs + "/sweep.csv"):  # the report names the sweep's runs without a file
+    shutil.copy(runs + "/sweep.csv", dest)
 done = []
 for p in sorted(glob.glob(runs + "/*.h5")):
     try:

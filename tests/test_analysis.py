@@ -285,6 +285,25 @@ def test_report_writes_figures(tmp_path):
     assert "![fig2a_drag_vs_lambda.png]" in md and "(4 runs)" in md and "(6 runs)" in md
 
 
+def test_report_lists_the_runs_it_leaves_out(tmp_path):
+    """A failed run's file and a run of the directory's sweep.csv that has no file are named in
+    report.md (with the failure's message and the sweep's status); the finished runs are used."""
+    d = tmp_path / "runs"
+    make_study(d)
+    bad = write_run(d / "bad.h5", nodes=straight(40), drag=np.ones_like, lift=np.ones_like)
+    with h5py.File(bad, "r+") as f:
+        f["status"] = 2  # STATUS_FAILED
+        f["status_message"] = np.bytes_(b"NaN in the grain state at step 7")
+    (d / "sweep.csv").write_text("name,status,out,error\nghost,failed,runs/ghost.h5,killed\n"
+                                 "flex0,finished,elsewhere/flex0.h5,\n")
+    with pytest.warns(UserWarning, match="bad.h5"):
+        plots.report(d, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "## Runs not in this report (2)" in md
+    assert "- `bad.h5`: its run is failed (NaN in the grain state at step 7)" in md
+    assert "- `ghost`: no file (sweep status failed)" in md and "`flex0`" not in md
+
+
 def test_report_only_disks(tmp_path):
     d = tmp_path / "runs"
     d.mkdir()

@@ -273,21 +273,24 @@ def lift_to_drag_law(chi, L_f=None, Cl=2.0, Cinf=3.8):
 
 
 # ----------------------------------------------------------------------------- directories
-def collect_runs(directory):
+def collect_runs(directory, skipped: list | None = None):
     """One flat record per *.h5 under directory (recursively).
 
     Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
     at the fiber, m g/d^2) and the /summary values (computed, not written, when absent).
     Files of failed or unfinished runs, too short for the steady window, or unreadable, are
-    skipped with a warning.
+    skipped with a warning (and (path, reason) appended to `skipped` when given).
     """
     records = []
     for path in sorted(Path(directory).rglob("*.h5")):
         try:
             with open_run(path) as f:
                 if f.status not in (STATUS_FINISHED, None):  # None: a file without /status (not a run of ours)
-                    warnings.warn(f"skipping {path}: its run is {status_name(f.status)} ({f.message or 'no message'})")
+                    reason = f"its run is {status_name(f.status)} ({f.message or 'no message'})"
+                    warnings.warn(f"skipping {path}: {reason}")
+                    if skipped is not None:
+                        skipped.append((str(path), reason))
                     continue
                 cfg = read_config(f)
                 d_f, L_f, E_f, rho, g, h, s0, s1 = run_parameters(f)
@@ -304,6 +307,8 @@ def collect_runs(directory):
                 summ = analyze_file(path, write=False)
         except (ValueError, OSError, KeyError, DamagedFile, RunFileError) as e:
             warnings.warn(f"skipping {path}: {e}")
+            if skipped is not None:
+                skipped.append((str(path), str(e)))
             continue
         rec.update(summ)
         records.append(rec)

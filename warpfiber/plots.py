@@ -4,6 +4,7 @@ matplotlib with the Agg backend; lengths in d, forces in m g.
 """
 from __future__ import annotations
 
+import csv
 from collections import defaultdict
 from pathlib import Path
 
@@ -347,15 +348,31 @@ def _figA2(runs):
 FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)
 
 
+def _left_out(directory, skipped: list) -> str:
+    """The markdown list of the runs not in the report: files skipped by `collect_runs` (why), and
+    runs of the directory's sweep.csv without a file; "" when there are none."""
+    lines = [f"- `{Path(p).name}`: {why}" for p, why in skipped]
+    table = Path(directory) / "sweep.csv"
+    if table.exists():
+        with open(table, newline="", encoding="utf-8") as fh:
+            for row in csv.DictReader(fh):
+                if row.get("out") and not Path(row["out"]).exists() and not (Path(directory) / Path(row["out"]).name).exists():
+                    lines.append(f"- `{row['name']}`: no file (sweep status {row.get('status', '?')})")
+    return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
+
+
 def report(directory, out_dir):
     """The paper's figures from the runs under directory, each with the paper's law and the
     one refitted to the runs (warpfiber.fits); PNGs, fits.csv and report.md in out_dir.
 
-    Only figures with data are drawn. Returns the written paths (fits.csv, report.md last).
+    Only figures with data are drawn. report.md also lists the run files left out (unfinished,
+    failed, unreadable) and, where the directory holds a sweep.csv, the sweep's runs that have no
+    file. Returns the written paths (fits.csv, report.md last).
     """
     if not Path(directory).is_dir():
         raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
-    recs = an.collect_runs(directory)
+    skipped: list = []
+    recs = an.collect_runs(directory, skipped)
     runs = _Runs(recs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -373,7 +390,7 @@ def report(directory, out_dir):
     md = out / "report.md"
     md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
-                  f"{len(runs.disks)} disks).\n\n" + fits.markdown(runs.fits)
+                  f"{len(runs.disks)} disks).\n\n" + _left_out(directory, skipped) + fits.markdown(runs.fits)
                   + "\n## Figures\n\n" + "\n".join(sections))
     written.append(str(md))
     return written
