@@ -111,10 +111,11 @@ def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tm
     assert "none.h5" in capsys.readouterr().err
 
 
-def test_a_compact_copy_reads_as_its_run(tmp_path):
+def test_a_compact_copy_reads_as_its_run(tmp_path, capsys):
     """`runfile.compact_copy`: the copy's summary, series and status are the run's, its shapes
-    the run's to float32 round-off, and it is smaller; with state=True its checkpoint is the
-    run's, bitwise, so `bench --from-run` and `--resume` read it as they read the run."""
+    the run's to float32 round-off, and it is smaller; with state=True its latest checkpoint is
+    the run's, bitwise (the older slot dropped), so `bench --from-run` reads it as it reads the
+    run; `--resume` refuses a compact copy in one line."""
     from warpfiber.analysis import analyze_file, collect_runs
     from warpfiber.runfile import compact_copy
 
@@ -135,6 +136,15 @@ def test_a_compact_copy_reads_as_its_run(tmp_path):
     assert collect_runs(tmp_path / "runs")[0]["drag_mean"] == analyze_file(path, write=False)["drag_mean"]
     (a, sa), (b, sb) = read_checkpoint(path), read_checkpoint(state)
     assert sa == sb and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    with h5py.File(state, "r") as g:
+        assert sorted(len(g[f"checkpoint/{s}"]) for s in "ab") == [1, len(a) + 2]  # _meta alone; arrays + _meta, _scalars
+    interrupted = tmp_path / "interrupted.h5"
+    compact_copy(path, interrupted, state=True)
+    with h5py.File(interrupted, "r+") as g:
+        g["status"][()] = STATUS_INTERRUPTED  # as a copy of a run killed mid-way would be
+    from warpfiber.cli import main
+    assert main(["run", "--resume", str(interrupted)]) == 2
+    assert "compact copy" in capsys.readouterr().err
 
 
 def wait_for_checkpoint(child, path, sample=5, timeout=120.0):

@@ -326,16 +326,22 @@ def compact_copy(src, dst, *, state: bool = False) -> None:
     """A small copy of the run file `src` at `dst`, to carry finished runs off a machine: the root
     attributes, /status, /summary and the series as they are, the bed's radii and its last
     snapshot, the fiber's shapes and segment forces in float32 (relative round-off 6e-8: what
-    `warpfiber report`, `plot` and `analyze` read), no checkpoint, so it cannot be resumed. With
-    state=True the checkpoints are kept and the shapes stay float64 instead (what `warpfiber bench
-    --from-run` and `--resume` read). Root attribute `compact` says which; gzip-compressed."""
+    `warpfiber report`, `plot` and `analyze` read), no checkpoint. With state=True the latest
+    checkpoint is kept (the other slot only marked empty) and the shapes stay float64 instead (what
+    `warpfiber bench --from-run` reads). Root attribute `compact` says which; gzip-compressed. A
+    compact copy is never resumed (`Recorder.resume` refuses it)."""
     with open_run(src) as rf, h5py.File(dst, "w", libver="latest") as out:
         out.attrs.update(dict(rf.attrs))
-        out.attrs["compact"] = "checkpoints kept, older bed snapshots dropped" if state else \
+        out.attrs["compact"] = "the latest checkpoint kept, older bed snapshots dropped" if state else \
             "fiber shapes and segment forces in float32, older bed snapshots and checkpoints dropped"
+        older = None
+        if state and "checkpoint" in rf:
+            latest = rf.checkpoint()[2][4]
+            older = f"checkpoint/{'b' if latest == 'a' else 'a'}/"
+            out[older + "_meta"] = np.zeros(4, dtype=np.int64)  # not valid: `RunFile.checkpoint` skips it
 
         def copy(name, obj):
-            if name.startswith("checkpoint") and not state:
+            if (name.startswith("checkpoint") and not state) or (older and (name + "/").startswith(older)):
                 return
             if isinstance(obj, h5py.Group):
                 out.require_group(name).attrs.update(dict(obj.attrs))
@@ -382,6 +388,9 @@ def _resumable(path) -> tuple[h5check.Layout, dict, dict, list]:
     checkpoint, and the rows it needs all present (a killed writer may leave the newest rows,
     past the checkpoint, beyond the file's end; nothing else)."""
     with RunFile(path, attempts=1) as rf:  # the lock is ours: no other writer
+        if "compact" in rf.attrs:
+            raise RunFileError(f"{path} is a compact copy of a run file ({_text(rf.attrs['compact'])}): resume the "
+                               "run file it was copied from")
         if rf.status == STATUS_FINISHED:
             raise RunFileError(f"{path} is finished: nothing to resume")
         arrays, scalars, meta = rf.checkpoint()
