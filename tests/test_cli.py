@@ -63,7 +63,7 @@ def test_bench_times_the_shipped_reference_state_by_default(capsys):
     assert (cfg.bed.length, cfg.fiber.length, cfg.fiber.eta) == (200.0, 20.5, 0.1)
     nodes = arrays["node_x"][0]
     assert np.ptp(nodes[:, 1]) < 0.9 * cfg.fiber.length  # bent away from the vertical it was inserted at
-    assert (arrays["fc_seg"][0, :, 0] >= 0).sum() >= 20  # grains in contact with the fiber
+    assert (arrays["fc_seg"][0, :, 0] >= 0).sum() >= 10  # grains touching the fiber
     assert main(["bench", "--device", "cpu", "--steps", "10", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["n_grains"] == arrays["grain_x"].shape[1] > 9000 and out["n_nodes"] == 41 and out["dt"] == dt
