@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
 #   [BATCH=N] [BENCH=1] bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]
-# (SWEEP: configs/sweeps/NAME.toml, default the main study). Everything ends within SECONDS:
+# (SWEEP: configs/sweeps/NAME.toml, default the main study; "none": the tests and BENCH only; with
+# the shipped reference state then). Everything ends within SECONDS:
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine),
 # 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
 # call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
@@ -18,7 +19,7 @@
 # (carry .kit2 and .whl); later calls on the warm machine: the same without recv2.
 set -u
 OUT=$1; END=$(( $(date +%s) + ${2:-540} )); SWEEP=${3:-configs/sweeps/fig2_fig4_eta_length.toml}
-NAME=$(basename "$SWEEP" .toml); RUNS=runs/$(python3 -c "import tomllib,sys; print(tomllib.load(open(sys.argv[1],'rb'))['sweep']['out_dir'].split('/')[-1])" "$SWEEP")
+NAME=$(basename "$SWEEP" .toml); [ "$SWEEP" = none ] || RUNS=runs/$(python3 -c "import tomllib,sys; print(tomllib.load(open(sys.argv[1],'rb'))['sweep']['out_dir'].split('/')[-1])" "$SWEEP")
 export PYTHONUNBUFFERED=1 WARPFIBER_CACHE=/root/runs/beds
 mkdir -p "$OUT" /root/runs/beds
 LOG=$OUT/log.txt
@@ -30,7 +31,7 @@ rm -rf /tmp/wf
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
-if [ -n "${BATCH:-}" ]; then sed "s/^\[sweep\]/[sweep]\nbatch = $BATCH/" "$SWEEP" > "/root/runs/$NAME.toml"; else cp "$SWEEP" /root/runs/; fi
+if [ "$SWEEP" = none ]; then :; elif [ -n "${BATCH:-}" ]; then sed "s/^\[sweep\]/[sweep]\nbatch = $BATCH/" "$SWEEP" > "/root/runs/$NAME.toml"; else cp "$SWEEP" /root/runs/; fi
 cp -r tests /root/runs/ 2>/dev/null
 REPO=$PWD
 cd /root/runs
@@ -40,6 +41,7 @@ if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
+if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
 timeout -s TERM $(( $(left) - RESERVE )) python -m warpfiber.cli sweep "$NAME.toml" >> "$LOG" 2>&1
 say "sweep exit $?"
@@ -72,8 +74,10 @@ rm -f "$OUT"/runs.tgz.*
 tar czf - compact | split -b 15M - "$OUT/runs.tgz."
 say "report"
 timeout $(( $(left) - ${BENCH:+150} - 5 )) python -m warpfiber.cli report "$RUNS" --out report >> "$LOG" 2>&1 && tar czf "$OUT/report.tgz" report
+fi
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
-  beds=""; [ -f "$OUT/reference_state.h5" ] && beds="--from-run=$OUT/reference_state.h5"
+  beds="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
+  [ -f "$OUT/reference_state.h5" ] && beds="$beds --from-run=$OUT/reference_state.h5"
   for bed in $beds --lattice; do
     for n in 1 4 16 64; do
       [ "$(left)" -gt 25 ] || break
