@@ -38,7 +38,7 @@ cd /root/runs
 say "start: $(left) s; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader); $(python -c 'import warp; print("warp", warp.__version__)' 2>&1 | tail -1)"
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"
-  WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout 240 python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
+  WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
