@@ -163,14 +163,17 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     sim.synchronize()
     seconds = time.perf_counter() - t0
     sim.check()
-    # one forced rebuild of the lists
+    # one forced rebuild of the lists, at a step where every world checks them (the copies of one
+    # bed share their check offset: a checkpoint's is its step count)
     sim.d.rebuild.fill_(1)
     sim.synchronize()
     t1 = time.perf_counter()
     with wp.ScopedDevice(sim.device):
-        sim.pipeline.collide(0)  # batch step 0: every world checks its lists
+        sim.pipeline.collide(sim.m.check_step(0))
     sim.synchronize()
     rebuild = time.perf_counter() - t1
+    if sim.d.rebuild.numpy().any():
+        raise RuntimeError("bench: the forced list rebuild did not run in every world")
     if view:
         block = sim.chunk  # as `Drag` steps with a viewer: a frame can follow every chunk
         # every timing starts from the same state: the dragged bed's rebuilds and contacts change

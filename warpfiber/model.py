@@ -231,6 +231,11 @@ class Model:
         self.check_offsets[world] = offset
         self.check_offset.assign((self.check_offsets % CHECK_PERIOD).astype(np.int32))
 
+    def check_step(self, world: int) -> int:
+        """A batch step (in 0 .. CHECK_PERIOD - 1) at which world `world` checks its lists, as
+        `collision.mark_due` counts them."""
+        return int(-(self.check_offsets[world] % CHECK_PERIOD) % self.check_intervals[world])
+
     def set_kinematic(self, kinematic: np.ndarray, world: int | None = None) -> None:
         """Mark fiber nodes kinematic (moved with the drive velocity, infinite mass for contacts):
         kinematic is (nworld, n_nodes) for all worlds, or one world's (its own node count)."""
