@@ -12,7 +12,8 @@ contact.py, fiber.py, integrate.py, step.py it was inlined into): code a few war
     python benchmarks/registers.py [--where] [--sizes]
 
 ptxas and nvdisasm come from the CUDA toolkit, or without one from pip:
-`pip install nvidia-cuda-nvcc nvidia-cuda-nvdisasm` (PTXAS=path if neither is found)."""
+`pip install nvidia-cuda-nvcc nvidia-cuda-nvdisasm` (PTXAS=path if neither is found). The ptxas
+must read the PTX version of Warp's NVRTC (Warp 1.19: CUDA 13.4's; a CUDA 13.0 ptxas does not)."""
 import ast
 import collections
 import glob
@@ -112,8 +113,12 @@ def main() -> None:
             clean = ptx + ".clean.ptx"  # Warp's PTX ends in a NUL byte, which ptxas rejects
             pathlib.Path(clean).write_bytes(pathlib.Path(ptx).read_bytes().replace(b"\0", b""))
             cubin = ptx + ".cubin"
-            log = subprocess.run([ptxas, "-arch=sm_90", "-v", *(["-lineinfo"] if where or sizes else []), clean, "-o", cubin],
-                                 capture_output=True, text=True, check=True).stderr
+            done = subprocess.run([ptxas, "-arch=sm_90", "-v", *(["-lineinfo"] if where or sizes else []), clean, "-o",
+                                   cubin], capture_output=True, text=True)
+            if done.returncode != 0:  # e.g. "Unsupported .version 9.4": a ptxas older than Warp's NVRTC
+                sys.exit(f"{ptxas} failed: {done.stderr.strip().splitlines()[0]}\n(a newer ptxas: `pip install "
+                         "nvidia-cuda-nvcc` and its bin/ first on PATH, or PTXAS=path)")
+            log = done.stderr
             for kernel, body in re.findall(r"Function properties for (\w+)\n(.*?)(?=ptxas info\s+: Compile|\Z)", log,
                                            re.S):
                 regs = re.search(r"Used (\d+) registers", body)
