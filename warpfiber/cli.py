@@ -184,7 +184,8 @@ def parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="engine speed on the reference run's state (or a lattice, or a run file)")
     b.add_argument("--device", default="auto", help='"auto", "cpu", "cuda" or "cuda:N" (default auto)')
     b.add_argument("--lattice", action="store_true",
-                   help="time a lattice bed of --grains grains (few fiber contacts) instead of the reference run's state")
+                   help="time a lattice bed of --grains grains (few fiber contacts) instead of the reference "
+                        "run's state")
     b.add_argument("--grains", type=int, help="grains of the lattice bed (default 10000; implies --lattice)")
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
     b.add_argument("--worlds", type=int, default=1, help="copies of the bed stepped together in one batch (default 1)")

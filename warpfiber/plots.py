@@ -356,7 +356,8 @@ def _left_out(directory, skipped: list) -> str:
     if table.exists():
         with open(table, newline="", encoding="utf-8") as fh:
             for row in csv.DictReader(fh):
-                if row.get("out") and not Path(row["out"]).exists() and not (Path(directory) / Path(row["out"]).name).exists():
+                out = Path(row.get("out") or "")
+                if out.name and not out.exists() and not (Path(directory) / out.name).exists():
                     lines.append(f"- `{row['name']}`: no file (sweep status {row.get('status', '?')})")
     return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
 
