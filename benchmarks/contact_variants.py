@@ -6,8 +6,8 @@ item, leaving the launch and its barriers alone), imported as its own Warp modul
 bench's bed (the shipped reference run's state, `bench.REFERENCE_STATE`, or the latest checkpoint
 of a run file, RUN.h5, only read), stepped a little with the shipped kernels, each variant's
 launch is timed alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench
---profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into the installed package, so run it on an installed
-copy, not the source tree:
+--profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into
+the installed package, so run it on an installed copy, not the source tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5]
 (`bash benchmarks/gpu_session.sh OUT variants [RUN.h5]`). Prints one JSON line per variant."""
 import importlib

@@ -596,9 +596,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             f"{sweep.devices or 'from each config'})")
         for r in results:
             say(f"  {r['status']:<7} {r['out']}" + (f"  ({r['error']})" if r["error"] else ""))
-        todo = _triage(sweep, False, runner)[1]
-        if runner is None and sweep.batch != 1 and todo:
-            say(f"would run in {_batch_line(_batches(todo, sweep.batch, sweep.devices))}")
+        if runner is None and sweep.batch != 1 and tasks:
+            say(f"would run in {_batch_line(_batches(tasks, sweep.batch, sweep.devices))}")
         return results  # type: ignore[return-value]
 
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
@@ -654,7 +653,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
 
 def _triage(sweep: Sweep, dry_run: bool, runner: str | None) -> tuple[list[dict | None], list[dict]]:
     """(results, tasks): a result for each run that needs no running (a config conflict, finished,
-    or all of them with dry_run), a task for each run to run or resume."""
+    or all of them with dry_run), a task for each run to run or resume (also with dry_run, which
+    lists their batches)."""
     results: list[dict | None] = [None] * len(sweep.runs)
     tasks = []
     for i, (name, cfg, out) in enumerate(sweep.runs):
@@ -666,9 +666,9 @@ def _triage(sweep: Sweep, dry_run: bool, runner: str | None) -> tuple[list[dict 
         elif plan == "skip":
             results[i] = {**base, "status": "skip" if dry_run else "skipped",
                           "summary": _read_summary(out)}
-        elif dry_run:
-            results[i] = {**base, "status": plan}
         else:
+            if dry_run:
+                results[i] = {**base, "status": plan}
             tasks.append({"index": i, "name": name, "cfg": cfg, "out": str(out), "plan": plan,
                           "runner": runner, "device": None, "progress": False,
                           "bed": cfg.bed_key()})

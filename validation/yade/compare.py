@@ -286,9 +286,10 @@ def main(argv=None) -> int:
         if not (a.reuse and bed_json.exists()):
             export.write(bed_json, export.export_prepared(cfg, progress=Progress()))
         asked, (cfg, data) = cfg, export.load(bed_json)
-        if asked.differences(cfg):
-            raise ValueError(f"--reuse: {bed_json} was exported with another config ({', '.join(asked.differences(cfg))} "
-                             "differ): use another --out, or drop --reuse")
+        changed = asked.differences(cfg)
+        if changed:
+            raise ValueError(f"--reuse: {bed_json} was exported with another config ({', '.join(changed)} differ): "
+                             "use another --out, or drop --reuse")
     except ValueError as e:
         print(f"compare: {e}", file=sys.stderr)
         return 2
