@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
-#   [BATCH=N] [BENCH=1] bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]
+#   [BATCH=N] [QUICK=1] [BENCH=1] bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]
 # (SWEEP: configs/sweeps/NAME.toml, default the main study; "none": the tests and BENCH only; with
 # the shipped reference state then). Everything ends within SECONDS:
-# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine),
+# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
+# QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
 # call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), 3. the report of what is finished and compact copies of the
@@ -33,12 +34,24 @@ export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
 if [ "$SWEEP" = none ]; then :; elif [ -n "${BATCH:-}" ]; then sed "s/^\[sweep\]/[sweep]\nbatch = $BATCH/" "$SWEEP" > "/root/runs/$NAME.toml"; else cp "$SWEEP" /root/runs/; fi
 cp -r tests /root/runs/ 2>/dev/null
+# beds prepared here on the CPU (`prepare.prepare_bed`, in .whl/beds/): the sweep finds them in its cache
+cp -n .whl/beds/bed-*.npz /root/runs/beds/ 2>/dev/null
 REPO=$PWD
 cd /root/runs
 say "start: $(left) s; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader); $(python -c 'import warp; print("warp", warp.__version__)' 2>&1 | tail -1)"
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"
   WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
+fi
+bench() {  # bench BED WORLDS: one JSON line of `warpfiber bench` into bench.jsonl
+  [ "$(left)" -gt 25 ] || return
+  say "bench $1 $2"
+  timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $1 --worlds $2 \
+    --steps $(( 20000 / ($2 < 16 ? 1 : $2 / 8) )) 2>>"$LOG" | tail -1 >> "$OUT/bench.jsonl"
+}
+STATE="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
+if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers first: 1 and 64 worlds of the shipped state
+  bench "$STATE" 1; bench "$STATE" 64; touch .quick_done
 fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
@@ -76,15 +89,10 @@ say "report"
 timeout $(( $(left) - ${BENCH:+150} - 5 )) python -m warpfiber.cli report "$RUNS" --out report >> "$LOG" 2>&1 && tar czf "$OUT/report.tgz" report
 fi
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
-  beds="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
+  beds=$STATE
   [ -f "$OUT/reference_state.h5" ] && beds="$beds --from-run=$OUT/reference_state.h5"
   for bed in $beds --lattice; do
-    for n in 1 4 16 64; do
-      [ "$(left)" -gt 25 ] || break
-      say "bench $bed $n"
-      timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $bed --worlds $n \
-        --steps $(( 20000 / (n < 16 ? 1 : n / 8) )) 2>>"$LOG" | tail -1 >> "$OUT/bench.jsonl"
-    done
+    for n in 1 4 16 64; do bench "$bed" $n; done
   done
   # the GPU column of docs/yade.md's speed table: the YADE comparison's exported bed (1173 grains)
   [ "$(left)" -gt 20 ] && timeout $(( $(left) - 5 )) python - "$REPO" >> "$OUT/bench.jsonl" 2>>"$LOG" <<'PY'
