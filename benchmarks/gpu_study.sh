@@ -5,6 +5,7 @@
 # the shipped reference state then). Everything ends within SECONDS:
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
+# with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
 # 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
 # call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), 3. the report of what is finished and compact copies of the
@@ -43,15 +44,22 @@ if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"
   WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
-bench() {  # bench BED WORLDS: one JSON line of `warpfiber bench` into bench.jsonl
+bench() {  # bench BED WORLDS [LABEL]: one JSON line of `warpfiber bench` into bench.jsonl
   [ "$(left)" -gt 25 ] || return
-  say "bench $1 $2"
+  say "bench $1 $2 ${3:-}"
   timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $1 --worlds $2 \
-    --steps $(( 20000 / ($2 < 16 ? 1 : $2 / 8) )) 2>>"$LOG" | tail -1 >> "$OUT/bench.jsonl"
+    --steps $(( 20000 / ($2 < 16 ? 1 : $2 / 8) )) 2>>"$LOG" | tail -1 | sed "s|^{|{\"variant\": \"${3:-main}\", |" >> "$OUT/bench.jsonl"
 }
 STATE="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
 if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers first: 1 and 64 worlds of the shipped state
   bench "$STATE" 1; bench "$STATE" 64; touch .quick_done
+fi
+if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) against this one, alternated
+  rm -rf /tmp/wfB
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$AB"/warpfiber-*.whl
+  for n in ${AB_WORLDS:-1 64}; do
+    for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$AB"; done
+  done
 fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
