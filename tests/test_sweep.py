@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from warpfiber.analysis import chi
 from warpfiber.config import ConfigError, load_config
 from warpfiber.runfile import (STATUS_FINISHED, STATUS_KILLED, Recorder, read_status,
                                 write_summary)
@@ -370,10 +371,29 @@ def test_config_files_load(path):
     load_config(path)
 
 
-@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: Path(p).name)
+LIFT_SWEEPS = sorted(glob.glob(str(ROOT / "validation" / "lift" / "*.toml")))
+
+
+@pytest.mark.parametrize("path", SWEEPS + LIFT_SWEEPS, ids=lambda p: Path(p).name)
 def test_sweep_files_load(path):
     s = load_sweep(path)
     assert s.runs and len({o for _, _, o in s.runs}) == len(s.runs)
+
+
+def test_lift_sweeps_vary_what_they_say():
+    """validation/lift (docs/validation.md): the stiffness sweep changes E_c and keeps the fiber's
+    E_f = eta E_c, so chi; the half-scale sweep is at the reference case's chi = 0.209 and the YADE
+    bed's 0.465 (phi = 0.812), on six beds each."""
+    stiff = [c for _, c, _ in load_sweep(str(ROOT / "validation" / "lift" / "stiffness.toml")).runs]
+    assert {c.contact.young for c in stiff} == {1e5, 5e7}
+    assert [c.fiber.eta * c.contact.young for c in stiff] == pytest.approx([3e4] * len(stiff))
+    half = [c for _, c, _ in load_sweep(str(ROOT / "validation" / "lift" / "half_scale.toml")).runs]
+    rho = 0.812 * 6 / np.pi
+    chis = sorted({round(chi(c.fiber.eta * c.contact.young, rho, 1.0, c.fiber.depth, 0.5, c.fiber.length), 4)
+                   for c in half})
+    assert chis == pytest.approx([0.209, 0.465], abs=2e-3)
+    for runs in (stiff, half):
+        assert sorted(c.run.seed for c in runs) == sorted(list(range(6)) * 2)
 
 
 def test_paper_sweeps_cover_the_experiments():
