@@ -382,8 +382,8 @@ def test_sweep_files_load(path):
 
 def test_lift_sweeps_vary_what_they_say():
     """validation/lift (docs/validation.md): the stiffness sweep changes E_c and keeps the fiber's
-    E_f = eta E_c, so chi; the half-scale sweep is at the reference case's chi = 0.209 and the YADE
-    bed's 0.465 (phi = 0.812), on six beds each."""
+    E_f = eta E_c, so chi; the half-scale sweep is at chi = 0.1, the reference case's 0.209 and the
+    YADE bed's 0.465 (phi = 0.812), on six beds each."""
     stiff = [c for _, c, _ in load_sweep(str(ROOT / "validation" / "lift" / "stiffness.toml")).runs]
     assert {c.contact.young for c in stiff} == {1e5, 5e7}
     assert [c.fiber.eta * c.contact.young for c in stiff] == pytest.approx([3e4] * len(stiff))
@@ -391,9 +391,9 @@ def test_lift_sweeps_vary_what_they_say():
     rho = 0.812 * 6 / np.pi
     chis = sorted({round(chi(c.fiber.eta * c.contact.young, rho, 1.0, c.fiber.depth, 0.5, c.fiber.length), 4)
                    for c in half})
-    assert chis == pytest.approx([0.209, 0.465], abs=2e-3)
-    for runs in (stiff, half):
-        assert sorted(c.run.seed for c in runs) == sorted(list(range(6)) * 2)
+    assert chis == pytest.approx([0.1, 0.209, 0.465], abs=2e-3)
+    for runs, n in ((stiff, 2), (half, 3)):
+        assert sorted(c.run.seed for c in runs) == sorted(list(range(6)) * n)
 
 
 def test_paper_sweeps_cover_the_experiments():
