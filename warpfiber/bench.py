@@ -9,8 +9,8 @@ With --lattice (or --grains N) the bed is a triangular lattice of grains of diam
 jitter) at pitch 1, so every grain has its six neighbours in contact (overlaps ~1e-6 d, forces of
 the order of the weight at depth 50): a dense, slightly denser than random, contact network. A
 41-node fiber (eta = 0.1, paper constants) stands across the bed with its middle node dragged at
-v = 0.5 and the paper's dt = 2e-6. Contact search is included: lists are rebuilt whenever the skin test asks for it, and
-the cost of one forced rebuild is timed separately.
+v = 0.5 and the paper's dt = 2e-6. Contact search is included: lists are rebuilt whenever the
+skin test asks for it, and the cost of one forced rebuild is timed separately.
 """
 
 from __future__ import annotations
