@@ -44,15 +44,17 @@ if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"
   WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
-bench() {  # bench BED WORLDS [LABEL]: one JSON line of `warpfiber bench` into bench.jsonl
-  [ "$(left)" -gt 25 ] || return
+bench() {  # bench BED WORLDS [LABEL]: one JSON line of `warpfiber bench` into bench.jsonl (false if none)
+  [ "$(left)" -gt 25 ] || return 1
   say "bench $1 $2 ${3:-}"
-  timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $1 --worlds $2 \
-    --steps $(( 20000 / ($2 < 16 ? 1 : $2 / 8) )) 2>>"$LOG" | tail -1 | sed "s|^{|{\"variant\": \"${3:-main}\", |" >> "$OUT/bench.jsonl"
+  local line
+  line=$(timeout $(( $(left) - 10 )) python -m warpfiber.cli bench --device cuda --json $1 --worlds $2 \
+    --steps $(( 20000 / ($2 < 16 ? 1 : $2 / 8) )) 2>>"$LOG" | tail -1)
+  [ -n "$line" ] && sed "s|^{|{\"variant\": \"${3:-main}\", |" <<< "$line" >> "$OUT/bench.jsonl"
 }
 STATE="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
 if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers first: 1 and 64 worlds of the shipped state
-  bench "$STATE" 1; bench "$STATE" 64; touch .quick_done
+  bench "$STATE" 1 && bench "$STATE" 64 && touch .quick_done  # not marked done if time ran out first
 fi
 if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
