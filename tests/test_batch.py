@@ -5,6 +5,7 @@ fails alone."""
 import h5py
 import numpy as np
 import pytest
+import warp as wp
 
 from warpfiber.config import load_config
 from warpfiber.experiment import run, run_batch
@@ -159,3 +160,26 @@ def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path, capsys):
     assert [[t["index"] for t in b["members"]] for b in batches] == [[0, 3], [1, 4], [2]]
     assert [r["status"] for r in run_sweep(load_sweep(sweep_file), dry_run=True)] == ["new"] * 5
     assert "would run in 3 batch(es) of 2, 2, 1 run(s)" in capsys.readouterr().out
+
+
+def test_auto_batches_fit_half_the_free_memory(monkeypatch):
+    """batch = "auto" holds as many worlds as fill half the device's free memory, at the bound of
+    WORLD_BYTES_PER_GRAIN per grain of the bed's capacity, within BATCH_LIMIT and at least one;
+    the bound holds for a real world (the shipped reference state: its Model and Data arrays per
+    grain) and is not more than twice loose."""
+    from warpfiber import bench, sweep
+    from warpfiber.scene import grain_capacity
+
+    sim, cfg, _, _ = bench._run_file_bed(bench.REFERENCE_STATE, 1, "cpu", {})
+    arrays = [v for part in (sim.m, sim.d) for v in vars(part).values() if isinstance(v, wp.array)]
+    n = sim.m.grain_counts[0]
+    per_grain = sum(a.capacity for a in arrays) / n
+    assert n <= grain_capacity(cfg.bed.length, cfg.bed.height)
+    assert per_grain <= sweep.WORLD_BYTES_PER_GRAIN <= 2 * per_grain
+
+    world = sweep.WORLD_BYTES_PER_GRAIN * grain_capacity(cfg.bed.length, cfg.bed.height)
+    for free, cpu, cuda in ((10 * world, 5, 5), (1e6 * world, 8, 64), (world, 1, 1)):
+        monkeypatch.setattr(sweep, "_free_memory", lambda device, free=free: int(free))
+        assert (sweep.auto_batch_size(cfg, "cpu"), sweep.auto_batch_size(cfg, "cuda:0")) == (cpu, cuda)
+    monkeypatch.setattr(sweep, "_free_memory", lambda device: 10 * world)
+    assert sweep.auto_batch_size(cfg.replace(**{"bed.length": 2 * cfg.bed.length}), "cuda") == 2  # 2.5 beds of twice the size

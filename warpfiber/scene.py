@@ -180,6 +180,12 @@ class _Deposit:
         return a >= 0.0 and b >= 0.0
 
 
+def grain_capacity(length: float, height: float) -> int:
+    """An upper bound on the grains a bed of length x height [d] holds: 1.2 times its area in
+    sections of unit disks (a solid fraction of 0.94, above any random packing of these grains)."""
+    return int(1.2 * length * height / (math.pi * 0.25)) + 16
+
+
 def geometric_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarray]:
     """Drop-and-roll deposit (Visscher & Bolsterli 1972) of polydisperse grains, periodic in x:
     each grain falls straight down from a random x, then rolls downhill over the grains it meets
@@ -189,7 +195,7 @@ def geometric_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarra
     rng = np.random.default_rng(cfg.run.seed)
     L, p = cfg.bed.length, cfg.bed.polydispersity
     r_max = 0.5 * (1.0 + p)
-    dep = _Deposit(L, r_max, int(1.2 * L * height / (math.pi * 0.25)) + 16)
+    dep = _Deposit(L, r_max, grain_capacity(L, height))
     while dep.top.min() < height:
         r = float(grain_radii(1, p, rng)[0])
         pos, s = dep.fall(np.array([rng.uniform(0.0, L), np.inf]), r, skip=-1)

@@ -10,7 +10,8 @@ A sweep file names a base config, fixed overrides, a grid and explicit cases::
     devices = ["cuda:0", "cuda:1"] # cycled over the workers; optional (default: each run's run.device)
     batch = "auto"                 # runs stepped together as the worlds of one simulation, one
                                    # batch per worker: "auto" (up to 64 on CUDA, 8 on the CPU, of
-                                   # runs with the same bed size and time steps) or an integer
+                                   # runs with the same bed size and time steps, and no more than
+                                   # fill half the device's free memory) or an integer
     scheduler = ""                 # "" = local; "dask://HOST:PORT" = a dask.distributed scheduler
 
     [set]                          # overrides for every run
@@ -64,6 +65,8 @@ CSV_SUMMARY_KEYS = ("drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", 
                     "Cd", "Cl")
 _SWEEP_KEYS = ("name", "base", "out_dir", "workers", "devices", "scheduler", "batch")
 BATCH_LIMIT = {"cuda": 64, "cpu": 8}  # worlds of one batch at most with batch = "auto"
+WORLD_BYTES_PER_GRAIN = 1024  # a bound on one world's Model and Data per grain (tests/test_batch.py)
+MEMORY_SHARE = 0.5  # of the device's free memory that batch = "auto" fills at most
 _TABLES = ("sweep", "set", "grid", "case")
 _RESERVED = ("run.name", "run.out")
 POLL_SECONDS = 2.0   # how often a run held back for its bed checks the bed cache
@@ -373,20 +376,25 @@ def _execute_task(task: dict) -> list[dict]:
 
 def _batches(tasks: list[dict], batch, devices) -> list[dict]:
     """The sweep's tasks packed into batch tasks: runs of the same plan (new or resume), bed size
-    and time steps (`RunPlan.batch_key`), at most `batch` of them ("auto": BATCH_LIMIT of the
-    device kind) each. A group larger than that is dealt out over as few batches as hold it, of
+    and time steps (`RunPlan.batch_key`), at most `batch` of them ("auto": `auto_batch_size`)
+    each. A group larger than that is dealt out over as few batches as hold it, of
     sizes differing by at most one, in turn (run k to batch k mod n): a batch steps until its
     slowest run is done, and each batch then holds runs from the whole grid, not one corner."""
     from .plan import plan_run
 
     groups: dict[tuple, list[dict]] = {}
+    device: dict[tuple, str] = {}  # the device a group's size is planned for: its first run's
     for t in tasks:
         dev = (devices[0] if devices else t["cfg"].run.device) or "auto"
-        kind = "cpu" if dev == "cpu" or (dev == "auto" and not _cuda_available()) else "cuda"
-        groups.setdefault((t["plan"], kind, plan_run(t["cfg"]).batch_key()), []).append(t)
+        if dev == "auto":
+            dev = "cuda" if _cuda_available() else "cpu"
+        key = (t["plan"], "cpu" if dev == "cpu" else "cuda", plan_run(t["cfg"]).batch_key())
+        groups.setdefault(key, []).append(t)
+        device.setdefault(key, dev)
     out = []
-    for (plan, kind, _), members in groups.items():
-        size = BATCH_LIMIT[kind] if batch == "auto" else batch
+    for key, members in groups.items():
+        plan = key[0]
+        size = auto_batch_size(members[0]["cfg"], device[key]) if batch == "auto" else batch
         n = -(-len(members) // size)
         for k in range(n):
             chunk = members[k::n]
@@ -394,6 +402,26 @@ def _batches(tasks: list[dict], batch, devices) -> list[dict]:
                         "device": None, "progress": False, "bed": chunk[0]["bed"],
                         "index": chunk[0]["index"]})
     return out
+
+
+def auto_batch_size(cfg: Config, device: str) -> int:
+    """Worlds of `cfg`'s bed size in one batch with batch = "auto" on `device` ("cpu", "cuda",
+    "cuda:N"): BATCH_LIMIT of the device kind, and at most as many as fill MEMORY_SHARE of the
+    device's free memory at WORLD_BYTES_PER_GRAIN times the bed's `scene.grain_capacity`; at least 1."""
+    from .scene import grain_capacity
+
+    world = WORLD_BYTES_PER_GRAIN * grain_capacity(cfg.bed.length, cfg.bed.height)
+    kind = "cpu" if device == "cpu" else "cuda"
+    return max(1, min(BATCH_LIMIT[kind], int(MEMORY_SHARE * _free_memory(device) // world)))
+
+
+def _free_memory(device: str) -> int:
+    """Free memory of `device` in bytes (the CPU's: the OS's available physical pages)."""
+    if device == "cpu":
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    import warp as wp
+
+    return wp.get_device(device).free_memory
 
 
 def _batch_line(batches: list[dict]) -> str:
