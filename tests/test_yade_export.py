@@ -160,6 +160,20 @@ def test_yade_scene_floor_carries_the_weight(relaxed_bed, tmp_path):
     assert support / weight - 1.0 == pytest.approx(0.0, abs=0.02)
 
 
+@needs_yade
+def test_yade_drag_stops_when_the_fiber_blows_up(relaxed_bed, tmp_path):
+    """At 30 times the bed's time step (far above the fiber's critical step) YADE's fiber blows
+    up: the drag stops at once with a message instead of stepping on with bodies far out of the
+    cell (which YADE's collider then takes hours over)."""
+    path, data = relaxed_bed
+    data.update(dt=30 * data["dt"], steps_per_sample=1, n_samples=200)
+    path.write_text(json.dumps(data))
+    r = subprocess.run(["yade", "-n", "-x", str(HARNESS / "yade_run.py"), str(path), str(tmp_path / "z.npz"), "drag"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "yade drag: the fiber blew up at" in r.stdout + r.stderr
+    assert not (tmp_path / "z.npz").exists()
+
+
 bending = _module("bending")
 
 

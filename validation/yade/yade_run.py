@@ -228,6 +228,7 @@ def drag(scene: Scene) -> dict:
     n, k = bed["n_samples"], bed["steps_per_sample"]
     out = {k_: [] for k_ in ("displacement", "drag", "lift", "floor")}
     nodes, snaps, snap_t = [], [scene.grain_positions()], [0.0]
+    contour = float(np.linalg.norm(np.diff(scene.node_positions(), axis=0), axis=1).sum())  # node to node
     t0 = time.perf_counter()
     for s in range(1, n + 1):
         acc.reset()
@@ -238,6 +239,10 @@ def drag(scene: Scene) -> dict:
         out["lift"].append(acc.fy / acc.n)
         out["floor"].append(acc.floor / acc.n)
         nodes.append(scene.node_positions())
+        span = float(np.ptp(nodes[-1], axis=0).max())
+        if not span <= 2.0 * contour:  # a chain of that length spans at most `contour`; NaN fails too
+            raise SystemExit(f"yade drag: the fiber blew up at {disp:.2f} d (its nodes span {span:.3g} d, "
+                             f"its length is {contour:.3g} d)")
         if s % bed["snapshot_every"] == 0:
             snaps.append(scene.grain_positions())
             snap_t.append(disp / bed["velocity"])
