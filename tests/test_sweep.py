@@ -384,7 +384,7 @@ def test_lift_sweeps_vary_what_they_say():
     """validation/lift (docs/validation.md): the stiffness sweep changes E_c and keeps the fiber's
     E_f = eta E_c, so chi; the half-scale sweep is at chi = 0.1, the reference case's 0.209 and the
     YADE bed's 0.465 (phi = 0.812), on six beds each; the half-scale time-step sweep is its
-    reference point on the first four beds with only the time step a tenth."""
+    reference point on the first three beds with only the time step a tenth."""
     stiff = [c for _, c, _ in load_sweep(str(ROOT / "validation" / "lift" / "stiffness.toml")).runs]
     assert {c.contact.young for c in stiff} == {1e5, 5e7}
     assert [c.fiber.eta * c.contact.young for c in stiff] == pytest.approx([3e4] * len(stiff))
@@ -397,7 +397,7 @@ def test_lift_sweeps_vary_what_they_say():
         assert sorted(c.run.seed for c in runs) == sorted(list(range(6)) * n)
     fine = [c for _, c, _ in load_sweep(str(ROOT / "validation" / "lift" / "half_scale_dt.toml")).runs]
     same = {c.run.seed: c for c in half if c.fiber.eta == 3.359}
-    assert sorted(c.run.seed for c in fine) == [0, 1, 2, 3]
+    assert sorted(c.run.seed for c in fine) == [0, 1, 2]
     for c in fine:
         assert c.time.dt == pytest.approx(same[c.run.seed].time.dt / 10)
         assert c.differences(same[c.run.seed]) == ["time.dt"]
