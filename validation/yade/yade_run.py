@@ -72,6 +72,7 @@ Z0 = 2.5  # the plane of the layer, mid-height of the cell's z period
 FLOOR_STIFFER = 1e12  # the floor's Young's modulus / E_c (see the docstring)
 FLOOR_SPAN = 10.0  # the floor box's half length, in periods
 NEVER = 1e300  # cohesion of the fiber's node bonds: they never break
+BLOWUP_SPEED = 1e3  # a fiber node faster than this many drag velocities: the run has blown up
 
 
 class Scene:
@@ -167,6 +168,9 @@ class Accumulator:
 
     def __init__(self, scene: Scene):
         self.scene = scene
+        self.nodes = [O.bodies[i].state for i in scene.nodes]
+        self.speed_limit = BLOWUP_SPEED * scene.bed["velocity"]
+        self.blown_up = False
         self.reset()
 
     def reset(self) -> None:
@@ -179,6 +183,9 @@ class Accumulator:
         self.fy += fy
         self.floor -= O.forces.f(self.scene.floor)[1]  # the grains push the floor down
         self.n += 1
+        if not all(s.vel.norm() < self.speed_limit for s in self.nodes):  # NaN fails too
+            self.blown_up = True
+            O.pause()  # at once: with bodies flung far out of the cell YADE's collider takes hours a step
 
 
 class FiberDashpot:
@@ -228,7 +235,6 @@ def drag(scene: Scene) -> dict:
     n, k = bed["n_samples"], bed["steps_per_sample"]
     out = {k_: [] for k_ in ("displacement", "drag", "lift", "floor")}
     nodes, snaps, snap_t = [], [scene.grain_positions()], [0.0]
-    contour = float(np.linalg.norm(np.diff(scene.node_positions(), axis=0), axis=1).sum())  # node to node
     t0 = time.perf_counter()
     for s in range(1, n + 1):
         acc.reset()
@@ -238,11 +244,10 @@ def drag(scene: Scene) -> dict:
         out["drag"].append(-acc.fx / acc.n)
         out["lift"].append(acc.fy / acc.n)
         out["floor"].append(acc.floor / acc.n)
+        if acc.blown_up:
+            raise SystemExit(f"yade drag: the fiber blew up at {disp:.2f} d (a node faster than "
+                             f"{BLOWUP_SPEED:g} times the drag velocity, at step {O.iter})")
         nodes.append(scene.node_positions())
-        span = float(np.ptp(nodes[-1], axis=0).max())
-        if not span <= 2.0 * contour:  # a chain of that length spans at most `contour`; NaN fails too
-            raise SystemExit(f"yade drag: the fiber blew up at {disp:.2f} d (its nodes span {span:.3g} d, "
-                             f"its length is {contour:.3g} d)")
         if s % bed["snapshot_every"] == 0:
             snaps.append(scene.grain_positions())
             snap_t.append(disp / bed["velocity"])
