@@ -220,6 +220,31 @@ def test_compare_codes_option_and_realisation_means():
     assert "| F_l | 54 ± 2.3 | 59.4 ± 2.5 | +10.0 | +1.6 |\n" in two  # 5.4 / hypot(2.31, 2.54)
 
 
+def test_over_beds_tabulates_both_codes_and_names_the_beds_without_yade(tmp_path, capsys):
+    """over_beds.py over three compare.py directories: two with both codes' summaries (F_l 50 and
+    58, YADE 10% above: means 54 ± 4 and 59.4 ± 4.4, +10.0%, +0.9 combined s.e.), one where YADE's
+    fiber blew up (its log's line is the reason) and warpfiber has no file either; a directory that
+    does not exist is refused (exit 2)."""
+    over_beds = _module("over_beds")
+    keys = ("drag_mean", "lift_mean", "lambda", "Rg", "Cd", "Cl")
+    for name, x in (("seedA", 50.0), ("seedB", 58.0)):
+        wf = dict.fromkeys(keys, x)
+        yd = {k: 1.1 * v for k, v in wf.items()}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps({"codes": ["warpfiber", "yade"], "runs": [["bed", wf, yd]]}))
+    (tmp_path / "seedC").mkdir()
+    (tmp_path / "seedC" / "yade-0.log").write_text("Welcome to Yade\nyade drag: the fiber blew up at 20.02 d (a node)\n")
+    dirs = [str(tmp_path / n) for n in ("seedA", "seedB", "seedC")]
+    assert over_beds.main(dirs + ["--out", str(tmp_path / "t.md")]) == 0
+    t = (tmp_path / "t.md").read_text()
+    assert "Beds with both codes' results: 2 of 3." in t
+    assert "| F_l | 54 ± 4 | 59.4 ± 4.4 | +10.0 | +0.9 |" in t
+    assert "warpfiber over all its 2 beds" in t
+    assert "- seedC: yade drag: the fiber blew up at 20.02 d (a node)" in t
+    assert over_beds.main([str(tmp_path / "nowhere")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
 def test_compare_reuse_refuses_a_bed_exported_with_another_config(tmp_path, capsys):
     """--reuse keeps OUT/bed.json; asked for another config than the one it was exported with (a
     --set that the kept bed would silently ignore), compare stops at once with exit 2 naming the
