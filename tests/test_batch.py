@@ -182,4 +182,5 @@ def test_auto_batches_fit_half_the_free_memory(monkeypatch):
         monkeypatch.setattr(sweep, "_free_memory", lambda device, free=free: int(free))
         assert (sweep.auto_batch_size(cfg, "cpu"), sweep.auto_batch_size(cfg, "cuda:0")) == (cpu, cuda)
     monkeypatch.setattr(sweep, "_free_memory", lambda device: 10 * world)
-    assert sweep.auto_batch_size(cfg.replace(**{"bed.length": 2 * cfg.bed.length}), "cuda") == 2  # 2.5 beds of twice the size
+    longer = cfg.replace(**{"bed.length": 2 * cfg.bed.length})
+    assert sweep.auto_batch_size(longer, "cuda") == 2  # room for 2.5 beds of twice the size

@@ -231,9 +231,11 @@ def test_over_beds_tabulates_both_codes_and_names_the_beds_without_yade(tmp_path
         wf = dict.fromkeys(keys, x)
         yd = {k: 1.1 * v for k, v in wf.items()}
         (tmp_path / name).mkdir()
-        (tmp_path / name / "summary.json").write_text(json.dumps({"codes": ["warpfiber", "yade"], "runs": [["bed", wf, yd]]}))
+        summary = {"codes": ["warpfiber", "yade"], "runs": [["bed", wf, yd]]}
+        (tmp_path / name / "summary.json").write_text(json.dumps(summary))
     (tmp_path / "seedC").mkdir()
-    (tmp_path / "seedC" / "yade-0.log").write_text("Welcome to Yade\nyade drag: the fiber blew up at 20.02 d (a node)\n")
+    log = "Welcome to Yade\nyade drag: the fiber blew up at 20.02 d (a node)\n"
+    (tmp_path / "seedC" / "yade-0.log").write_text(log)
     dirs = [str(tmp_path / n) for n in ("seedA", "seedB", "seedC")]
     assert over_beds.main(dirs + ["--out", str(tmp_path / "t.md")]) == 0
     t = (tmp_path / "t.md").read_text()

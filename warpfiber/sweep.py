@@ -10,7 +10,7 @@ A sweep file names a base config, fixed overrides, a grid and explicit cases::
     devices = ["cuda:0", "cuda:1"] # cycled over the workers; optional (default: each run's run.device)
     batch = "auto"                 # runs stepped together as the worlds of one simulation, one
                                    # batch per worker: "auto" (up to 64 on CUDA, 8 on the CPU, of
-                                   # runs with the same bed size and time steps, and no more than
+                                   # runs with the same bed size and time steps, no more than would
                                    # fill half the device's free memory) or an integer
     scheduler = ""                 # "" = local; "dask://HOST:PORT" = a dask.distributed scheduler
 
