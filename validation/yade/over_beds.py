@@ -13,16 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import CODES, realisations_table, steady  # noqa: E402
-
-KEYS = [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("λ", "lambda"), ("R_g", "Rg"), ("C_d", "Cd"), ("C_l", "Cl")]
 
 
 def _reason(out: Path, code: str) -> str:
@@ -55,16 +50,8 @@ def text(dirs: list[Path]) -> str:
     lines = [f"Beds with both codes' results: {len(both)} of {len(dirs)}.", ""]
     if both:
         lines.append(realisations_table(both, list(CODES)))
-    n = len(wf)
-    if n:
-        lines += [f"warpfiber over all its {n} beds (± the standard error from their spread):", "",
-                  "| " + " | ".join(k for k, _ in KEYS) + " |", "|" + "---|" * len(KEYS)]
-        cells = []
-        for _, k in KEYS:
-            v = [s[k] for s in wf.values()]
-            err = float(np.std(v, ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
-            cells.append(f"{float(np.mean(v)):.4g} ± {err:.2g}")
-        lines += ["| " + " | ".join(cells) + " |", ""]
+    if wf:
+        lines += [f"warpfiber over all its {len(wf)} beds:", "", realisations_table(list(wf.items()), ["warpfiber"])]
     if missing:
         lines += ["No YADE result:", ""] + [f"- {tag}: {why}" for tag, why in missing.items()] + [""]
     return "\n".join(lines)
