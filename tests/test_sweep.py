@@ -12,6 +12,7 @@ import pytest
 
 from warpfiber.analysis import chi
 from warpfiber.config import ConfigError, load_config
+from warpfiber.progress import Progress
 from warpfiber.runfile import (STATUS_FINISHED, STATUS_KILLED, Recorder, read_status,
                                 write_summary)
 from warpfiber import sweep as sweep_mod
@@ -64,6 +65,8 @@ def fake_run(cfg, *, out=None, device=None, resume=None, progress=True, viewer=N
                              "cfg_device": cfg.run.device, "pid": os.getpid(),
                              "cache": os.environ.get("WARP_CACHE_PATH"), "prepared": prepared,
                              "t0": t0, "t_bed": t_bed, "t1": time.time()}) + "\n")
+    if isinstance(progress, Progress):     # a local worker's: its lines go to the terminal
+        progress.update(f"fake drag of {path.name}", force=True)
     eta = cfg.fiber.eta
     if eta == 9.0:
         os._exit(3)
@@ -301,6 +304,18 @@ devices = ["cpu", "cuda:0"]
     assert "WARP_CACHE_PATH" not in os.environ or os.environ["WARP_CACHE_PATH"] not in \
         {c["cache"] for c in log}
     assert len(list(csv.DictReader(open(s.out_dir / "sweep.csv")))) == 5
+
+
+def test_workers_show_their_progress_with_their_place(in_tmp, capfd):
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nworkers = 2\n[grid]\n"fiber.eta" = [0.1, 1]\n'))
+    res = run_sweep(s, runner=fake_run, progress=True)
+    assert [r["status"] for r in res] == ["finished"] * 2
+    err = capfd.readouterr().err
+    assert "[1/2] fake drag of eta=0.1.h5\n" in err and "[2/2] fake drag of eta=1.h5\n" in err
+    assert "\r" not in err                  # whole lines: the workers share the terminal
+    run_sweep(load_sweep(sweep_file(in_tmp, '[sweep]\nworkers = 2\n[grid]\n"fiber.eta" = [2, 3]\n')),
+              runner=fake_run, progress=False)
+    assert "fake drag" not in capfd.readouterr().err
 
 
 def test_workers_prepare_each_bed_once(in_tmp, monkeypatch):

@@ -411,9 +411,10 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
 
 
 def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None = None, resume=None,
-              progress: bool = True, viewer=None, on_start=None, force: bool = False) -> list[dict | Exception]:
+              progress: bool | Progress = True, viewer=None, on_start=None, force: bool = False) -> list[dict | Exception]:
     """Prepare (or resume) and drag several runs as the worlds of one simulation; write each
     run's HDF5 file; return each run's steady-state summary, or the error it failed with.
+    progress: whether to show progress lines on stderr, or the `Progress` to show them with.
 
     cfgs and outs: the runs' configs and files (outs None: each config's run.out); resume: run
     files to continue instead (a finished one is left as it is: its stored summary). A new run's
@@ -422,7 +423,7 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
     runs of a similar size and time step waste the least. viewer (one run only): a
     warpfiber.viewer.frames.FrameBuffer that receives frames and the force series; on_start(viewer)
     is called once its run info is set."""
-    prog = Progress(enabled=progress)
+    prog = Progress.of(progress)
     if resume:
         paths = [Path(p) for p in ([resume] if isinstance(resume, (str, Path)) else resume)]
         finished = {}
@@ -476,11 +477,11 @@ def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None
     return results
 
 
-def drag(plan: RunPlan, sim: Simulation, out, phi: float = math.nan, progress: bool = True) -> dict:
+def drag(plan: RunPlan, sim: Simulation, out, phi: float = math.nan, progress: bool | Progress = True) -> dict:
     """Drag a one-world simulation that the caller built (its drive on, at the plan's dt: e.g. a
     bed given from outside) from its current state, recorded into a new run file `out` exactly as
     a run's drag; returns the steady-state summary. Raises SimulationError if the world fails."""
-    world = WorldRun(plan, sim, 0, Path(out), Progress(enabled=progress), phi=phi, lock=claim_output(out, force=True),
+    world = WorldRun(plan, sim, 0, Path(out), Progress.of(progress), phi=phi, lock=claim_output(out, force=True),
                      relax=False)
     _drive(sim, [world], world.progress)
     if world.phase != "done":
@@ -489,7 +490,7 @@ def drag(plan: RunPlan, sim: Simulation, out, phi: float = math.nan, progress: b
 
 
 def run(cfg: Config | None = None, *, out: str | None = None, device: str | None = None, resume: str | None = None,
-        progress: bool = True, viewer=None, on_start=None, force: bool = False) -> dict:
+        progress: bool | Progress = True, viewer=None, on_start=None, force: bool = False) -> dict:
     """Prepare (or resume) and drag one run; write its HDF5 file; return the steady-state summary
     (a batch of one: `run_batch`). Raises SimulationError if the run fails. The output file is
     refused while another process writes it, and if it holds a finished run unless force;

@@ -30,21 +30,31 @@ def stop_point() -> None:
 
 
 class Progress:
-    """Throttled status line: `update` shows at most one line per `every` seconds, `note` always."""
+    """Throttled status line: `update` shows at most one line per `every` seconds, `note` always.
+    Each line starts with `prefix`; plain: whole lines even on a terminal (for processes that
+    share one, e.g. a sweep's workers)."""
 
-    def __init__(self, stream=None, every: float = 2.0, enabled: bool = True):
+    def __init__(self, stream=None, every: float = 2.0, enabled: bool = True, prefix: str = "",
+                 plain: bool = False):
         self.stream = stream or sys.stderr
         self.every = every
         self.enabled = enabled
+        self.prefix = prefix
         self._last = 0.0
-        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._tty = not plain and hasattr(self.stream, "isatty") and self.stream.isatty()
         self._open = False
+
+    @classmethod
+    def of(cls, progress: "bool | Progress") -> "Progress":
+        """The Progress to report to: `progress` itself, or a default one shown if it is true."""
+        return progress if isinstance(progress, Progress) else cls(enabled=bool(progress))
 
     def update(self, line: str, force: bool = False) -> None:
         now = time.monotonic()
         if not self.enabled or (not force and now - self._last < self.every):
             return
         self._last = now
+        line = self.prefix + line
         if self._tty:
             self.stream.write("\r\033[K" + line)
             self._open = True
@@ -58,7 +68,7 @@ class Progress:
         if self._open:
             self.stream.write("\n")
             self._open = False
-        self.stream.write(line + "\n")
+        self.stream.write(self.prefix + line + "\n")
         self.stream.flush()
 
 

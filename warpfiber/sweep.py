@@ -31,8 +31,9 @@ values (``eta=0.001,length=7.5``) and writes ``<out_dir>/<name>.h5``. Every run'
 built and validated by :func:`load_sweep`, before anything runs.
 
 :func:`run_sweep` skips runs whose file is finished, resumes unfinished ones (a fresh run if
-the resume fails), records a failing run and goes on, prints a progress line per run, and
-writes ``<out_dir>/sweep.csv``. A file that exists with a different config is never touched
+the resume fails), records a failing run and goes on, prints a progress line per run (local
+workers: also each task's own progress lines, "[k/n] ..." for the k-th of n tasks), and writes
+``<out_dir>/sweep.csv``. A file that exists with a different config is never touched
 (the run fails with a message). Each local worker process gets its own Warp kernel cache
 (``WARP_CACHE_PATH`` = ``~/.cache/warpfiber/warp-worker-<k>``). Runs that share a prepared bed
 that is not cached yet wait until the first of them has prepared it, so each bed is prepared
@@ -70,6 +71,7 @@ MEMORY_SHARE = 0.5  # of the device's free memory that batch = "auto" fills at m
 _TABLES = ("sweep", "set", "grid", "case")
 _RESERVED = ("run.name", "run.out")
 POLL_SECONDS = 2.0   # how often a run held back for its bed checks the bed cache
+WORKER_PROGRESS_SECONDS = 30.0  # the least time between two progress lines of a local worker
 
 
 class SweepError(ConfigError):
@@ -436,7 +438,13 @@ def _cuda_available() -> bool:
 
 
 def _child(task: dict, conn) -> None:
-    """Entry point of a spawned worker process: one run, result sent back through ``conn``."""
+    """Entry point of a spawned worker process: one task, results sent back through ``conn``; a
+    task's progress label (a str) becomes whole progress lines on stderr that start with it, at
+    most one every WORKER_PROGRESS_SECONDS."""
+    from .progress import Progress
+
+    if isinstance(task["progress"], str):
+        task["progress"] = Progress(every=WORKER_PROGRESS_SECONDS, prefix=task["progress"], plain=True)
     conn.send(_execute_task(task))
     conn.close()
 
@@ -462,9 +470,12 @@ def _next_task(queue: list[dict], running: list[dict]) -> int | None:
     return None
 
 
-def _run_local(tasks, workers, devices, done) -> None:
-    """Run tasks in up to ``workers`` spawned processes (a fresh one per run)."""
+def _run_local(tasks, workers, devices, done, progress: bool = False) -> None:
+    """Run tasks in up to ``workers`` spawned processes (a fresh one per task); with progress,
+    each prints its progress lines with the task's place among all, "[k/n] "."""
     ctx = mp.get_context("spawn")
+    for k, task in enumerate(tasks):
+        task["progress"] = f"[{k + 1}/{len(tasks)}] " if progress else False
     queue, free, running = list(tasks), list(range(workers)), {}
     try:
         while queue or running:
@@ -669,7 +680,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         with client:
             _run_dask(tasks, client, sweep.devices, done)
     elif sweep.workers > 1 and len(tasks) > 1:
-        _run_local(tasks, sweep.workers, sweep.devices, done)
+        _run_local(tasks, sweep.workers, sweep.devices, done, progress)
     else:
         for t in tasks:
             t["device"] = sweep.devices[0] if sweep.devices else None
