@@ -68,7 +68,11 @@ def self_contact(
     b: int,
 ):
     """Contact of segment a with segment b > a + 1 (they share no node): the fiber folding on
-    itself. History self_hist[w, a, b]; forces scattered to the four nodes."""
+    itself, overlap delta = 2 r_f - dist of the closest points. For b = a + 2 the contact distance
+    is min(2 r_f, l), l the length of segment a + 1 between them: their capsules overlap by
+    2 r_f - l at the ends of a compressed segment a + 1, which is the fiber's own joint, not a
+    contact, so the overlap counts from there and the force rises from zero as the closest points
+    leave the junction. History self_hist[w, a, b]; forces scattered to the four nodes."""
     rf = prm.fiber_radius
     a0 = node_x[w, a]
     a1 = node_x[w, a + 1]
@@ -83,14 +87,18 @@ def self_contact(
         pb = b0 + (b1 - b0) * tt[1]
         dx = min_image(pa - pb, prm.box_length)
         dist = wp.length(dx)
-        delta = TWO * rf - dist
+        touch = TWO * rf
+        if b == a + 2:
+            touch = wp.min(touch, wp.length(min_image(b0 - a1, prm.box_length)))
+        delta = touch - dist
         if delta > ZERO:
             # a contact clamped at a junction belongs to the neighbouring segment (`fiber_owns`),
             # except at the ends of segment a + 1 when b = a + 2: that neighbour shares a node with
             # the other segment, so its pair is never evaluated. There the contact stays with this
             # pair (a node folded beyond ~90 degrees: it must act from the first touch, not switch
             # on a fiber radius deep when the closest points leave the junction), unless both
-            # points are the ends of segment a + 1 itself, which is not a contact.
+            # points are the ends of segment a + 1 itself (the joint: there delta <= 0 but for
+            # the rounding of pa).
             at_a = b == a + 2 and tt[0] >= ONE
             at_b = b == a + 2 and tt[1] <= ZERO
             owned = (at_a or fiber_owns(node_x, w, a, n_seg, tt[0], pb, prm.box_length)) and (

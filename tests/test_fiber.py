@@ -173,12 +173,13 @@ def test_history_survives_junction_crossing():
 
 
 def test_fiber_self_contact_between_segments_sharing_no_node():
-    """A fiber folded so that segment 2 lies parallel over segment 0 at 2 r_f - delta (segment 1,
-    adjacent to both, is excluded): one contact of stiffness k_n = E_c r_f pushes them apart,
-    and momentum is exchanged between the touching nodes only (no springs, no gravity, at rest)."""
-    rf, delta, dt = 0.25, 1e-3, 1e-5
+    """A fiber folded into a U: segment 1 (adjacent to both legs, excluded) at its rest length
+    l_f > 2 r_f, segment 2 tilted so that its far end lies over node 0 at 2 r_f - delta: one
+    contact of stiffness k_n = E_c r_f pushes them apart, and momentum is exchanged between the
+    touching nodes only (no springs, no gravity, at rest)."""
+    rf, delta, dt, l_f = 0.25, 1e-3, 1e-5, 0.5005
     gap = 2 * rf - delta
-    nodes = np.array([[5.0, 5.0], [5.5, 5.0], [5.5, 5.0 + gap], [5.0, 5.0 + gap]])
+    nodes = np.array([[5.0, 5.0], [5.0 + l_f, 5.0], [5.0 + l_f, 5.0 + l_f], [5.0, 5.0 + gap]])
     fiber = straight_fiber((5.0, 5.0), (1, 0), 3)
     fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
     sim = make_sim([[15.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), dt=dt)
@@ -225,3 +226,33 @@ def test_self_contact_across_a_node_folded_beyond_90_degrees():
     sim = make_sim([[15.0, 0.5]], [0.5], fiber=straight, gravity=(0.0, 0.0), dt=dt)
     sim.step(1)
     np.testing.assert_allclose(sim.node_velocities(), 0.0, atol=1e-15)
+
+
+@pytest.mark.parametrize("turn", [89.0, 91.0])
+def test_self_contact_across_a_compressed_segment_rises_from_zero(turn):
+    """Segments 0 and 2 around a compressed segment 1 (l = 0.47 < 2 r_f) folded by `turn` degrees at
+    node 1 and 60 more at node 2 (a U). At 89 degrees the closest points are segment 1's own ends:
+    no contact. At 91 node 2 projects inside segment 0, at distance l sin(turn) < l: the contact
+    counts its overlap from the joint's distance l, delta = l (1 - sin turn) (7e-5), not from
+    2 r_f (0.03, which kicked a soft folded fiber's node off at 7 sqrt(g d) in one step). Force
+    k_n delta on node 2, shared (1 - t, t) on nodes 0 and 1, t = 1 + l cos(turn) / l_f; one step
+    from rest without springs or gravity: v = dt F / m."""
+    rf, l_f, l, dt = 0.25, 0.5005, 0.47, 1e-5
+    a, b = math.radians(turn), math.radians(turn + 60.0)
+    n1 = np.array([5.0, 5.0])
+    n2 = n1 + l * np.array([math.cos(a), math.sin(a)])
+    nodes = np.stack([n1 - (l_f, 0.0), n1, n2, n2 + l_f * np.array([math.cos(b), math.sin(b)])])
+    fiber = straight_fiber(nodes[0], (1, 0), 3)
+    fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[15.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), dt=dt)
+    sim.step(1)
+    v, m = sim.node_velocities(), fiber["node_mass"]
+    if turn < 90.0:
+        np.testing.assert_allclose(v, 0.0, atol=1e-15)
+        return
+    t = 1.0 + l * math.cos(a) / l_f
+    force = 1e5 * rf * l * (1.0 - math.sin(a)) * np.array([0.0, 1.0])  # on node 2, away from segment 0
+    np.testing.assert_allclose(v[2], dt * force / m[2], rtol=1e-6)
+    np.testing.assert_allclose(v[0], -(1.0 - t) * dt * force / m[0], rtol=1e-6, atol=1e-18)
+    np.testing.assert_allclose(v[1], -t * dt * force / m[1], rtol=1e-6)
+    np.testing.assert_allclose(v[3], 0.0, atol=1e-15)
