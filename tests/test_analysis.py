@@ -283,6 +283,10 @@ def test_report_writes_figures(tmp_path):
         assert (tmp_path / "out" / p.rsplit("/", 1)[-1]).stat().st_size > 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "![fig2a_drag_vs_lambda.png]" in md and "(4 runs)" in md and "(6 runs)" in md
+    table = md.split("## Runs (12)\n")[1].strip().splitlines()[2:]   # every run, by kind and L_f
+    assert [row.split(" | ")[1] for row in table] == ["disk"] * 2 + ["fiber"] * 4 + ["rigid"] * 6
+    short = next(row for row in table if row.startswith("| `short` |")).split(" | ")
+    assert short[2:4] == ["7.5", "0.1"] and short[5].startswith("120 ± ") and short[6].startswith("30 ± ")
 
 
 def test_report_lists_the_runs_it_leaves_out(tmp_path):
@@ -301,7 +305,9 @@ def test_report_lists_the_runs_it_leaves_out(tmp_path):
     md = (tmp_path / "out" / "report.md").read_text()
     assert "## Runs not in this report (2)" in md
     assert "- `bad.h5`: its run is failed (NaN in the grain state at step 7)" in md
-    assert "- `ghost`: no file (sweep status failed)" in md and "`flex0`" not in md
+    left_out = md.split("## Runs not in this report")[1].split("\n## ")[0]
+    assert "- `ghost`: no file (sweep status failed)" in left_out and "`flex0`" not in left_out
+    assert "| `flex0` |" in md.split("## Runs (12)")[1] and "`bad`" not in md.split("## Runs (12)")[1]
 
 
 def test_report_only_disks(tmp_path):

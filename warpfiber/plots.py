@@ -5,6 +5,7 @@ matplotlib with the Agg backend; lengths in d, forces in m g.
 from __future__ import annotations
 
 import csv
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -362,13 +363,36 @@ def _left_out(directory, skipped: list) -> str:
     return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
 
 
+def _runs_table(directory, recs) -> str:
+    """Every run of the report, one row each, by kind, L_f and chi: its parameters and steady
+    values (forces in m g with their standard errors, lengths in d)."""
+    def kind(r):
+        return "disk" if fits.is_disk(r) else "rigid" if fits.is_rigid(r) else "fiber"
+
+    def num(v, fmt="{:.4g}"):
+        return fmt.format(v) if isinstance(v, (int, float)) and math.isfinite(v) else "–"
+
+    rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
+        name = Path(r["path"]).relative_to(directory).with_suffix("")
+        rows.append(f"| `{name}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
+                    f"| {num(r.get('chi'), '{:.3g}')} "
+                    f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
+                    f"| {num(r.get('lift_mean'))} ± {num(r.get('lift_sem'), '{:.2g}')} "
+                    f"| {num(r.get('lambda'))} | {num(r.get('Rg'))} | {num(r.get('Cd'), '{:.3g}')} "
+                    f"| {num(r.get('Cl'), '{:.3g}')} |")
+    return f"## Runs ({len(recs)})\n\n" + "\n".join(rows) + "\n"
+
+
 def report(directory, out_dir):
     """The paper's figures from the runs under directory, each with the paper's law and the
     one refitted to the runs (warpfiber.fits); PNGs, fits.csv and report.md in out_dir.
 
     Only figures with data are drawn. report.md also lists the run files left out (unfinished,
     failed, unreadable) and, where the directory holds a sweep.csv, the sweep's runs that have no
-    file. Returns the written paths (fits.csv, report.md last).
+    file, and ends with a table of the runs used. Returns the written paths (fits.csv, report.md
+    last).
     """
     if not Path(directory).is_dir():
         raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
@@ -392,6 +416,6 @@ def report(directory, out_dir):
     md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(directory, skipped) + fits.markdown(runs.fits)
-                  + "\n## Figures\n\n" + "\n".join(sections))
+                  + "\n## Figures\n\n" + "\n".join(sections) + "\n" + _runs_table(directory, recs))
     written.append(str(md))
     return written
