@@ -49,9 +49,21 @@ def fake_summary(cfg):
 
 def fake_run(cfg, *, out=None, device=None, resume=None, progress=True, viewer=None):
     """Stands in for warpfiber.experiment.run. Behaviour by fiber.eta: 7 fails, 9 kills the
-    process, 3 cannot resume. Env FAKE_PREP / FAKE_DRAG: seconds to "prepare" a bed missing from
-    $WARPFIBER_CACHE (then written there) and to "drag". Appends a JSON line to <out>.log."""
+    process, 3 cannot resume, 5 is interrupted (Ctrl-C), 6 waits up to 60 s for a stop and notes
+    it ({"mode": "stopped"}, as a run marks its file interrupted). Env FAKE_PREP / FAKE_DRAG:
+    seconds to "prepare" a bed missing from $WARPFIBER_CACHE (then written there) and to "drag".
+    Appends a JSON line to <out>.log."""
     path = Path(resume or out or cfg.out_path)
+    if cfg.fiber.eta == 5.0:
+        raise KeyboardInterrupt
+    if cfg.fiber.eta == 6.0:
+        path.with_suffix(".started").touch()
+        try:
+            time.sleep(60)
+        except KeyboardInterrupt:
+            with open(path.with_suffix(".log"), "a") as fh:
+                fh.write(json.dumps({"mode": "stopped"}) + "\n")
+            raise
     t0 = time.time()
     bed = Path(os.environ["WARPFIBER_CACHE"]) / f"bed-{cfg.bed_key()}.npz"
     prepared = not bed.exists()
@@ -304,6 +316,45 @@ devices = ["cpu", "cuda:0"]
     assert "WARP_CACHE_PATH" not in os.environ or os.environ["WARP_CACHE_PATH"] not in \
         {c["cache"] for c in log}
     assert len(list(csv.DictReader(open(s.out_dir / "sweep.csv")))) == 5
+
+
+def test_an_interrupted_sweep_writes_what_it_has_done(in_tmp):
+    """Ctrl-C (or SIGTERM) in the third run: sweep.csv holds the two finished runs and the rest
+    as interrupted, and the same sweep then runs only those."""
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 5.0, 2.0]\n'))
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(s, runner=fake_run, progress=False)
+    rows = list(csv.DictReader(open(s.out_dir / "sweep.csv")))
+    assert [(r["name"], r["status"]) for r in rows] == [
+        ("eta=0.1", "finished"), ("eta=1", "finished"), ("eta=5", "interrupted"), ("eta=2", "interrupted")]
+    assert float(rows[1]["drag_mean"]) == 10.0 and rows[2]["drag_mean"] == ""
+    res = run_sweep(load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 2.0]\n')),
+                    runner=fake_run, progress=False)
+    assert [r["status"] for r in res] == ["skipped", "skipped", "finished"]
+
+
+def test_a_worker_stopped_by_sigterm_stops_its_run_as_ctrl_c_does(in_tmp):
+    """The sweep stops its local workers with SIGTERM: inside the worker that is a
+    KeyboardInterrupt, which a run answers by closing its file as interrupted (not a kill)."""
+    import multiprocessing as mp
+    import signal
+
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [6.0]\n'))
+    s.out_dir.mkdir(parents=True)
+    _, tasks = sweep_mod._triage(s, False, sweep_mod._runner_spec(fake_run))
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=sweep_mod._child, args=({**tasks[0], "progress": False}, send))
+    proc.start()
+    started = Path(s.runs[0][2]).with_suffix(".started")
+    deadline = time.time() + 60
+    while not started.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert started.exists()
+    proc.terminate()                 # SIGTERM
+    proc.join(30)
+    assert proc.exitcode == 1        # a KeyboardInterrupt, not the signal's kill (-15)
+    assert calls(s.runs[0][2]) == [{"mode": "stopped"}]
 
 
 def test_workers_show_their_progress_with_their_place(in_tmp, capfd):

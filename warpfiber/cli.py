@@ -8,7 +8,7 @@ import signal
 import sys
 import warnings
 
-from .progress import clear_stop, request_stop
+from .progress import clear_stop, terminate
 
 
 def _run(args) -> int:
@@ -215,14 +215,6 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _terminate(signum, frame):
-    """SIGTERM (a batch scheduler's time limit, `kill`, `timeout`) and SIGINT (Ctrl-C) stop a run:
-    the file is closed and marked interrupted, ready for `--resume`. The stop is also requested,
-    so a KeyboardInterrupt that Python swallows still stops the run at its next block."""
-    request_stop()
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from .config import ConfigError
@@ -230,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     from .simulation import SimulationError
 
     clear_stop()
-    previous = {sig: signal.signal(sig, _terminate) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous = {sig: signal.signal(sig, terminate) for sig in (signal.SIGTERM, signal.SIGINT)}
     shown = warnings.showwarning
     warnings.showwarning = lambda message, *_, **__: print(f"warpfiber {args.command}: warning: {message}",
                                                           file=sys.stderr)

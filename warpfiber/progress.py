@@ -21,6 +21,15 @@ def clear_stop() -> None:
     _stop.clear()
 
 
+def terminate(signum, frame) -> None:
+    """Signal handler: SIGTERM (a batch scheduler's time limit, `kill`, `timeout`) and SIGINT
+    (Ctrl-C) stop the long work: a run's file is closed and marked interrupted, ready for
+    `--resume`. The stop is also requested, so a KeyboardInterrupt that Python swallows still stops
+    the run at its next block."""
+    request_stop()
+    raise KeyboardInterrupt
+
+
 def stop_point() -> None:
     """Raise KeyboardInterrupt if a stop was requested. The preparation and drag loops call it
     between blocks of steps: the KeyboardInterrupt raised by a signal handler is lost when it lands

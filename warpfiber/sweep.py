@@ -49,6 +49,7 @@ import math
 import multiprocessing as mp
 import multiprocessing.connection
 import os
+import signal
 import sys
 import time
 import traceback
@@ -440,9 +441,11 @@ def _cuda_available() -> bool:
 def _child(task: dict, conn) -> None:
     """Entry point of a spawned worker process: one task, results sent back through ``conn``; a
     task's progress label (a str) becomes whole progress lines on stderr that start with it, at
-    most one every WORKER_PROGRESS_SECONDS."""
-    from .progress import Progress
+    most one every WORKER_PROGRESS_SECONDS. SIGTERM (the sweep stopping it) stops its runs as it
+    stops a lone run: their files closed and marked interrupted."""
+    from .progress import Progress, terminate
 
+    signal.signal(signal.SIGTERM, terminate)
     if isinstance(task["progress"], str):
         task["progress"] = Progress(every=WORKER_PROGRESS_SECONDS, prefix=task["progress"], plain=True)
     conn.send(_execute_task(task))
@@ -676,16 +679,27 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     if runner is None and sweep.batch != 1 and tasks:
         tasks = _batches(tasks, sweep.batch, sweep.devices)
         say(f"in {_batch_line(tasks)}")
-    if client is not None:
-        with client:
-            _run_dask(tasks, client, sweep.devices, done)
-    elif sweep.workers > 1 and len(tasks) > 1:
-        _run_local(tasks, sweep.workers, sweep.devices, done, progress)
-    else:
-        for t in tasks:
-            t["device"] = sweep.devices[0] if sweep.devices else None
-            t["progress"] = progress
-            done(_execute_task(t))
+    try:
+        if client is not None:
+            with client:
+                _run_dask(tasks, client, sweep.devices, done)
+        elif sweep.workers > 1 and len(tasks) > 1:
+            _run_local(tasks, sweep.workers, sweep.devices, done, progress)
+        else:
+            for t in tasks:
+                t["device"] = sweep.devices[0] if sweep.devices else None
+                t["progress"] = progress
+                done(_execute_task(t))
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: sweep.csv holds what is done, the rest "interrupted"
+        for i, (name, _, out) in enumerate(sweep.runs):
+            if results[i] is None:
+                results[i] = {"name": name, "out": str(out), "params": _params(sweep, sweep.runs[i][1]),
+                              "status": "interrupted", "summary": {}, "error": "", "note": "",
+                              "device": "", "seconds": 0.0}
+        path = write_csv(sweep, results)
+        say(f"interrupted: {sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
+            "(the same `warpfiber sweep` continues the rest)")
+        raise
     _conclude(sweep, results, t_start, say)
     return results  # type: ignore[return-value]
 
