@@ -448,7 +448,10 @@ def _child(task: dict, conn) -> None:
     signal.signal(signal.SIGTERM, terminate)
     if isinstance(task["progress"], str):
         task["progress"] = Progress(every=WORKER_PROGRESS_SECONDS, prefix=task["progress"], plain=True)
-    conn.send(_execute_task(task))
+    try:
+        conn.send(_execute_task(task))
+    except KeyboardInterrupt:  # its runs closed their files as interrupted; the sweep says the rest
+        sys.exit(1)
     conn.close()
 
 
