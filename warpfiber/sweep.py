@@ -694,11 +694,10 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
                 t["progress"] = progress
                 done(_execute_task(t))
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM: sweep.csv holds what is done, the rest "interrupted"
-        for i, (name, _, out) in enumerate(sweep.runs):
+        for i, (name, cfg, out) in enumerate(sweep.runs):
             if results[i] is None:
-                results[i] = {"name": name, "out": str(out), "params": _params(sweep, sweep.runs[i][1]),
-                              "status": "interrupted", "summary": {}, "error": "", "note": "",
-                              "device": "", "seconds": 0.0}
+                results[i] = {**_result({"name": name, "out": str(out)}, None, "interrupted"),
+                              "params": _params(sweep, cfg)}
         path = write_csv(sweep, results)
         say(f"interrupted: {sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
             "(the same `warpfiber sweep` continues the rest)")
