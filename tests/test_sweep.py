@@ -427,6 +427,56 @@ def test_dask_scheduler(in_tmp, capsys):
     assert "FAILED eta=7: RuntimeError: boom" in out and "2/3 run(s) ok" in out
 
 
+# ----------------------------------------------------------------------------- ETA
+def test_the_eta_weights_each_task_by_its_steps():
+    eta = sweep_mod.sweep_eta
+    assert eta(5.0, 1, [10], 1) == 50.0                  # 5 s per step done, 10 steps left
+    assert eta(5.0, 1, [10, 1, 1], 2) == 50.0            # the short tasks beside the long one
+    assert eta(5.0, 1, [1, 1, 10], 2) == 55.0            # the long one starts when a worker is free
+    assert eta(5.0, 1, [10, 1, 1], 5) == 50.0            # a task is not shared among workers
+    assert eta(12.0, 4, [1, 2], 1) == 9.0
+    assert eta(5.0, 1, [], 1) == 0.0
+    assert np.isnan(eta(0.0, 0, [1], 1))                 # nothing done yet: no rate
+
+
+@pytest.mark.parametrize("steps", [1, 7, 461538])
+def test_the_eta_of_equal_tasks_is_the_mean_task_times_the_rounds_left(steps):
+    for done in range(1, 5):
+        seconds = 3.7 * done + 0.3
+        for left in range(8):
+            for workers in range(1, 5):
+                got = sweep_mod.sweep_eta(seconds, done * steps, [steps] * left, workers)
+                assert got == pytest.approx(seconds / done * -(-left // workers), rel=1e-12, abs=0)
+
+
+def test_task_steps_are_the_planned_drag_steps(in_tmp):
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\n[set]\n"drag.distance" = 30\n"drag.steady_from" = 10\n'
+                                      '"drag.velocity" = 0.25\n[grid]\n"time.dt" = [2.6e-4, 2.6e-5, "auto"]\n'))
+    _, tasks = sweep_mod._triage(s, False, None)
+    slow, fast, auto = (sweep_mod.task_steps(t) for t in tasks)
+    assert (slow, fast) == (round(30 / 0.25 / 2.6e-4), round(30 / 0.25 / 2.6e-5)) == (461538, 4615385)
+    from warpfiber.plan import plan_run
+    assert auto == round(30 / 0.25 / plan_run(tasks[2]["cfg"]).dt)
+    assert sweep_mod.task_steps({"members": tasks[:2]}) == 2 * fast    # a batch steps until its slowest is done
+    code = ("import sys; from warpfiber.sweep import load_sweep, task_steps, _triage; "
+            "_, ts = _triage(load_sweep(sys.argv[1]), False, None); "
+            "print([task_steps(t) for t in ts[:2]], 'warp' in sys.modules)")
+    import subprocess
+    out = subprocess.run([sys.executable, "-c", code, str(s.path)], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.split() == ["[461538,", "4615385]", "False"]           # a fixed dt: no Warp import
+
+
+def test_the_sweep_eta_counts_the_steps_of_the_runs_left(in_tmp, capsys, monkeypatch):
+    monkeypatch.setenv("FAKE_DRAG", "0.2")
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\n[grid]\n"time.dt" = [2.6e-4, 2.6e-5]\n'))
+    res = run_sweep(s, runner=fake_run)
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")]
+    assert len(lines) == 2 and lines[1].endswith("ETA 0.0s")
+    eta = float(lines[0].rpartition("ETA ")[2].rstrip("s"))
+    assert eta == pytest.approx(res[0]["seconds"] * 4615385 / 461538, abs=0.051)   # ten times the first run
+
+
 # ----------------------------------------------------------------------------- shipped files
 CONFIGS = sorted(glob.glob(str(ROOT / "configs" / "*.toml")))
 SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))

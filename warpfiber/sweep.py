@@ -31,18 +31,20 @@ values (``eta=0.001,length=7.5``) and writes ``<out_dir>/<name>.h5``. Every run'
 built and validated by :func:`load_sweep`, before anything runs.
 
 :func:`run_sweep` skips runs whose file is finished, resumes unfinished ones (a fresh run if
-the resume fails), records a failing run and goes on, prints a progress line per run (local
-workers: also each task's own progress lines, "[k/n] ..." for the k-th of n tasks), and writes
-``<out_dir>/sweep.csv``. A file that exists with a different config is never touched
-(the run fails with a message). Each local worker process gets its own Warp kernel cache
-(``WARP_CACHE_PATH`` = ``~/.cache/warpfiber/warp-worker-<k>``). Runs that share a prepared bed
-that is not cached yet wait until the first of them has prepared it, so each bed is prepared
-once. With dask, the out paths (made absolute) and the bed cache (``$WARPFIBER_CACHE``) must be
-on a file system that the dask workers share.
+the resume fails), records a failing run and goes on, prints a progress line per run with the
+time elapsed and an ETA (:func:`sweep_eta`, each task weighted by its planned steps,
+:func:`task_steps`; local workers: also each task's own progress lines, "[k/n] ..." for the
+k-th of n tasks), and writes ``<out_dir>/sweep.csv``. A file that exists with a different
+config is never touched (the run fails with a message). Each local worker process gets its
+own Warp kernel cache (``WARP_CACHE_PATH`` = ``~/.cache/warpfiber/warp-worker-<k>``). Runs that
+share a prepared bed that is not cached yet wait until the first of them has prepared it, so
+each bed is prepared once. With dask, the out paths (made absolute) and the bed cache
+(``$WARPFIBER_CACHE``) must be on a file system that the dask workers share.
 """
 from __future__ import annotations
 
 import csv
+import heapq
 import importlib
 import itertools
 import math
@@ -556,6 +558,39 @@ def _run_dask(tasks, client, devices, done) -> None:
 
 
 # ----------------------------------------------------------------------------- sweep
+def task_steps(task: dict) -> int:
+    """A task's planned cost in world-steps (time steps of one world): a run's drag steps,
+    drag.distance / (drag.velocity x dt), dt being time.dt or, for "auto", `plan.time_steps`'
+    (which imports Warp, without initialising it); a batch's: the most of its runs' (it steps
+    until its slowest run is done) x its number of runs. The preparation is not counted: its
+    length is not planned (it goes on until the bed relaxes) and each bed is prepared once."""
+    steps = []
+    for run in task.get("members", [task]):
+        cfg = run["cfg"]
+        dt = cfg.time.dt
+        if dt == "auto":
+            from .plan import time_steps
+            dt = time_steps(cfg).dt
+        steps.append(max(1, round(cfg.drag.distance / (cfg.drag.velocity * dt))))
+    return len(steps) * max(steps)
+
+
+def sweep_eta(seconds_done: float, steps_done: float, steps_left: list[float], workers: int) -> float:
+    """Seconds until the tasks left are done (nan while none is done): each of the tasks left
+    (of `steps_left` world-steps each, `task_steps`, in queue order) takes `seconds_done /
+    steps_done` (seconds of one worker per world-step, over the tasks done) times its steps, on
+    whichever of `workers` workers, all free now, is free first; the ETA is when the last one
+    ends. Tasks of equal steps: the mean seconds of a task done x ceil(tasks left / workers)."""
+    if not steps_left:
+        return 0.0
+    if steps_done <= 0:
+        return math.nan
+    ends = [0] * min(workers, len(steps_left))  # world-steps each worker is busy for
+    for s in steps_left:
+        heapq.heapreplace(ends, ends[0] + s)
+    return seconds_done * max(ends) / steps_done
+
+
 def _duration(s: float) -> str:
     if not math.isfinite(s):
         return "?"
@@ -648,9 +683,10 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
     say(f"sweep {sweep.name}: {n} run(s), {len(tasks)} to run, {where} -> {sweep.out_dir}")
     t_start = time.time()
-    # the ETA counts tasks (a run, or a batch of runs stepped together), of the mean task's time
-    count = {"done": 0, "tasks": 0, "task_seconds": 0.0}
+    count = {"done": 0, "seconds": 0.0, "steps": 0}  # runs reported; seconds, world-steps of tasks done
     index_of = {t["name"]: t["index"] for t in tasks}
+    steps_left: dict[str, int] = {}  # task name -> its world-steps (`task_steps`), tasks not done, in order
+    task_of: dict[str, str] = {}  # run name -> the name of the task that runs it
 
     def report(r: dict, eta: float) -> None:
         count["done"] += 1
@@ -663,11 +699,10 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             report(r, math.nan)
 
     def done(task_results: list[dict]) -> None:
-        count["tasks"] += 1
-        count["task_seconds"] += max(r["seconds"] for r in task_results)
-        left = len(tasks) - count["tasks"]
+        count["seconds"] += max(r["seconds"] for r in task_results)
+        count["steps"] += steps_left.pop(task_of[task_results[0]["name"]])
         parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
-        eta = count["task_seconds"] / count["tasks"] * math.ceil(left / parallel)
+        eta = sweep_eta(count["seconds"], count["steps"], list(steps_left.values()), parallel)
         for res in task_results:
             i = index_of[res["name"]]
             results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
@@ -682,6 +717,9 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     if runner is None and sweep.batch != 1 and tasks:
         tasks = _batches(tasks, sweep.batch, sweep.devices)
         say(f"in {_batch_line(tasks)}")
+    for t in tasks:
+        steps_left[t["name"]] = task_steps(t)
+        task_of.update((m["name"], t["name"]) for m in t.get("members", [t]))
     try:
         if client is not None:
             with client:
