@@ -76,6 +76,45 @@ def test_geometric_deposit_is_a_static_packing():
     assert 0.80 < prepare.solid_fraction(x, r, L, 20.0) < 0.85
 
 
+def test_random_cloud_is_loose_and_holds_the_bed():
+    """The gravity deposit's initial cloud: no two grains overlap (periodic in x), all above the
+    floor, at the area fraction CLOUD_FRACTION, with the grains of a bed of the asked height at a
+    solid fraction CLOUD_PACKING (the sampled radii's mean area differs from its expectation by
+    ~0.5% for these 700 grains; 2% allows 4 of those)."""
+    from warpfiber.scene import CLOUD_FRACTION, CLOUD_PACKING, random_cloud
+
+    cfg = load_config(None, ["bed.length=40", "bed.height=10", "fiber.length=4.5", "fiber.depth=5"])
+    x, r = random_cloud(cfg, 11.1)
+    L, top = cfg.bed.length, CLOUD_PACKING * 11.1 / CLOUD_FRACTION
+    d = x[:, None] - x[None]
+    d[..., 0] -= L * np.round(d[..., 0] / L)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    assert (dist - (r[:, None] + r[None])).min() >= 0.0
+    assert (x[:, 1] - r).min() >= 0.0 and (x[:, 1] + r).max() <= top and (0 <= x[:, 0]).all() and (x[:, 0] < L).all()
+    area = np.pi * np.sum(r * r)
+    assert area / (L * top) == pytest.approx(CLOUD_FRACTION, rel=0.02)
+    assert area / (L * 11.1) == pytest.approx(CLOUD_PACKING, rel=0.02)
+    assert np.array_equal(random_cloud(cfg, 11.1)[0], x)  # the seed fixes it
+
+
+def test_gravity_deposit_packs_looser_with_more_friction():
+    """prep.deposit = "gravity": the cloud falls and settles into a static bed whose surface is
+    above L_y everywhere; frictional disks settle looser than nearly frictionless ones (random
+    loose against random close packing; on the half-size reference bed 0.78 at mu = 0.6 and
+    0.81 at 0.1), both within the random packings of polydisperse disks (0.74-0.86)."""
+    cfg = load_config(None, ["bed.length=40", "bed.height=10", "fiber.length=4.5", "fiber.depth=5",
+                             "contact.young=1e5", "prep.deposit=\"gravity\""])
+    loose = prepare.prepare_bed(cfg, "cpu")
+    dense = prepare.prepare_bed(cfg.replace(**{"prep.deposit_friction": 0.1}), "cpu")
+    assert 0.74 < loose.phi < dense.phi < 0.86
+    assert dense.phi - loose.phi > 0.01
+    for bed in (loose, dense):
+        assert (bed.x[:, 1] + bed.r).max() <= cfg.bed.height
+        assert len(bed.r) > 0.74 * cfg.bed.length * (cfg.bed.height - 1.1) / (np.pi / 4)
+    assert len({loose.key, dense.key, cfg.replace(**{"prep.deposit": "geometric"}).bed_key()}) == 3
+
+
 def test_second_run_uses_cached_bed(tmp_path, monkeypatch):
     cfg = load_config(None, TINY)
     run(cfg, out=str(tmp_path / "a.h5"), progress=False)

@@ -151,11 +151,16 @@ def _gamma(v):
     return None if v is None else _nonneg(v)
 
 
+def _deposit_friction(v):
+    return None if v is None else _nonneg(v)
+
+
 _checker("an integer >= 0", _int_ge0)
 _checker("true or false", _bool)
 _checker('one of "auto", "cpu", "cuda", "cuda:N"', _device)
 _checker('a number > 0 or "auto"', _dt)
 _checker("a number >= 0 (unset: use contact.damping_ratio)", _gamma)
+_checker("a number >= 0 (unset: contact.friction)", _deposit_friction)
 
 
 def _k(default: Any, check: Callable[[Any], Any], doc: str, shown: str | None = None):
@@ -290,6 +295,10 @@ class OutputConfig(_Section):
 @dataclass(frozen=True)
 class PrepConfig(_Section):
     _section = "prep"
+    deposit: str = _k("geometric", _choice("geometric", "gravity"),
+                      "bed deposit: drop-and-roll placement, or a loose random cloud falling under gravity")
+    deposit_friction: float | None = _k(None, _deposit_friction, "grain friction while the deposit settles (then "
+                                        "contact.friction): a lower one packs denser", shown="unset")
     local_damping: float = _k(0.3, _num(0.0, 1.0, lo_incl=True),
                               "Cundall local damping, bed preparation only")
     ke_threshold: float = _k(1e-6, _pos, "relaxed when mean kinetic energy per grain < this (m g d)")
@@ -379,10 +388,12 @@ class Config:
                 if a[s].get(k) != b[s][k] and f"{s}.{k}" not in ("run.name", "run.out", "run.device")]
 
     def _explicit(self) -> dict[str, dict[str, Any]]:
-        """to_dict() without the unused one of contact.gamma / contact.damping_ratio."""
+        """to_dict() without the unused one of contact.gamma / contact.damping_ratio and without
+        keys left unset (None)."""
         d = self.to_dict()
-        d["contact"].pop("damping_ratio" if self.contact.gamma is not None else "gamma")
-        return d
+        if self.contact.gamma is not None:
+            d["contact"].pop("damping_ratio")
+        return {s: {k: v for k, v in keys.items() if v is not None} for s, keys in d.items()}
 
     def to_toml(self) -> str:
         """The resolved config as TOML text; ``load_config_text(cfg.to_toml()) == cfg``."""
@@ -404,6 +415,8 @@ class Config:
     def bed_key(self) -> str:
         """16-hex sha256 of everything a prepared bed depends on (not fiber, drag, output, run.name)."""
         d = self._explicit()
+        if d["prep"]["deposit"] == "geometric":  # the default: the keys of beds cached before the option
+            del d["prep"]["deposit"]
         payload = {"version": BED_KEY_VERSION, "bed": d["bed"], "contact": d["contact"],
                    "gravity": d["gravity"], "prep": d["prep"], "seed": self.run.seed,
                    "safety": self.time.safety}  # preparation steps at safety x the grain critical step

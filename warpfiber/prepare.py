@@ -1,6 +1,6 @@
-"""Preparation (paper, Methodology; SPEC §2): deposit (geometric drop-and-roll, then dynamic
-relaxation at full stiffness), trim to L_y, relax; insert the fiber at depth h, remove the grains
-it overlaps, relax with the fiber held rigid.
+"""Preparation (paper, Methodology; SPEC §2): deposit (geometric drop-and-roll, or a random cloud
+falling under gravity: prep.deposit; then dynamic relaxation at full stiffness), trim to L_y,
+relax; insert the fiber at depth h, remove the grains it overlaps, relax with the fiber held rigid.
 
 "Relaxed" means static: the supports (floor, plus the fiber once inserted, minus the top wall's
 push) carry the weight within prep.weight_tolerance and the mean kinetic energy per grain is below
@@ -21,7 +21,10 @@ from .config import Config, bed_cache_path
 from .exact import fsum
 from .progress import Progress, stop_point
 from .plan import relax_steps, time_steps
-from .scene import driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, remove_overlapping
+from .scene import (
+    driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, random_cloud, remove_overlapping,
+    surface_low,
+)
 from .simulation import Simulation, SimulationError
 
 
@@ -103,11 +106,18 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
         z = np.load(path)
         return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
     physics = physics_from_config(cfg, time_steps(cfg).prep, local_damping=cfg.prep.local_damping)
-    # geometric deposit with its surface a grain diameter above L_y everywhere, then dynamics
-    x, r = geometric_deposit(cfg, cfg.bed.height + 1.0 + cfg.bed.polydispersity)
-    sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), physics, device=device)
+    # a deposit with its surface a grain diameter above L_y everywhere: placed geometrically, or
+    # fallen from a cloud under gravity; then dynamics until static
+    top = cfg.bed.height + 1.0 + cfg.bed.polydispersity
+    x, r = geometric_deposit(cfg, top) if cfg.prep.deposit == "geometric" else random_cloud(cfg, top)
+    settling = physics if cfg.prep.deposit_friction is None else dataclasses.replace(
+        physics, mu_grain=cfg.prep.deposit_friction)
+    sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), settling, device=device)
     relax(sim, cfg, f"deposit ({len(r)} grains)", progress)
     x = sim.grain_positions()
+    if surface_low(x, r, cfg.bed.length) < cfg.bed.height:
+        raise SimulationError(f"prep.deposit = {cfg.prep.deposit!r}: the deposit's surface dips to "
+                              f"{surface_low(x, r, cfg.bed.length):.2f} d, below bed.height = {cfg.bed.height:g}")
     keep = x[:, 1] + r <= cfg.bed.height
     if keep.sum() == len(r):
         raise SimulationError(

@@ -214,6 +214,57 @@ def geometric_deposit(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarra
     return dep.x[:dep.n].copy(), dep.r[:dep.n].copy()
 
 
+CLOUD_FRACTION = 0.45  # area fraction of the gravity deposit's initial cloud (RSA jams at ~0.55)
+CLOUD_PACKING = 0.84  # a solid fraction above the settled deposit's (~0.81): the cloud holds enough grains
+
+
+def random_cloud(cfg: Config, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """The initial cloud of a gravity deposit: polydisperse grains at random, non-overlapping
+    positions (random sequential addition, as YADE's makeCloud), periodic in x, at an area
+    fraction CLOUD_FRACTION above the floor. It holds the grains of a bed of `height` [d] at a
+    solid fraction CLOUD_PACKING, so that once fallen its surface lies above `height`; at rest."""
+    rng = np.random.default_rng(cfg.run.seed)
+    L, p = cfg.bed.length, cfg.bed.polydispersity
+    mean_area = 0.25 * math.pi * (1.0 + p * p / 3.0)  # of diameters uniform in 1 +- p
+    n = int(math.ceil(CLOUD_PACKING * L * height / mean_area))
+    r = grain_radii(n, p, rng)
+    top = CLOUD_PACKING * height / CLOUD_FRACTION
+    size = 2.0 * 0.5 * (1.0 + p)  # binning cells of the largest diameter: overlaps only with the 3 x 3 around
+    ncol = max(1, int(L // size))
+    cells: dict[tuple[int, int], list[int]] = {}
+    x = np.empty((n, 2))
+    for i in range(n):
+        ri = float(r[i])
+        for _ in range(10000):
+            px, py = float(rng.uniform(0.0, L)), float(rng.uniform(ri, top - ri))
+            cx, cy = int(px / L * ncol) % ncol, int(py // size)
+            clear = True
+            for j in (j for a in (-1, 0, 1) for b in (-1, 0, 1) for j in cells.get(((cx + a) % ncol, cy + b), ())):
+                dx = px - x[j, 0]
+                dx -= L * round(dx / L)
+                dy = py - x[j, 1]
+                if dx * dx + dy * dy < (ri + r[j]) ** 2:
+                    clear = False
+                    break
+            if clear:
+                break
+        else:
+            raise ValueError(f"random_cloud: no room for grain {i} of {n} at area fraction {CLOUD_FRACTION}")
+        x[i] = px, py
+        cells.setdefault((cx, cy), []).append(i)
+    return x, r
+
+
+def surface_low(x: np.ndarray, r: np.ndarray, box_length: float, width: float = 2.0) -> float:
+    """The lowest point of the bed's surface [d]: the least, over columns of `width` [d], of the
+    highest grain top in the column."""
+    ncol = max(1, int(box_length // width))
+    col = (x[:, 0] % box_length / box_length * ncol).astype(np.int64) % ncol
+    tops = np.full(ncol, 0.0)
+    np.maximum.at(tops, col, x[:, 1] + r)
+    return float(tops.min())
+
+
 def remove_overlapping(x: np.ndarray, r: np.ndarray, nodes: np.ndarray, r_f: float, box_length: float) -> np.ndarray:
     """Mask of the grains that do not overlap the capsule chain (radius r_f around the polyline)."""
     keep = np.ones(len(x), bool)
