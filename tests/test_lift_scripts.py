@@ -1,0 +1,57 @@
+"""The lift studies' scripts (validation/lift/): means over realisations and the bed's stress."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+LIFT = Path(__file__).resolve().parents[1] / "validation" / "lift"
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(f"lift_{name}", LIFT / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_groups_give_means_standard_errors_and_differences_in_them():
+    """Two variants of three runs each: the means, the standard errors (sample sd / sqrt 3) and
+    the second's difference in % and in combined standard errors, as computed by hand; failed
+    runs are left out."""
+    groups = load("groups")
+    keys = [q for q, _ in groups.QUANTITIES]
+
+    def row(variant, cl, status="finished"):
+        return {"v": variant, "status": status, **{k: str(cl) for k in keys}}
+
+    rows = [row("a", 1.0), row("a", 2.0), row("a", 3.0), row("b", 3.0), row("b", 4.0), row("b", 5.0),
+            row("b", 99.0, status="failed")]
+    lines = groups.table(rows, ["v"]).splitlines()
+    assert len(lines) == 4
+    se = 1.0 / math.sqrt(3)  # sample sd 1 of (1, 2, 3)
+    a, b = lines[2].split(" | "), lines[3].split(" | ")
+    assert a[1] == "3" and a[-1].startswith(f"2 ± {se:.2g}")
+    assert b[1] == "3" and b[-1].startswith(f"4 ± {se:.2g} (+100.0%, {2 / math.hypot(se, se):+.1f} σ)")
+
+
+def test_bed_stress_of_a_prepared_bed_is_hydrostatic_in_the_vertical(tmp_path, monkeypatch):
+    """A relaxed bed carries its weight: sigma_yy over the band 0.2-0.8 L_y is rho g times the
+    band's mean depth, rho = phi rho_g (within 10%: the band's phi and the surface's roughness),
+    and K0 = sigma_xx / sigma_yy lies in (0.2, 5), which holds the Rankine active and passive
+    limits of any friction angle up to 40 degrees."""
+    from warpfiber.config import load_config
+    from warpfiber.prepare import prepare_run
+
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path))
+    stress = load("bed_stress")
+    cfg = load_config(None, ["bed.length=40", "bed.height=12", "fiber.length=3.5", "fiber.depth=6",
+                             "contact.young=1e5", "time.dt=auto"])
+    sim, bed, _ = prepare_run(cfg, "cpu")
+    s = stress.bed_stress(sim, cfg)
+    depth = cfg.bed.height * (1.0 - 0.5 * sum(stress.BAND))
+    rho = s["phi"] * 4.0 / math.pi  # mass per area: a grain of d = 1 has mass 1 and section pi / 4
+    assert s["syy"] == pytest.approx(rho * depth, rel=0.1)
+    assert 0.2 < s["K0"] < 5.0
+    assert 2.0 < s["contacts_per_grain"] < 6.0
