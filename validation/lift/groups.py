@@ -28,7 +28,7 @@ def table(rows: list[dict], by: list[str]) -> str:
     """The markdown table: one line per variant (in order of first appearance)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        if r["status"] == "finished":
+        if r["status"] in ("finished", "skipped"):  # skipped: finished by an earlier call of the sweep
             groups.setdefault(tuple(r[k] for k in by), []).append(r)
     stats = {g: {q: mean_se([float(r[q]) for r in rs]) for q, _ in QUANTITIES} for g, rs in groups.items()}
     first = next(iter(stats))
