@@ -43,6 +43,15 @@ def series(path):
                                       "fiber/segment_force", "bed/positions")}
 
 
+def pair_gaps(x, r, box_length):
+    """(offsets, distances, gaps) of every pair of grains, periodic in x (a grain's own: inf)."""
+    d = x[:, None] - x[None]
+    d[..., 0] -= box_length * np.round(d[..., 0] / box_length)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    return d, dist, dist - (r[:, None] + r[None])
+
+
 def test_geometric_deposit_is_a_static_packing():
     """Drop-and-roll: no two grains overlap, each rests on the floor or on two grains whose
     (frictionless) pushes can balance gravity, the surface is above the asked height everywhere,
@@ -52,11 +61,7 @@ def test_geometric_deposit_is_a_static_packing():
     cfg = load_config(None, ["bed.length=40", "bed.height=20", "fiber.length=4.5", "fiber.depth=10"])
     x, r = geometric_deposit(cfg, 20.0)
     L = cfg.bed.length
-    d = x[:, None] - x[None]
-    d[..., 0] -= L * np.round(d[..., 0] / L)
-    dist = np.hypot(d[..., 0], d[..., 1])
-    np.fill_diagonal(dist, np.inf)
-    gap = dist - (r[:, None] + r[None])
+    d, dist, gap = pair_gaps(x, r, L)
     assert gap.min() > -1e-9 and (x[:, 1] - r).min() > -1e-9
     touching = gap < 1e-7
 
@@ -86,11 +91,7 @@ def test_random_cloud_is_loose_and_holds_the_bed():
     cfg = load_config(None, ["bed.length=40", "bed.height=10", "fiber.length=4.5", "fiber.depth=5"])
     x, r = random_cloud(cfg, 11.1)
     L, top = cfg.bed.length, CLOUD_PACKING * 11.1 / CLOUD_FRACTION
-    d = x[:, None] - x[None]
-    d[..., 0] -= L * np.round(d[..., 0] / L)
-    dist = np.hypot(d[..., 0], d[..., 1])
-    np.fill_diagonal(dist, np.inf)
-    assert (dist - (r[:, None] + r[None])).min() >= 0.0
+    assert pair_gaps(x, r, L)[2].min() >= 0.0
     assert (x[:, 1] - r).min() >= 0.0 and (x[:, 1] + r).max() <= top and (0 <= x[:, 0]).all() and (x[:, 0] < L).all()
     area = np.pi * np.sum(r * r)
     assert area / (L * top) == pytest.approx(CLOUD_FRACTION, rel=0.02)

@@ -147,20 +147,15 @@ def _dt(v):
     return v if v == "auto" and isinstance(v, str) else _dt_num(v)
 
 
-def _gamma(v):
-    return None if v is None else _nonneg(v)
-
-
-def _deposit_friction(v):
-    return None if v is None else _nonneg(v)
+def _nonneg_or_unset(unset: str):
+    """A checker of a number >= 0 or None (unset: what is used instead)."""
+    return _checker(f"a number >= 0 (unset: {unset})", lambda v: None if v is None else _nonneg(v))
 
 
 _checker("an integer >= 0", _int_ge0)
 _checker("true or false", _bool)
 _checker('one of "auto", "cpu", "cuda", "cuda:N"', _device)
 _checker('a number > 0 or "auto"', _dt)
-_checker("a number >= 0 (unset: use contact.damping_ratio)", _gamma)
-_checker("a number >= 0 (unset: contact.friction)", _deposit_friction)
 
 
 def _k(default: Any, check: Callable[[Any], Any], doc: str, shown: str | None = None):
@@ -246,7 +241,8 @@ class ContactConfig(_Section):
     tangential_ratio: float = _k(2 / 7, _pos, "k_t / k_n", shown="2/7 ≈ 0.285714")
     damping_ratio: float = _k(0.3, _num(0.0, 1.5, lo_incl=True),
                               "zeta: c_n = 2 zeta sqrt(k_n m_eff) (ignored if gamma is set)")
-    gamma: float | None = _k(None, _gamma, "absolute normal damping c_n in m sqrt(g/d); replaces "
+    gamma: float | None = _k(None, _nonneg_or_unset("use contact.damping_ratio"),
+                             "absolute normal damping c_n in m sqrt(g/d); replaces "
                              "damping_ratio (the paper's literal 0.3 is nearly elastic)",
                              shown="unset")
     skin: float = _k(0.2, _num(0.0, 1.0), "Verlet-list skin, in d")
@@ -297,7 +293,8 @@ class PrepConfig(_Section):
     _section = "prep"
     deposit: str = _k("geometric", _choice("geometric", "gravity"),
                       "bed deposit: drop-and-roll placement, or a loose random cloud falling under gravity")
-    deposit_friction: float | None = _k(None, _deposit_friction, "grain friction while the deposit settles (then "
+    deposit_friction: float | None = _k(None, _nonneg_or_unset("contact.friction"),
+                                        "grain friction while the deposit settles (then "
                                         "contact.friction): a lower one packs denser", shown="unset")
     local_damping: float = _k(0.3, _num(0.0, 1.0, lo_incl=True),
                               "Cundall local damping, bed preparation only")

@@ -115,9 +115,10 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
     sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), settling, device=device)
     relax(sim, cfg, f"deposit ({len(r)} grains)", progress)
     x = sim.grain_positions()
-    if surface_low(x, r, cfg.bed.length) < cfg.bed.height:
+    low = surface_low(x, r, cfg.bed.length)
+    if low < cfg.bed.height:
         raise SimulationError(f"prep.deposit = {cfg.prep.deposit!r}: the deposit's surface dips to "
-                              f"{surface_low(x, r, cfg.bed.length):.2f} d, below bed.height = {cfg.bed.height:g}")
+                              f"{low:.2f} d, below bed.height = {cfg.bed.height:g}")
     keep = x[:, 1] + r <= cfg.bed.height
     if keep.sum() == len(r):
         raise SimulationError(
