@@ -244,6 +244,37 @@ def test_skip_resume_fallback_and_failure(in_tmp, capsys):
     assert exit_code([r for r in res2 if r["name"] != "eta=7"]) == 0
 
 
+def test_a_finished_run_whose_summary_cannot_be_read_says_why(in_tmp, monkeypatch, capsys):
+    """A finished run's summary that fails to read once (a file still being closed) is read on
+    the next try; one that never reads leaves its row empty with the reason in the error column
+    and a warning, instead of silently empty values."""
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nname = "r"\n[grid]\n"fiber.eta" = [2.0]\n'))
+    (_, cfg, out), = s.runs
+    s.out_dir.mkdir(parents=True)
+    fake_run(cfg, out=str(out))
+    real, fails = sweep_mod.open_run, {"left": 1}
+
+    def flaky(path, *a, **k):
+        if fails["left"] > 0:
+            fails["left"] -= 1
+            raise OSError("unable to lock file")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(sweep_mod, "open_run", flaky)
+    monkeypatch.setattr(sweep_mod.time, "sleep", lambda s: None)
+    (r,) = run_sweep(s, runner=fake_run, progress=False)
+    assert r["status"] == "skipped" and r["summary"]["drag_mean"] == 20.0 and r["error"] == ""
+
+    fails["left"] = 99
+    (r,) = run_sweep(s, runner=fake_run)
+    assert r["status"] == "skipped" and r["summary"] == {}
+    assert "OSError: unable to lock file" in r["error"]
+    assert exit_code([r]) == 0
+    (row,) = csv.DictReader(open(s.out_dir / "sweep.csv"))
+    assert row["drag_mean"] == "" and "unable to lock file" in row["error"]
+    assert "warning: eta=2: its summary could not be read" in capsys.readouterr().out
+
+
 def test_a_run_still_going_elsewhere_is_not_restarted(in_tmp):
     """An unfinished file that another live process is writing: resuming is refused (FileBusy)
     and the sweep reports the run failed instead of starting it again over that file."""

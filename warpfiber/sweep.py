@@ -268,17 +268,23 @@ def _plan(cfg: Config, out: Path) -> tuple[str, str]:
     return ("skip", "") if status == STATUS_FINISHED else ("resume", "")
 
 
-def _read_summary(out: Path) -> dict:
-    """The /summary attrs of a finished file (computed if absent; {} if unreadable)."""
-    try:
-        with open_run(out) as f:
-            s = f.summary
-        if "drag_mean" not in s:
-            from .analysis import analyze_file
-            s = analyze_file(out, write=False)
-        return dict(s)
-    except Exception:
-        return {}
+def _read_summary(out: Path, attempts: int = 3, wait: float = 1.0) -> tuple[dict, str]:
+    """(the /summary attrs of a finished file, computed if absent; "") or ({}, why) if it cannot
+    be read after `attempts` tries `wait` s apart (a file another process still closes reads
+    on a later try)."""
+    for attempt in range(attempts):
+        try:
+            with open_run(out) as f:
+                s = f.summary
+            if "drag_mean" not in s:
+                from .analysis import analyze_file
+                s = analyze_file(out, write=False)
+            return dict(s), ""
+        except Exception as e:
+            why = f"its summary could not be read ({_error_text(e)})"
+            if attempt + 1 < attempts:
+                time.sleep(wait)
+    return {}, why
 
 
 def _runner_spec(runner) -> str | None:
@@ -630,6 +636,9 @@ def _gaps(results: list[dict]) -> list[str]:
     """One line per run whose summary misses values (the steady window too short for them)."""
     out = []
     for r in results:
+        if r["status"] == "skipped" and r["error"]:
+            out.append(f"warning: {r['name']}: {r['error']}")
+            continue
         keys = [k for k in CSV_SUMMARY_KEYS if _missing(r["summary"].get(k)) == "n/a"]
         if keys:
             out.append(f"warning: {r['name']}: {', '.join(keys)} n/a (missing): its steady window is too short "
@@ -757,8 +766,8 @@ def _triage(sweep: Sweep, dry_run: bool, runner: str | None) -> tuple[list[dict 
         if plan == "conflict":
             results[i] = {**base, "status": "failed", "error": msg}
         elif plan == "skip":
-            results[i] = {**base, "status": "skip" if dry_run else "skipped",
-                          "summary": _read_summary(out)}
+            summary, why = _read_summary(out)
+            results[i] = {**base, "status": "skip" if dry_run else "skipped", "summary": summary, "error": why}
         else:
             if dry_run:
                 results[i] = {**base, "status": plan}
