@@ -55,3 +55,25 @@ def test_bed_stress_of_a_prepared_bed_is_hydrostatic_in_the_vertical(tmp_path, m
     assert s["syy"] == pytest.approx(rho * depth, rel=0.1)
     assert 0.2 < s["K0"] < 5.0
     assert 2.0 < s["contacts_per_grain"] < 6.0
+
+
+def test_correlations_find_the_property_the_lift_follows_within_variants():
+    """Synthetic beds of three variants: C_l = 1 + 0.5 K0 + noise, the variants offset in both
+    phi and C_l (so phi correlates with C_l over all beds), phi's scatter within a variant
+    unrelated to C_l. Within the variants K0's slope is recovered within 3 of its standard errors
+    and phi's correlation vanishes (|r| < 0.35: 2.6 sigma of a null r over 60 beds in 3 variants, sd 1 / sqrt(56))."""
+    import numpy as np
+
+    stress = load("bed_stress")
+    rng = np.random.default_rng(1)
+    rows = []
+    for g, (phi0, cl0) in enumerate(((0.78, 0.0), (0.80, 0.3), (0.82, 0.6))):
+        for _ in range(20):
+            k0 = 0.8 + 0.05 * rng.standard_normal()
+            rows.append({"variant": str(g), "phi": phi0 + 0.003 * rng.standard_normal(), "K0": k0,
+                         "fabric": rng.standard_normal(), "contacts_per_grain": 3 + rng.standard_normal(),
+                         "Cl": 1.0 + cl0 + 0.5 * k0 + 0.01 * rng.standard_normal()})
+    c = {r["property"]: r for r in stress.correlations(rows)}
+    assert c["phi"]["r"] > 0.8 and abs(c["phi"]["r_within"]) < 0.35
+    assert abs(c["K0"]["slope"] - 0.5) < 3 * c["K0"]["slope_se"] and c["K0"]["r_within"] > 0.9
+    assert c["K0"]["n"] == 60 and c["K0"]["variants"] == 3

@@ -7,10 +7,18 @@ anisotropy a = 2 <cos 2 theta> of the contact normals (0: isotropic, > 0: normal
 horizontal, < 0: mostly vertical). Beds come from the cache, so run it after the sweep:
 
     python validation/lift/bed_stress.py validation/lift/deposit.toml [--seeds 6] [--out table.md]
+
+With --lift (several sweeps may be given) each bed is joined with its run's C_l, F_l and F_d
+(the sweep's sweep.csv) and the script says which bed property the lift follows: for each of
+phi, K0, fabric and coordination the correlation with C_l over all beds, and within the variants
+(each bed's difference from its variant's mean: what bed-to-bed scatter at one preparation
+shows, free of the differences between preparations), with the within-variant slope and its
+standard error.
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import math
 import sys
 
@@ -68,24 +76,78 @@ def bed_stress(sim, cfg) -> dict[str, float]:
             "fabric": 2.0 * float(np.mean(c2)), "contacts_per_grain": len(c2) / max(1, int(inside.sum()))}
 
 
+PROPERTIES = ("phi", "K0", "fabric", "contacts_per_grain")
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a - a.mean(), b - b.mean()
+    return float(np.dot(a, b) / math.sqrt(np.dot(a, a) * np.dot(b, b)))
+
+
+def correlations(rows: list[dict], target: str = "Cl") -> list[dict]:
+    """For each of PROPERTIES: r over all rows (each a bed's properties, its `target` and its
+    "variant"), r_within and the slope (target per unit of the property) with its standard error
+    over the rows' differences from their variant's means (ordinary least squares through the
+    origin of the centred data, n - n_variants - 1 degrees of freedom)."""
+    variants = sorted({r["variant"] for r in rows})
+    y = np.array([r[target] for r in rows], dtype=float)
+    group = np.array([variants.index(r["variant"]) for r in rows])
+
+    def centred(v):
+        means = np.array([v[group == g].mean() for g in range(len(variants))])
+        return v - means[group]
+
+    yc = centred(y)
+    out = []
+    for p in PROPERTIES:
+        x = np.array([r[p] for r in rows], dtype=float)
+        xc = centred(x)
+        slope = float(np.dot(xc, yc) / np.dot(xc, xc))
+        dof = len(rows) - len(variants) - 1
+        resid = yc - slope * xc
+        se = math.sqrt(float(np.dot(resid, resid)) / dof / float(np.dot(xc, xc))) if dof > 0 else math.nan
+        out.append({"property": p, "r": _pearson(x, y), "r_within": _pearson(xc, yc), "slope": slope,
+                    "slope_se": se, "n": len(rows), "variants": len(variants)})
+    return out
+
+
+def _lift_of(sweep) -> dict[str, dict]:
+    """Run name -> its sweep.csv row (finished runs: this call's or an earlier one's)."""
+    path = sweep.out_dir / "sweep.csv"
+    with open(path, newline="") as f:
+        return {r["name"]: r for r in csv.DictReader(f) if r["status"] in ("finished", "skipped") and r["Cl"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("sweep")
+    ap.add_argument("sweep", nargs="+")
     ap.add_argument("--seeds", type=int, help="only the runs of run.seed below this")
-    ap.add_argument("--out", help="also write the table (markdown) here")
+    ap.add_argument("--lift", action="store_true", help="join each bed with its run's C_l and correlate")
+    ap.add_argument("--out", help="also write the table(s) (markdown) here")
     a = ap.parse_args(argv)
-    sw = load_sweep(a.sweep)
     rows = []
-    for name, cfg, _ in sw.runs:
-        if a.seeds is not None and cfg.run.seed >= a.seeds:
-            continue
-        sim, bed, _ = prepare_run(cfg.replace(**{"run.device": "cpu"}), "cpu")
-        s = bed_stress(sim, cfg)
-        rows.append((name, s))
-        print(f"{name}: " + ", ".join(f"{k} {float(v):.4g}" for k, v in s.items()), file=sys.stderr)
-    keys = ("phi", "K0", "fabric", "contacts_per_grain", "syy")
+    for path in a.sweep:
+        sw = load_sweep(path)
+        lift = _lift_of(sw) if a.lift else {}
+        for name, cfg, _ in sw.runs:
+            if (a.seeds is not None and cfg.run.seed >= a.seeds) or (a.lift and name not in lift):
+                continue
+            sim, bed, _ = prepare_run(cfg.replace(**{"run.device": "cpu"}), "cpu")
+            s = bed_stress(sim, cfg)
+            if a.lift:
+                s.update({k: float(lift[name][k]) for k in ("Cl", "lift_mean", "drag_mean")})
+            mu = cfg.prep.deposit_friction if cfg.prep.deposit_friction is not None else cfg.contact.friction
+            variant = cfg.prep.deposit if cfg.prep.deposit == "geometric" else f"{cfg.prep.deposit}, mu_dep {mu:g}"
+            rows.append({"name": f"{sw.name}/{name}", "variant": variant, **s})
+            print(f"{name}: " + ", ".join(f"{k} {float(v):.4g}" for k, v in s.items()), file=sys.stderr)
+    keys = ("phi", "K0", "fabric", "contacts_per_grain", "syy") + (("Cl",) if a.lift else ())
     lines = ["| run | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    lines += [f"| {n} | " + " | ".join(f"{s[k]:.4g}" for k in keys) + " |" for n, s in rows]
+    lines += [f"| {r['name']} | " + " | ".join(f"{r[k]:.4g}" for k in keys) + " |" for r in rows]
+    if a.lift:
+        lines += ["", "| property | r (all beds) | r (within variants) | dC_l/dproperty (within) | n | variants |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {c['property']} | {c['r']:+.2f} | {c['r_within']:+.2f} | {c['slope']:.3g} ± {c['slope_se']:.2g} "
+                  f"| {c['n']} | {c['variants']} |" for c in correlations(rows)]
     print("\n".join(lines))
     if a.out:
         with open(a.out, "w") as f:
