@@ -470,6 +470,17 @@ def test_the_eta_weights_each_task_by_its_steps():
     assert np.isnan(eta(0.0, 0, [1], 1))                 # nothing done yet: no rate
 
 
+def test_the_eta_counts_what_is_left_of_the_tasks_in_flight():
+    """A task in flight of 10 steps at 5 s a step, 20 s along, has 30 s left; it keeps its
+    worker until then, the tasks not started go to the workers as they free up."""
+    eta = sweep_mod.sweep_eta
+    assert eta(5.0, 1, [], 1, [(10, 20.0)]) == 30.0
+    assert eta(5.0, 1, [4], 2, [(10, 20.0)]) == 30.0      # the other worker does the 4 steps (20 s)
+    assert eta(5.0, 1, [4], 1, [(10, 20.0)]) == 50.0      # after it: 30 + 20 s
+    assert eta(5.0, 1, [8], 2, [(10, 20.0)]) == 40.0      # on the free worker
+    assert eta(5.0, 1, [], 2, [(10, 100.0)]) == 0.0       # past its planned steps: none left counted
+
+
 @pytest.mark.parametrize("steps", [1, 7, 461538])
 def test_the_eta_of_equal_tasks_is_the_mean_task_times_the_rounds_left(steps):
     for done in range(1, 5):

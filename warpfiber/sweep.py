@@ -495,6 +495,7 @@ def _run_local(tasks, workers, devices, done, progress: bool = False) -> None:
         while queue or running:
             while free and (i := _next_task(queue, [r[1] for r in running.values()])) is not None:
                 slot, task = free.pop(0), queue.pop(i)
+                task["started"] = time.time()
                 task["device"] = devices[slot % len(devices)] if devices else None
                 cache = _cache_root() / f"warp-worker-{slot}"
                 cache.mkdir(parents=True, exist_ok=True)
@@ -548,6 +549,7 @@ def _run_dask(tasks, client, devices, done) -> None:
     while queue or pending:
         while (i := _next_task(queue, list(pending.values()))) is not None:
             task = queue.pop(i)
+            task["started"] = time.time()
             pending[client.submit(_execute_task, task, pure=False)] = task
         try:
             finished = wait(list(pending), timeout=POLL_SECONDS if queue else None,
@@ -581,20 +583,25 @@ def task_steps(task: dict) -> int:
     return len(steps) * max(steps)
 
 
-def sweep_eta(seconds_done: float, steps_done: float, steps_left: list[float], workers: int) -> float:
-    """Seconds until the tasks left are done (nan while none is done): each of the tasks left
-    (of `steps_left` world-steps each, `task_steps`, in queue order) takes `seconds_done /
-    steps_done` (seconds of one worker per world-step, over the tasks done) times its steps, on
-    whichever of `workers` workers, all free now, is free first; the ETA is when the last one
-    ends. Tasks of equal steps: the mean seconds of a task done x ceil(tasks left / workers)."""
-    if not steps_left:
+def sweep_eta(seconds_done: float, steps_done: float, steps_left: list[float], workers: int,
+              running: list[tuple[float, float]] = ()) -> float:
+    """Seconds until the tasks left are done (nan while none is done): each task takes
+    `seconds_done / steps_done` (seconds of one worker per world-step, over the tasks done) times
+    its steps. `running`: (world-steps, seconds since it started) of each task in flight, which
+    keeps its worker busy for what is left of it; the tasks not started (`steps_left`
+    world-steps each, `task_steps`, in queue order) go to whichever of `workers` workers is free
+    first; the ETA is when the last one ends. Equal tasks, none in flight: the mean seconds of a
+    task done x ceil(tasks left / workers)."""
+    if not steps_left and not running:
         return 0.0
     if steps_done <= 0:
         return math.nan
-    ends = [0] * min(workers, len(steps_left))  # world-steps each worker is busy for
+    rate = seconds_done / steps_done
+    busy = [max(0.0, steps - elapsed / rate) for steps, elapsed in running]  # world-steps left
+    ends = sorted(busy + [0.0] * max(0, min(workers, len(busy) + len(steps_left)) - len(busy)))
     for s in steps_left:
         heapq.heapreplace(ends, ends[0] + s)
-    return seconds_done * max(ends) / steps_done
+    return rate * max(ends)
 
 
 def _duration(s: float) -> str:
@@ -711,7 +718,11 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         count["seconds"] += max(r["seconds"] for r in task_results)
         count["steps"] += steps_left.pop(task_of[task_results[0]["name"]])
         parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
-        eta = sweep_eta(count["seconds"], count["steps"], list(steps_left.values()), parallel)
+        now = time.time()
+        running = [(steps_left[t["name"]], now - t["started"]) for t in tasks
+                   if "started" in t and t["name"] in steps_left]
+        queued = [steps for name, steps in steps_left.items() if "started" not in task_by[name]]
+        eta = sweep_eta(count["seconds"], count["steps"], queued, parallel, running)
         for res in task_results:
             i = index_of[res["name"]]
             results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
@@ -726,6 +737,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     if runner is None and sweep.batch != 1 and tasks:
         tasks = _batches(tasks, sweep.batch, sweep.devices)
         say(f"in {_batch_line(tasks)}")
+    task_by = {t["name"]: t for t in tasks}  # "started": when a worker took it (set by the executors)
     for t in tasks:
         steps_left[t["name"]] = task_steps(t)
         task_of.update((m["name"], t["name"]) for m in t.get("members", [t]))
@@ -739,6 +751,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             for t in tasks:
                 t["device"] = sweep.devices[0] if sweep.devices else None
                 t["progress"] = progress
+                t["started"] = time.time()
                 done(_execute_task(t))
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM: sweep.csv holds what is done, the rest "interrupted"
         for i, (name, cfg, out) in enumerate(sweep.runs):
