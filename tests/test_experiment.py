@@ -174,6 +174,8 @@ def test_a_compact_copy_reads_as_its_run(tmp_path, capsys):
         assert np.array_equal(g["bed/positions"][()], f["bed/positions"][-1:])
         assert np.allclose(g["fiber/nodes"][()], f["fiber/nodes"][()], rtol=1e-7, atol=0)
     assert collect_runs(tmp_path / "runs")[0]["drag_mean"] == analyze_file(path, write=False)["drag_mean"]
+    slip = analyze_file(path, write=False)["floor_slip"]  # from the snapshots the copy no longer has
+    assert np.isfinite(slip) and analyze_file(small)["floor_slip"] == slip
     (a, sa), (b, sb) = read_checkpoint(path), read_checkpoint(state)
     assert sa == sb and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     with h5py.File(state, "r") as g:

@@ -177,8 +177,11 @@ def analyze_file(path, write=True, steady_from=None, steady_to=None):
         s1 = s1 if steady_to is None else float(steady_to)
         summary = summarize(x, fd, fl, nodes, d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h,
                             steady_from=s0, steady_to=s1)
-        summary["floor_slip"] = floor_slip(f, s0, s1)
         status, stored = f.status, f.summary
+        same_window = (s0, s1) == (stored.get("steady_from"), stored.get("steady_to"))
+        # a compact copy keeps one bed snapshot: its run's floor slip stands for the same window
+        summary["floor_slip"] = stored.get("floor_slip", np.nan) if "compact" in f.attrs and same_window \
+            else floor_slip(f, s0, s1)
     for text in window_warnings(summary, float(x.max())):
         warnings.warn(f"{path}: {text}", stacklevel=2)
     if stored.keys() == summary.keys() and all(np.isclose(stored[k], v, rtol=0, atol=0, equal_nan=True)
