@@ -105,9 +105,10 @@ def test_gravity_deposit_packs_looser_with_more_friction():
     loose against random close packing; on the half-size reference bed 0.78 at mu = 0.6 and
     0.81 at 0.1), both within the random packings of polydisperse disks (0.74-0.86)."""
     cfg = load_config(None, ["bed.length=40", "bed.height=10", "fiber.length=4.5", "fiber.depth=5",
-                             "contact.young=1e5", "prep.deposit=\"gravity\""])
-    loose = prepare.prepare_bed(cfg, "cpu")
-    dense = prepare.prepare_bed(cfg.replace(**{"prep.deposit_friction": 0.1}), "cpu")
+                             "contact.young=1e5"])  # the default deposit: gravity, mu = 0.1 while settling
+    assert (cfg.prep.deposit, cfg.prep.deposit_friction) == ("gravity", 0.1)
+    dense = prepare.prepare_bed(cfg, "cpu")
+    loose = prepare.prepare_bed(cfg.replace(**{"prep.deposit_friction": 0.6}), "cpu")
     assert 0.74 < loose.phi < dense.phi < 0.86
     assert dense.phi - loose.phi > 0.01
     for bed in (loose, dense):

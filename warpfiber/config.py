@@ -291,11 +291,13 @@ class OutputConfig(_Section):
 @dataclass(frozen=True)
 class PrepConfig(_Section):
     _section = "prep"
-    deposit: str = _k("geometric", _choice("geometric", "gravity"),
-                      "bed deposit: drop-and-roll placement, or a loose random cloud falling under gravity")
-    deposit_friction: float | None = _k(None, _nonneg_or_unset("contact.friction"),
+    deposit: str = _k("gravity", _choice("gravity", "geometric"),
+                      "bed deposit: a loose random cloud falling under gravity (the paper's), or "
+                      "drop-and-roll placement")
+    deposit_friction: float | None = _k(0.1, _nonneg_or_unset("contact.friction"),
                                         "grain friction while the deposit settles (then "
-                                        "contact.friction): a lower one packs denser", shown="unset")
+                                        "contact.friction): a lower one packs denser; 0.1 gives "
+                                        "the paper's phi = 0.81 under gravity")
     local_damping: float = _k(0.3, _num(0.0, 1.0, lo_incl=True),
                               "Cundall local damping, bed preparation only")
     ke_threshold: float = _k(1e-6, _pos, "relaxed when mean kinetic energy per grain < this (m g d)")
@@ -412,7 +414,7 @@ class Config:
     def bed_key(self) -> str:
         """16-hex sha256 of everything a prepared bed depends on (not fiber, drag, output, run.name)."""
         d = self._explicit()
-        if d["prep"]["deposit"] == "geometric":  # the default: the keys of beds cached before the option
+        if d["prep"]["deposit"] == "geometric":  # geometric beds keep the keys they had before the option
             del d["prep"]["deposit"]
         payload = {"version": BED_KEY_VERSION, "bed": d["bed"], "contact": d["contact"],
                    "gravity": d["gravity"], "prep": d["prep"], "seed": self.run.seed,
