@@ -8,7 +8,9 @@
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
 # 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
 # call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
-# so that a batch ends within a call), 3. the report of what is finished and compact copies of the
+# so that a batch ends within a call), with DONE=DIR (in the repo, carried) the compact copies of
+# the runs an earlier machine finished (an earlier runs.tgz unpacked) put in the sweep's out_dir
+# first, where the sweep skips them, 3. the report of what is finished and compact copies of the
 # finished runs (`runfile.compact_copy`: what `warpfiber report` reads) in runs.tgz.aa, .ab, ...
 # (15 MiB parts), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
@@ -39,6 +41,10 @@ cp -r tests /root/runs/ 2>/dev/null
 cp -n .whl/beds/bed-*.npz /root/runs/beds/ 2>/dev/null
 REPO=$PWD
 cd /root/runs
+if [ -n "${DONE:-}" ] && [ "$SWEEP" != none ]; then
+  mkdir -p "$RUNS" && cp -n "$REPO/$DONE"/*.h5 "$RUNS/"
+  say "$(ls "$REPO/$DONE"/*.h5 | wc -l) runs finished earlier, from $DONE"
+fi
 say "start: $(left) s; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader); $(python -c 'import warp; print("warp", warp.__version__)' 2>&1 | tail -1)"
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"

@@ -244,6 +244,26 @@ def test_skip_resume_fallback_and_failure(in_tmp, capsys):
     assert exit_code([r for r in res2 if r["name"] != "eta=7"]) == 0
 
 
+def test_compact_copies_of_its_finished_runs_carry_a_sweep_on_elsewhere(in_tmp):
+    """What comes back from a machine (`runfile.compact_copy` of the finished runs), put into the
+    out_dir of the same sweep elsewhere, is taken as finished: skipped with its stored summary,
+    not run again, and only the rest runs (benchmarks/gpu_study.sh DONE=DIR continues a study
+    this way on the next machine)."""
+    from warpfiber.runfile import compact_copy
+
+    text = '[sweep]\nname = "c"\nout_dir = "{}"\n[grid]\n"fiber.eta" = [0.1, 1.0]\n'
+    s = load_sweep(sweep_file(in_tmp, text.format("here")))
+    first = run_sweep(s, runner=fake_run, progress=False)
+    there = load_sweep(sweep_file(in_tmp, text.format("there").replace("[0.1, 1.0]", "[0.1, 1.0, 2.0]"), "t.toml"))
+    there.out_dir.mkdir()
+    for name, _, out in s.runs:
+        compact_copy(out, there.out_dir / out.name)
+    res = run_sweep(there, runner=fake_run, progress=False)
+    assert [r["status"] for r in res] == ["skipped", "skipped", "finished"]
+    assert [r["summary"] for r in res[:2]] == [r["summary"] for r in first]
+    assert [len(calls(out)) for _, _, out in there.runs] == [0, 0, 1]  # the copies were not run again
+
+
 def test_a_finished_run_whose_summary_cannot_be_read_says_why(in_tmp, monkeypatch, capsys):
     """A finished run's summary that fails to read once (a file still being closed) is read on
     the next try; one that never reads leaves its row empty with the reason in the error column
