@@ -527,6 +527,15 @@ def test_task_steps_are_the_planned_drag_steps(in_tmp):
     out = subprocess.run([sys.executable, "-c", code, str(s.path)], capture_output=True, text=True,
                          check=True).stdout
     assert out.split() == ["[461538,", "4615385]", "False"]           # a fixed dt: no Warp import
+    Path(tasks[1]["out"]).parent.mkdir(parents=True)
+    with Recorder.create(tasks[1]["out"], attrs={"config": tasks[1]["cfg"].to_toml(), "device": "cpu", "dt": 2.6e-5,
+                                                  "phi": 0.8, "rho": 1.5, "chi": 1.0},
+                         radii=np.full(4, 0.5), n_nodes=3, n_segments=2, checkpoint_template={"x": ((2,), np.float64)},
+                         checkpoint_scalars=["step", "displacement"]) as rec:
+        rec.write_checkpoint({"x": np.zeros(2)}, {"step": 1.0, "displacement": 12.0})  # killed at 12 d of 30
+    resumed = {**tasks[1], "plan": "resume"}
+    assert sweep_mod.task_steps(resumed) == round(18 / 0.25 / 2.6e-5)  # what is left of it
+    assert sweep_mod.task_steps({**tasks[0], "plan": "resume"}) == slow  # no file to resume: all of it
 
 
 def test_the_sweep_eta_counts_the_steps_of_the_runs_left(in_tmp, capsys, monkeypatch):

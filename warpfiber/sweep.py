@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import Config, ConfigError, bed_cache_path, load_config, tomllib
-from .runfile import STATUS_FINISHED, FileBusy, open_run, read_status
+from .runfile import STATUS_FINISHED, FileBusy, open_run, read_checkpoint, read_status
 
 __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
            "CSV_SUMMARY_KEYS"]
@@ -567,11 +567,12 @@ def _run_dask(tasks, client, devices, done) -> None:
 
 # ----------------------------------------------------------------------------- sweep
 def task_steps(task: dict) -> int:
-    """A task's planned cost in world-steps (time steps of one world): a run's drag steps,
-    drag.distance / (drag.velocity x dt), dt being time.dt or, for "auto", `plan.time_steps`'
-    (which imports Warp, without initialising it); a batch's: the most of its runs' (it steps
-    until its slowest run is done) x its number of runs. The preparation is not counted: its
-    length is not planned (it goes on until the bed relaxes) and each bed is prepared once."""
+    """A task's planned cost in world-steps (time steps of one world): a run's drag steps left,
+    (drag.distance - the displacement of the checkpoint it resumes from) / (drag.velocity x dt),
+    dt being time.dt or, for "auto", `plan.time_steps`' (which imports Warp, without initialising
+    it); a batch's: the most of its runs' (it steps until its slowest run is done) x its number of
+    runs. The preparation is not counted: its length is not planned (it goes on until the bed
+    relaxes) and each bed is prepared once."""
     steps = []
     for run in task.get("members", [task]):
         cfg = run["cfg"]
@@ -579,8 +580,18 @@ def task_steps(task: dict) -> int:
         if dt == "auto":
             from .plan import time_steps
             dt = time_steps(cfg).dt
-        steps.append(max(1, round(cfg.drag.distance / (cfg.drag.velocity * dt))))
+        left = cfg.drag.distance - (_dragged(run["out"]) if run.get("plan") == "resume" else 0.0)
+        steps.append(max(1, round(left / (cfg.drag.velocity * dt))))
     return len(steps) * max(steps)
+
+
+def _dragged(out) -> float:
+    """The drag displacement (d) at the latest checkpoint of a run file to resume; 0 where it has
+    none that reads (the run then starts again)."""
+    try:
+        return float(read_checkpoint(out)[1].get("displacement", 0.0))
+    except Exception:
+        return 0.0
 
 
 def sweep_eta(seconds_done: float, steps_done: float, steps_left: list[float], workers: int,
