@@ -1,7 +1,8 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
 kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
 passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
-nodes and wall, or the arrival count that finds that block (then with one launch a step); or every
+nodes and wall, the fiber contacts' wait for those nodes, or the arrival count that finds that
+block (then with one launch a step); or every
 item, leaving the launch and its barriers alone), imported as its own Warp module; on the
 bench's bed (the shipped reference run's state, `bench.REFERENCE_STATE`, or the latest checkpoint
 of a run file, RUN.h5, only read), stepped a little with the shipped kernels, each variant's
@@ -22,11 +23,6 @@ import warpfiber.kernels.step as base
 from warpfiber import bench, forward
 from warpfiber.simulation import Simulation
 
-DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
-STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
-RUN = sys.argv[3] if len(sys.argv) > 3 else None
-
-
 def part(line, old="if g == ", new="if g == -100 + 0 * "):
     """A part of the step: the line that starts it, and the text in it that switches it off."""
     return line, old, new
@@ -38,7 +34,10 @@ PASSIVE = part("if g == 0:\n                    if s > 0:")  # the fiber's items
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
-NODES = part("while k < n_nodes:", "k < n_nodes", "k < 0 * n_nodes")  # the last block's nodes (the barriers kept)
+NODES = part("while k < node_count[w]:", "k < node_count[w]", "k < 0 * node_count[w]")  # the last block's nodes (the barriers kept)
+# the fiber contacts' wait for the nodes the last block of the step before advanced (timing only:
+# without it they may read the nodes of the step before)
+NODE_WAIT = part("if step > 0:  # the nodes of this step of a launch", "step > 0", "step < 0")
 # the arrival count too (block barriers, fences, atomic): only with one launch a step, whose end is
 # then the only barrier (a launch of several steps needs the count between them)
 BARRIER = part(ARRIVAL, ARRIVAL, "last = 0 * n_blocks")
@@ -54,6 +53,7 @@ VARIANTS = {
     "empty": [FIBER, PASSIVE, WALLS, PAIRS],
     "no_advance": [ADVANCE],
     "no_nodes": [NODES],
+    "no_node_wait": [NODE_WAIT],
     "no_barrier": [BARRIER],
     "bare": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
     "bare_barrier": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
@@ -61,15 +61,23 @@ VARIANTS = {
 }
 
 
-def write_variants() -> None:
-    """step_v_NAME.py beside the installed step.py, one per variant."""
+def variant_sources() -> dict:
+    """NAME -> the source of that variant's module (contact.py and step.py with its parts off)."""
     src = pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
         "from .contact import grain_contacts\n", "")
+    out = {}
     for name, parts in VARIANTS.items():
         text = src
         for line, old, new in parts:
-            assert text.count(line) == 1, f"contact.py or step.py changed: {line!r} not found once"
+            assert text.count(line) == 1 and old in line, f"contact.py or step.py changed: {line!r} not found once"
             text = text.replace(line, line.replace(old, new))
+        out[name] = text
+    return out
+
+
+def write_variants() -> None:
+    """step_v_NAME.py beside the installed step.py, one per variant."""
+    for name, text in variant_sources().items():
         (pathlib.Path(base.__file__).parent / f"step_v_{name}.py").write_text(text)
 
 
@@ -91,8 +99,8 @@ def time_variants(sim, labels) -> None:
             sim.pipeline = shipped_pipeline
 
 
-def run(slot_threads, labels) -> None:
-    """Time each variant on the bench's bed after STEPS dragged steps."""
+def run(device, steps, slot_threads, labels) -> None:
+    """Time each variant on the bench's bed after `steps` dragged steps."""
     made = []
     init = Simulation.__init__
 
@@ -102,17 +110,20 @@ def run(slot_threads, labels) -> None:
 
     Simulation.__init__ = keep
     try:
-        bench.bench(device=DEVICE, steps=STEPS, slot_threads=slot_threads)
+        bench.bench(device=device, steps=steps, slot_threads=slot_threads)
     finally:
         Simulation.__init__ = init
     time_variants(made[-1], labels)
 
 
 if __name__ == "__main__":
+    DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
+    STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
+    RUN = sys.argv[3] if len(sys.argv) > 3 else None
     write_variants()
     if RUN is None:
-        run(None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
-        run(4, ["base"])
+        run(DEVICE, STEPS, None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
+        run(DEVICE, STEPS, 4, ["base"])
     else:
         from warpfiber.experiment import checkpoint_simulation
 

@@ -36,6 +36,25 @@ def test_kernels_compile_for_cuda(tmp_path):
                                           "enable_smem_spilling"))
 
 
+def test_the_profiling_script_switches_off_what_it_names():
+    """benchmarks/contact_variants.py times the step with parts switched off by editing the kernels'
+    source text (on a GPU, where each variant costs device time): every edit still finds its line,
+    once, in today's kernels, each variant is valid Python, and no two variants are the same code."""
+    import ast
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "contact_variants.py"
+    spec = importlib.util.spec_from_file_location("contact_variants", path)
+    variants = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(variants)
+    sources = variants.variant_sources()
+    assert sources.keys() == variants.VARIANTS.keys()
+    for text in sources.values():
+        ast.parse(text)
+    assert len(set(sources.values())) == len(sources)
+
+
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
 CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False)}
