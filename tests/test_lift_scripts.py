@@ -36,6 +36,28 @@ def test_groups_give_means_standard_errors_and_differences_in_them():
     assert b[1] == "3" and b[-1].startswith(f"4 ± {se:.2g} (+100.0%, {2 / math.hypot(se, se):+.1f} σ)")
 
 
+def test_paired_runs_of_two_sweeps_give_their_relative_differences():
+    """--against: runs of the same name in two sweeps, paired; each quantity's B / A - 1 per run
+    and their mean ± standard error; runs failed in either sweep, only in one, or with a lever arm
+    lambda^2 / R_g below --min-arm are left out."""
+    groups = load("groups")
+    keys = [q for q, _ in groups.QUANTITIES]
+
+    def row(name, value, status="finished", lam=2.0):
+        return {"name": name, "status": status, "chi": "0.2", **{k: str(value) for k in keys}, "lambda": str(lam),
+                "Rg": "1.0"}
+
+    a = [row("r1", 1.0), row("r2", 2.0), row("r3", 1.0), row("r4", 1.0, status="failed"), row("short", 1.0, lam=1.0),
+         row("only_a", 1.0)]
+    b = [row("r1", 1.1), row("r2", 2.6), row("r3", 1.2), row("r4", 5.0), row("short", 9.0)]
+    lines = groups.paired(a, b, min_arm=3.0).splitlines()
+    assert [line.split(" | ")[0] for line in lines[2:]] == ["| r1", "| r2", "| r3", "| mean ± s.e. (3 runs)"]
+    cl = [float(line.split(" | ")[-1].split("%")[0].split(" ±")[0]) for line in lines[2:]]
+    assert cl == pytest.approx([10.0, 30.0, 20.0, 20.0])  # C_l: +10%, +30%, +20%; mean +20%
+    assert lines[-1].endswith(f"+20.0 ± {100 * 0.1 / math.sqrt(3):.1f}% |")  # sample sd 10% / sqrt 3
+    assert groups.paired(a, b, min_arm=100.0).startswith("no run finished in both")
+
+
 def test_bed_stress_of_a_prepared_bed_is_hydrostatic_in_the_vertical(tmp_path, monkeypatch):
     """A relaxed bed carries its weight: sigma_yy over the band 0.2-0.8 L_y is rho g times the
     band's mean depth, rho = phi rho_g (within 10%: the band's phi and the surface's roughness),

@@ -5,6 +5,12 @@ and each variant's difference from the first, in % and in combined standard erro
 differ in the rest (seeds).
 
     python validation/lift/groups.py runs/lift_deposit/sweep.csv --by prep.deposit,prep.deposit_friction
+
+With --against B.csv instead: the same runs (by name) of two sweeps, paired: each quantity's
+relative difference B / A - 1 per run, and its mean ± standard error over the pairs (only those
+whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in both).
+
+    python validation/lift/groups.py docs/study-half/sweep.csv --against runs/half_scale_study_gravity/sweep.csv --min-arm 3
 """
 from __future__ import annotations
 
@@ -48,14 +54,48 @@ def table(rows: list[dict], by: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _done(rows: list[dict]) -> dict[str, dict]:
+    return {r["name"]: r for r in rows if r["status"] in ("finished", "skipped")}
+
+
+def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0) -> str:
+    """The markdown table of the runs of both sweeps (by name, finished in both, lambda^2 / R_g
+    >= min_arm in A): chi and each quantity's B / A - 1 in %, then their mean ± standard error."""
+    a, b = _done(rows_a), _done(rows_b)
+    names = [n for n in a if n in b and float(a[n]["lambda"]) ** 2 / float(a[n]["Rg"]) >= min_arm]
+    if not names:
+        return f"no run finished in both with lambda^2 / R_g >= {min_arm:g}"
+    rel = {n: {q: float(b[n][q]) / float(a[n][q]) - 1.0 for q, _ in QUANTITIES} for n in names}
+    head = "| run | χ | " + " | ".join(f"{label}: B / A − 1" for _, label in QUANTITIES) + " |"
+    lines = [head, "|---" * (len(QUANTITIES) + 2) + "|"]
+    for n in names:
+        lines.append(f"| {n} | {float(a[n]['chi']):.3g} | " + " | ".join(f"{100 * rel[n][q]:+.1f}%" for q, _ in QUANTITIES)
+                     + " |")
+    stats = [mean_se([rel[n][q] for n in names]) for q, _ in QUANTITIES]
+    lines.append(f"| mean ± s.e. ({len(names)} runs) | | " + " | ".join(f"{100 * m:+.1f} ± {100 * se:.1f}%"
+                                                                     for m, se in stats) + " |")
+    return "\n".join(lines)
+
+
+def _rows(path: str) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("csv")
-    ap.add_argument("--by", required=True, help="comma-separated sweep.csv columns that make a variant")
+    ap.add_argument("--by", help="comma-separated sweep.csv columns that make a variant")
+    ap.add_argument("--against", metavar="B.csv", help="another sweep's sweep.csv: its runs paired with these by name")
+    ap.add_argument("--min-arm", type=float, default=0.0, help="with --against: only runs with lambda^2 / R_g >= this (d)")
     a = ap.parse_args(argv)
-    with open(a.csv, newline="") as f:
-        rows = list(csv.DictReader(f))
-    print(table(rows, a.by.split(",")))
+    if (a.by is None) == (a.against is None):
+        ap.error("give --by or --against")
+    try:
+        rows = _rows(a.csv)
+        print(table(rows, a.by.split(",")) if a.by else paired(rows, _rows(a.against), a.min_arm))
+    except OSError as e:
+        ap.error(f"{e.filename}: {e.strerror}")
     return 0
 
 
