@@ -92,10 +92,10 @@ def main(argv=None) -> int:
     if (a.by is None) == (a.against is None):
         ap.error("give --by or --against")
     try:
-        rows = _rows(a.csv)
-        print(table(rows, a.by.split(",")) if a.by else paired(rows, _rows(a.against), a.min_arm))
+        rows, against = _rows(a.csv), (_rows(a.against) if a.against else None)
     except OSError as e:
         ap.error(f"{e.filename}: {e.strerror}")
+    print(table(rows, a.by.split(",")) if a.by else paired(rows, against, a.min_arm))
     return 0
 
 
