@@ -26,7 +26,8 @@ def test_groups_give_means_standard_errors_and_differences_in_them():
     def row(variant, cl, status="finished"):
         return {"v": variant, "status": status, **{k: str(cl) for k in keys}}
 
-    rows = [row("a", 1.0), row("a", 2.0), row("a", 3.0), row("b", 3.0), row("b", 4.0), row("b", 5.0),
+    rows = [row("a", 1.0), row("a", 2.0, status="resumed"), row("a", 3.0, status="skipped"), row("b", 3.0),
+            row("b", 4.0), row("b", 5.0),
             row("b", 99.0, status="failed")]
     lines = groups.table(rows, ["v"]).splitlines()
     assert len(lines) == 4

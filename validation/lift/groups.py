@@ -20,6 +20,9 @@ import math
 import statistics
 import sys
 
+# a sweep.csv's statuses of a run with results: finished now, finished after a resume, or
+# finished by an earlier call of the sweep
+DONE = ("finished", "resumed", "skipped")
 QUANTITIES = (("drag_mean", "F_d [m g]"), ("lift_mean", "F_l [m g]"), ("lambda", "λ [d]"), ("Rg", "R_g [d]"),
               ("Cd", "C_d"), ("Cl", "C_l"))
 
@@ -34,7 +37,7 @@ def table(rows: list[dict], by: list[str]) -> str:
     """The markdown table: one line per variant (in order of first appearance)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        if r["status"] in ("finished", "skipped"):  # skipped: finished by an earlier call of the sweep
+        if r["status"] in DONE:
             groups.setdefault(tuple(r[k] for k in by), []).append(r)
     stats = {g: {q: mean_se([float(r[q]) for r in rs]) for q, _ in QUANTITIES} for g, rs in groups.items()}
     first = next(iter(stats))
@@ -55,7 +58,7 @@ def table(rows: list[dict], by: list[str]) -> str:
 
 
 def _done(rows: list[dict]) -> dict[str, dict]:
-    return {r["name"]: r for r in rows if r["status"] in ("finished", "skipped")}
+    return {r["name"]: r for r in rows if r["status"] in DONE}
 
 
 def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0) -> str:
