@@ -21,11 +21,15 @@ import argparse
 import csv
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from warpfiber.prepare import fiber_centre, prepare_run
 from warpfiber.sweep import load_sweep
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from groups import DONE  # noqa: E402  (the statuses of a run with results: one owner, groups.py)
 
 BAND = (0.2, 0.8)  # of L_y: the band of the bed the stress is taken over
 FIBER_CLEARANCE = 8.0  # d: pairs within this of the fiber's centre in x are left out
@@ -115,7 +119,7 @@ def _lift_of(sweep) -> dict[str, dict]:
     """Run name -> its sweep.csv row (finished runs: this call's or an earlier one's)."""
     path = sweep.out_dir / "sweep.csv"
     with open(path, newline="") as f:
-        return {r["name"]: r for r in csv.DictReader(f) if r["status"] in ("finished", "skipped") and r["Cl"]}
+        return {r["name"]: r for r in csv.DictReader(f) if r["status"] in DONE and r["Cl"]}
 
 
 def main(argv=None) -> int:
