@@ -100,3 +100,17 @@ def test_correlations_find_the_property_the_lift_follows_within_variants():
     assert c["phi"]["r"] > 0.8 and abs(c["phi"]["r_within"]) < 0.35
     assert abs(c["K0"]["slope"] - 0.5) < 3 * c["K0"]["slope_se"] and c["K0"]["r_within"] > 0.9
     assert c["K0"]["n"] == 60 and c["K0"]["variants"] == 3
+
+
+def test_variant_means_and_the_lift_plot(tmp_path):
+    """Each variant's mean ± standard error of its beds (sample sd / sqrt n), as by hand, in order
+    of first appearance; --plot's figure is drawn from them into a PNG."""
+    stress = load("bed_stress")
+    keys = stress.PROPERTIES + ("Cl",)
+    rows = [{"variant": v, **{k: x for k in keys}} for v, x in (("b", 1.0), ("a", 5.0), ("b", 2.0), ("b", 3.0))]
+    m = stress.variant_means(rows, keys)
+    assert list(m) == ["b", "a"]
+    assert m["b"]["K0"] == pytest.approx((2.0, 1.0 / math.sqrt(3)))
+    assert m["a"]["Cl"][0] == 5.0 and math.isnan(m["a"]["Cl"][1])
+    stress.plot_lift(rows, tmp_path / "lift.png")
+    assert (tmp_path / "lift.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

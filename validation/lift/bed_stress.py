@@ -8,12 +8,13 @@ horizontal, < 0: mostly vertical). Beds come from the cache, so run it after the
 
     python validation/lift/bed_stress.py validation/lift/deposit.toml [--seeds 6] [--out table.md]
 
+Below the beds: each variant's mean ± standard error (the spread between its beds / sqrt n).
 With --lift (several sweeps may be given) each bed is joined with its run's C_l, F_l and F_d
 (the sweep's sweep.csv) and the script says which bed property the lift follows: for each of
 phi, K0, fabric and coordination the correlation with C_l over all beds, and within the variants
 (each bed's difference from its variant's mean: what bed-to-bed scatter at one preparation
 shows, free of the differences between preparations), with the within-variant slope and its
-standard error.
+standard error; --plot PNG draws C_l against each property (beds and variants' means).
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from warpfiber.prepare import fiber_centre, prepare_run
 from warpfiber.sweep import load_sweep
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from groups import DONE  # noqa: E402  (the statuses of a run with results: one owner, groups.py)
+from groups import DONE, mean_se  # noqa: E402  (one owner of a run's statuses and of mean ± s.e.: groups.py)
 
 BAND = (0.2, 0.8)  # of L_y: the band of the bed the stress is taken over
 FIBER_CLEARANCE = 8.0  # d: pairs within this of the fiber's centre in x are left out
@@ -115,6 +116,43 @@ def correlations(rows: list[dict], target: str = "Cl") -> list[dict]:
     return out
 
 
+def variant_means(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict[str, tuple[float, float]]]:
+    """Variant -> key -> (mean, standard error from the spread between its beds), in order of
+    first appearance."""
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        beds = [r for r in rows if r["variant"] == v]
+        out[v] = {k: mean_se([float(r[k]) for r in beds]) for k in keys}
+    return out
+
+
+def plot_lift(rows: list[dict], path: str) -> None:
+    """C_l against each of PROPERTIES: every bed a dot, every variant's mean ± s.e. a marker with
+    error bars in both, the paper's C_l = 2 a line."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    means = variant_means(rows, PROPERTIES + ("Cl",))
+    labels = {"phi": "solid fraction φ (band)", "K0": "K0 = σ_xx / σ_yy", "fabric": "fabric 2⟨cos 2θ⟩",
+              "contacts_per_grain": "contacts per grain"}
+    fig, axes = plt.subplots(1, len(PROPERTIES), figsize=(4 * len(PROPERTIES), 3.6), sharey=True)
+    for ax, p in zip(axes, PROPERTIES):
+        for i, (v, m) in enumerate(means.items()):
+            colour = f"C{i}"
+            beds = [r for r in rows if r["variant"] == v]
+            ax.plot([r[p] for r in beds], [r["Cl"] for r in beds], ".", color=colour, alpha=0.35)
+            ax.errorbar(m[p][0], m["Cl"][0], xerr=m[p][1], yerr=m["Cl"][1], fmt="o", color=colour, capsize=3,
+                        label=v)
+        ax.axhline(2.0, color="k", ls="--", lw=0.8, label="paper's C_l = 2")
+        ax.set_xlabel(labels[p])
+    axes[0].set_ylabel("C_l")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _lift_of(sweep) -> dict[str, dict]:
     """Run name -> its sweep.csv row (finished runs: this call's or an earlier one's)."""
     path = sweep.out_dir / "sweep.csv"
@@ -128,6 +166,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, help="only the runs of run.seed below this")
     ap.add_argument("--lift", action="store_true", help="join each bed with its run's C_l and correlate")
     ap.add_argument("--out", help="also write the table(s) (markdown) here")
+    ap.add_argument("--plot", help="with --lift: C_l against each bed property, into this PNG")
     a = ap.parse_args(argv)
     rows = []
     for path in a.sweep:
@@ -147,12 +186,18 @@ def main(argv=None) -> int:
     keys = ("phi", "K0", "fabric", "contacts_per_grain", "syy") + (("Cl",) if a.lift else ())
     lines = ["| run | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     lines += [f"| {r['name']} | " + " | ".join(f"{r[k]:.4g}" for k in keys) + " |" for r in rows]
+    lines += ["", "| variant | beds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    for v, m in variant_means(rows, keys).items():
+        n = sum(r["variant"] == v for r in rows)
+        lines.append(f"| {v} | {n} | " + " | ".join(f"{m[k][0]:.4g} ± {m[k][1]:.2g}" for k in keys) + " |")
     if a.lift:
         lines += ["", "| property | r (all beds) | r (within variants) | dC_l/dproperty (within) | n | variants |",
                   "|---|---|---|---|---|---|"]
         lines += [f"| {c['property']} | {c['r']:+.2f} | {c['r_within']:+.2f} | {c['slope']:.3g} ± {c['slope_se']:.2g} "
                   f"| {c['n']} | {c['variants']} |" for c in correlations(rows)]
     print("\n".join(lines))
+    if a.plot and a.lift:
+        plot_lift(rows, a.plot)
     if a.out:
         with open(a.out, "w") as f:
             f.write("\n".join(lines) + "\n")
