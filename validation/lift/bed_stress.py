@@ -126,7 +126,7 @@ def variant_means(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict[str
     return out
 
 
-def plot_lift(rows: list[dict], path: str) -> None:
+def plot_lift(rows: list[dict], path) -> None:
     """C_l against each of PROPERTIES: every bed a dot, every variant's mean ± s.e. a marker with
     error bars in both, the paper's C_l = 2 a line."""
     import matplotlib
@@ -168,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="also write the table(s) (markdown) here")
     ap.add_argument("--plot", help="with --lift: C_l against each bed property, into this PNG")
     a = ap.parse_args(argv)
+    if a.plot and not a.lift:
+        ap.error("--plot needs --lift (it draws each bed's C_l)")
     rows = []
     for path in a.sweep:
         sw = load_sweep(path)
@@ -183,7 +185,7 @@ def main(argv=None) -> int:
             variant = cfg.prep.deposit if cfg.prep.deposit == "geometric" else f"{cfg.prep.deposit}, mu_dep {mu:g}"
             rows.append({"name": f"{sw.name}/{name}", "variant": variant, **s})
             print(f"{name}: " + ", ".join(f"{k} {float(v):.4g}" for k, v in s.items()), file=sys.stderr)
-    keys = ("phi", "K0", "fabric", "contacts_per_grain", "syy") + (("Cl",) if a.lift else ())
+    keys = PROPERTIES + ("syy",) + (("Cl",) if a.lift else ())
     lines = ["| run | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     lines += [f"| {r['name']} | " + " | ".join(f"{r[k]:.4g}" for k in keys) + " |" for r in rows]
     lines += ["", "| variant | beds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
@@ -196,7 +198,7 @@ def main(argv=None) -> int:
         lines += [f"| {c['property']} | {c['r']:+.2f} | {c['r_within']:+.2f} | {c['slope']:.3g} ± {c['slope_se']:.2g} "
                   f"| {c['n']} | {c['variants']} |" for c in correlations(rows)]
     print("\n".join(lines))
-    if a.plot and a.lift:
+    if a.plot:
         plot_lift(rows, a.plot)
     if a.out:
         with open(a.out, "w") as f:
