@@ -9,7 +9,8 @@ of a run file, RUN.h5, only read), stepped a little with the shipped kernels, ea
 launch is timed alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench
 --profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into
 the installed package, so run it on an installed copy, not the source tree:
-    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5]
+    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5|-] [NAME,...]
+(NAME,...: only those variants, e.g. base,no_node_wait; `-`: the bench's bed).
 (`bash benchmarks/gpu_session.sh OUT variants [RUN.h5]`). Prints one JSON line per variant."""
 import importlib
 import json
@@ -119,14 +120,17 @@ def run(device, steps, slot_threads, labels) -> None:
 if __name__ == "__main__":
     DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
     STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
-    RUN = sys.argv[3] if len(sys.argv) > 3 else None
+    RUN = sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] != "-" else None
+    # argv[4]: the variants to time, comma-separated (default all); "-" for argv[3]: the bench's bed
+    LABELS = sys.argv[4].split(",") if len(sys.argv) > 4 else list(VARIANTS)
     write_variants()
     if RUN is None:
-        run(DEVICE, STEPS, None, list(VARIANTS) + (["base:64"] if DEVICE == "cuda" else []))
-        run(DEVICE, STEPS, 4, ["base"])
+        run(DEVICE, STEPS, None, LABELS + (["base:64"] if DEVICE == "cuda" and len(sys.argv) <= 4 else []))
+        if len(sys.argv) <= 4:
+            run(DEVICE, STEPS, 4, ["base"])
     else:
         from warpfiber.experiment import checkpoint_simulation
 
         sim = checkpoint_simulation(RUN, DEVICE)[1]
         sim.step(STEPS)
-        time_variants(sim, list(VARIANTS))
+        time_variants(sim, LABELS)
