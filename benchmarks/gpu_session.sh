@@ -84,8 +84,16 @@ esac
 case $part in variants) $py benchmarks/contact_variants.py cuda 4000 ${arg:--} ${VARIANT_NAMES:-} 2>>"$err" | tee -a "$out/variants.jsonl"; esac
 if [ "$part" = fromrun ]; then
   for n in 1 2; do bench "from run $arg ($n)" --from-run "$arg" --profile; done
-  /usr/local/cuda/bin/ncu -k regex:"^step_" -s 50 -c 1 --set full -o /tmp/fromrun -f \
-    $py -m warpfiber.cli bench --device cuda --from-run "$arg" --steps 5000 >>"$err" 2>&1
+  # the run's own steps replay a graph with a conditional node, whose kernel nodes ncu cannot profile:
+  # --profile also launches the step in a plain graph (bench.kernel_times), and those are profiled;
+  # where even they are not, the whole graph is (--graph-profiling graph: no per-kernel source page)
+  rm -f /tmp/fromrun.ncu-rep
+  for mode in node graph; do
+    pick=(-k regex:"^step_" -s 50); [ $mode = graph ] && pick=(-s 4)
+    /usr/local/cuda/bin/ncu --graph-profiling $mode "${pick[@]}" -c 1 --set full -o /tmp/fromrun -f \
+      $py -m warpfiber.cli bench --device cuda --from-run "$arg" --steps 5000 --profile >>"$err" 2>&1
+    [ -f /tmp/fromrun.ncu-rep ] && break
+  done
   /usr/local/cuda/bin/ncu --import /tmp/fromrun.ncu-rep --page details >"$out/ncu.txt" 2>&1
   /usr/local/cuda/bin/ncu --import /tmp/fromrun.ncu-rep --page source --csv --print-source sass >"$out/ncu_source.csv" 2>&1
 fi
