@@ -6,8 +6,9 @@
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
-# 2. the sweep until RESERVE s before the end (SIGTERM: its runs keep their checkpoints; the next
-# call on the warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
+# 2. the sweep until RESERVE s before the end (`--time-limit`: it starts no batch that would end
+# later, and stops the runs in progress there, which keep their checkpoints; the next call on the
+# warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), with DONE=DIR (in the repo, carried) the compact copies of
 # the runs an earlier machine finished (an earlier runs.tgz unpacked) put in the sweep's out_dir
 # first, where the sweep skips them, 3. the report of what is finished and compact copies of the
@@ -72,7 +73,10 @@ fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
-timeout -s TERM $(( $(left) - RESERVE )) python -m warpfiber.cli sweep "$NAME.toml" >> "$LOG" 2>&1
+# --time-limit: no batch started that would end after it (judged by the batches this call has done),
+# the runs in progress stopped at it; the timeout 20 s later only catches a hang
+limit=$(( $(left) - RESERVE ))
+timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit >> "$LOG" 2>&1
 say "sweep exit $?"
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
 python - "$RUNS" compact "$OUT/reference_state.h5" >> "$LOG" 2>&1 <<'PY'

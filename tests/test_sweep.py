@@ -1,8 +1,10 @@
 """Tests for warpfiber.sweep with a fake runner (h5py only, no Warp)."""
+import argparse
 import csv
 import glob
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -546,6 +548,81 @@ def test_the_sweep_eta_counts_the_steps_of_the_runs_left(in_tmp, capsys, monkeyp
     assert len(lines) == 2 and lines[1].endswith("ETA 0.0s")
     eta = float(lines[0].rpartition("ETA ")[2].rstrip("s"))
     assert eta == pytest.approx(res[0]["seconds"] * 4615385 / 461538, abs=0.051)   # ten times the first run
+
+
+def test_a_task_is_judged_long_by_the_tasks_done(monkeypatch):
+    """The estimate errs long: a batch of no more worlds than those done costs their seconds per
+    world-step (a smaller batch costs more a world-step), a smaller one their seconds per step (it
+    steps no slower); nothing done: no estimate."""
+    monkeypatch.setattr(sweep_mod, "task_steps", lambda t: t["steps"])
+    ts = sweep_mod.task_seconds
+
+    def batch(worlds, steps):  # a batch of `worlds` runs of `steps` steps: worlds x steps world-steps
+        return {"members": [{}] * worlds, "steps": worlds * steps}
+
+    assert np.isnan(ts(batch(7, 1000), []))
+    seven = [(7, 7000, 70.0)]                                   # 10 ms a world-step, 70 ms a step
+    assert ts(batch(7, 1000), seven) == pytest.approx(70.0)
+    assert ts(batch(10, 1000), seven) == pytest.approx(100.0)   # per world-step
+    assert ts(batch(2, 1000), seven) == pytest.approx(70.0)     # per step: no faster than the 7
+    assert ts(batch(7, 500), seven) == pytest.approx(35.0)
+    both = [(2, 2000, 40.0), (7, 7000, 70.0)]
+    assert ts(batch(7, 1000), both) == pytest.approx(110.0 / 9000 * 7000)
+    assert ts(batch(2, 1000), both) == pytest.approx(40.0)      # the smaller batches only
+    assert ts({"steps": 1000}, both) == pytest.approx(max(40.0 * 2 / 2000, 70.0 * 7 / 7000) * 1000)
+
+
+def test_a_time_limit_starts_no_run_that_would_end_after_it(in_tmp, capsys, monkeypatch):
+    """Runs of 1 s with a limit of 1.6 s: after the first (0.6 s left, 1 s needed) no run starts;
+    the rest are "interrupted" in sweep.csv, the exit status 3, and the same sweep continues them."""
+    monkeypatch.setenv("FAKE_DRAG", "1.0")
+    path = sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 2.0]\n')
+    t0 = time.time()
+    res = run_sweep(load_sweep(path), runner=fake_run, time_limit=1.6)
+    assert time.time() - t0 < 1.6                                # it did not wait for the limit
+    assert [r["status"] for r in res] == ["finished", "interrupted", "interrupted"]
+    assert sweep_mod.exit_code(res) == 3
+    rows = list(csv.DictReader(open(load_sweep(path).out_dir / "sweep.csv")))
+    assert [r["status"] for r in rows] == ["finished", "interrupted", "interrupted"]
+    assert re.search(r"time limit: not starting eta=1 \(about 1\.\ds needed, 0\.\ds left\)", capsys.readouterr().out)
+    assert calls(res[1]["out"]) == []                             # never started
+    monkeypatch.setenv("FAKE_DRAG", "0")
+    again = run_sweep(load_sweep(path), runner=fake_run, progress=False)
+    assert [r["status"] for r in again] == ["skipped", "finished", "finished"] and sweep_mod.exit_code(again) == 0
+
+
+def test_the_time_limit_stops_a_run_in_progress_as_sigterm_does(in_tmp):
+    """At the limit the run in progress gets what SIGTERM gives it (a KeyboardInterrupt: its file
+    closed as interrupted); the sweep returns, the run "interrupted", and SIGALRM is as before."""
+    import signal
+
+    before = signal.getsignal(signal.SIGALRM)
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [6.0, 0.1]\n'))
+    t0 = time.time()
+    res = run_sweep(s, runner=fake_run, progress=False, time_limit=0.5)
+    assert time.time() - t0 < 30                                  # the run waits 60 s unless stopped
+    assert [r["status"] for r in res] == ["interrupted", "interrupted"]
+    assert calls(res[0]["out"]) == [{"mode": "stopped"}] and calls(res[1]["out"]) == []
+    assert sweep_mod.exit_code(res) == 3 and signal.getsignal(signal.SIGALRM) is before
+
+
+def test_local_workers_start_no_task_that_may_not_start(in_tmp):
+    """The local executor asks may_start before each task and starts none after a refusal."""
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 2.0]\n'))
+    s.out_dir.mkdir(parents=True)
+    _, tasks = sweep_mod._triage(s, False, sweep_mod._runner_spec(fake_run))
+    got = []
+    sweep_mod._run_local(tasks, 1, None, got.extend, False, lambda t: t["name"] != "eta=1")
+    assert [r["name"] for r in got] == ["eta=0.1"] and ["started" in t for t in tasks] == [True, False, False]
+
+
+def test_the_time_limit_reads_seconds_minutes_and_hours():
+    from warpfiber.cli import _seconds
+
+    assert (_seconds("90"), _seconds("50m"), _seconds("1.5h"), _seconds("12s")) == (90.0, 3000.0, 5400.0, 12.0)
+    for bad in ("0", "-5m", "x", "nan", "inf", "h", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="not a duration"):
+            _seconds(bad)
 
 
 # ----------------------------------------------------------------------------- shipped files

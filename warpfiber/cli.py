@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import warnings
@@ -97,10 +98,22 @@ def _analyze(args) -> int:
     return 0
 
 
+def _seconds(text: str) -> float:
+    """A duration: seconds, or a number with s, m or h ("50m", "1.5h")."""
+    scale = {"s": 1.0, "m": 60.0, "h": 3600.0}.get(text[-1:].lower())
+    try:
+        value = float(text[:-1] if scale else text) * (scale or 1.0)
+    except ValueError:
+        value = math.nan
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a duration > 0: {text!r} (seconds, or with m or h: 50m, 2h)")
+    return value
+
+
 def _sweep(args) -> int:
     from .sweep import exit_code, load_sweep, run_sweep
 
-    return exit_code(run_sweep(load_sweep(args.file), dry_run=args.dry_run))
+    return exit_code(run_sweep(load_sweep(args.file), dry_run=args.dry_run, time_limit=args.time_limit))
 
 
 def _report(args) -> int:
@@ -173,6 +186,10 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="run many configs from a sweep file")
     s.add_argument("file", help="sweep file (TOML: [sweep], [set], [grid], [[case]])")
     s.add_argument("--dry-run", action="store_true", help="list the runs without running them")
+    s.add_argument("--time-limit", type=_seconds, metavar="TIME",
+                   help="stop by then (seconds, or with m or h: 50m, 2h): start no batch that would end later "
+                        "(judged by those done) and stop the runs in progress at it as SIGTERM does; exit 3 "
+                        "if runs are left (the same command continues them)")
     s.set_defaults(func=_sweep)
 
     rp = sub.add_parser("report", help="the paper's figures and laws refitted to a "

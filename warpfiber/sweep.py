@@ -484,9 +484,10 @@ def _next_task(queue: list[dict], running: list[dict]) -> int | None:
     return None
 
 
-def _run_local(tasks, workers, devices, done, progress: bool = False) -> None:
+def _run_local(tasks, workers, devices, done, progress: bool = False, may_start=lambda task: True) -> None:
     """Run tasks in up to ``workers`` spawned processes (a fresh one per task); with progress,
-    each prints its progress lines with the task's place among all, "[k/n] "."""
+    each prints its progress lines with the task's place among all, "[k/n] ". A task for which
+    may_start(task) is false is not started, nor any after it."""
     ctx = mp.get_context("spawn")
     for k, task in enumerate(tasks):
         task["progress"] = f"[{k + 1}/{len(tasks)}] " if progress else False
@@ -494,6 +495,9 @@ def _run_local(tasks, workers, devices, done, progress: bool = False) -> None:
     try:
         while queue or running:
             while free and (i := _next_task(queue, [r[1] for r in running.values()])) is not None:
+                if not may_start(queue[i]):
+                    queue.clear()
+                    break
                 slot, task = free.pop(0), queue.pop(i)
                 task["started"] = time.time()
                 task["device"] = devices[slot % len(devices)] if devices else None
@@ -513,6 +517,8 @@ def _run_local(tasks, workers, devices, done, progress: bool = False) -> None:
                         os.environ["WARP_CACHE_PATH"] = old
                 send.close()
                 running[recv] = (proc, task, slot, time.time())
+            if not running:                                  # none started, none left to start
+                continue
             held = bool(queue and free)                      # waiting for a bed: poll the cache
             for recv in mp.connection.wait(list(running), timeout=POLL_SECONDS if held else None):
                 proc, task, slot, t0 = running.pop(recv)
@@ -615,6 +621,21 @@ def sweep_eta(seconds_done: float, steps_done: float, steps_left: list[float], w
     return rate * max(ends)
 
 
+def task_seconds(task: dict, done: list[tuple[int, int, float]]) -> float:
+    """Seconds a task will take, judged by the tasks done in this sweep (worlds, world-steps
+    (`task_steps`), seconds each, their preparation included), erring long: at the seconds per
+    world-step of those of at most its number of worlds (a smaller batch costs no less a
+    world-step), else at the seconds per step of the larger ones (a smaller batch steps no slower);
+    nan while none is done."""
+    worlds, steps = len(task.get("members", [task])), task_steps(task)
+    small = [(s, t) for n, s, t in done if n <= worlds]
+    if small:
+        return sum(t for _, t in small) / sum(s for s, _ in small) * steps
+    if done:
+        return max(t * n / s for n, s, t in done) * steps / worlds
+    return math.nan
+
+
 def _duration(s: float) -> str:
     if not math.isfinite(s):
         return "?"
@@ -684,8 +705,14 @@ def _table(results: list[dict]) -> str:
 
 
 def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
-              runner: Callable[..., dict] | str | None = None) -> list[dict]:
+              runner: Callable[..., dict] | str | None = None, time_limit: float | None = None) -> list[dict]:
     """Run every run of ``sweep``; return one dict per run (in sweep order).
+
+    time_limit (seconds, e.g. a scheduler's wall time less a margin): at that time the runs in
+    progress stop as at SIGTERM (files closed, marked interrupted, resumable), and before it no
+    task (a run or a batch) is started that would end after it, judged by the tasks done
+    (`task_seconds`; the first task always starts); the runs not done are "interrupted". With a
+    dask scheduler only the stop at the limit applies.
 
     Each dict: name, out, params (varied key -> value), status ("finished", "resumed",
     "skipped", "failed"; with dry_run "new", "resume", "skip" or "failed"), summary (the
@@ -711,6 +738,20 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     say(f"sweep {sweep.name}: {n} run(s), {len(tasks)} to run, {where} -> {sweep.out_dir}")
     t_start = time.time()
     count = {"done": 0, "seconds": 0.0, "steps": 0}  # runs reported; seconds, world-steps of tasks done
+    record: list[tuple[int, int, float]] = []  # (worlds, world-steps, seconds) of each task done
+    deadline = None if time_limit is None else t_start + time_limit
+
+    def in_time(task: dict) -> bool:
+        """Whether the task may start: no time limit, or it would end before it."""
+        if deadline is None:
+            return True
+        need, left = task_seconds(task, record), deadline - time.time()
+        if need <= left or not math.isfinite(need):
+            return True
+        runs = len(task.get("members", [task]))
+        say(f"time limit: not starting {'a batch of ' + str(runs) + ' runs' if runs > 1 else task['name']} "
+            f"(about {_duration(need)} needed, {_duration(max(left, 0.0))} left)")
+        return False
     index_of = {t["name"]: t["index"] for t in tasks}
     steps_left: dict[str, int] = {}  # task name -> its world-steps (`task_steps`), tasks not done, in order
     task_of: dict[str, str] = {}  # run name -> the name of the task that runs it
@@ -727,7 +768,9 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
 
     def done(task_results: list[dict]) -> None:
         count["seconds"] += max(r["seconds"] for r in task_results)
-        count["steps"] += steps_left.pop(task_of[task_results[0]["name"]])
+        count["steps"] += steps_left[task_of[task_results[0]["name"]]]
+        record.append((len(task_results), steps_left.pop(task_of[task_results[0]["name"]]),
+                       max(r["seconds"] for r in task_results)))
         parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
         now = time.time()
         running = [(steps_left[t["name"]], now - t["started"]) for t in tasks
@@ -752,29 +795,75 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     for t in tasks:
         steps_left[t["name"]] = task_steps(t)
         task_of.update((m["name"], t["name"]) for m in t.get("members", [t]))
+    alarm = _alarm(time_limit) if time_limit is not None and tasks else None
     try:
         if client is not None:
             with client:
                 _run_dask(tasks, client, sweep.devices, done)
         elif sweep.workers > 1 and len(tasks) > 1:
-            _run_local(tasks, sweep.workers, sweep.devices, done, progress)
+            _run_local(tasks, sweep.workers, sweep.devices, done, progress, in_time)
         else:
             for t in tasks:
+                if not in_time(t):
+                    break
                 t["device"] = sweep.devices[0] if sweep.devices else None
                 t["progress"] = progress
                 t["started"] = time.time()
                 done(_execute_task(t))
-    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: sweep.csv holds what is done, the rest "interrupted"
-        for i, (name, cfg, out) in enumerate(sweep.runs):
-            if results[i] is None:
-                results[i] = {**_result({"name": name, "out": str(out)}, None, "interrupted"),
-                              "params": _params(sweep, cfg)}
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM, the time limit: sweep.csv holds what is done, the rest "interrupted"
+        _interrupted(sweep, results)
         path = write_csv(sweep, results)
-        say(f"interrupted: {sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
+        say(f"{'time limit' if alarm and alarm['rang'] else 'interrupted'}: "
+            f"{sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
             "(the same `warpfiber sweep` continues the rest)")
+        if alarm and alarm["rang"]:
+            return results  # type: ignore[return-value]
         raise
+    finally:
+        if alarm:
+            alarm["stop"]()
+    if any(r is None for r in results):  # tasks not started before the time limit
+        _interrupted(sweep, results)
+        path = write_csv(sweep, results)
+        say(f"time limit: {sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
+            "(the same `warpfiber sweep` continues the rest)")
+        return results  # type: ignore[return-value]
     _conclude(sweep, results, t_start, say)
     return results  # type: ignore[return-value]
+
+
+def _interrupted(sweep: Sweep, results: list[dict | None]) -> None:
+    """Each run without a result: "interrupted" (stopped, or not started)."""
+    for i, (name, cfg, out) in enumerate(sweep.runs):
+        if results[i] is None:
+            results[i] = {**_result({"name": name, "out": str(out)}, None, "interrupted"),
+                          "params": _params(sweep, cfg)}
+
+
+def _alarm(seconds: float) -> dict:
+    """SIGALRM after `seconds`, handled as SIGTERM (`progress.terminate`: the work in progress
+    stops, its files closed and marked interrupted); "rang" says whether it did, "stop" cancels it
+    and restores the handler before. Unix, main thread."""
+    from .progress import terminate
+
+    state = {"rang": False}
+
+    def ring(signum, frame):
+        state["rang"] = True
+        terminate(signum, frame)
+
+    try:
+        previous = signal.signal(signal.SIGALRM, ring)
+    except ValueError:
+        raise SweepError("time_limit", "needs the main thread (it stops the sweep with SIGALRM)") from None
+    signal.setitimer(signal.ITIMER_REAL, max(seconds, 1e-3))
+
+    def stop():
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+    state["stop"] = stop
+    return state
 
 
 def _triage(sweep: Sweep, dry_run: bool, runner: str | None) -> tuple[list[dict | None], list[dict]]:
@@ -816,5 +905,8 @@ def _conclude(sweep: Sweep, results: list[dict], t_start: float, say) -> None:
 
 
 def exit_code(results: list[dict]) -> int:
-    """Process exit status for a sweep: 1 if any run failed, else 0."""
-    return 1 if any(r["status"] == "failed" for r in results) else 0
+    """Process exit status for a sweep: 1 if any run failed, else 3 if any is not done (a time
+    limit stopped the sweep: the same sweep continues them), else 0."""
+    if any(r["status"] == "failed" for r in results):
+        return 1
+    return 3 if any(r["status"] == "interrupted" for r in results) else 0
