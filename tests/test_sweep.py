@@ -630,6 +630,26 @@ CONFIGS = sorted(glob.glob(str(ROOT / "configs" / "*.toml")))
 SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))
 
 
+def test_the_study_runs_in_docs_are_runs_the_main_study_skips(tmp_path, monkeypatch):
+    """docs/study/runs holds compact copies of the main study's finished runs, from which the
+    study goes on on another machine (`DONE=docs/study/runs bash benchmarks/gpu_study.sh`): the
+    sweep must skip each as finished from its own config. A change of a default that the runs'
+    configs resolve (a physics change) makes them conflict instead: then the study is run again."""
+    import shutil
+
+    copies = sorted((ROOT / "docs" / "study" / "runs").glob("*.h5"))
+    assert len(copies) >= 16
+    monkeypatch.chdir(tmp_path)
+    s = load_sweep(ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml")
+    s.out_dir.mkdir(parents=True)
+    for p in copies:
+        shutil.copy(p, s.out_dir)
+    results, tasks = sweep_mod._triage(s, True, None)
+    status = {Path(r["out"]).name: r["status"] for r in results if r is not None}
+    assert all(status.get(p.name) == "skip" for p in copies), status
+    assert len(tasks) == len(s.runs) - len(copies)
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: Path(p).name)
 def test_config_files_load(path):
     load_config(path)
