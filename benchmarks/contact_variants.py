@@ -9,8 +9,9 @@ of a run file, RUN.h5, only read), stepped a little with the shipped kernels, ea
 launch is timed alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench
 --profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into
 the installed package, so run it on an installed copy, not the source tree:
-    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5|-] [NAME,...]
-(NAME,...: only those variants, e.g. base,no_node_wait; `-`: the bench's bed).
+    PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5|-] [NAME,... [WORLDS]]
+(NAME,...: only those variants, e.g. base,no_node_wait; `-`: the bench's bed; WORLDS: that many
+copies of it in one batch).
 (`bash benchmarks/gpu_session.sh OUT variants [RUN.h5]`). Prints one JSON line per variant."""
 import importlib
 import json
@@ -43,6 +44,12 @@ NODE_WAIT = part("if step > 0:  # the nodes of this step of a launch", "step > 0
 # then the only barrier (a launch of several steps needs the count between them)
 BARRIER = part(ARRIVAL, ARRIVAL, "last = 0 * n_blocks")
 ITEMS = part("for i in range(block * items_per_thread,", "range(block", "range(n_grains + n_fiber_items + 0 * block")
+# the kernel compiled for 2 or 4 resident blocks of 256 threads an SM instead of 1: ptxas then caps
+# it at 128 or 64 registers a thread, spilling the rest (benchmarks/registers.py says how much);
+# more warps an SM to hide the latency, where a batch has more blocks than the SMs hold at once
+BOUND = "launch_bounds=MAX_BLOCK_DIM)"
+BLOCKS2 = part(BOUND, "MAX_BLOCK_DIM)", "(MAX_BLOCK_DIM, 2))")
+BLOCKS4 = part(BOUND, "MAX_BLOCK_DIM)", "(MAX_BLOCK_DIM, 4))")
 VARIANTS = {
     "base": [],
     "no_fiber": [FIBER],
@@ -59,6 +66,8 @@ VARIANTS = {
     "bare": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
     "bare_barrier": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
     "null": [ITEMS, BARRIER],  # threads that do nothing: the launch alone
+    "blocks2": [BLOCKS2],
+    "blocks4": [BLOCKS4],
 }
 
 
@@ -94,14 +103,14 @@ def time_variants(sim, labels) -> None:
             shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
             forward.step = base
             times = bench.kernel_times(sim)
-            print(json.dumps({"variant": label, "slot_threads": sim.m.slot_threads, "multi_step": sim.m.multi_step,
-                              "step_us": times["step"]}), flush=True)
+            print(json.dumps({"variant": label, "worlds": sim.m.nworld, "slot_threads": sim.m.slot_threads,
+                              "multi_step": sim.m.multi_step, "step_us": times["step"]}), flush=True)
             sim.m.block_dim, sim.m.multi_step = shipped
             sim.pipeline = shipped_pipeline
 
 
-def run(device, steps, slot_threads, labels) -> None:
-    """Time each variant on the bench's bed after `steps` dragged steps."""
+def run(device, steps, slot_threads, labels, worlds=1) -> None:
+    """Time each variant on the bench's bed (`worlds` copies in one batch) after `steps` dragged steps."""
     made = []
     init = Simulation.__init__
 
@@ -111,7 +120,7 @@ def run(device, steps, slot_threads, labels) -> None:
 
     Simulation.__init__ = keep
     try:
-        bench.bench(device=device, steps=steps, slot_threads=slot_threads)
+        bench.bench(device=device, steps=steps, slot_threads=slot_threads, worlds=worlds)
     finally:
         Simulation.__init__ = init
     time_variants(made[-1], labels)
@@ -123,9 +132,10 @@ if __name__ == "__main__":
     RUN = sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] != "-" else None
     # argv[4]: the variants to time, comma-separated (default all); "-" for argv[3]: the bench's bed
     LABELS = sys.argv[4].split(",") if len(sys.argv) > 4 else list(VARIANTS)
+    WORLDS = int(sys.argv[5]) if len(sys.argv) > 5 else 1  # argv[5]: the bench's bed in a batch of that many
     write_variants()
     if RUN is None:
-        run(DEVICE, STEPS, None, LABELS + (["base:64"] if DEVICE == "cuda" and len(sys.argv) <= 4 else []))
+        run(DEVICE, STEPS, None, LABELS + (["base:64"] if DEVICE == "cuda" and len(sys.argv) <= 4 else []), WORLDS)
         if len(sys.argv) <= 4:
             run(DEVICE, STEPS, 4, ["base"])
     else:

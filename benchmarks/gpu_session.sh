@@ -9,7 +9,7 @@
 #   slots (default 2), and with 64, 128 and 32 CUDA threads per block (default 256; each block size
 #   compiles the modules anew); more: the 40k-grain lattice, 4, 16 and 64 worlds of the reference
 #   state in one batch.
-# variants: the step launch with one part switched off at a time, timed alone (VARIANT_NAMES=a,b: those only)
+# variants: the step launch with one part switched off at a time, timed alone (VARIANT_NAMES=a,b: those only; with it VARIANT_WORLDS=N: a batch of N copies of the bed)
 #   (benchmarks/contact_variants.py: variants.jsonl), on the reference state or on RUN's latest checkpoint.
 # fromrun RUN: `bench --from-run RUN --profile` twice (a run file's checkpoint: what a step of that
 #   run costs), then an ncu profile (--set full) of one step launch of it: ncu.txt (details) and
@@ -81,7 +81,7 @@ case $part in checks|more)
   bench "lattice of 40k" --grains 40000 --profile
   for n in 4 16 64; do bench "$n worlds of the reference state" --worlds $n --steps $(( 20000 / (n < 16 ? 1 : n / 8) )); done
 esac
-case $part in variants) $py benchmarks/contact_variants.py cuda 4000 ${arg:--} ${VARIANT_NAMES:-} 2>>"$err" | tee -a "$out/variants.jsonl"; esac
+case $part in variants) $py benchmarks/contact_variants.py cuda 4000 ${arg:--} ${VARIANT_NAMES:-} ${VARIANT_WORLDS:-} 2>>"$err" | tee -a "$out/variants.jsonl"; esac
 if [ "$part" = fromrun ]; then
   for n in 1 2; do bench "from run $arg ($n)" --from-run "$arg" --profile; done
   # the run's own steps replay a graph with a conditional node, whose kernel nodes ncu cannot profile:
