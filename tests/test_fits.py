@@ -278,3 +278,12 @@ def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):
     assert cli.main(["report", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"warpfiber report: error: {tmp_path / 'nope'}: no such directory") and "\n" not in err
+
+
+def test_report_of_a_directory_without_runs_is_a_one_line_error(tmp_path, capsys):
+    """A directory with neither run files nor a sweep's sweep.csv (a wrong path) writes nothing."""
+    (tmp_path / "notes.txt").write_text("not a run")
+    assert cli.main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"warpfiber report: error: {tmp_path}: no run files (*.h5) and no sweep.csv") and "\n" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

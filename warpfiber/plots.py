@@ -398,6 +398,9 @@ def report(directory, out_dir):
         raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
     skipped: list = []
     recs = an.collect_runs(directory, skipped)
+    if not recs and not skipped and not (Path(directory) / "sweep.csv").exists():
+        raise FileNotFoundError(f"{directory}: no run files (*.h5) and no sweep.csv in it (give the directory "
+                                "of a sweep's run files)")
     runs = _Runs(recs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
