@@ -274,7 +274,7 @@ def test_report_writes_figures(tmp_path):
     make_study(tmp_path / "runs")
     paths = plots.report(tmp_path / "runs", tmp_path / "out")
     names = {p.rsplit("/", 1)[-1] for p in paths}
-    assert names == {"fig2a_drag_vs_lambda.png", "fig2b_cd_vs_lambda.png",
+    assert names == {"fig1b_steady_shapes.png", "fig2a_drag_vs_lambda.png", "fig2b_cd_vs_lambda.png",
                      "fig3_lift_vs_lambda2_rg.png", "fig4a_lambda_vs_chi.png",
                      "fig4b_rg_vs_chi.png", "fig6_lift_to_drag_vs_chi.png",
                      "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "fits.csv",
@@ -287,6 +287,32 @@ def test_report_writes_figures(tmp_path):
     assert [row.split(" | ")[1] for row in table] == ["disk"] * 2 + ["fiber"] * 4 + ["rigid"] * 6
     short = next(row for row in table if row.startswith("| `short` |")).split(" | ")
     assert short[2:4] == ["7.5", "0.1"] and short[5].startswith("120 ± ") and short[6].startswith("30 ± ")
+
+
+def test_the_steady_shapes_are_those_of_the_commonest_length_one_panel_per_eta(tmp_path):
+    """Fig. 1b: the length with the most runs (20.5: three against 7.5's one), a panel for each
+    eta in increasing chi, a second bed of an eta already drawn left out, and in each panel every
+    sample of that run's steady window (40-60 d every 0.05 d: 401), relative to the pulling node."""
+    d = tmp_path / "runs"
+    make_study(d)
+    other = write_run(d / "flex1_seed1.h5", nodes=folded(21), eta=1e-3, drag=lambda x: 300 + 0 * x,
+                      lift=lambda x: 80 + 0 * x)
+    with h5py.File(other, "r+") as f:  # another bed: a slightly other density, so another chi
+        for node in [f] + ([f["summary"]] if "summary" in f else []):
+            if "chi" in node.attrs:
+                node.attrs["chi"] = node.attrs["chi"] * 1.004
+    runs = plots._Runs(an.collect_runs(d))
+    fig, name, text, n = plots._fig1b(runs)
+    chis = sorted(r["chi"] for r in runs.flex if r["L_f"] == 20.5 and "seed1" not in r["path"])
+    assert name == "fig1b_steady_shapes.png" and "L_f = 20.5 d" in text and n == 3
+    assert [ax.get_title() for ax in fig.axes] == [f"$\\chi$ = {c:.3g}" for c in chis]
+    for ax in fig.axes:
+        assert len(ax.lines) == 401
+        xy = np.concatenate([ln.get_xydata() for ln in ax.lines])
+        assert np.abs(xy).max() <= 20.5 / 2 + L_SEG        # about the pulling node, not the drag's x
+    folded_panel = fig.axes[0]                            # eta = 1e-3: the smallest chi, the hairpin
+    assert np.ptp(folded_panel.lines[0].get_xydata()[:, 0]) == pytest.approx(L_SEG)
+    plots.plt.close(fig)
 
 
 def test_report_lists_the_runs_it_leaves_out(tmp_path):

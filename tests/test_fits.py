@@ -219,7 +219,7 @@ def study_runs(study):
     return plots._Runs(study[0])
 
 
-@pytest.mark.parametrize("draw", plots.FIGURES, ids=lambda f: f.__name__)
+@pytest.mark.parametrize("draw", plots.LAW_FIGURES, ids=lambda f: f.__name__)
 def test_each_figure_draws_the_paper_and_the_refitted_law(study_runs, draw):
     fig, *_ = draw(study_runs)
     labels = [t.get_text() for ax in fig.axes if ax.get_legend()

@@ -96,11 +96,8 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
 
     # Fig. 1b: superposed steady shapes
     ax_b = fig.add_subplot(gs[2, 0])
-    win = (x >= s0) & (x <= s1)
-    for k in np.flatnonzero(win):
-        ax_b.plot(rel[k, :, 0], rel[k, :, 1], color="k", lw=0.5, alpha=0.15)
+    ax_b.set_title(f"steady shapes ({_superpose(ax_b, rel, (x >= s0) & (x <= s1))} samples)", fontsize=9)
     ax_b.set_aspect("equal", adjustable="datalim")
-    ax_b.set_title(f"steady shapes ({win.sum()} samples)", fontsize=9)
     ax_b.set_xlabel("x - x_pull [d]")
     ax_b.set_ylabel("y - y_pull [d]")
 
@@ -125,6 +122,14 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return str(out_png)
+
+
+def _superpose(ax, rel, window) -> int:
+    """The fiber's shapes (nodes relative to the pulling node) of the samples in `window` drawn
+    over each other, as the paper's Fig. 1b; returns their number."""
+    for k in np.flatnonzero(window):
+        ax.plot(rel[k, :, 0], rel[k, :, 1], color="k", lw=0.5, alpha=0.15)
+    return int(np.count_nonzero(window))
 
 
 # ----------------------------------------------------------------------------- a directory
@@ -179,6 +184,39 @@ class _Runs:
         self.rigid = [r for r in records if fits.is_rigid(r)]
         self.fits = fits.fit_all(records)
         self.fit = {f.law: f for f in self.fits}
+
+
+def _fig1b(runs):
+    """Fig. 1b: the steady shapes of the fibers of one length (the one with the most runs, the
+    longer of a tie: the study's 20.5 d) at each bending stiffness, one panel per eta in order of
+    chi (the first run by file name where several share an eta: other beds), each relative to the
+    pulling node (the middle one)."""
+    flex = runs.flex
+    if not flex:
+        return None
+    lengths = [r["L_f"] for r in flex]
+    length = max(set(lengths), key=lambda L: (lengths.count(L), L))
+    panels = {}
+    for r in sorted((r for r in flex if r["L_f"] == length), key=lambda r: r["path"]):
+        panels.setdefault(r.get("fiber.eta", r["chi"]), r)
+    fig, axes = plt.subplots(1, len(panels), figsize=(0.6 + 2.0 * len(panels), 3.4), sharex=True, sharey=True,
+                             squeeze=False, constrained_layout=True)
+    for ax, r in zip(axes[0], sorted(panels.values(), key=lambda r: r["chi"])):
+        with open_run(r["path"]) as f:
+            x, nodes = f["series/displacement"][()], f["fiber/nodes"][()]
+            window = an.run_parameters(f)[6:]  # the run's steady window, unless its summary has another
+        s0, s1 = r.get("steady_from", window[0]), r.get("steady_to", window[1])
+        n = min(len(x), len(nodes))
+        mid = nodes.shape[1] // 2
+        rel = nodes[:n] - nodes[:n, mid:mid + 1, :]
+        _superpose(ax, rel, (x[:n] >= s0) & (x[:n] <= s1))
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(f"$\\chi$ = {r['chi']:.3g}", fontsize=9)
+        ax.set_xlabel("$x - x_{pull}$ [d]")
+    axes[0][0].set_ylabel("$y - y_{pull}$ [d]")
+    return fig, "fig1b_steady_shapes.png", (f"Fig. 1b: steady shapes of the fibers of L_f = {length:g} d, the "
+                                            "samples of each run's steady window superposed, relative to the "
+                                            "pulling node, one panel per bending stiffness"), len(panels)
 
 
 def _fig2a(runs):
@@ -346,7 +384,8 @@ def _figA2(runs):
         "frictionless ones as triangles"), len(along)
 
 
-FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)
+LAW_FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # each with the paper's law and ours
+FIGURES = (_fig1b, *LAW_FIGURES)
 
 
 def _left_out(directory, skipped: list) -> str:
