@@ -2,6 +2,7 @@
 import math
 import sys
 import types
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -274,7 +275,8 @@ def test_report_writes_figures(tmp_path):
     make_study(tmp_path / "runs")
     paths = plots.report(tmp_path / "runs", tmp_path / "out")
     names = {p.rsplit("/", 1)[-1] for p in paths}
-    assert names == {"fig1b_steady_shapes.png", "fig2a_drag_vs_lambda.png", "fig2b_cd_vs_lambda.png",
+    assert names == {"fig1a7_reference_run.png", "fig1b_steady_shapes.png", "fig2a_drag_vs_lambda.png",
+                     "fig2b_cd_vs_lambda.png",
                      "fig3_lift_vs_lambda2_rg.png", "fig4a_lambda_vs_chi.png",
                      "fig4b_rg_vs_chi.png", "fig6_lift_to_drag_vs_chi.png",
                      "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "fits.csv",
@@ -313,6 +315,21 @@ def test_the_steady_shapes_are_those_of_the_commonest_length_one_panel_per_eta(t
     folded_panel = fig.axes[0]                            # eta = 1e-3: the smallest chi, the hairpin
     assert np.ptp(folded_panel.lines[0].get_xydata()[:, 0]) == pytest.approx(L_SEG)
     plots.plt.close(fig)
+
+
+def test_the_reference_run_figure_is_of_the_run_nearest_the_papers_case(tmp_path):
+    """Figs. 1a and 7: the L_f = 20.5 run whose chi is nearest 0.209 (in ratio), drawn as
+    `plot_run` draws one run; none without a run of that length."""
+    d = tmp_path / "runs"
+    make_study(d)
+    runs = plots._Runs(an.collect_runs(d))
+    fig, name, text, n = plots._fig1a7(runs)
+    ref = min((r for r in runs.flex if r["L_f"] == 20.5), key=lambda r: abs(math.log(r["chi"] / 0.209)))
+    assert name == "fig1a7_reference_run.png" and n == 1 and f"({Path(ref['path']).stem}:" in text
+    assert len(fig.axes) == 5 and fig.axes[1].get_xlabel().startswith("displacement")
+    plots.plt.close(fig)
+    short = plots._Runs([r for r in an.collect_runs(d) if r["L_f"] != 20.5])
+    assert short.flex and plots._fig1a7(short) is None
 
 
 def test_report_lists_the_runs_it_leaves_out(tmp_path):

@@ -40,6 +40,14 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
     2.5 d on top), Fig. 1b (superposed steady shapes) and Fig. 7b,c (local f_d, f_l vs arc
     length, averaged over 10 d displacement intervals) of one run file. The steady window is the
     run's unless steady_from/steady_to (d) are given. Returns out_png."""
+    fig = run_figure(path, steady_from, steady_to)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return str(out_png)
+
+
+def run_figure(path, steady_from=None, steady_to=None):
+    """The figure of `plot_run`."""
     with open_run(path) as f:
         d_f, L_f, E_f, rho, g, h, s0, s1 = an.run_parameters(f)
         s0 = s0 if steady_from is None else float(steady_from)
@@ -119,9 +127,7 @@ def plot_run(path, out_png, steady_from=None, steady_to=None):
         ax.axhline(0, color="0.6", lw=0.5)
         ax.set_xlabel("arc length from pulling node s [d]")
         ax.set_ylabel(f"{lab} per segment [m g]")
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return str(out_png)
+    return fig
 
 
 def _superpose(ax, rel, window) -> int:
@@ -384,8 +390,25 @@ def _figA2(runs):
         "frictionless ones as triangles"), len(along)
 
 
+REFERENCE_CASE = (20.5, 0.209)  # L_f [d] and chi of the paper's Figs. 1a and 7
+
+
+def _fig1a7(runs):
+    """Figs. 1a and 7 of the paper's reference case: `run_figure` of the flexible run nearest to
+    L_f = 20.5 d, chi = 0.209 (the first by file name of several as near: other beds), if one of
+    that length is among the runs."""
+    near = [r for r in runs.flex if r["L_f"] == REFERENCE_CASE[0]]
+    if not near:
+        return None
+    r = min(sorted(near, key=lambda r: r["path"]), key=lambda r: abs(math.log(r["chi"] / REFERENCE_CASE[1])))
+    return run_figure(r["path"]), "fig1a7_reference_run.png", (
+        f"Figs. 1a and 7: the run nearest the reference case ({Path(r['path']).stem}: L_f = {r['L_f']:g} d, "
+        f"chi = {r['chi']:.3g}): forces against the displacement with shapes every 2.5 d, its steady shapes, "
+        "and the local drag and lift along the fiber over 10 d of displacement each"), 1
+
+
 LAW_FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # each with the paper's law and ours
-FIGURES = (_fig1b, *LAW_FIGURES)
+FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES)
 
 
 def _left_out(directory, skipped: list) -> str:
