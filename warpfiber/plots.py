@@ -475,7 +475,7 @@ def report(directory, out_dir):
         fig.savefig(out / fname, dpi=110)
         plt.close(fig)
         written.append(str(out / fname))
-        sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} runs)\n")
+        sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} run{'s' if nruns != 1 else ''})\n")
     written.append(str(fits.write_csv(runs.fits, out / "fits.csv")))
     md = out / "report.md"
     md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
