@@ -175,6 +175,16 @@ def test_a_compact_copy_reads_as_its_run(tmp_path, capsys):
         assert np.array_equal(g["bed/positions"][()], f["bed/positions"][-1:])
         assert np.allclose(g["fiber/nodes"][()], f["fiber/nodes"][()], rtol=1e-7, atol=0)
     assert collect_runs(tmp_path / "runs")[0]["drag_mean"] == analyze_file(path, write=False)["drag_mean"]
+    slim = tmp_path / "slim.h5"  # of the compact copy: all of it but the segment forces
+    compact_copy(small, slim, local_forces=False)
+    with h5py.File(small, "r") as f, h5py.File(slim, "r") as g:
+        assert "fiber/segment_force" in f and "fiber/segment_force" not in g
+        assert np.array_equal(g["fiber/nodes"][()], f["fiber/nodes"][()])
+        np.testing.assert_equal(dict(g["summary"].attrs), dict(f["summary"].attrs))
+        assert g.attrs["compact"].endswith("; no segment forces")
+    assert read_status(slim) == read_status(path)
+    from warpfiber.plots import plot_run
+    assert Path(plot_run(slim, tmp_path / "slim.png")).stat().st_size > 0  # its local-force panels say none
     slip = analyze_file(path, write=False)["floor_slip"]  # from the snapshots the copy no longer has
     assert np.isfinite(slip) and analyze_file(small)["floor_slip"] == slip
     (a, sa), (b, sb) = read_checkpoint(path), read_checkpoint(state)

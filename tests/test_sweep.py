@@ -604,6 +604,8 @@ def test_the_time_limit_stops_a_run_in_progress_as_sigterm_does(in_tmp):
     assert [r["status"] for r in res] == ["interrupted", "interrupted"]
     assert calls(res[0]["out"]) == [{"mode": "stopped"}] and calls(res[1]["out"]) == []
     assert sweep_mod.exit_code(res) == 3 and signal.getsignal(signal.SIGALRM) is before
+    from warpfiber.progress import stop_point
+    stop_point()                                                  # the limit's stop request is gone
 
 
 def test_local_workers_start_no_task_that_may_not_start(in_tmp):

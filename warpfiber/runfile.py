@@ -322,18 +322,21 @@ def write_summary(path, summary: dict) -> None:
         lock.release()
 
 
-def compact_copy(src, dst, *, state: bool = False) -> None:
-    """A small copy of the run file `src` at `dst`, to carry finished runs off a machine: the root
-    attributes, /status, /summary and the series as they are, the bed's radii and its last
-    snapshot, the fiber's shapes and segment forces in float32 (relative round-off 6e-8: what
-    `warpfiber report`, `plot` and `analyze` read), no checkpoint. With state=True the latest
-    checkpoint is kept (the other slot only marked empty) and the shapes stay float64 instead (what
-    `warpfiber bench --from-run` reads). Root attribute `compact` says which; gzip-compressed. A
-    compact copy is never resumed (`Recorder.resume` refuses it)."""
+def compact_copy(src, dst, *, state: bool = False, local_forces: bool = True) -> None:
+    """A small copy of the run file `src` (or of a compact copy) at `dst`, to carry finished runs
+    off a machine: the root attributes, /status, /summary and the series as they are, the bed's
+    radii and its last snapshot, the fiber's shapes and segment forces in float32 (relative
+    round-off 6e-8: what `warpfiber report`, `plot` and `analyze` read), no checkpoint. With
+    state=True the latest checkpoint is kept (the other slot only marked empty) and the shapes stay
+    float64 instead (what `warpfiber bench --from-run` reads). With local_forces=False the segment
+    forces (the local drag and lift along the fiber, Fig. 7: ~40 % of a copy) are left out too.
+    Root attribute `compact` says which; gzip-compressed. A compact copy is never resumed
+    (`Recorder.resume` refuses it)."""
     with open_run(src) as rf, h5py.File(dst, "w", libver="latest") as out:
         out.attrs.update(dict(rf.attrs))
-        out.attrs["compact"] = "the latest checkpoint kept, older bed snapshots dropped" if state else \
-            "fiber shapes and segment forces in float32, older bed snapshots and checkpoints dropped"
+        out.attrs["compact"] = ("the latest checkpoint kept, older bed snapshots dropped" if state else
+                                "fiber shapes and segment forces in float32, older bed snapshots and checkpoints "
+                                "dropped") + ("" if local_forces else "; no segment forces")
         older = None
         if state and "checkpoint" in rf:
             latest = rf.checkpoint()[2][4]
@@ -341,7 +344,8 @@ def compact_copy(src, dst, *, state: bool = False) -> None:
             out[older + "_meta"] = np.zeros(4, dtype=np.int64)  # not valid: `RunFile.checkpoint` skips it
 
         def copy(name, obj):
-            if (name.startswith("checkpoint") and not state) or (older and (name + "/").startswith(older)):
+            if (name.startswith("checkpoint") and not state) or (older and (name + "/").startswith(older)) or \
+                    (name == "fiber/segment_force" and not local_forces):
                 return
             if isinstance(obj, h5py.Group):
                 out.require_group(name).attrs.update(dict(obj.attrs))

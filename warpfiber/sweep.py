@@ -61,6 +61,7 @@ from typing import Any, Callable
 
 from .config import Config, ConfigError, bed_cache_path, load_config, tomllib
 from .runfile import STATUS_FINISHED, FileBusy, open_run, read_checkpoint, read_status
+from .progress import clear_stop
 
 __all__ = ["SweepError", "Sweep", "load_sweep", "run_sweep", "write_csv", "exit_code",
            "CSV_SUMMARY_KEYS"]
@@ -817,6 +818,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             f"{sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
             "(the same `warpfiber sweep` continues the rest)")
         if alarm and alarm["rang"]:
+            clear_stop()  # the stop was the limit's: the next work of this process goes on
             return results  # type: ignore[return-value]
         raise
     finally:
