@@ -64,8 +64,8 @@ def run_figure(path, steady_from=None, steady_to=None):
                             steady_from=s0, steady_to=s1)
     except ValueError:
         summ = None
-    mid = nodes.shape[1] // 2
-    rel = nodes - nodes[:, mid:mid + 1, :]  # shapes relative to the pulling node
+    mid = nodes.shape[1] // 2  # the pulling node
+    rel = _about_pull(nodes)
 
     fig = plt.figure(figsize=(12, 9), constrained_layout=True)
     gs = fig.add_gridspec(3, 3, height_ratios=[0.35, 1.3, 1.2])
@@ -128,6 +128,12 @@ def run_figure(path, steady_from=None, steady_to=None):
         ax.set_xlabel("arc length from pulling node s [d]")
         ax.set_ylabel(f"{lab} per segment [m g]")
     return fig
+
+
+def _about_pull(nodes):
+    """Each sample's node positions (samples, nodes, 2) relative to its pulling node, the middle one."""
+    mid = nodes.shape[1] // 2
+    return nodes - nodes[:, mid:mid + 1, :]
 
 
 def _superpose(ax, rel, window) -> int:
@@ -213,9 +219,7 @@ def _fig1b(runs):
             window = an.run_parameters(f)[6:]  # the run's steady window, unless its summary has another
         s0, s1 = r.get("steady_from", window[0]), r.get("steady_to", window[1])
         n = min(len(x), len(nodes))
-        mid = nodes.shape[1] // 2
-        rel = nodes[:n] - nodes[:n, mid:mid + 1, :]
-        _superpose(ax, rel, (x[:n] >= s0) & (x[:n] <= s1))
+        _superpose(ax, _about_pull(nodes[:n]), (x[:n] >= s0) & (x[:n] <= s1))
         ax.set_aspect("equal", adjustable="box")
         ax.set_title(f"$\\chi$ = {r['chi']:.3g}", fontsize=9)
         ax.set_xlabel("$x - x_{pull}$ [d]")

@@ -738,7 +738,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
     say(f"sweep {sweep.name}: {n} run(s), {len(tasks)} to run, {where} -> {sweep.out_dir}")
     t_start = time.time()
-    count = {"done": 0, "seconds": 0.0, "steps": 0}  # runs reported; seconds, world-steps of tasks done
+    count = {"done": 0}  # runs reported
     record: list[tuple[int, int, float]] = []  # (worlds, world-steps, seconds) of each task done
     deadline = None if time_limit is None else t_start + time_limit
 
@@ -768,8 +768,6 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             report(r, math.nan)
 
     def done(task_results: list[dict]) -> None:
-        count["seconds"] += max(r["seconds"] for r in task_results)
-        count["steps"] += steps_left[task_of[task_results[0]["name"]]]
         record.append((len(task_results), steps_left.pop(task_of[task_results[0]["name"]]),
                        max(r["seconds"] for r in task_results)))
         parallel = max(1, len(tasks) if sweep.scheduler else min(sweep.workers, len(tasks)))
@@ -777,7 +775,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         running = [(steps_left[t["name"]], now - t["started"]) for t in tasks
                    if "started" in t and t["name"] in steps_left]
         queued = [steps for name, steps in steps_left.items() if "started" not in task_by[name]]
-        eta = sweep_eta(count["seconds"], count["steps"], queued, parallel, running)
+        eta = sweep_eta(sum(t for *_, t in record), sum(s for _, s, _ in record), queued, parallel, running)
         for res in task_results:
             i = index_of[res["name"]]
             results[i] = {**res, "params": _params(sweep, sweep.runs[i][1])}
@@ -812,11 +810,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
                 t["started"] = time.time()
                 done(_execute_task(t))
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM, the time limit: sweep.csv holds what is done, the rest "interrupted"
-        _interrupted(sweep, results)
-        path = write_csv(sweep, results)
-        say(f"{'time limit' if alarm and alarm['rang'] else 'interrupted'}: "
-            f"{sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
-            "(the same `warpfiber sweep` continues the rest)")
+        _stopped(sweep, results, "time limit" if alarm and alarm["rang"] else "interrupted", say)
         if alarm and alarm["rang"]:
             clear_stop()  # the stop was the limit's: the next work of this process goes on
             return results  # type: ignore[return-value]
@@ -825,21 +819,22 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         if alarm:
             alarm["stop"]()
     if any(r is None for r in results):  # tasks not started before the time limit
-        _interrupted(sweep, results)
-        path = write_csv(sweep, results)
-        say(f"time limit: {sum(r['status'] != 'interrupted' for r in results)}/{n} run(s) done; wrote {path} "
-            "(the same `warpfiber sweep` continues the rest)")
+        _stopped(sweep, results, "time limit", say)
         return results  # type: ignore[return-value]
     _conclude(sweep, results, t_start, say)
     return results  # type: ignore[return-value]
 
 
-def _interrupted(sweep: Sweep, results: list[dict | None]) -> None:
-    """Each run without a result: "interrupted" (stopped, or not started)."""
+def _stopped(sweep: Sweep, results: list[dict | None], why: str, say) -> None:
+    """A sweep stopped before its end (`why`: "interrupted", "time limit"): each run without a
+    result "interrupted" (stopped, or not started), sweep.csv written, one line said."""
     for i, (name, cfg, out) in enumerate(sweep.runs):
         if results[i] is None:
             results[i] = {**_result({"name": name, "out": str(out)}, None, "interrupted"),
                           "params": _params(sweep, cfg)}
+    path = write_csv(sweep, results)
+    say(f"{why}: {sum(r['status'] != 'interrupted' for r in results)}/{len(results)} run(s) done; wrote {path} "
+        "(the same `warpfiber sweep` continues the rest)")
 
 
 def _alarm(seconds: float) -> dict:
