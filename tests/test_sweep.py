@@ -640,7 +640,7 @@ def test_the_study_runs_in_docs_are_runs_the_main_study_skips(tmp_path, monkeypa
     import shutil
 
     copies = sorted((ROOT / "docs" / "study" / "runs").glob("*.h5"))
-    assert len(copies) >= 16
+    assert len(copies) >= 29
     monkeypatch.chdir(tmp_path)
     s = load_sweep(ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml")
     s.out_dir.mkdir(parents=True)
