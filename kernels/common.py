@@ -77,6 +77,52 @@ class Params:
     wall_mass: wp.float64  # mass of the top wall
 
 
+@wp.struct
+class Grain:
+    """Grain i's own state at the start of the step, with what its update and its fiber contacts
+    read of it, loaded once before its contacts (`load_grain`): loads after the contacts' stores
+    and atomics, which the compiler cannot move ahead of them, would wait at the end of every
+    grain's step."""
+
+    x: wp.vec2d  # position (d)
+    v: wp.vec2d  # velocity (sqrt(g d))
+    w: wp.float64  # angular velocity (sqrt(g / d))
+    r: wp.float64  # radius (d)
+    m_inv: wp.float64  # 1 / mass (1 / m)
+    i_inv: wp.float64  # 1 / moment of inertia
+    x_build: wp.vec2d  # position at the last list build
+    n_seg: int  # fiber-segment candidates
+    fc0: int  # segment of its first fiber contact of the step before (-1: none)
+
+
+@wp.func
+def load_grain(
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    seg_count: wp.array2d(dtype=wp.int32),
+    fc_seg: wp.array3d(dtype=wp.int32),
+    w: int,
+    i: int,
+):
+    """Grain i of world w (`Grain`), from the state buffers read this step."""
+    g = Grain()
+    g.x = grain_x[w, i]
+    g.v = grain_v[w, i]
+    g.w = grain_w[w, i]
+    g.r = grain_radius[w, i]
+    g.m_inv = grain_inv_mass[w, i]
+    g.i_inv = grain_inv_inertia[w, i]
+    g.x_build = grain_x_build[w, i]
+    g.n_seg = seg_count[w, i]
+    g.fc0 = fc_seg[w, i, 0]
+    return g
+
+
 @wp.func
 def min_image(dx: wp.vec2d, box_length: wp.float64):
     """Minimum-image separation along the periodic x axis."""

@@ -20,6 +20,7 @@ from .common import (
     ONE,
     TWO,
     ZERO,
+    Grain,
     Params,
     await_step,
     contact_law,
@@ -170,13 +171,11 @@ def wall_contacts(
 @wp.func
 def fiber_contacts(
     prm: Params,
-    mi_inv: wp.float64,
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_seg: int,
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     seg_cand: wp.array3d(dtype=wp.int32),
-    seg_count: wp.array2d(dtype=wp.int32),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
     node_f: wp.array2d(dtype=wp.vec2d),
@@ -186,19 +185,27 @@ def fiber_contacts(
     step: int,
     w: int,
     i: int,
-    xi: wp.vec2d,
-    vi: wp.vec2d,
-    wi: wp.float64,
-    ri: wp.float64,
+    gr: Grain,
 ):
-    """(F_x, F_y, torque) on grain i from the fiber: the contacts owned by its candidate segments
-    (a contact at a junction counted once, `fiber_owns`), each with the tangential history found
-    by segment id or handed over by a neighbouring segment it slid from; the reaction goes to the
-    segment's nodes (force split, tangential moment as a couple) and to its drag/lift accumulator."""
+    """(F_x, F_y, torque) on grain i (its state gr) from the fiber: the contacts owned by its
+    candidate segments (a contact at a junction counted once, `fiber_owns`), each with the
+    tangential history found by segment id or handed over by a neighbouring segment it slid from;
+    the reaction goes to the segment's nodes (force split, tangential moment as a couple) and to its
+    drag/lift accumulator."""
+    xi = gr.x
+    vi = gr.v
+    wi = gr.w
+    ri = gr.r
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
-    nc = seg_count[w, i]
+    nc = gr.n_seg
     if nc > 0:
+        # the contacts of the step before, which the nodes do not decide, loaded before the wait for them
+        old_seg = vec4i()
+        old_h = vec4d()
+        for q in range(MAX_FIBER_CONTACTS):
+            old_seg[q] = fc_seg[w, i, q]
+            old_h[q] = fc_hist[w, i, q]
         if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
             await_step(barrier, overflow, w, NODES_DONE, step, 0)
         active = int(0)
@@ -208,11 +215,6 @@ def fiber_contacts(
             if gap[1] > ZERO:
                 if fiber_owns(node_x, w, s, n_seg, gap[0], xi, prm.box_length):
                     active = active | (1 << k)
-        old_seg = vec4i()
-        old_h = vec4d()
-        for q in range(MAX_FIBER_CONTACTS):
-            old_seg[q] = fc_seg[w, i, q]
-            old_h[q] = fc_hist[w, i, q]
         claimed = int(0)
         n_new = int(0)
         for k in range(nc):
@@ -252,7 +254,7 @@ def fiber_contacts(
                 vrel = vi - (v0 * (ONE - tp) + v1 * tp)
                 vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
                 kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
-                m_eff = ONE / (mi_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
+                m_eff = ONE / (gr.m_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
                 law = contact_law(
                     delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
                     hist, prm.dt,
@@ -272,7 +274,7 @@ def fiber_contacts(
         for q in range(n_new, MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO
-    elif fc_seg[w, i, 0] >= 0:  # no candidate left: forget the contacts (packed from slot 0)
+    elif gr.fc0 >= 0:  # no candidate left: forget the contacts (packed from slot 0)
         for q in range(MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO
@@ -297,7 +299,6 @@ def grain_contacts(
     nbr: wp.array3d(dtype=wp.int32),
     count: int,
     seg_cand: wp.array3d(dtype=wp.int32),
-    seg_count: wp.array2d(dtype=wp.int32),
     nbr_hist: wp.array3d(dtype=wp.float64),
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
@@ -311,18 +312,19 @@ def grain_contacts(
     step: int,
     w: int,
     i: int,
+    gr: Grain,
     g: int,
 ):
-    """Thread g's part of grain i's contact force and torque (F_x, F_y, torque), to be summed over
-    its slot_threads threads (`common.group_sum`): the list slots k = g, g + slot_threads, ... in
+    """Thread g's part of the contact force and torque (F_x, F_y, torque) on grain i (its state gr),
+    to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g, g + slot_threads, ... in
     slot order, on thread 0 then the walls, on the last thread the fiber contacts added to them.
     One thread (the CPU) sums the even and the odd slots apart, so that it adds in the order of
     two threads: (even slots + walls) + (odd slots + fiber), bitwise the GPU's result."""
-    xi = grain_x[w, i]
-    vi = grain_v[w, i]
-    wi = grain_w[w, i]
-    ri = grain_radius[w, i]
-    mi_inv = grain_inv_mass[w, i]
+    xi = gr.x
+    vi = gr.v
+    wi = gr.w
+    ri = gr.r
+    mi_inv = gr.m_inv
     f0 = wp.vec3d(ZERO, ZERO, ZERO)  # this thread's slots (one thread: the even ones), then the walls
     f1 = wp.vec3d(ZERO, ZERO, ZERO)  # one thread: the odd slots; the last thread: the fiber
     if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
@@ -351,6 +353,6 @@ def grain_contacts(
     if g == 0:
         f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)
     if g == slot_threads - 1:
-        f1 += fiber_contacts(prm, mi_inv, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, seg_count, fc_seg,
-                             fc_hist, node_f, seg_acc, overflow, barrier, step, w, i, xi, vi, wi, ri)
+        f1 += fiber_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, fc_seg, fc_hist, node_f,
+                             seg_acc, overflow, barrier, step, w, i, gr)
     return f0 + f1

@@ -14,7 +14,7 @@ only: `step.step` calls them once the forces of the step are summed.
 
 import warp as wp
 
-from .common import HALF, OVERFLOW_STALE, REBUILD_FRACTION, ZERO, Params, min_image
+from .common import HALF, OVERFLOW_STALE, REBUILD_FRACTION, ZERO, Grain, Params, min_image
 
 
 @wp.func
@@ -49,12 +49,7 @@ def moved(d: wp.vec2d, prm: Params, rebuild: wp.array(dtype=wp.int32), overflow:
 @wp.func
 def advance_grain(
     prm: Params,
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
-    grain_inv_inertia: wp.array2d(dtype=wp.float64),
-    grain_x: wp.array2d(dtype=wp.vec2d),
-    grain_v: wp.array2d(dtype=wp.vec2d),
-    grain_w: wp.array2d(dtype=wp.float64),
-    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    gr: Grain,
     ft: wp.vec3d,
     grain_x_next: wp.array2d(dtype=wp.vec2d),
     grain_v_next: wp.array2d(dtype=wp.vec2d),
@@ -65,21 +60,19 @@ def advance_grain(
     w: int,
     i: int,
 ):
-    """Grain i one step on under its contact force and torque ft (the force kept in grain_f); the
-    new state goes to the *_next arrays."""
+    """Grain i (its state gr at the start of the step) one step on under its contact force and
+    torque ft (the force kept in grain_f); the new state goes to the *_next arrays."""
     dt = prm.dt
     f = wp.vec2d(ft[0], ft[1])
     grain_f[w, i] = f
-    m_inv = grain_inv_mass[w, i]
-    v = kick(grain_v[w, i], f + prm.gravity / m_inv, m_inv, prm)
-    om = grain_w[w, i]
-    om = om + damped(ft[2], om, prm.local_damping) * (grain_inv_inertia[w, i] * dt)
-    x = grain_x[w, i] + v * dt
+    v = kick(gr.v, f + prm.gravity / gr.m_inv, gr.m_inv, prm)
+    om = gr.w + damped(ft[2], gr.w, prm.local_damping) * (gr.i_inv * dt)
+    x = gr.x + v * dt
     x = wp.vec2d(x[0] - prm.box_length * wp.floor(x[0] / prm.box_length), x[1])
     grain_x_next[w, i] = x
     grain_v_next[w, i] = v
     grain_w_next[w, i] = om
-    moved(min_image(x - grain_x_build[w, i], prm.box_length), prm, rebuild, overflow, w)
+    moved(min_image(x - gr.x_build, prm.box_length), prm, rebuild, overflow, w)
 
 
 @wp.func

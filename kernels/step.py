@@ -16,7 +16,7 @@ import warp as wp
 
 from .common import (
     GRAINS_DONE, MAX_BLOCK_DIM, NODES_DONE, Params, await_step, block_thread, fresh, group_sum, last_to_arrive,
-    post_step,
+    load_grain, post_step,
 )
 from .contact import grain_contacts
 from .fiber import fiber_passive
@@ -111,14 +111,16 @@ def step(
             if i >= grain_count[w]:
                 continue
             count = nbr_count[w, i]
+            gr = load_grain(x, v, spin, grain_radius, grain_inv_mass, grain_inv_inertia, grain_x_build, seg_count,
+                            fc_seg, w, i)
             part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, node_count[w], slot_threads,
-                                  x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, seg_count,
-                                  nbr_hist, wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow,
-                                  barrier, s, w, i, g)
+                                  x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, nbr_hist,
+                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier, s,
+                                  w, i, gr, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
-                advance_grain(params[w], grain_inv_mass, grain_inv_inertia, x, v, spin, grain_x_build, f,
-                              grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild, overflow, w, i)
+                advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild,
+                              overflow, w, i)
         last = last_to_arrive(barrier, w, n_blocks * slot_threads)
         if last == 1:  # the wall, which every grain's next step reads, then the grains go on; then the nodes
             lane = block_thread()

@@ -55,6 +55,48 @@ def test_the_profiling_script_switches_off_what_it_names():
     assert len(set(sources.values())) == len(sources)
 
 
+def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkeypatch):
+    """benchmarks/registers.py --profile adds an ncu SASS page's samples and executed
+    instructions to the function each instruction was inlined from (matched by position, the
+    opcodes checked), per step of the profiled launch; a page of another kernel (another length,
+    or other opcodes) is refused with a one-line reason. The cubin's line info is faked here
+    (nvdisasm needs the CUDA toolkit)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "registers.py"
+    spec = importlib.util.spec_from_file_location("registers", path)
+    registers = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(registers)
+    assert registers.opcode("        /*0a10*/  @!P0 DFMA.RM R2, R4, R6, R8 ;") == "DFMA"
+    assert registers.opcode("      LDG.E.64 R2, desc[UR4][R6.64]") == "LDG"
+    sass = [(("contact.py:100",), "/*0000*/ DFMA R2, R4, R6, R8 ;"),
+            (("common.py:80", "contact.py:120"), "/*0010*/ @P0 BRA 0x30 ;"),
+            (("integrate.py:70",), "/*0020*/ STG.E [R2], R4 ;")]
+    monkeypatch.setattr(registers, "sass_lines", lambda cubin: iter(sass))
+    monkeypatch.setattr(registers, "stage_spans", lambda: {"contact.py": [(90, 130, "grain_pair")],
+                                                          "integrate.py": [(60, 80, "advance_grain")]})
+    head = ["Address", "Source", "Warp Stall Sampling (All Samples)", "Instructions Executed",
+            "Thread Instructions Executed", "stall_wait", "stall_barrier"]
+    body = [["0x0", "DFMA R2, R4, R6, R8", "30", "100", "3200", "20", "0"],
+            ["0x10", "@P0 BRA 0x30", "10", "100", "1600", "5", "0"],
+            ["0x20", "STG.E [R2], R4", "60", "50", "50", "0", "60"]]
+    page = tmp_path / "ncu.csv"
+    page.write_text("\n".join(",".join(f'"{c}"' for c in row) for row in [["Kernel Name", "step"], head, *body]))
+    rows = registers.profile_by_function("x.cubin", str(page), 50)
+    assert [r[0] for r in rows] == ["integrate.py:advance_grain", "contact.py:grain_pair"]  # by samples
+    name, n, warp, thread, samples, why = rows[1]
+    assert (n, warp, thread, samples, why["wait"]) == (2, 4.0, 96.0, 40, 25)
+    assert rows[0][5].most_common(1) == [("barrier", 60)]
+    page.write_text("\n".join(",".join(f'"{c}"' for c in row) for row in [head, *body[:2]]))
+    with pytest.raises(SystemExit, match="2 instructions, the kernel compiled here 3"):
+        registers.profile_by_function("x.cubin", str(page), 1)
+    body[0][1] = body[1][1] = "IMAD R2, R4, R6, R8"
+    page.write_text("\n".join(",".join(f'"{c}"' for c in row) for row in [head, *body]))
+    with pytest.raises(SystemExit, match="only 1 of 3 opcodes match"):
+        registers.profile_by_function("x.cubin", str(page), 1)
+
+
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
 CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False)}
