@@ -31,7 +31,9 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
 
 
 ARRIVAL = "last = last_to_arrive(barrier, w, n_blocks * slot_threads)"
-FIBER = part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")
+# the fiber contacts: their candidates' test (and its wait for the nodes), then the contact law
+FIBER = [part("if gr.n_seg > 0:  # the same for all", "gr.n_seg > 0", "gr.n_seg < 0"),
+         part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")]
 PASSIVE = part("if g == 0:\n                    if s > 0:")  # the fiber's items: their wait for the nodes, then the forces
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
@@ -52,19 +54,19 @@ BLOCKS2 = part(BOUND, "MAX_BLOCK_DIM)", "(MAX_BLOCK_DIM, 2))")
 BLOCKS4 = part(BOUND, "MAX_BLOCK_DIM)", "(MAX_BLOCK_DIM, 4))")
 VARIANTS = {
     "base": [],
-    "no_fiber": [FIBER],
+    "no_fiber": FIBER,
     "no_passive": [PASSIVE],
     "no_wall": [WALLS],
     "no_pairs": [PAIRS],
-    "pairs_only": [FIBER, PASSIVE, WALLS],
+    "pairs_only": [*FIBER, PASSIVE, WALLS],
     "fiber_only": [PASSIVE, WALLS, PAIRS],
-    "empty": [FIBER, PASSIVE, WALLS, PAIRS],
+    "empty": [*FIBER, PASSIVE, WALLS, PAIRS],
     "no_advance": [ADVANCE],
     "no_nodes": [NODES],
     "no_node_wait": [NODE_WAIT],
     "no_barrier": [BARRIER],
-    "bare": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
-    "bare_barrier": [FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
+    "bare": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
+    "bare_barrier": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
     "null": [ITEMS, BARRIER],  # threads that do nothing: the launch alone
     "blocks2": [BLOCKS2],
     "blocks4": [BLOCKS4],

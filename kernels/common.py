@@ -293,6 +293,30 @@ def group_sum(f: wp.vec3d, lanes: wp.array3d(dtype=wp.vec3d), w: int, i: int, g:
     ...
 
 
+GROUP_OR = """
+#if defined(__CUDA_ARCH__)
+unsigned mask = ((1u << threads) - 1u) << ((threadIdx.x & 31u) & ~(unsigned)(threads - 1));
+for (int o = threads >> 1; o > 0; o >>= 1)
+    bits |= __shfl_xor_sync(mask, bits, o);
+return bits;
+#else
+*wp::address(lanes, w, g, i) = bits;
+if (g < threads - 1) return bits;
+int all = 0;
+for (int l = 0; l < threads; ++l) all |= *wp::address(lanes, w, l, i);
+return all;
+#endif
+"""
+
+
+@wp.func_native(GROUP_OR)
+def group_or(bits: int, lanes: wp.array3d(dtype=wp.int32), w: int, i: int, g: int, threads: int) -> int:
+    """The bitwise or of bits over grain i's `threads` threads, as `group_sum` sums: in the last
+    thread (on CUDA in every one, by warp shuffles; on the CPU through lanes[w, g, i]); every
+    thread of the group calls it."""
+    ...
+
+
 LAST_TO_ARRIVE = """
 #if defined(__CUDA_ARCH__)
 __shared__ int last;

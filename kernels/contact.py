@@ -24,6 +24,7 @@ from .common import (
     Params,
     await_step,
     contact_law,
+    group_or,
     closest_on_segment,
     fiber_owns,
     min_image,
@@ -169,6 +170,38 @@ def wall_contacts(
 
 
 @wp.func
+def fiber_touching(
+    prm: Params,
+    n_seg: int,
+    node_x: wp.array2d(dtype=wp.vec2d),
+    seg_cand: wp.array3d(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    barrier: wp.array2d(dtype=wp.int32),
+    step: int,
+    w: int,
+    i: int,
+    gr: Grain,
+    g: int,
+    slot_threads: int,
+):
+    """Thread g's share of grain i's (state gr) segment candidates, k = g, g + slot_threads, ...:
+    bit k set where the grain overlaps segment k and owns that contact (a contact at a junction
+    counted once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`)."""
+    if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
+        await_step(barrier, overflow, w, NODES_DONE, step, 0)
+    bits = int(0)
+    k = g
+    while k < gr.n_seg:  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
+        s = seg_cand[w, i, k]
+        gap = segment_gap(prm, gr.x, gr.r, node_x[w, s], node_x[w, s + 1])
+        if gap[1] > ZERO:
+            if fiber_owns(node_x, w, s, n_seg, gap[0], gr.x, prm.box_length):
+                bits = bits | (1 << k)
+        k += slot_threads
+    return bits
+
+
+@wp.func
 def fiber_contacts(
     prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
@@ -181,17 +214,15 @@ def fiber_contacts(
     node_f: wp.array2d(dtype=wp.vec2d),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
-    barrier: wp.array2d(dtype=wp.int32),
-    step: int,
     w: int,
     i: int,
     gr: Grain,
+    active: int,
 ):
-    """(F_x, F_y, torque) on grain i (its state gr) from the fiber: the contacts owned by its
-    candidate segments (a contact at a junction counted once, `fiber_owns`), each with the
-    tangential history found by segment id or handed over by a neighbouring segment it slid from;
-    the reaction goes to the segment's nodes (force split, tangential moment as a couple) and to its
-    drag/lift accumulator."""
+    """(F_x, F_y, torque) on grain i (its state gr) from the fiber: the contacts of its candidate
+    segments k with bit k of active set (`fiber_touching`), each with the tangential history found
+    by segment id or handed over by a neighbouring segment it slid from; the reaction goes to the
+    segment's nodes (force split, tangential moment as a couple) and to its drag/lift accumulator."""
     xi = gr.x
     vi = gr.v
     wi = gr.w
@@ -200,21 +231,11 @@ def fiber_contacts(
     tau = ZERO
     nc = gr.n_seg
     if nc > 0:
-        # the contacts of the step before, which the nodes do not decide, loaded before the wait for them
         old_seg = vec4i()
         old_h = vec4d()
         for q in range(MAX_FIBER_CONTACTS):
             old_seg[q] = fc_seg[w, i, q]
             old_h[q] = fc_hist[w, i, q]
-        if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
-            await_step(barrier, overflow, w, NODES_DONE, step, 0)
-        active = int(0)
-        for k in range(nc):  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
-            s = seg_cand[w, i, k]
-            gap = segment_gap(prm, xi, ri, node_x[w, s], node_x[w, s + 1])
-            if gap[1] > ZERO:
-                if fiber_owns(node_x, w, s, n_seg, gap[0], xi, prm.box_length):
-                    active = active | (1 << k)
         claimed = int(0)
         n_new = int(0)
         for k in range(nc):
@@ -243,7 +264,7 @@ def fiber_contacts(
                 x1 = node_x[w, s + 1]
                 v0 = node_v[w, s]
                 v1 = node_v[w, s + 1]
-                gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from the mask loop
+                gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from `fiber_touching`
                 tp = gap[0]
                 delta = gap[1]
                 d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
@@ -309,6 +330,7 @@ def grain_contacts(
     seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
     barrier: wp.array2d(dtype=wp.int32),
+    lane_bits: wp.array3d(dtype=wp.int32),
     step: int,
     w: int,
     i: int,
@@ -317,9 +339,10 @@ def grain_contacts(
 ):
     """Thread g's part of the contact force and torque (F_x, F_y, torque) on grain i (its state gr),
     to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g, g + slot_threads, ... in
-    slot order, on thread 0 then the walls, on the last thread the fiber contacts added to them.
-    One thread (the CPU) sums the even and the odd slots apart, so that it adds in the order of
-    two threads: (even slots + walls) + (odd slots + fiber), bitwise the GPU's result."""
+    slot order, on thread 0 then the walls, on the last thread the fiber contacts added to them
+    (the candidate segments tested by all the threads, each its share). One thread (the CPU) sums
+    the even and the odd slots apart, so that it adds in the order of two threads: (even slots +
+    walls) + (odd slots + fiber), bitwise the GPU's result."""
     xi = gr.x
     vi = gr.v
     wi = gr.w
@@ -352,7 +375,11 @@ def grain_contacts(
             k = k_next
     if g == 0:
         f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)
+    touching = int(0)
+    if gr.n_seg > 0:  # the same for all the grain's threads: they test its candidates together
+        touching = group_or(fiber_touching(prm, n_nodes - 1, node_x, seg_cand, overflow, barrier, step, w, i, gr, g,
+                                           slot_threads), lane_bits, w, i, g, slot_threads)
     if g == slot_threads - 1:
         f1 += fiber_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, fc_seg, fc_hist, node_f,
-                             seg_acc, overflow, barrier, step, w, i, gr)
+                             seg_acc, overflow, w, i, gr, touching)
     return f0 + f1

@@ -73,9 +73,10 @@ def step(
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     barrier: wp.array2d(dtype=wp.int32),
-    # Data out (the grains' contact forces, the CPU's scratch for `group_sum`):
+    # Data out (the grains' contact forces, the CPU's scratch for `group_sum` and `group_or`):
     grain_f: wp.array2d(dtype=wp.vec2d),
     lane_f: wp.array3d(dtype=wp.vec3d),
+    lane_bits: wp.array3d(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
@@ -115,8 +116,8 @@ def step(
                             fc_seg, w, i)
             part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, node_count[w], slot_threads,
                                   x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, nbr_hist,
-                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier, s,
-                                  w, i, gr, g)
+                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier,
+                                  lane_bits, s, w, i, gr, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
                 advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild,

@@ -196,9 +196,9 @@ def dragged_lattice(slot_threads, items_per_thread=None):
 
 def test_threads_per_grain_do_not_change_the_result():
     """The GPU layout of the step launch (CUDA_SLOT_THREADS = 2 threads per grain, each taking
-    every other list slot, one grain per thread) gives bitwise the CPU layout's result (one thread
-    per 16 grains, each grain's slots in turn): the one thread adds the even and the odd slots
-    apart, in the two threads' order. 16 threads (one slot each) add the same forces in another
+    every other list slot and every other fiber candidate, one grain per thread) gives bitwise the
+    CPU layout's result (one thread per 16 grains, each grain's slots in turn): the one thread adds
+    the even and the odd slots apart, in the two threads' order. 16 threads (one slot each) add the same forces in another
     order: equal up to round-off after 100 steps (1e-12 d, 1e-10 sqrt(g d); a slot lost or counted
     twice would move a grain by ~1e-4 d in that time). A resting lattice bed with a fiber dragged
     through it, so grain-grain and grain-fiber contacts (with history hand-over between segments)
@@ -211,13 +211,17 @@ def test_threads_per_grain_do_not_change_the_result():
     serial, gpu = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
     assert CUDA_SLOT_THREADS == 2
-    touching = 0
+    touching = odd = 0
     for _ in range(4):
         for sim in (serial, gpu):
             sim.step(500)
-        touching += (serial.state()["fc_seg"] >= 0).sum()
+        st = serial.state()
+        touching += (st["fc_seg"] >= 0).sum()
+        # contacts with an odd-numbered candidate, which the second of a grain's two threads tests
+        cand, count = st["seg_cand"][0], st["seg_count"][0]
+        odd += sum(int(s) in st["fc_seg"][0, i] for i in range(len(count)) for s in cand[i, 1:count[i]:2])
     state = serial.state()
-    assert touching >= 8 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
+    assert touching >= 8 and odd >= 2 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
     # both grains of a pair evaluate it, each with its copy of the history: the copies stay equal
     nbr, cnt, hist = state["nbr"][0], state["nbr_count"][0], state["nbr_hist"][0]
     slot = {(i, int(nbr[i, k])): k for i in range(len(cnt)) for k in range(cnt[i])}

@@ -299,10 +299,12 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
-        # the CPU's scratch of `common.group_sum`: thread g's part of grain i's contact force and torque
-        # at [w, g, i] (CUDA sums by warp shuffles: one unused element there)
+        # the CPU's scratch of `common.group_sum` and `group_or`: thread g's part of grain i's contact
+        # force and torque, of its fiber candidates' bits, at [w, g, i] (CUDA sums by warp shuffles:
+        # one unused element there)
         cpu = not wp.get_device(dev).is_cuda
         self.lane_f = zeros((nw, m.slot_threads, ng) if cpu else (1, 1, 1), wp.vec3d)
+        self.lane_bits = zeros((nw, m.slot_threads, ng) if cpu else (1, 1, 1), wp.int32)
         self.fc_seg = arr(np.full((nw, ng, MAX_FIBER_CONTACTS), -1, np.int32), wp.int32)
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)
