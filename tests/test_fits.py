@@ -62,7 +62,7 @@ def flexible_study(rng, lengths=(7.5, 10.5, 15.5, 20.5, 25.5, 30.5),
                                       + rng.normal(0, SHAPE_NOISE))
             fd, sd = force(rng, an.cd_law(lam, **t["drag_cd"]) * P * lam)
             fl, sl = force(rng, t["lift_cl"]["Cl"] * P * lam ** 2 / rg)
-            out.append(base(f"L{L:g}_eta{eta:g}", L_f=L, chi=chi, Rg=rg, drag_mean=fd,
+            out.append(base(f"L{L:g}_eta{eta:g}", L_f=L, chi=chi, Rg=rg, drag_mean=fd, **{"fiber.eta": eta},
                             drag_sem=sd, lift_mean=fl, lift_sem=sl, Cd=fd / (P * lam),
                             **{"lambda": lam}))
     return out
@@ -179,6 +179,31 @@ def test_errors_understated_by_the_runs_are_scaled_by_the_scatter():
                                      rel=1e-6)
 
 
+def test_the_lift_law_by_stiffness_finds_a_stiffness_that_lifts_more():
+    """Eq. 4 fitted per bending stiffness: where the stiffest fibers lift 20 % more than the law
+    (C_l 2.04 instead of 1.7), their group's C_l is that, the others' the true one, each within
+    3 of its standard errors, in order of eta; a stiffness with one run is listed, not fitted;
+    the report's table says the same."""
+    rng = np.random.default_rng(5)
+    recs = flexible_study(rng, etas=(1e-2, 1e-1, 10.0))
+    for r in recs:
+        if r["fiber.eta"] == 10.0:
+            r["lift_mean"] *= 1.2
+            r["lift_sem"] *= 1.2
+    recs += flexible_study(rng, lengths=(20.5,), etas=(3.0,))
+    groups = fits.fit_lift_cl_by_eta(recs)
+    assert [eta for eta, _ in groups] == [1e-2, 1e-1, 3.0, 10.0]
+    for eta, res in groups:
+        if eta == 3.0:
+            assert res.skipped and "needs 2" in res.skipped
+            continue
+        c = res["Cl"]
+        true = TRUE["lift_cl"]["Cl"] * (1.2 if eta == 10.0 else 1.0)
+        assert res.n_runs == 6 and abs(c.value - true) < 3 * c.stderr and c.stderr < 0.05 * true, (eta, c)
+    md = fits.markdown_by_eta(groups)
+    assert "| 10 | 6 | 2.0" in md and "| 3 | 1 | not fitted" in md and fits.markdown_by_eta([]) == ""
+
+
 def test_too_few_runs_are_reported_as_skipped():
     rng = np.random.default_rng(1)
     few = flexible_study(rng, lengths=(20.5,), etas=(1e-3, 1.0, 10.0))  # 3 runs, 3 coefficients
@@ -272,6 +297,7 @@ def test_report_writes_fits_csv_and_markdown(tmp_path):
     assert "**rigid_length**" in nf and "1 runs selected, 1 with a standard error" in nf
     assert "L7.5_eta0.001" in md.split("## Runs used")[1]
     assert "![fig2a_drag_vs_lambda.png]" in md and "![figA1_rigid_vs_angle.png]" in md
+    assert "## Eq. 4 by bending stiffness" in md and "| 0.1 | 9 |" in md  # write_run: eta 0.1 for all
 
 
 def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):

@@ -262,6 +262,18 @@ def fit_lift_cl(records) -> LawFit:
                 lambda r: r["lift_sem"] / pressure(r))
 
 
+def fit_lift_cl_by_eta(records) -> list[tuple[float, LawFit]]:
+    """Eq. 4 fitted to the flexible fibers of each bending stiffness eta = E_f / E_c apart, in
+    order of eta: whether one C_l holds across stiffness, as the paper's single constant says
+    (a group of one run comes back skipped)."""
+    groups: dict[float, list] = {}
+    for r in _flexible(records):
+        eta = r.get("fiber.eta")
+        if eta is not None and math.isfinite(eta):
+            groups.setdefault(float(eta), []).append(r)
+    return [(eta, fit_lift_cl(recs)) for eta, recs in sorted(groups.items())]
+
+
 def lambda_chi_law(chi, alpha_lambda, chi_lambda):
     """Eq. 6 in reduced form: 2 lambda / L_f as a function of chi."""
     return an.lambda_of_chi(chi, 2.0, alpha=alpha_lambda, chi_l=chi_lambda)
@@ -395,6 +407,24 @@ def write_csv(results, path) -> Path:
                             f"{c.deviation_pct:.3g}", f"{c.deviation_sigma:.3g}", res.n_runs,
                             f"{res.chi2_dof:.3g}", res.method])
     return path
+
+
+def markdown_by_eta(groups) -> str:
+    """`fit_lift_cl_by_eta`'s fits as a markdown table beside the paper's C_l (empty without groups)."""
+    if not groups:
+        return ""
+    rows = ["## Eq. 4 by bending stiffness\n",
+            "C_l fitted to the runs of each η apart (weighted as above): one constant for all η is the "
+            "paper's law.\n",
+            "| η | runs | C_l | ± stderr | deviation / σ from 2 | χ²/dof |", "|---|---|---|---|---|---|"]
+    for eta, res in groups:
+        if res.skipped:
+            rows.append(f"| {eta:g} | {len(res.runs)} | not fitted: {res.skipped} | | | |")
+            continue
+        c = res["Cl"]
+        rows.append(f"| {eta:g} | {res.n_runs} | {c.value:.3g} | {c.stderr:.2g} | {c.deviation_sigma:+.1f} "
+                    f"| {res.chi2_dof:.3g} |")
+    return "\n".join(rows) + "\n\n"
 
 
 def markdown(results) -> str:
