@@ -254,6 +254,25 @@ def test_each_figure_draws_the_paper_and_the_refitted_law(study_runs, draw):
     assert any(t.startswith("refit") or "(refit)" in t for t in labels), labels
 
 
+def test_the_points_are_shaped_by_bending_stiffness():
+    """Fig. 3's points: one colour per fiber length, one marker shape per eta (the runs of the
+    study have five), each eta named in the legend; a single eta draws circles and names none."""
+    rng = np.random.default_rng(9)
+    recs = flexible_study(rng, lengths=(7.5, 20.5), etas=(1e-2, 1.0))
+    fig, *_ = plots._fig3(plots._Runs(recs))
+    ax = fig.axes[0]
+    drawn = {(line.get_marker(), line.get_color()) for line in ax.lines
+             if len(line.get_xdata()) and line.get_marker() != "None"}  # the points, not the laws
+    assert len({m for m, _ in drawn}) == 2 and len({c for _, c in drawn}) == 2 and len(drawn) == 4
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert r"$\eta$=0.01" in labels and r"$\eta$=1" in labels
+    plots.plt.close(fig)
+    fig, *_ = plots._fig3(plots._Runs([r for r in recs if r["fiber.eta"] == 1.0]))
+    assert {line.get_marker() for line in fig.axes[0].lines if len(line.get_xdata())} == {"o", "None"}
+    assert not any("eta" in t.get_text() for t in fig.axes[0].get_legend().get_texts())
+    plots.plt.close(fig)
+
+
 def write_study(d, recs):
     """Run files whose /summary holds each record's values (the report reads the summary)."""
     d.mkdir()

@@ -156,11 +156,22 @@ def _arr(recs, f):
     return np.array([f(r) for r in recs], dtype=float)
 
 
+ETA_MARKERS = "osD^vP*Xph"  # one marker shape per bending stiffness, in order of eta
+
+
 def _scatter_by_length(ax, recs, fx, fy, fyerr=None):
+    """Each run a point (with its error bar), coloured by fiber length and, where the runs have
+    several bending stiffnesses eta, shaped by eta (grey entries of the legend)."""
+    etas = sorted({float(r["fiber.eta"]) for r in recs if r.get("fiber.eta") is not None})
+    shape = {eta: ETA_MARKERS[k % len(ETA_MARKERS)] for k, eta in enumerate(etas)} if len(etas) > 1 else {}
     for i, (L, grp) in enumerate(_by_length(recs).items()):
-        yerr = _arr(grp, fyerr) if fyerr else None
-        ax.errorbar(_arr(grp, fx), _arr(grp, fy), yerr=yerr, fmt="o", ms=4, color=f"C{i % 10}",
-                    label=f"$L_f$={L:g}")
+        marks = [shape.get(r.get("fiber.eta"), "o") for r in grp]
+        for n, m in enumerate(dict.fromkeys(marks)):
+            sub = [r for r, mk in zip(grp, marks) if mk == m]
+            ax.errorbar(_arr(sub, fx), _arr(sub, fy), yerr=_arr(sub, fyerr) if fyerr else None, fmt=m, ms=4,
+                        color=f"C{i % 10}", label=f"$L_f$={L:g}" if n == 0 else None)
+    for eta, m in shape.items():  # the shapes' entries of the legend
+        ax.plot([], [], ls="", marker=m, ms=4, color="0.4", label=rf"$\eta$={eta:g}")
 
 
 def _new(xlabel, ylabel, logx=False):
