@@ -187,12 +187,19 @@ def fiber_touching(
     """Thread g's share of grain i's (state gr) segment candidates, k = g, g + slot_threads, ...:
     bit k set where the grain overlaps segment k and owns that contact (a contact at a junction
     counted once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`)."""
+    # the candidates are the list build's, not the step's: the first is loaded before the wait for
+    # the nodes, each next one during the test of the one before
+    k = g
+    s_next = int(0)
+    if k < gr.n_seg:
+        s_next = seg_cand[w, i, k]
     if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
         await_step(barrier, overflow, w, NODES_DONE, step, 0)
     bits = int(0)
-    k = g
     while k < gr.n_seg:  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
-        s = seg_cand[w, i, k]
+        s = s_next
+        if k + slot_threads < gr.n_seg:
+            s_next = seg_cand[w, i, k + slot_threads]
         gap = segment_gap(prm, gr.x, gr.r, node_x[w, s], node_x[w, s + 1])
         if gap[1] > ZERO:
             if fiber_owns(node_x, w, s, n_seg, gap[0], gr.x, prm.box_length):

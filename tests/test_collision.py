@@ -211,17 +211,18 @@ def test_threads_per_grain_do_not_change_the_result():
     serial, gpu = dragged_lattice(None), dragged_lattice(CUDA_SLOT_THREADS, 1)
     assert (serial.m.slot_threads, serial.m.items_per_thread) == (1, 16)  # the CPU defaults
     assert CUDA_SLOT_THREADS == 2
-    touching = odd = 0
+    touching = first = 0
     for _ in range(4):
         for sim in (serial, gpu):
             sim.step(500)
         st = serial.state()
         touching += (st["fc_seg"] >= 0).sum()
-        # contacts with an odd-numbered candidate, which the second of a grain's two threads tests
+        # contacts at an even-numbered candidate: the first of a grain's two threads tests it, and
+        # the last, which evaluates the contact, learns of it from the two threads' or
         cand, count = st["seg_cand"][0], st["seg_count"][0]
-        odd += sum(int(s) in st["fc_seg"][0, i] for i in range(len(count)) for s in cand[i, 1:count[i]:2])
+        first += sum(int(s) in st["fc_seg"][0, i] for i in range(len(count)) for s in cand[i, 0:count[i]:2])
     state = serial.state()
-    assert touching >= 8 and odd >= 2 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
+    assert touching >= 8 and first >= 2 and (state["nbr_count"] >= 4).sum() > 300  # fiber and grain contacts happened
     # both grains of a pair evaluate it, each with its copy of the history: the copies stay equal
     nbr, cnt, hist = state["nbr"][0], state["nbr_count"][0], state["nbr_hist"][0]
     slot = {(i, int(nbr[i, k])): k for i in range(len(cnt)) for k in range(cnt[i])}
