@@ -6,6 +6,7 @@
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
+# with DIMS="64 128" the same state at those CUDA block sizes (AB_WORLDS worlds),
 # 2. the sweep until RESERVE s before the end (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
 # warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
@@ -70,6 +71,9 @@ if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) agains
     for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$AB"; done
   done
 fi
+for dim in ${DIMS:-}; do  # DIMS="64 128": the shipped state with other CUDA block sizes (AB_WORLDS worlds)
+  for n in ${AB_WORLDS:-1 64}; do bench "$STATE --block-dim $dim" $n "block_dim $dim"; done
+done
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
