@@ -150,6 +150,7 @@ def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):
 def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path, capsys):
     """Five runs of one time step with batch = 2: three batches of 2, 2 and 1, the runs dealt
     out in turn (0 and 3, 1 and 4, 2), so that each batch spans the grid; the dry run says so."""
+    from warpfiber.plan import time_steps
     from warpfiber.sweep import _batches, _triage, load_sweep, run_sweep
 
     sweep_file = tmp_path / "s.toml"
@@ -159,7 +160,11 @@ def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path, capsys):
     batches = _batches(tasks, 2, ["cpu"])
     assert [[t["index"] for t in b["members"]] for b in batches] == [[0, 3], [1, 4], [2]]
     assert [r["status"] for r in run_sweep(load_sweep(sweep_file), dry_run=True)] == ["new"] * 5
-    assert "would run in 3 batch(es) of 2, 2, 1 run(s)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    # the demo's drag of 10 d at v = 0.5 and its dt, in batches of 2, 2, 1 worlds: 5 runs' steps
+    cfg = tasks[0]["cfg"]
+    steps = round(cfg.drag.distance / (cfg.drag.velocity * time_steps(cfg).dt))
+    assert f"would run in 3 batch(es) of 2, 2, 1 run(s): {5 * steps:.3g} world-steps of drag" in out
 
 
 def test_auto_batches_fit_half_the_free_memory(monkeypatch):
