@@ -299,9 +299,10 @@ def fiber_contacts(
                     n_new += 1
                 else:
                     wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
-        for q in range(n_new, MAX_FIBER_CONTACTS):
-            fc_seg[w, i, q] = -1
-            fc_hist[w, i, q] = ZERO
+        for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
+            if q >= n_new:
+                fc_seg[w, i, q] = -1
+                fc_hist[w, i, q] = ZERO
     elif gr.fc0 >= 0:  # no candidate left: forget the contacts (packed from slot 0)
         for q in range(MAX_FIBER_CONTACTS):
             fc_seg[w, i, q] = -1
