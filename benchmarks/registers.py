@@ -134,7 +134,8 @@ def profile_by_function(cubin: str, csv_path: str, steps_per_launch: int):
     col = {name: head.index(name) for name in head}
     mine = list(sass_lines(cubin))
     if len(mine) != len(body):
-        sys.exit(f"{csv_path}: {len(body)} instructions, the kernel compiled here {len(mine)}: not the same kernel")
+        sys.exit(f"{csv_path}: {len(body)} instructions, the kernel compiled here {len(mine)}: not the same kernel "
+                 "(check out the profiled version's kernels/ first)")
     same = sum(opcode(text) == opcode(r[col["Source"]]) for (_, text), r in zip(mine, body))
     if same < 0.99 * len(body):
         sys.exit(f"{csv_path}: only {same} of {len(body)} opcodes match the kernel compiled here")
