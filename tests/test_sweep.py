@@ -657,7 +657,8 @@ def test_config_files_load(path):
     load_config(path)
 
 
-LIFT_SWEEPS = sorted(glob.glob(str(ROOT / "validation" / "lift" / "*.toml")))
+LIFT_SWEEPS = sorted(glob.glob(str(ROOT / "validation" / "lift" / "*.toml"))
+                     + glob.glob(str(ROOT / "validation" / "timestep" / "*.toml")))
 
 
 @pytest.mark.parametrize("path", SWEEPS + LIFT_SWEEPS, ids=lambda p: Path(p).name)
