@@ -155,8 +155,8 @@ def profile_by_function(cubin: str, csv_path: str, steps_per_launch: int):
 
 
 def print_profile(rows) -> None:
-    total = sum(r[4] for r in rows) or 1
     """The rows of `profile_by_function`, one line each."""
+    total = sum(r[4] for r in rows) or 1
     print(f"    {'samples':>14s} {'instr.':>6s} {'warp-instr./step':>16s} {'threads/warp':>12s}  "
           "function: top stall reasons")
     for name, n, warp, thread, samples, why in rows:

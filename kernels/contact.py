@@ -346,9 +346,9 @@ def grain_contacts(
     g: int,
 ):
     """Thread g's part of the contact force and torque (F_x, F_y, torque) on grain i (its state gr),
-    to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g, g + slot_threads, ... in
-    slot order, on thread 0 then the walls, on the last thread the fiber contacts added to them
-    (the candidate segments tested by all the threads, each its share). One thread (the CPU) sums
+    to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g,
+    g + slot_threads, ... in slot order, on thread 0 then the walls, on the last thread the fiber
+    contacts added to them (the candidate segments tested by all the threads, each its share). One thread (the CPU) sums
     the even and the odd slots apart, so that it adds in the order of two threads: (even slots +
     walls) + (odd slots + fiber), bitwise the GPU's result."""
     xi = gr.x

@@ -198,9 +198,9 @@ def test_threads_per_grain_do_not_change_the_result():
     """The GPU layout of the step launch (CUDA_SLOT_THREADS = 2 threads per grain, each taking
     every other list slot and every other fiber candidate, one grain per thread) gives bitwise the
     CPU layout's result (one thread per 16 grains, each grain's slots in turn): the one thread adds
-    the even and the odd slots apart, in the two threads' order. 16 threads (one slot each) add the same forces in another
-    order: equal up to round-off after 100 steps (1e-12 d, 1e-10 sqrt(g d); a slot lost or counted
-    twice would move a grain by ~1e-4 d in that time). A resting lattice bed with a fiber dragged
+    the even and the odd slots apart, in the two threads' order. 16 threads (one slot each) add the
+    same forces in another order: equal up to round-off after 100 steps (1e-12 d, 1e-10 sqrt(g d); a
+    slot lost or counted twice would move a grain by ~1e-4 d in that time). A resting lattice bed with a fiber dragged
     through it, so grain-grain and grain-fiber contacts (with history hand-over between segments)
     are all exercised; both grains of a pair keep equal tangential histories. 0, 3 or 17 threads
     are refused, and so is an odd chunk of steps."""

@@ -416,7 +416,8 @@ def markdown_by_eta(groups) -> str:
     rows = ["## Eq. 4 by bending stiffness\n",
             "C_l fitted to the runs of each η apart (weighted as above): one constant for all η is the "
             "paper's law.\n",
-            "| η | runs | C_l | ± stderr | deviation / σ from 2 | χ²/dof |", "|---|---|---|---|---|---|"]
+            f"| η | runs | C_l | ± stderr | deviation / σ from {PAPER['lift_cl']['Cl']:g} | χ²/dof |",
+            "|---|---|---|---|---|---|"]
     for eta, res in groups:
         if res.skipped:
             rows.append(f"| {eta:g} | {len(res.runs)} | not fitted: {res.skipped} | | | |")

@@ -496,6 +496,7 @@ def report(directory, out_dir):
     md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(directory, skipped) + fits.markdown(runs.fits)
-                  + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs)) + "## Figures\n\n" + "\n".join(sections) + "\n" + _runs_table(directory, recs))
+                  + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs)) + "## Figures\n\n"
+                  + "\n".join(sections) + "\n" + _runs_table(directory, recs))
     written.append(str(md))
     return written

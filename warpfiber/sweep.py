@@ -733,9 +733,9 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
             say(f"  {r['status']:<7} {r['out']}" + (f"  ({r['error']})" if r["error"] else ""))
         if runner is None and tasks:
             planned = tasks if sweep.batch == 1 else _batches(tasks, sweep.batch, sweep.devices)
-            say(f"would run {'in ' + _batch_line(planned) if sweep.batch != 1 else f'{len(tasks)} run(s) one by one'}: "
-                f"{sum(map(task_steps, planned)):.3g} world-steps of drag (the preparation not counted; a world-step "
-                "costs what `warpfiber bench --worlds N` says for a batch of N)")
+            how = f"{len(tasks)} run(s) one by one" if sweep.batch == 1 else f"in {_batch_line(planned)}"
+            say(f"would run {how}: {sum(map(task_steps, planned)):.3g} world-steps of drag (the preparation not "
+                "counted; a world-step costs what `warpfiber bench --worlds N` says for a batch of N)")
         return results  # type: ignore[return-value]
 
     client = _dask_client(sweep.scheduler) if sweep.scheduler and tasks else None
