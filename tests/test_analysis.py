@@ -149,6 +149,40 @@ def test_block_mean_sem_of_step_series():
     assert an.block_mean(v, x)[2] == pytest.approx(np.std([0, 1, 2, 3], ddof=1) / 2)
 
 
+def ar1_runs(rng, phi, n_runs, n=400):
+    """n_runs series of n samples of the stationary AR(1) process x_t = phi x_(t-1) +
+    sqrt(1 - phi^2) e_t (unit variance, autocorrelation phi^k)."""
+    from scipy.signal import lfilter
+    e = rng.normal(size=(n_runs, n)) * math.sqrt(1 - phi * phi)
+    e[:, 0] = rng.normal(size=n_runs)  # the stationary start
+    return lfilter([1.0], [1.0, -phi], e, axis=1)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.95])
+def test_window_halves_scatter_as_their_errors_say_for_the_ar1_process(phi):
+    """Over many runs of an AR(1) series (20 d at 0.05 d: two halves of 10 blocks of 20
+    samples), sum d^2 / sum s^2 of `window_halves` converges to its exact value from the
+    autocorrelation phi^|i-j|: Var(d) = 2 [V(M) - C] and E[s^2] = 2 [V(b) - V(M)] / (n_b - 1),
+    with V(m) the variance of a mean of m samples, C the covariance of the halves' means. White
+    noise gives 1 (the block errors hold); phi = 0.95 (correlation time (1+phi)/(1-phi) = 39
+    samples, two blocks) gives 2.2: the errors understate the scatter. 4000 runs: the ratio to
+    2.5 % (sqrt(2/4000)), so 10 % is four of its standard deviations."""
+    n, b, half = 400, 20, 200
+    k = phi ** np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
+    v_b, v_m, c = k[:b, :b].mean(), k[:half, :half].mean(), k[:half, half:].mean()
+    exact = (v_m - c) * (half // b - 1) / (v_b - v_m)
+    x = 0.05 * np.arange(n)
+    d, s = np.array([an.window_halves(v, x) for v in ar1_runs(np.random.default_rng(7), phi, 4000)]).T
+    assert np.sum(d * d) / np.sum(s * s) == pytest.approx(exact, rel=0.10)
+    assert (exact == pytest.approx(1.0)) if phi == 0 else exact > 2
+
+
+def test_window_halves_of_a_short_window_are_nan():
+    """A half of fewer than two blocks has no block error: no difference either."""
+    x = 0.05 * np.arange(60)  # 3 d: halves of 1.5 d
+    assert all(math.isnan(v) for v in an.window_halves(np.ones(60), x))
+
+
 def params(**kw):
     p = dict(d_f=D_F, L_f=20.5, E_f=5e6, rho=RHO, g=G, h=22.0, steady_from=40.0, steady_to=60.0)
     p.update(kw)

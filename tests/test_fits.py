@@ -146,6 +146,7 @@ def test_fit_recovers_the_true_coefficients(study, law):
         # chi^2/dof of correctly weighted data: 1 within ~3 sqrt(2/dof) (dof >= 2 here)
         dof = res.n_runs - len(res.coefficients) - (2 if "angle" in law else 0)
         assert abs(res.chi2_dof - 1) < 3 * math.sqrt(2 / dof) + 0.1, res.chi2_dof
+        assert ("errors scaled by" in res.method) == (res.chi2_dof > 1), res.method  # PDG's rule
 
 
 def test_errors_cover_the_truth_at_the_normal_rate():
@@ -177,6 +178,27 @@ def test_errors_understated_by_the_runs_are_scaled_by_the_scatter():
     x_over_s = np.array([r["lambda"] ** 2 / r["Rg"] / (r["lift_sem"] / P) for r in recs])
     assert c.stderr == pytest.approx(math.sqrt(res.chi2_dof) / math.sqrt(np.sum(x_over_s ** 2)),
                                      rel=1e-6)
+
+
+@pytest.mark.parametrize("understated", [1.0, 2.0])
+def test_sem_check_finds_by_how_much_the_runs_understate_their_errors(understated):
+    """Runs whose window halves differ by `understated` times the standard error they state:
+    sem_check's Σd²/Σs² is understated² within three half-widths of its 16-84 % bootstrap
+    interval (a 1 sigma interval), and that interval is about the ratio's sampling spread
+    (sqrt(2/n) relative for 400 equal errors: 7 %; more for unequal ones)."""
+    rng = np.random.default_rng(11)
+    s = rng.uniform(5.0, 50.0, size=400)
+    recs = [base(f"r{i}", drag_half_diff=rng.normal(0, understated * si), drag_half_sem=si,
+                 lift_half_diff=rng.normal(0, understated * si), lift_half_sem=si) for i, si in enumerate(s)]
+    recs.append(base("short", drag_half_diff=math.nan, drag_half_sem=math.nan))  # left out
+    checks = fits.sem_check(recs)
+    assert [c.force for c in checks] == ["drag", "lift"] and all(c.n_runs == 400 for c in checks)
+    for c in checks:
+        assert abs(c.ratio - understated ** 2) < 3 * (c.high - c.low) / 2, c
+        assert 0.03 < (c.high - c.low) / 2 / c.ratio < 0.15, c
+        assert c.factor == pytest.approx(math.sqrt(c.ratio))
+    md = fits.markdown_sem_check(checks)
+    assert "## The runs' standard errors" in md and f"| F_l | 400 | {checks[1].ratio:.2f} |" in md
 
 
 def test_the_lift_law_by_stiffness_finds_a_stiffness_that_lifts_more():
@@ -274,15 +296,20 @@ def test_the_points_are_shaped_by_bending_stiffness():
 
 
 def write_study(d, recs):
-    """Run files whose /summary holds each record's values (the report reads the summary)."""
+    """Run files whose /summary holds each record's values (the report reads the summary); their
+    series are white noise (4 d of steady window: halves of 2 blocks for `sem_check`)."""
     d.mkdir()
+    rng = np.random.default_rng(5)
+
+    def noise(x):
+        return rng.normal(size=np.shape(x))
+
     for r in recs:
         kind = r["fiber.kind"]
         p = write_run(d / f"{fits._name(r)}.h5", kind=kind, L_f=r["L_f"],
                       d_f=r["L_f"] if kind == "disk" else 0.5, rigid=r["fiber.rigid"],
                       angle=r["fiber.angle"], friction=r["fiber.friction"],
-                      nodes=straight(2), drag=np.zeros_like, lift=np.zeros_like,
-                      distance=41.0, segments=False)
+                      nodes=straight(2), drag=noise, lift=noise, distance=44.0, segments=False)
         keys = ("drag_mean", "drag_sem", "lift_mean", "lift_sem", "lambda", "Rg", "chi", "Cd")
         with h5py.File(p, "r+") as f:
             f["summary"].attrs.update({k: r[k] for k in keys if k in r})
@@ -317,6 +344,8 @@ def test_report_writes_fits_csv_and_markdown(tmp_path):
     assert "L7.5_eta0.001" in md.split("## Runs used")[1]
     assert "![fig2a_drag_vs_lambda.png]" in md and "![figA1_rigid_vs_angle.png]" in md
     assert "## Eq. 4 by bending stiffness" in md and "| 0.1 | 9 |" in md  # write_run: eta 0.1 for all
+    lift = fits.sem_check(an.collect_runs(tmp_path / "runs"))[1]
+    assert lift.n_runs == len(recs) and f"| F_l | {len(recs)} | {lift.ratio:.2f} |" in md
 
 
 def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):

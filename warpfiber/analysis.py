@@ -67,6 +67,25 @@ def block_mean(values, displacement, block=BLOCK):
     return mean, std, fstd(means, ddof=1) / math.sqrt(len(means))
 
 
+def window_halves(values, displacement, block=BLOCK):
+    """The difference between the means of the second and first half of a window [units of
+    values] and its standard error sqrt(sem_1^2 + sem_2^2) from the halves' own block standard
+    errors (`block_mean`); the halves split the window's displacement range at its middle.
+
+    Where the block errors hold (fluctuations shorter than a block, no drift), the differences
+    of many runs scatter by their standard errors: a check of the errors that SPEC §3's block
+    averages give. (nan, nan) when a half holds fewer than 2 blocks.
+    """
+    v = np.asarray(values, dtype=float)
+    x = np.asarray(displacement, dtype=float)
+    if v.size < 2:
+        return math.nan, math.nan
+    second = x >= 0.5 * (x[0] + x[-1])
+    (m1, _, s1), (m2, _, s2) = (block_mean(v[h], x[h], block) for h in (~second, second))
+    s = math.hypot(s1, s2)
+    return (float(m2 - m1), float(s)) if math.isfinite(s) else (math.nan, math.nan)
+
+
 def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
               steady_from, steady_to, block=BLOCK):
     """Steady-window summary (SPEC §3/§4 /summary keys, plus n_samples and the window).
@@ -276,12 +295,27 @@ def lift_to_drag_law(chi, L_f=None, Cl=2.0, Cinf=3.8):
 
 
 # ----------------------------------------------------------------------------- directories
+def _halves(f, steady_from, steady_to):
+    """drag_half_diff, drag_half_sem, lift_half_diff, lift_half_sem of an open run file's
+    steady window (`window_halves`; nan where the window is too short)."""
+    n = f.n_samples
+    x = f.read("series/displacement", slice(0, n))
+    win = (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
+    out = {}
+    for q in ("drag", "lift"):
+        out[f"{q}_half_diff"], out[f"{q}_half_sem"] = window_halves(
+            f.read(f"series/{q}", slice(0, n))[win], x[win])
+    return out
+
+
 def collect_runs(directory, skipped: list | None = None):
     """One flat record per *.h5 under directory (recursively).
 
     Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
-    at the fiber, m g/d^2) and the /summary values (computed, not written, when absent).
+    at the fiber, m g/d^2), the /summary values (computed, not written, when absent) and the
+    halves of the steady window (`window_halves`: drag_half_diff, drag_half_sem, lift_half_diff,
+    lift_half_sem).
     Files of failed or unfinished runs, too short for the steady window, or unreadable, are
     skipped with a warning (and (path, reason) appended to `skipped` when given).
     """
@@ -304,6 +338,7 @@ def collect_runs(directory, skipped: list | None = None):
                 for sec in ("fiber", "bed", "drag", "contact", "gravity"):
                     rec.update({f"{sec}.{k}": v for k, v in cfg.get(sec, {}).items()})
                 rec.update(d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h, rho_g_h=rho * g * h)
+                rec.update(_halves(f, s0, s1))
                 summ = {k: _attr(f["summary"], k) for k in f["summary"].attrs} \
                     if "summary" in f and len(f["summary"].attrs) else None
             if summ is None or "drag_mean" not in summ:

@@ -10,10 +10,11 @@ Two ways to get the standard errors, chosen by what the runs measure:
 - Force laws (Eqs. 3, 4, the disk factor, Figs. A1, A2): every run has the standard error of
   its steady mean force (drag_sem, lift_sem: block averages, SPEC §3), propagated into the
   fitted quantity. Weighted least squares (scipy.optimize.curve_fit, absolute_sigma=True), so
-  the errors come from the runs' own uncertainties. If the scatter about the law is improbably
-  large for those errors (chi^2 above its 95 % quantile for the degrees of freedom), the law or
-  the block errors do not hold at that precision, and the standard errors are scaled by
-  sqrt(chi^2/dof) (the Particle Data Group's rule); `method` says so.
+  the errors come from the runs' own uncertainties. Where the scatter about the law exceeds
+  those errors (chi^2/dof > 1), the standard errors are scaled by sqrt(chi^2/dof) (the Particle
+  Data Group's rule); `method` says so. The block errors understate a run's uncertainty where
+  its forces fluctuate more slowly than a block (`sem_check` measures that), and a law may not
+  hold at the runs' precision: either shows as chi^2/dof > 1.
 - Shape laws (Eqs. 6, 7): lambda and R_g are window means without an error of their own in the
   summary, and their scatter between runs (steady shapes differ with length and seed) is not
   known beforehand. Unweighted least squares, standard errors from a bootstrap over runs
@@ -30,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import OptimizeWarning, curve_fit
-from scipy.stats import chi2 as chi2_dist
 
 from .config import Config
 from . import analysis as an
@@ -188,9 +188,9 @@ def _weighted(law, model, recs, x, y, sigma, p0, names=None, derived=None):
     dof = len(x) - len(p)
     chi2 = float(np.sum(((y - model(x, *p)) / sigma) ** 2))
     scale, method = 1.0, "weighted least squares (curve_fit, absolute_sigma)"
-    if chi2 > chi2_dist.ppf(0.95, dof):
+    if chi2 > dof:
         scale = math.sqrt(chi2 / dof)
-        method += f"; chi^2/dof above its 95 % quantile, errors scaled by {scale:.3g}"
+        method += f"; chi^2/dof above 1, errors scaled by {scale:.3g}"
     vals, ses = derived(p, cov) if derived else (p, np.sqrt(np.diag(cov)))
     ref = PAPER[law]
     coefs = tuple(Coefficient(n, float(v), float(s) * scale, ref[n])
@@ -388,6 +388,63 @@ def lift_to_drag(chi, L_f=None, *, Cl, Cinf, alpha0, lam_tilde, alpha_lambda, ch
     rg_n = rg_chi_law(chi, chi_Rg) / math.sqrt(12.0)
     cd = Cinf if L_f is None else _cd(lam_n * L_f, Cinf, alpha0, lam_tilde)
     return Cl / cd * lam_n / rg_n
+
+
+# ----------------------------------------------------------------------------- the runs' errors
+@dataclass(frozen=True)
+class SemCheck:
+    """The runs' block standard errors of one steady force against the scatter between the two
+    halves of their steady windows (`analysis.window_halves`): ratio = sum d^2 / sum s^2 over
+    the runs (d the difference of the halves' means, s its standard error from the halves' block
+    errors), 1 where those errors hold; low, high its 16th and 84th percentiles over a bootstrap
+    of the runs."""
+    force: str  # "drag" or "lift"
+    n_runs: int
+    ratio: float
+    low: float
+    high: float
+
+    @property
+    def factor(self) -> float:
+        """How many times the block errors understate the scatter (sqrt of ratio)."""
+        return math.sqrt(self.ratio)
+
+
+def sem_check(records, n_boot=N_BOOTSTRAP, seed=0) -> list[SemCheck]:
+    """`SemCheck` of drag and lift over the records with finite window halves (every kind of
+    run: the check is of the block errors, not of a law); a force with fewer than 2 such runs is
+    left out. Fixed bootstrap seed: a report is reproducible."""
+    out = []
+    for q in ("drag", "lift"):
+        pts = np.array([(r[f"{q}_half_diff"], r[f"{q}_half_sem"]) for r in records
+                        if math.isfinite(r.get(f"{q}_half_diff", math.nan))
+                        and r.get(f"{q}_half_sem", math.nan) > 0], dtype=float).reshape(-1, 2)
+        if len(pts) < 2:
+            continue
+        d2, s2 = pts[:, 0] ** 2, pts[:, 1] ** 2
+        rng = np.random.default_rng(seed)
+        boot = [d2[i].sum() / s2[i].sum() for i in (rng.integers(0, len(pts), len(pts)) for _ in range(n_boot))]
+        low, high = np.percentile(boot, [16, 84])
+        out.append(SemCheck(q, len(pts), float(d2.sum() / s2.sum()), float(low), float(high)))
+    return out
+
+
+def markdown_sem_check(checks) -> str:
+    """`sem_check`'s result as a markdown section (empty without checks)."""
+    if not checks:
+        return ""
+    rows = ["## The runs' standard errors\n",
+            "Each run's steady window cut into two halves: where the runs' standard errors (block averages "
+            f"of {an.BLOCK:g} d, SPEC §3) hold, the difference d of the halves' means scatters by its "
+            "standard error s, and Σd²/Σs² over the runs is 1 (± √(2/runs)). Above 1, the forces fluctuate "
+            "(or drift) on scales longer than a block, and the runs' errors understate their uncertainty "
+            "by √(Σd²/Σs²); the weighted fits above take that in through their χ²/dof.\n",
+            "| force | runs | Σd²/Σs² | 16–84 % (bootstrap over runs) | errors understated by |",
+            "|---|---|---|---|---|"]
+    for c in checks:
+        name = {"drag": "F_d", "lift": "F_l"}[c.force]
+        rows.append(f"| {name} | {c.n_runs} | {c.ratio:.2f} | {c.low:.2f}–{c.high:.2f} | ×{c.factor:.2f} |")
+    return "\n".join(rows) + "\n\n"
 
 
 # ----------------------------------------------------------------------------- output

@@ -468,8 +468,8 @@ def report(directory, out_dir):
 
     Only figures with data are drawn. report.md also lists the run files left out (unfinished,
     failed, unreadable) and, where the directory holds a sweep.csv, the sweep's runs that have no
-    file, and ends with a table of the runs used. Returns the written paths (fits.csv, report.md
-    last).
+    file, checks the runs' standard errors (`fits.sem_check`) and ends with a table of the runs
+    used. Returns the written paths (fits.csv, report.md last).
     """
     if not Path(directory).is_dir():
         raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
@@ -496,7 +496,8 @@ def report(directory, out_dir):
     md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(directory, skipped) + fits.markdown(runs.fits)
-                  + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs)) + "## Figures\n\n"
+                  + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
+                  + fits.markdown_sem_check(fits.sem_check(recs)) + "## Figures\n\n"
                   + "\n".join(sections) + "\n" + _runs_table(directory, recs))
     written.append(str(md))
     return written
