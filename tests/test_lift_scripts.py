@@ -59,6 +59,38 @@ def test_paired_runs_of_two_sweeps_give_their_relative_differences():
     assert groups.paired(a, b, min_arm=100.0).startswith("no run finished in both")
 
 
+def test_fit_refits_the_laws_a_sweep_table_was_made_from():
+    """--fit: a table of runs that follow the paper's shape and drag laws and a lift of C_l = 2.5
+    exactly, at rho g h = 11 m g / d^2, refits to those coefficients (the pressure recovered from
+    each run's C_d), for all runs and for each eta apart; an interrupted run is left out."""
+    groups = load("groups")
+    from warpfiber import analysis as an
+    P, Cl = 11.0, 2.5
+    rows = []
+    for eta in (0.1, 1.0):
+        for L in (4.0, 6.0, 9.0, 13.0, 18.0):
+            chi = eta * (10.0 / L) ** 3
+            lam = 0.5 * L * (1 - 0.85 * math.exp(-chi / 0.17))
+            rg = L / math.sqrt(12) * (1 - 0.5 * math.exp(-chi / 0.13))
+            cd = float(an.cd_law(lam, Cinf=3.8, alpha0=2.6, lam_tilde=2.0))
+            rows.append({"name": f"length={L:g},eta={eta:g}", "fiber.length": repr(L), "fiber.eta": repr(eta),
+                         "status": "finished", "drag_mean": repr(cd * P * lam), "drag_sem": "1.0",
+                         "lift_mean": repr(Cl * P * lam ** 2 / rg), "lift_sem": "1.0", "lambda": repr(lam),
+                         "Rg": repr(rg), "chi": repr(chi), "Cd": repr(cd), "Cl": repr(Cl)})
+    rows.append({**rows[0], "name": "interrupted", "status": "interrupted", "lift_mean": "1e9"})
+    recs = groups.records(rows)
+    assert len(recs) == 10 and all(r["rho_g_h"] == pytest.approx(P, rel=1e-12) for r in recs)
+    out = groups.refit(rows)
+    values = {c[1]: float(c[2]) for c in (line.split(" | ") for line in out.splitlines())
+              if len(c) > 4 and c[1] in ("Cinf", "alpha0", "lam_tilde", "Cl", "alpha_lambda", "chi_Rg")}
+    assert values == pytest.approx({"Cinf": 3.8, "alpha0": 2.6, "lam_tilde": 2.0, "Cl": Cl, "alpha_lambda": 0.85,
+                                    "chi_Rg": 0.13}, rel=1e-3)
+    by_eta = [line.split(" | ") for line in out.split("## Eq. 4 by bending stiffness")[1].splitlines()
+              if line.startswith("| 0.1 ") or line.startswith("| 1 ")]
+    assert [(c[0], c[1], float(c[2])) for c in by_eta] == [("| 0.1", "5", pytest.approx(Cl)),
+                                                          ("| 1", "5", pytest.approx(Cl))]
+
+
 def test_bed_stress_of_a_prepared_bed_is_hydrostatic_in_the_vertical(tmp_path, monkeypatch):
     """A relaxed bed carries its weight: sigma_yy over the band 0.2-0.8 L_y is rho g times the
     band's mean depth, rho = phi rho_g (within 10%: the band's phi and the surface's roughness),

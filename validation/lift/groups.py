@@ -11,6 +11,12 @@ relative difference B / A - 1 per run, and its mean ± standard error over the p
 whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in both).
 
     python validation/lift/groups.py docs/study-half/sweep.csv --against runs/half_scale_study_gravity/sweep.csv --min-arm 3
+
+With --fit: the flexible fibers' laws (Eqs. 3, 4, 6, 7, and Eq. 4 for each eta apart) refitted by
+warpfiber.fits to the table's finished runs, as `warpfiber report` fits them to the run files: for
+a study whose run files are gone and whose sweep.csv is kept.
+
+    python validation/lift/groups.py docs/study-half-gravity/sweep.csv --fit
 """
 from __future__ import annotations
 
@@ -80,6 +86,38 @@ def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0) -> str:
     return "\n".join(lines)
 
 
+def _number(text: str):
+    """A sweep.csv cell as fits reads it from a run: a float where it is one, True/False as
+    booleans, else the text."""
+    if text in ("True", "False"):
+        return text == "True"
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def records(rows: list[dict]) -> list[dict]:
+    """warpfiber.fits records of the finished runs of a sweep.csv that varies fiber.length: the
+    columns as numbers, L_f the fiber length [d], the pressure at the fiber rho g h [m g / d^2]
+    from the run's C_d = F_d / (rho g h lambda d), and the run's name as its file."""
+    out = []
+    for r in _done(rows).values():
+        rec = {k: _number(v) for k, v in r.items()}
+        rec.update(path=f"{r['name']}.h5", L_f=rec["fiber.length"],
+                   rho_g_h=rec["drag_mean"] / (rec["Cd"] * rec["lambda"]))
+        out.append(rec)
+    return out
+
+
+def refit(rows: list[dict]) -> str:
+    """The flexible fibers' laws refitted to the table's runs (warpfiber.fits), as markdown."""
+    from warpfiber import fits
+    recs = records(rows)
+    laws = [fits.fit_drag_cd(recs), fits.fit_lift_cl(recs), fits.fit_lambda_chi(recs), fits.fit_rg_chi(recs)]
+    return fits.markdown(laws) + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs)).rstrip()
+
+
 def _rows(path: str) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -91,14 +129,17 @@ def main(argv=None) -> int:
     ap.add_argument("--by", help="comma-separated sweep.csv columns that make a variant")
     ap.add_argument("--against", metavar="B.csv", help="another sweep's sweep.csv: its runs paired with these by name")
     ap.add_argument("--min-arm", type=float, default=0.0, help="with --against: only runs with lambda^2 / R_g >= this (d)")
+    ap.add_argument("--fit", action="store_true", help="the flexible fibers' laws refitted to the table's runs")
     a = ap.parse_args(argv)
-    if (a.by is None) == (a.against is None):
-        ap.error("give --by or --against")
+    if sum((a.by is not None, a.against is not None, a.fit)) != 1:
+        ap.error("give one of --by, --against, --fit")
     try:
         rows, against = _rows(a.csv), (_rows(a.against) if a.against else None)
     except OSError as e:
         ap.error(f"{e.filename}: {e.strerror}")
-    print(table(rows, a.by.split(",")) if a.by else paired(rows, against, a.min_arm))
+    if a.fit and "fiber.length" not in (rows[0] if rows else {}):
+        ap.error(f"{a.csv}: no fiber.length column (--fit needs a sweep that varies the fiber length)")
+    print(refit(rows) if a.fit else table(rows, a.by.split(",")) if a.by else paired(rows, against, a.min_arm))
     return 0
 
 
