@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # One device call of the study session (run from the repo root with Warp on PYTHONPATH):
 #   [BATCH=N] [QUICK=1] [BENCH=1] bash benchmarks/gpu_study.sh OUT SECONDS [SWEEP]
-# (SWEEP: configs/sweeps/NAME.toml, default the main study; "none": the tests and BENCH only; with
-# the shipped reference state then). Everything ends within SECONDS:
+# (SWEEP: configs/sweeps/NAME.toml, default the main study, run with one worker on cuda:0 whatever
+# its file says; "none": the tests and BENCH only; with the shipped reference state then). A sweep
+# whose beds are in .whl/beds (made here on the CPU: `WARPFIBER_CACHE=$PWD/.whl/beds python -c
+# "import sys; from warpfiber.sweep import load_sweep; from warpfiber.prepare import prepare_bed;
+# [prepare_bed(c, 'cpu') for c in {c.bed_key(): c for _, c, _ in load_sweep(sys.argv[1]).runs}.values()]"
+# SWEEP`) runs on the CPU's beds: its runs pair with a CPU sweep's by name (validation/lift/groups.py
+# --against). Everything ends within SECONDS:
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
@@ -37,7 +42,18 @@ rm -rf /tmp/wf
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wf .whl/warpfiber-*.whl || exit 1
 export PYTHONPATH=/tmp/wf:${PYTHONPATH:-}
 python() { python3 -P "$@"; }  # -P: never import the source tree (its warpfiber/ lacks the kernels mapping)
-if [ "$SWEEP" = none ]; then :; elif [ -n "${BATCH:-}" ]; then sed "s/^\[sweep\]/[sweep]\nbatch = $BATCH/" "$SWEEP" > "/root/runs/$NAME.toml"; else cp "$SWEEP" /root/runs/; fi
+# the sweep as this GPU runs it, in /root/runs: one worker on cuda:0 (BATCH=N: at most N runs a
+# batch), its base config (relative to the sweep file) made absolute
+if [ "$SWEEP" != none ]; then
+  python - "$SWEEP" "${BATCH:-}" > "/root/runs/$NAME.toml" <<'PY' || exit 1
+import pathlib, re, sys
+src, batch = pathlib.Path(sys.argv[1]).resolve(), sys.argv[2]
+text = re.sub(r"(?m)^(workers|devices|batch)\s*=.*\n", "", src.read_text())
+text = re.sub(r'(?m)^base\s*=\s*"([^"]*)"', lambda m: f'base = "{(src.parent / m.group(1)).resolve()}"', text)
+head = '[sweep]\nworkers = 1\ndevices = ["cuda:0"]\n' + (f"batch = {batch}\n" if batch else "")
+print(text.replace("[sweep]\n", head, 1), end="")
+PY
+fi
 cp -r tests /root/runs/ 2>/dev/null
 # beds prepared here on the CPU (`prepare.prepare_bed`, in .whl/beds/): the sweep finds them in its cache
 cp -n .whl/beds/bed-*.npz /root/runs/beds/ 2>/dev/null
