@@ -270,6 +270,18 @@ def test_parameters_from_config_when_attrs_missing(tmp_path):
         (D_F, 20.5, 5e7, RHO, 1.0, 20.0, 40.0, 60.0))
 
 
+@pytest.mark.parametrize("angle, expected", [(90.0, 0.0), (60.0, 30.0), (120.0, -30.0), (10.0, 80.0)])
+def test_tilt_is_the_fibers_angle_from_the_vertical_whichever_end_comes_first(angle, expected):
+    """A straight fiber at `angle` from +x over 50 samples, its nodes jittered by up to 1e-3 d:
+    its tilt from the vertical, positive where the upper end leads in +x, to within the jitter's
+    1e-4 rad; the same with the nodes numbered from the other end; nan for a single node."""
+    rng = np.random.default_rng(3)
+    nodes = straight(40, angle=angle)[None] + rng.uniform(-1e-3, 1e-3, (50, 41, 2))
+    assert an.tilt(nodes) == pytest.approx(expected, abs=0.01)
+    assert an.tilt(nodes[:, ::-1]) == pytest.approx(expected, abs=0.01)
+    assert math.isnan(an.tilt(nodes[:, :1]))
+
+
 def test_collect_runs_skips_short(tmp_path):
     write_run(tmp_path / "a.h5", nodes=straight(40), drag=np.ones_like, lift=np.ones_like)
     (tmp_path / "sub").mkdir()
@@ -323,6 +335,8 @@ def test_report_writes_figures(tmp_path):
     assert [row.split(" | ")[1] for row in table] == ["disk"] * 2 + ["fiber"] * 4 + ["rigid"] * 6
     short = next(row for row in table if row.startswith("| `short` |")).split(" | ")
     assert short[2:4] == ["7.5", "0.1"] and short[5].startswith("120 ± ") and short[6].startswith("30 ± ")
+    tilts = {row.split(" | ")[0][3:-1]: row.split(" | ")[-1] for row in table if row.startswith("| `rigid")}
+    assert tilts == {"rigid0": "90.0 |", "rigid45": "45.0 |", "rigid90": "0.0 |"}  # nodes at 0, 45, 90 from +x
 
 
 def test_the_steady_shapes_are_those_of_the_commonest_length_one_panel_per_eta(tmp_path):

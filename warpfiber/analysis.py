@@ -39,6 +39,20 @@ def fiber_extents(nodes, d_f):
     return s[..., 0], s[..., 1]
 
 
+def tilt(nodes):
+    """The fiber's steady tilt [degrees]: the angle from the vertical of its mean end-to-end
+    vector (first node to last, turned to point upwards), positive where the upper end leads in
+    +x, the drag's direction. 0 for a fiber standing across the drag, 90 for one lying along
+    it; a straight fiber's lambda = S_x S_y / L_f is largest at 45. nodes: (samples, n_nodes, 2);
+    nan for fewer than 2 nodes."""
+    n = np.asarray(nodes, dtype=float)
+    if n.ndim != 3 or n.shape[1] < 2 or not len(n):
+        return math.nan
+    e = n[:, -1] - n[:, 0]
+    e = np.where(e[:, 1:2] < 0, -e, e)
+    return math.degrees(math.atan2(fmean(e[:, 0]), fmean(e[:, 1])))
+
+
 def gyration_radius(nodes):
     """R_g = sqrt(mean_i |r_i - r_cm|^2) [d] over the nodes; nodes: (..., n_nodes, 2)."""
     nodes = np.asarray(nodes, dtype=float)
@@ -295,13 +309,13 @@ def lift_to_drag_law(chi, L_f=None, Cl=2.0, Cinf=3.8):
 
 
 # ----------------------------------------------------------------------------- directories
-def _halves(f, steady_from, steady_to):
-    """drag_half_diff, drag_half_sem, lift_half_diff, lift_half_sem of an open run file's
-    steady window (`window_halves`; nan where the window is too short)."""
+def _window(f, steady_from, steady_to):
+    """drag_half_diff, drag_half_sem, lift_half_diff, lift_half_sem (`window_halves`; nan where
+    the window is too short) and tilt (`tilt`) of an open run file's steady window."""
     n = f.n_samples
     x = f.read("series/displacement", slice(0, n))
     win = (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
-    out = {}
+    out = {"tilt": tilt(f.read("fiber/nodes", slice(0, n))[win])}
     for q in ("drag", "lift"):
         out[f"{q}_half_diff"], out[f"{q}_half_sem"] = window_halves(
             f.read(f"series/{q}", slice(0, n))[win], x[win])
@@ -313,9 +327,9 @@ def collect_runs(directory, skipped: list | None = None):
 
     Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
-    at the fiber, m g/d^2), the /summary values (computed, not written, when absent) and the
+    at the fiber, m g/d^2), the /summary values (computed, not written, when absent), the
     halves of the steady window (`window_halves`: drag_half_diff, drag_half_sem, lift_half_diff,
-    lift_half_sem).
+    lift_half_sem) and the fiber's steady tilt (`tilt`, degrees).
     Files of failed or unfinished runs, too short for the steady window, or unreadable, are
     skipped with a warning (and (path, reason) appended to `skipped` when given).
     """
@@ -338,7 +352,7 @@ def collect_runs(directory, skipped: list | None = None):
                 for sec in ("fiber", "bed", "drag", "contact", "gravity"):
                     rec.update({f"{sec}.{k}": v for k, v in cfg.get(sec, {}).items()})
                 rec.update(d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h, rho_g_h=rho * g * h)
-                rec.update(_halves(f, s0, s1))
+                rec.update(_window(f, s0, s1))
                 summ = {k: _attr(f["summary"], k) for k in f["summary"].attrs} \
                     if "summary" in f and len(f["summary"].attrs) else None
             if summ is None or "drag_mean" not in summ:

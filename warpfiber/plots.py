@@ -442,15 +442,16 @@ def _left_out(directory, skipped: list) -> str:
 
 def _runs_table(directory, recs) -> str:
     """Every run of the report, one row each, by kind, L_f and chi: its parameters and steady
-    values (forces in m g with their standard errors, lengths in d)."""
+    values (forces in m g with their standard errors, lengths in d, the fiber's tilt from the
+    vertical in degrees, `analysis.tilt`)."""
     def kind(r):
         return "disk" if fits.is_disk(r) else "rigid" if fits.is_rigid(r) else "fiber"
 
     def num(v, fmt="{:.4g}"):
         return fmt.format(v) if isinstance(v, (int, float)) and math.isfinite(v) else "–"
 
-    rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
         name = Path(r["path"]).relative_to(directory).with_suffix("")
         rows.append(f"| `{name}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
@@ -458,7 +459,7 @@ def _runs_table(directory, recs) -> str:
                     f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
                     f"| {num(r.get('lift_mean'))} ± {num(r.get('lift_sem'), '{:.2g}')} "
                     f"| {num(r.get('lambda'))} | {num(r.get('Rg'))} | {num(r.get('Cd'), '{:.3g}')} "
-                    f"| {num(r.get('Cl'), '{:.3g}')} |")
+                    f"| {num(r.get('Cl'), '{:.3g}')} | {num(r.get('tilt'), '{:.1f}')} |")
     return f"## Runs ({len(recs)})\n\n" + "\n".join(rows) + "\n"
 
 
