@@ -1,9 +1,11 @@
-"""The lift studies' scripts (validation/lift/): means over realisations and the bed's stress."""
+"""The lift studies' scripts (validation/lift/): means over realisations, refits from a sweep's table, the
+fibers' tilt and the bed's stress."""
 
 import importlib.util
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 LIFT = Path(__file__).resolve().parents[1] / "validation" / "lift"
@@ -89,6 +91,20 @@ def test_fit_refits_the_laws_a_sweep_table_was_made_from():
               if line.startswith("| 0.1 ") or line.startswith("| 1 ")]
     assert [(c[0], c[1], float(c[2])) for c in by_eta] == [("| 0.1", "5", pytest.approx(Cl)),
                                                           ("| 1", "5", pytest.approx(Cl))]
+
+
+def test_window_tilts_follow_a_turning_fiber():
+    """tilt.py's course of the tilt: a straight fiber of 20 nodes (0.5 d apart) turning from 30
+    to 60 degrees from the vertical over 60 d of displacement, sampled every 0.05 d, gives each
+    10-d window's middle angle (the angle of the window's mean end-to-end vector: within 0.01
+    degrees of the mean angle over a 5-degree turn)."""
+    tilt = load("tilt")
+    x = np.arange(0.0, 60.0 + 1e-9, 0.05)
+    theta = np.radians(30.0 + 0.5 * x)
+    s = (np.arange(20) - 9.5) * 0.5
+    nodes = np.stack([np.sin(theta)[:, None] * s, np.cos(theta)[:, None] * s], axis=2)
+    got = tilt.window_tilts(x, nodes, 10.0, 60.0)
+    assert got == pytest.approx([32.5 + 5.0 * k - 0.0125 for k in range(6)], abs=0.01)
 
 
 def test_bed_stress_of_a_prepared_bed_is_hydrostatic_in_the_vertical(tmp_path, monkeypatch):
