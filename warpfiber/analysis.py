@@ -60,6 +60,13 @@ def gyration_radius(nodes):
     return np.sqrt(fmean(r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1], axis=nodes.ndim - 2))
 
 
+def in_window(displacement, steady_from, steady_to):
+    """Which samples lie in the steady window [steady_from, steady_to] of displacement [d]
+    (boolean mask; the ends widened by 1e-9 d, so that samples on them count)."""
+    x = np.asarray(displacement, dtype=float)
+    return (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
+
+
 def block_mean(values, displacement, block=BLOCK):
     """(mean, std, sem) of a series sampled along displacement [d].
 
@@ -110,7 +117,7 @@ def summarize(displacement, drag, lift, nodes, *, d_f, L_f, E_f, rho, g, h,
     x = np.asarray(displacement, dtype=float)
     n = min(len(x), len(drag), len(lift), len(nodes))
     x = x[:n]
-    win = (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
+    win = in_window(x, steady_from, steady_to)
     if not win.any():
         rng = f"[{x.min():.3g}, {x.max():.3g}] d" if n else "empty"
         raise ValueError(f"steady window [{steady_from}, {steady_to}] d holds no samples; "
@@ -241,7 +248,7 @@ def floor_slip(f, steady_from, steady_to):
     n = min(len(t), f["bed/positions"].shape[0])
     cfg = read_config(f)
     v, box = cfg["drag"]["velocity"], cfg["bed"]["length"]
-    rows = np.nonzero((t[:n] * v >= steady_from - 1e-9) & (t[:n] * v <= steady_to + 1e-9))[0]
+    rows = np.nonzero(in_window(t[:n] * v, steady_from, steady_to))[0]
     if len(rows) < 2:
         return float("nan")
     pos = f["bed/positions"][rows[0]:rows[-1] + 1]
@@ -314,7 +321,7 @@ def _window(f, steady_from, steady_to):
     the window is too short) and tilt (`tilt`) of an open run file's steady window."""
     n = f.n_samples
     x = f.read("series/displacement", slice(0, n))
-    win = (x >= steady_from - 1e-9) & (x <= steady_to + 1e-9)
+    win = in_window(x, steady_from, steady_to)
     out = {"tilt": tilt(f.read("fiber/nodes", slice(0, n))[win])}
     for q in ("drag", "lift"):
         out[f"{q}_half_diff"], out[f"{q}_half_sem"] = window_halves(
