@@ -61,6 +61,22 @@ def test_damped_critical_step_with_absolute_gamma():
     assert damped_critical_step(k, m, load_config(None, [f"contact.gamma={c}"])) == pytest.approx(ratio, rel=1e-14)
 
 
+def test_dt_above_the_fibers_safe_fraction_is_warned():
+    """A fixed dt above time.safety x the fiber's own critical step (where a stiff fiber's forces
+    come out 11-15 % low, docs/timestep.md) warns and names the fraction; at that fraction, and
+    with dt = "auto", nothing is said; a soft fiber's springs at the same dt are far from it."""
+    import warnings
+    stiff = ["fiber.eta=1.0", "fiber.length=20.5"]
+    crit = critical_steps(load_config(None, stiff + ["time.dt=auto"]))["fiber"]
+    with pytest.warns(UserWarning, match=r"time\.dt = .* is 0\.20 of the fiber's critical step"):
+        time_steps(load_config(None, stiff + [f"time.dt={0.2 * crit!r}"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        time_steps(load_config(None, stiff + [f"time.dt={0.1 * crit!r}"]))
+        time_steps(load_config(None, stiff + ["time.dt=auto"]))
+        time_steps(load_config(None, ["fiber.eta=0.1", f"time.dt={0.2 * crit!r}"]))
+
+
 @pytest.mark.parametrize("damping", ["contact.damping_ratio=0.3", "contact.gamma=50"])
 @pytest.mark.parametrize("factor", [0.97, 1.03])
 def test_engine_resting_grain_stable_below_the_damped_limit_only(damping, factor):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 
@@ -144,7 +145,9 @@ def time_steps(cfg: Config) -> TimeSteps:
     refused (ValueError naming time.dt). The preparation: time.safety x the smallest critical step
     of the grain contacts (the fiber is held rigid then, kinematic with infinite mass, so neither
     its springs nor its light end nodes count: a grain against it is softer than against another
-    grain)."""
+    grain). A fixed dt above time.safety x the fiber's own critical step (its axial and bending
+    springs) is warned about: there a stiff fiber's drag and lift come out 11-15 % low, and they
+    converge from 0.1 of it down (docs/timestep.md, "A stiff fiber's own step")."""
     steps = critical_steps(cfg)
     stiffest = min(steps, key=steps.get)
     crit = steps[stiffest]
@@ -155,6 +158,10 @@ def time_steps(cfg: Config) -> TimeSteps:
         raise ValueError(
             f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
             f"({stiffest}, its damping included); use a smaller dt or dt = \"auto\"")
+    if "fiber" in steps and cfg.time.dt > cfg.time.safety * steps["fiber"]:
+        warnings.warn(f"time.dt = {cfg.time.dt:g} is {cfg.time.dt / steps['fiber']:.2f} of the fiber's critical step "
+                      f"(its axial and bending springs), above time.safety = {cfg.time.safety:g}: a stiff fiber's "
+                      "forces come out low there (docs/timestep.md)", stacklevel=2)
     return TimeSteps(float(cfg.time.dt), crit, stiffest, prep)
 
 
