@@ -4,6 +4,7 @@ drag and lift on a rigid fiber against the paper's hydrostatic laws; the prescri
 rigid fibers and disks; momentum in a grain-fiber collision."""
 
 import math
+import warnings
 
 import h5py
 import numpy as np
@@ -65,7 +66,6 @@ def test_dt_above_the_fibers_safe_fraction_is_warned():
     """A fixed dt above time.safety x the fiber's own critical step (where a stiff fiber's forces
     come out 11-15 % low, docs/timestep.md) warns and names the fraction; at that fraction, and
     with dt = "auto", nothing is said; a soft fiber's springs at the same dt are far from it."""
-    import warnings
     stiff = ["fiber.eta=1.0", "fiber.length=20.5"]
     crit = critical_steps(load_config(None, stiff + ["time.dt=auto"]))["fiber"]
     with pytest.warns(UserWarning, match=r"time\.dt = .* is 0\.20 of the fiber's critical step"):

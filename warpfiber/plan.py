@@ -161,7 +161,7 @@ def time_steps(cfg: Config) -> TimeSteps:
     if "fiber" in steps and cfg.time.dt > cfg.time.safety * steps["fiber"]:
         warnings.warn(f"time.dt = {cfg.time.dt:g} is {cfg.time.dt / steps['fiber']:.2f} of the fiber's critical step "
                       f"(its axial and bending springs), above time.safety = {cfg.time.safety:g}: a stiff fiber's "
-                      "forces come out low there (docs/timestep.md)", stacklevel=2)
+                      "forces come out low there (docs/timestep.md)")  # raised here: once a process, whichever caller
     return TimeSteps(float(cfg.time.dt), crit, stiffest, prep)
 
 
