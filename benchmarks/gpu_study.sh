@@ -54,7 +54,7 @@ head = '[sweep]\nworkers = 1\ndevices = ["cuda:0"]\n' + (f"batch = {batch}\n" if
 print(text.replace("[sweep]\n", head, 1), end="")
 PY
 fi
-cp -r tests /root/runs/ 2>/dev/null
+cp -r tests benchmarks /root/runs/ 2>/dev/null  # test_gpu.py reads benchmarks/contact_variants.py
 # beds prepared here on the CPU (`prepare.prepare_bed`, in .whl/beds/): the sweep finds them in its cache
 cp -n .whl/beds/bed-*.npz /root/runs/beds/ 2>/dev/null
 REPO=$PWD
