@@ -59,7 +59,7 @@ def fake_run(cfg, *, out=None, device=None, resume=None, progress=True, viewer=N
     if cfg.fiber.eta == 5.0:
         raise KeyboardInterrupt
     if cfg.fiber.eta == 6.0:
-        path.with_suffix(".started").touch()
+        path.with_suffix(".started").write_text(str(os.getpid()))
         try:
             time.sleep(60)
         except KeyboardInterrupt:
@@ -408,6 +408,37 @@ def test_a_worker_stopped_by_sigterm_stops_its_run_as_ctrl_c_does(in_tmp):
     proc.join(30)
     assert proc.exitcode == 1        # a KeyboardInterrupt, not the signal's kill (-15)
     assert calls(s.runs[0][2]) == [{"mode": "stopped"}]
+    [res] = recv.recv()              # the sweep is told: interrupted (resumable), not "worker died"
+    assert res["status"] == "interrupted" and "signal" in res["error"] and res["name"] == "eta=6"
+
+
+def test_a_worker_killed_alone_leaves_its_run_interrupted_and_the_sweep_goes_on(in_tmp, capsys):
+    """SIGTERM to one local worker (not to the sweep: `kill PID`, a scheduler's per-process
+    limit): its run is "interrupted" (resumable) in sweep.csv, not "failed: worker died", the
+    other runs finish, and the exit status 3 says the same sweep continues it."""
+    import signal
+    import threading
+
+    s = load_sweep(sweep_file(in_tmp, '[sweep]\nworkers = 2\n[grid]\n"fiber.eta" = [6.0, 0.1, 1.0]\n'))
+    started = Path(s.runs[0][2]).with_suffix(".started")
+
+    def kill_the_waiting_worker():
+        deadline = time.time() + 60
+        while not (started.exists() and started.read_text()) and time.time() < deadline:
+            time.sleep(0.05)
+        os.kill(int(started.read_text()), signal.SIGTERM)
+
+    killer = threading.Thread(target=kill_the_waiting_worker)
+    killer.start()
+    res = run_sweep(s, runner=fake_run, progress=True)
+    killer.join()
+    assert [(r["name"], r["status"]) for r in res] == [
+        ("eta=6", "interrupted"), ("eta=0.1", "finished"), ("eta=1", "finished")]
+    assert calls(s.runs[0][2]) == [{"mode": "stopped"}]
+    rows = {r["name"]: r for r in csv.DictReader(open(s.out_dir / "sweep.csv"))}
+    assert rows["eta=6"]["status"] == "interrupted" and "died" not in rows["eta=6"]["error"]
+    assert sweep_mod.exit_code(res) == 3
+    assert "2/3 run(s) ok, 1 interrupted" in capsys.readouterr().out
 
 
 def test_workers_show_their_progress_with_their_place(in_tmp, capfd):

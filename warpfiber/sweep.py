@@ -457,17 +457,22 @@ def _child(task: dict, conn) -> None:
     signal.signal(signal.SIGTERM, terminate)
     if isinstance(task["progress"], str):
         task["progress"] = Progress(every=WORKER_PROGRESS_SECONDS, prefix=task["progress"], plain=True)
+    t0 = time.time()
     try:
         conn.send(_execute_task(task))
-    except KeyboardInterrupt:  # its runs closed their files as interrupted; the sweep says the rest
+    except KeyboardInterrupt:  # its runs closed their files as interrupted: say so, not "died"
+        try:
+            conn.send(_failure(task, "stopped by a signal (resumable)", time.time() - t0, "interrupted"))
+        except OSError:    # the sweep itself is stopping and closed its end
+            pass
         sys.exit(1)
     conn.close()
 
 
 # ----------------------------------------------------------------------------- executors
-def _failure(task: dict, error: str, seconds: float = 0.0) -> list[dict]:
-    """The failed results of a task's runs (one run's, or each of a batch's)."""
-    return [_result(t, task["device"], "failed", error=error, seconds=seconds) for t in task.get("members", [task])]
+def _failure(task: dict, error: str, seconds: float = 0.0, status: str = "failed") -> list[dict]:
+    """The failed (or interrupted) results of a task's runs (one run's, or each of a batch's)."""
+    return [_result(t, task["device"], status, error=error, seconds=seconds) for t in task.get("members", [task])]
 
 
 def _bed_cached(task: dict) -> bool:
@@ -716,7 +721,7 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     dask scheduler only the stop at the limit applies.
 
     Each dict: name, out, params (varied key -> value), status ("finished", "resumed",
-    "skipped", "failed"; with dry_run "new", "resume", "skip" or "failed"), summary (the
+    "skipped", "failed", "interrupted"; with dry_run "new", "resume", "skip" or "failed"), summary (the
     /summary values, {} if none), error ("" if none), note (e.g. a resume that fell back to a
     fresh run), device, seconds. ``runner`` replaces
     :func:`warpfiber.experiment.run` (a module-level function or "module:function").
@@ -901,7 +906,9 @@ def _conclude(sweep: Sweep, results: list[dict], t_start: float, say) -> None:
     failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         say(f"FAILED {r['name']}: {r['error']}")
-    say(f"{n - len(failed)}/{n} run(s) ok in {_duration(time.time() - t_start)}; wrote {csv_path}")
+    stopped = sum(r["status"] == "interrupted" for r in results)  # a worker stopped by a signal
+    left = f", {stopped} interrupted (the same `warpfiber sweep` continues them)" if stopped else ""
+    say(f"{n - len(failed) - stopped}/{n} run(s) ok{left} in {_duration(time.time() - t_start)}; wrote {csv_path}")
 
 
 def exit_code(results: list[dict]) -> int:
