@@ -64,7 +64,7 @@ def test_damped_critical_step_with_absolute_gamma():
 
 def test_dt_above_the_fibers_safe_fraction_is_warned():
     """A fixed dt above time.safety x the fiber's own critical step (where a stiff fiber's forces
-    come out 11-15 % low, docs/timestep.md) warns and names the fraction; at that fraction, and
+    come out ~8 % low at 0.2, docs/timestep.md) warns and names the fraction; at that fraction, and
     with dt = "auto", nothing is said; a soft fiber's springs at the same dt are far from it."""
     stiff = ["fiber.eta=1.0", "fiber.length=20.5"]
     crit = critical_steps(load_config(None, stiff + ["time.dt=auto"]))["fiber"]

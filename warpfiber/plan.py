@@ -146,7 +146,7 @@ def time_steps(cfg: Config) -> TimeSteps:
     of the grain contacts (the fiber is held rigid then, kinematic with infinite mass, so neither
     its springs nor its light end nodes count: a grain against it is softer than against another
     grain). A fixed dt above time.safety x the fiber's own critical step (its axial and bending
-    springs) is warned about: there a stiff fiber's drag and lift come out 11-15 % low, and they
+    springs) is warned about: there a stiff fiber's drag and lift come out ~8 % low at 0.2, and they
     converge from 0.1 of it down (docs/timestep.md, "A stiff fiber's own step")."""
     steps = critical_steps(cfg)
     stiffest = min(steps, key=steps.get)
