@@ -105,3 +105,33 @@ def test_summary_groups_realisations_by_mass_factor_and_step(tmp_path):
     assert [line.split(" | ")[2:4] for line in lines] == [["0.2", "3"], ["0.05", "3"], ["0.2", "1"]]
     assert lines[0].split(" | ")[4] == f"2 ± {se:.2g}" and lines[1].split(" | ")[4] == f"20 ± {10 * se:.2g}"
     assert lines[2].startswith("| 4 |") and lines[2].split(" | ")[4] == "7 ± nan"
+
+
+def test_softer_axial_springs_stretch_a_loaded_fiber_four_times_as_far():
+    """`softer_axially(sim, 0.25)`: a two-segment fiber held at its first node, pulled along its
+    axis by F at its tip, settles (local damping) at an elongation 2 F / (k_a / 4) instead of
+    2 F / k_a; a transverse load's deflection, set by the bending springs, does not change."""
+    from simkit import make_sim, straight_fiber
+
+    jitter = load()
+
+    def settled(load, factor):
+        kin = np.array([1, 0, 0], np.int32)
+        fiber = straight_fiber((5.0, 50.0), (1.0, 0.0), 2, kinematic=kin)
+        sim = make_sim([[30.0, 0.5]], [0.5], fiber=fiber, box_length=60.0, dt=2e-4, gravity=(0.0, 0.0),
+                       local_damping=0.8)
+        if factor != 1.0:
+            jitter.softer_axially(sim, factor)
+        ext = np.zeros((1, 3, 2))
+        ext[0, -1] = load
+        sim.d.node_f_ext.assign(ext)
+        sim.step(40000)
+        return sim.node_positions()[-1] - fiber["node_x"][-1], fiber
+
+    stretch, fiber = settled((1.0, 0.0), 1.0)
+    soft, _ = settled((1.0, 0.0), 0.25)
+    assert stretch[0] == pytest.approx(2.0 / fiber["k_axial"], rel=1e-3)
+    assert soft[0] == pytest.approx(4.0 * stretch[0], rel=1e-3)
+    bend, _ = settled((0.0, 1e-3), 1.0)
+    bend_soft, _ = settled((0.0, 1e-3), 0.25)
+    assert bend_soft[1] == pytest.approx(bend[1], rel=1e-2)

@@ -11,7 +11,8 @@ it is missing; realisation K > 0 is compare.py's copy with every grain moved by 
 each dt the drag runs from the exported state as compare.py's does (the same trajectory: its
 window means of F_d and F_l agree with compare.py's to 0.05 %, their windows' first sample
 differing); --mass-factor F makes the fiber F times heavier in inertia with its weight kept (a
-numerical experiment: its critical step grows by sqrt(F)). Over the
+numerical experiment: its critical step grows by sqrt(F)); --axial-factor F multiplies its axial
+springs alone (its axial modes, the highest, move by sqrt(F)). Over the
 steady window every `--sample` time units (the same physical interval at every dt) it records
 the free nodes' velocities, the fiber's axial and bending energy, the force from the grains on
 the fiber over the interval, and every 50 samples the grains in contact with the fiber and the
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import statistics
@@ -43,7 +45,7 @@ from compare import perturbed  # noqa: E402
 
 from warpfiber.config import load_config  # noqa: E402
 from warpfiber.exact import fsum  # noqa: E402
-from warpfiber.plan import critical_steps  # noqa: E402
+from warpfiber.plan import chain_critical_step  # noqa: E402
 from warpfiber.scene import fiber_constants  # noqa: E402
 
 CONTACT_EVERY = 50  # samples between two counts of the grains touching the fiber
@@ -83,12 +85,23 @@ def heavier(sim, factor: float, g: float) -> None:
     sim.d.node_f_ext.assign(load)
 
 
-def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0) -> dict:
+def softer_axially(sim, factor: float) -> None:
+    """The fiber's axial springs k_a times `factor`, its bending springs kept: the chain's axial
+    modes (its highest) move by sqrt(factor); an inextensible fiber's forces should not."""
+    m = sim.m
+    m._scenes = [dataclasses.replace(s, k_axial=s.k_axial * factor) for s in m._scenes]
+    sim.set_physics()
+
+
+def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_factor: float = 1.0) -> dict:
     """One drag from the exported state (the fiber `mass_factor` times heavier in inertia,
-    `heavier`); the steady window's record (see the module's docstring)."""
+    `heavier`, its axial springs `axial_factor` times theirs, `softer_axially`); the steady
+    window's record (see the module's docstring)."""
     sim = export.warpfiber_simulation(cfg, data)
     if mass_factor != 1.0:
         heavier(sim, mass_factor, cfg.gravity.g)
+    if axial_factor != 1.0:
+        softer_axially(sim, axial_factor)
     dt, v = cfg.time.dt, cfg.drag.velocity
     every = max(1, round(sample_dt / dt))
     fc = fiber_constants(cfg)
@@ -156,7 +169,8 @@ def records(out: Path) -> list[dict]:
     rows = []
     for path in sorted(out.rglob("jitter-*.json")):
         k = int(path.stem.split("-")[1])
-        rows += [{"realisation": k, "mass_factor": 1.0, **r} for r in json.loads(path.read_text(encoding="utf-8"))]
+        rows += [{"realisation": k, "mass_factor": 1.0, "axial_factor": 1.0, **r}
+                 for r in json.loads(path.read_text(encoding="utf-8"))]
     return rows
 
 
@@ -165,16 +179,16 @@ def summary(rows: list[dict]) -> str:
     the realisations ± its standard error from their spread (sample standard deviation / sqrt(n))."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
-        groups.setdefault((row["mass_factor"], -row["dt"]), []).append(row)
-    lines = ["| fiber mass factor | dt | of the fiber's critical step | n | " + " | ".join(QUANTITIES) + " |",
-             "|---" * (len(QUANTITIES) + 4) + "|"]
-    for (factor, _), group in sorted(groups.items()):
+        groups.setdefault((row["mass_factor"], row["axial_factor"], -row["dt"]), []).append(row)
+    lines = ["| fiber mass factor | axial factor | dt | of the fiber's critical step | n | " + " | ".join(QUANTITIES)
+             + " |", "|---" * (len(QUANTITIES) + 5) + "|"]
+    for (factor, axial, _), group in sorted(groups.items()):
         cells = []
         for q in QUANTITIES:
             v = [r[q] for r in group]
             se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else math.nan
             cells.append(f"{math.fsum(v) / len(v):.4g} ± {se:.2g}")
-        lines.append(f"| {factor:g} | {group[0]['dt']:.4g} | {group[0]['fraction']:.3g} | {len(group)} | "
+        lines.append(f"| {factor:g} | {axial:g} | {group[0]['dt']:.4g} | {group[0]['fraction']:.3g} | {len(group)} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -189,6 +203,8 @@ def main(argv=None) -> int:
     ap.add_argument("--realisation", type=int, default=0)
     ap.add_argument("--mass-factor", type=float, default=1.0,
                     help="the fiber's inertia times this, its weight kept (a numerical experiment)")
+    ap.add_argument("--axial-factor", type=float, default=1.0,
+                    help="the fiber's axial springs times this, its bending kept (a numerical experiment)")
     ap.add_argument("--sample", type=float, default=2.259e-4, help="sampling interval (sqrt(d/g))")
     ap.add_argument("--set", action="append", default=[], metavar="section.key=value")
     a = ap.parse_args(argv)
@@ -198,7 +214,7 @@ def main(argv=None) -> int:
         with open(out / "jitter.csv", "w", newline="", encoding="utf-8") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
             writer.writeheader()
-            writer.writerows(sorted(rows, key=lambda r: (r["mass_factor"], -r["dt"], r["realisation"])))
+            writer.writerows(sorted(rows, key=lambda r: (r["mass_factor"], r["axial_factor"], -r["dt"], r["realisation"])))
         print(summary(rows))
         return 0
     if not (a.config and a.dt):
@@ -217,14 +233,16 @@ def main(argv=None) -> int:
     rows, spectra = [], []
     for dt in a.dt:
         cfg = load_config(a.config, a.set + [f"time.dt={dt!r}"])
-        crit = critical_steps(cfg)["fiber"] * math.sqrt(a.mass_factor)
-        r = jitter(cfg, data, a.sample, a.mass_factor)
+        fc = fiber_constants(cfg)
+        crit = chain_critical_step(dataclasses.replace(fc, k_axial=fc.k_axial * a.axial_factor,
+                                                       node_mass=fc.node_mass * a.mass_factor))
+        r = jitter(cfg, data, a.sample, a.mass_factor, a.axial_factor)
         kin = r["kinematic"]
         w_top = 2.0 / crit  # the chain's highest angular frequency (2 / its critical step)
         wv, pv = spectrum(r["vel"][:, ~kin], r["sample_dt"])
         wf, pf = spectrum(r["force"][:, 1], r["sample_dt"])
         f = r["force"]
-        row = dict(dt=dt, mass_factor=a.mass_factor, fraction=dt / crit, F_d=mean(f[:, 0]), F_l=mean(f[:, 1]),
+        row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, fraction=dt / crit, F_d=mean(f[:, 0]), F_l=mean(f[:, 1]),
                    fiber_ke=mean(r["fiber_ke"]), axial=mean(r["axial"]), bend=mean(r["bend"]),
                    contacts=mean(r["contacts"]), overlap=mean(r["overlap"]), bed_ke=mean(r["bed_ke"]),
                    velocity_above_quarter_top=band_energy(wv, pv, 0.25 * w_top),
@@ -232,7 +250,8 @@ def main(argv=None) -> int:
         rows.append(row)
         spectra.append((row, wv, pv, wf, pf))
         print(" ".join(f"{k}={v:.4g}" for k, v in row.items()), flush=True)
-    tag = f"{a.realisation}" + (f"-m{a.mass_factor:g}" if a.mass_factor != 1.0 else "")
+    tag = (f"{a.realisation}" + (f"-m{a.mass_factor:g}" if a.mass_factor != 1.0 else "")
+           + (f"-a{a.axial_factor:g}" if a.axial_factor != 1.0 else ""))
     (out / f"jitter-{tag}.json").write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
     import matplotlib
 
