@@ -85,7 +85,7 @@ def test_a_heavier_fiber_keeps_its_weight_and_falls_slower():
 
 def test_summary_groups_realisations_by_mass_factor_and_step(tmp_path):
     """Three realisations at two steps and one heavier fiber's in a subfolder: per (mass factor,
-    dt) the realisations' mean ± sample sd / sqrt(n), the largest step first."""
+    axial factor, dt) the realisations' mean ± sample sd / sqrt(n), the largest step first."""
     import json
 
     jitter = load()
@@ -102,9 +102,9 @@ def test_summary_groups_realisations_by_mass_factor_and_step(tmp_path):
     assert sorted(r["realisation"] for r in rows) == [0, 0, 0, 1, 1, 2, 2]
     lines = jitter.summary(rows).splitlines()[2:]
     se = 1.0 / math.sqrt(3)  # sample sd 1 of (1, 2, 3)
-    assert [line.split(" | ")[2:4] for line in lines] == [["0.2", "3"], ["0.05", "3"], ["0.2", "1"]]
-    assert lines[0].split(" | ")[4] == f"2 ± {se:.2g}" and lines[1].split(" | ")[4] == f"20 ± {10 * se:.2g}"
-    assert lines[2].startswith("| 4 |") and lines[2].split(" | ")[4] == "7 ± nan"
+    assert [line.split(" | ")[3:5] for line in lines] == [["0.2", "3"], ["0.05", "3"], ["0.2", "1"]]
+    assert lines[0].split(" | ")[5] == f"2 ± {se:.2g}" and lines[1].split(" | ")[5] == f"20 ± {10 * se:.2g}"
+    assert lines[2].startswith("| 4 | 1 |") and lines[2].split(" | ")[5] == "7 ± nan"
 
 
 def test_softer_axial_springs_stretch_a_loaded_fiber_four_times_as_far():
