@@ -3,7 +3,7 @@ springs' energy and the contact force's spectrum in the steady window, on one ex
 
     python validation/timestep/fiber_jitter.py validation/yade/bed.toml --out OUT \
         --dt 1.1295075462626079e-04 2.8237688656565197e-05 [--realisation K] [--mass-factor F] \
-        [--set key=value ...]
+        [--axial-factor F] [--set key=value ...]
     python validation/timestep/fiber_jitter.py --out OUT --summary
 
 The bed is OUT/bed.json (exported by `validation/yade/compare.py` into the same folder, or here if
@@ -16,10 +16,10 @@ springs alone (its axial modes, the highest, move by sqrt(F)). Over the
 steady window every `--sample` time units (the same physical interval at every dt) it records
 the free nodes' velocities, the fiber's axial and bending energy, the force from the grains on
 the fiber over the interval, and every 50 samples the grains in contact with the fiber and the
-bed's kinetic energy. Writes OUT/jitter-K[-mF].json (window means per dt) and .png (the
+bed's kinetic energy. Writes OUT/jitter-K[-mF][-aF].json (window means per dt) and .png (the
 spectra of the free nodes' velocity and of the lift, both steps overlaid). With --summary:
-the table over OUT's realisations (OUT and its subfolders), per mass factor and dt, of each
-quantity's mean ± standard error, and every realisation's row into OUT/jitter.csv.
+the table over OUT's realisations (OUT and its subfolders), per mass factor, axial factor and
+dt, of each quantity's mean ± standard error, and every realisation's row into OUT/jitter.csv.
 
 Units: lengths in grain diameters d, masses in grain masses m, time in sqrt(d/g); energies in
 m g d, forces in m g.
@@ -77,11 +77,11 @@ def heavier(sim, factor: float, g: float) -> None:
     load (factor - 1) m_k |g| upward. Its inertia alone changes, and with it the chain's highest
     frequency, by 1 / sqrt(factor)."""
     m = sim.m
-    m.node_mass = m.node_mass * factor
-    kin = m.node_kinematic.numpy()
-    m.set_kinematic(kin)
     load = np.zeros((m.nworld, m.n_nodes, 2))
-    load[..., 1] = np.where(kin != 0, 0.0, (factor - 1.0) * (m.node_mass / factor) * g)
+    kin = m.node_kinematic.numpy()
+    load[..., 1] = np.where(kin != 0, 0.0, (factor - 1.0) * m.node_mass * g)
+    m.node_mass = m.node_mass * factor
+    m.set_kinematic(kin)
     sim.d.node_f_ext.assign(load)
 
 
@@ -96,7 +96,8 @@ def softer_axially(sim, factor: float) -> None:
 def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_factor: float = 1.0) -> dict:
     """One drag from the exported state (the fiber `mass_factor` times heavier in inertia,
     `heavier`, its axial springs `axial_factor` times theirs, `softer_axially`); the steady
-    window's record (see the module's docstring)."""
+    window's record (see the module's docstring), the springs' energies those of the changed
+    chain, and its critical step `crit`."""
     sim = export.warpfiber_simulation(cfg, data)
     if mass_factor != 1.0:
         heavier(sim, mass_factor, cfg.gravity.g)
@@ -105,6 +106,7 @@ def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_fa
     dt, v = cfg.time.dt, cfg.drag.velocity
     every = max(1, round(sample_dt / dt))
     fc = fiber_constants(cfg)
+    fc = dataclasses.replace(fc, k_axial=fc.k_axial * axial_factor, node_mass=fc.node_mass * mass_factor)
     kin = np.asarray(data["node_kinematic"]) != 0
     mass = np.asarray(data["node_mass"]) * mass_factor
     start = round(cfg.drag.steady_from / (v * dt) / every) * every
@@ -131,7 +133,7 @@ def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_fa
     ke = 0.5 * fsum((mass[None, ~kin, None] * rel[:, ~kin] ** 2).reshape(len(rel), -1), axis=1)
     return dict(dt=dt, every=every, sample_dt=every * dt, vel=vel, force=force, fiber_ke=ke, axial=np.array(axial),
                 bend=np.array(bend), contacts=np.array(contacts), overlap=np.array(overlap), bed_ke=np.array(bed_ke),
-                kinematic=kin)
+                kinematic=kin, crit=chain_critical_step(fc))
 
 
 def spectrum(series: np.ndarray, sample_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +167,7 @@ QUANTITIES = ("F_d", "F_l", "fiber_ke", "axial", "bend", "contacts", "overlap", 
 
 
 def records(out: Path) -> list[dict]:
-    """The rows of every jitter-K[-mF].json in OUT and below, each with its realisation K."""
+    """The rows of every jitter-K[-mF][-aF].json in OUT and below, each with its realisation K."""
     rows = []
     for path in sorted(out.rglob("jitter-*.json")):
         k = int(path.stem.split("-")[1])
@@ -175,7 +177,7 @@ def records(out: Path) -> list[dict]:
 
 
 def summary(rows: list[dict]) -> str:
-    """Markdown table of `records`: per fiber mass factor and time step, each quantity's mean over
+    """Markdown table of `records`: per fiber mass factor, axial factor and time step, each quantity's mean over
     the realisations ± its standard error from their spread (sample standard deviation / sqrt(n))."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
@@ -214,7 +216,8 @@ def main(argv=None) -> int:
         with open(out / "jitter.csv", "w", newline="", encoding="utf-8") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
             writer.writeheader()
-            writer.writerows(sorted(rows, key=lambda r: (r["mass_factor"], r["axial_factor"], -r["dt"], r["realisation"])))
+            order = sorted(rows, key=lambda r: (r["mass_factor"], r["axial_factor"], -r["dt"], r["realisation"]))
+            writer.writerows(order)
         print(summary(rows))
         return 0
     if not (a.config and a.dt):
@@ -225,26 +228,24 @@ def main(argv=None) -> int:
     if not bed_json.exists():
         export.write(bed_json, export.export_prepared(base))
     _, data = export.load(bed_json)
-    if a.realisation:
-        data = perturbed(data, a.realisation, 1e-9)
-        for k in ("grain_x", "grain_r", "node_x", "node_mass"):
-            data[k] = np.asarray(data[k], np.float64)
-        data["node_kinematic"] = np.asarray(data["node_kinematic"], np.int32)
+    if a.realisation:  # compare.py's copy of the bed: written, then read back, as compare.py does
+        copy = out / f"bed-r{a.realisation}.json"
+        if not copy.exists():
+            export.write(copy, perturbed(data, a.realisation, 1e-9))
+        _, data = export.load(copy)
     rows, spectra = [], []
     for dt in a.dt:
         cfg = load_config(a.config, a.set + [f"time.dt={dt!r}"])
-        fc = fiber_constants(cfg)
-        crit = chain_critical_step(dataclasses.replace(fc, k_axial=fc.k_axial * a.axial_factor,
-                                                       node_mass=fc.node_mass * a.mass_factor))
         r = jitter(cfg, data, a.sample, a.mass_factor, a.axial_factor)
-        kin = r["kinematic"]
+        kin, crit = r["kinematic"], r["crit"]
         w_top = 2.0 / crit  # the chain's highest angular frequency (2 / its critical step)
         wv, pv = spectrum(r["vel"][:, ~kin], r["sample_dt"])
         wf, pf = spectrum(r["force"][:, 1], r["sample_dt"])
         f = r["force"]
-        row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, fraction=dt / crit, F_d=mean(f[:, 0]), F_l=mean(f[:, 1]),
-                   fiber_ke=mean(r["fiber_ke"]), axial=mean(r["axial"]), bend=mean(r["bend"]),
-                   contacts=mean(r["contacts"]), overlap=mean(r["overlap"]), bed_ke=mean(r["bed_ke"]),
+        row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, fraction=dt / crit,
+                   F_d=mean(f[:, 0]), F_l=mean(f[:, 1]), fiber_ke=mean(r["fiber_ke"]), axial=mean(r["axial"]),
+                   bend=mean(r["bend"]), contacts=mean(r["contacts"]), overlap=mean(r["overlap"]),
+                   bed_ke=mean(r["bed_ke"]),
                    velocity_above_quarter_top=band_energy(wv, pv, 0.25 * w_top),
                    lift_above_quarter_top=band_energy(wf, pf, 0.25 * w_top), omega_top=w_top)
         rows.append(row)
