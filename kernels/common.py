@@ -75,6 +75,7 @@ class Params:
     rest_length: wp.float64  # l_f
     top_pressure: wp.float64  # P_top (0 = free surface, no top wall)
     wall_mass: wp.float64  # mass of the top wall
+    fiber_substeps: int  # steps of the fiber's chain springs within one time step (1: none)
 
 
 @wp.struct
@@ -439,4 +440,20 @@ return wp::vec_t<2, int>(0, 1);
 @wp.func_native(BLOCK_THREAD)
 def block_thread() -> wp.vec2i:
     """(this thread's index in its block, threads per block); (0, 1) on the CPU."""
+    ...
+
+
+BLOCK_SYNC = """
+#if defined(__CUDA_ARCH__)
+__syncthreads();
+#endif
+return 0;
+"""
+
+
+@wp.func_native(BLOCK_SYNC)
+def block_sync() -> int:
+    """Wait until every thread of the block is here, their stores before it seen by all (CUDA's
+    __syncthreads; every thread of the block calls it). Nothing on the CPU, where `block_thread`
+    makes one thread do the block's work."""
     ...

@@ -130,6 +130,29 @@ def self_contact(
 
 
 @wp.func
+def axial_force(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), w: int, j: int):
+    """The axial spring of segment j (nodes j, j + 1) on node j, k_a (l - l_f) along the segment
+    (on node j + 1 the opposite); zero for a segment of zero length."""
+    seg = node_x[w, j + 1] - node_x[w, j]
+    l = wp.length(seg)
+    fa = wp.vec2d(ZERO, ZERO)
+    if l > ZERO:
+        fa = seg * (prm.k_axial * (l - prm.rest_length) / l)
+    return fa
+
+
+@wp.func
+def bending(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), w: int, j: int):
+    """The bending spring at interior node j as (g_a, g_b, M_b): its forces are -g_a M_b on node
+    j - 1, (g_a + g_b) M_b on node j and -g_b M_b on node j + 1; g_a = perp(a) / |a|^2 and g_b =
+    perp(b) / |b|^2 are theta's gradients, M_b = k_b theta."""
+    a = node_x[w, j] - node_x[w, j - 1]
+    b = node_x[w, j + 1] - node_x[w, j]
+    theta = wp.atan2(cross2(a, b), wp.dot(a, b))
+    return perp(a) / wp.dot(a, a), perp(b) / wp.dot(b, b), prm.k_bend * theta
+
+
+@wp.func
 def fiber_passive(
     prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
@@ -150,20 +173,38 @@ def fiber_passive(
     sb = j - sa * n_seg
     if sa < n_seg and sb > sa + 1:
         self_contact(prm, node_inv_mass, n_seg, node_x, node_v, self_hist, node_f, w, sa, sb)
+    if prm.fiber_substeps > 1:  # the chain's springs are stepped with the nodes (`integrate.advance_nodes`)
+        return
     if j < n_nodes - 1 and prm.k_axial > ZERO:
-        seg = node_x[w, j + 1] - node_x[w, j]
-        l = wp.length(seg)
-        if l > ZERO:
-            fa = seg * (prm.k_axial * (l - prm.rest_length) / l)
-            wp.atomic_add(node_f, w, j, fa)
-            wp.atomic_sub(node_f, w, j + 1, fa)
+        fa = axial_force(prm, node_x, w, j)
+        wp.atomic_add(node_f, w, j, fa)
+        wp.atomic_sub(node_f, w, j + 1, fa)
     if j > 0 and j < n_nodes - 1 and prm.k_bend > ZERO:
-        a = node_x[w, j] - node_x[w, j - 1]
-        b = node_x[w, j + 1] - node_x[w, j]
-        theta = wp.atan2(cross2(a, b), wp.dot(a, b))
-        m = prm.k_bend * theta
-        ga = perp(a) / wp.dot(a, a)
-        gb = perp(b) / wp.dot(b, b)
+        ga, gb, m = bending(prm, node_x, w, j)
         wp.atomic_sub(node_f, w, j - 1, ga * m)
         wp.atomic_add(node_f, w, j, (ga + gb) * m)
         wp.atomic_sub(node_f, w, j + 1, gb * m)
+
+
+@wp.func
+def chain_force(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), n_nodes: int, w: int, k: int):
+    """The force of the chain's springs on node k of world w: the axial springs of segments k - 1
+    and k, the bending springs at nodes k - 1, k, k + 1, each spring's force on k as
+    `fiber_passive` scatters it (so the forces on the chain sum to zero)."""
+    f = wp.vec2d(ZERO, ZERO)
+    if prm.k_axial > ZERO:
+        if k < n_nodes - 1:
+            f += axial_force(prm, node_x, w, k)
+        if k > 0:
+            f -= axial_force(prm, node_x, w, k - 1)
+    if prm.k_bend > ZERO:
+        if k > 1:
+            ga, gb, m = bending(prm, node_x, w, k - 1)
+            f -= gb * m
+        if k > 0 and k < n_nodes - 1:
+            ga, gb, m = bending(prm, node_x, w, k)
+            f += (ga + gb) * m
+        if k < n_nodes - 2:
+            ga, gb, m = bending(prm, node_x, w, k + 1)
+            f -= ga * m
+    return f

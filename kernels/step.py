@@ -7,7 +7,7 @@ and the last of them writes the grain's new state into the other buffer
 (`integrate.advance_grain`), so no thread writes what another reads. The fiber's passive forces
 run on extra threads. The forces on fiber nodes and on the top wall are sums of many threads'
 atomics: the block that finishes a world's part of the step last advances them
-(`integrate.advance_node`, `advance_wall`). On CUDA one launch can hold several steps, a grid
+(`integrate.advance_nodes`, `advance_wall`). On CUDA one launch can hold several steps, a grid
 barrier per world between them (`common.post_step`, `await_step`), which pays the launch's start (its
 arguments' loads, the graph node) once for all of them.
 """
@@ -20,7 +20,7 @@ from .common import (
 )
 from .contact import grain_contacts
 from .fiber import fiber_passive
-from .integrate import advance_grain, advance_node, advance_wall
+from .integrate import advance_grain, advance_nodes, advance_wall
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
@@ -129,11 +129,8 @@ def step(
                 advance_wall(params[w], wall_y, wall_v, wall_f, w)
             if steps > 1:
                 post_step(barrier, w, s, steps, GRAINS_DONE)
-            k = lane[0]
-            while k < node_count[w]:
-                advance_node(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_x,
-                             node_v, node_f, rebuild, overflow, w, k)
-                k += lane[1]
+            advance_nodes(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_count[w],
+                          node_x, node_v, node_f, rebuild, overflow, w, lane)
             if steps > 1:
                 post_step(barrier, w, s, steps, NODES_DONE)
         elif s + 1 < steps:

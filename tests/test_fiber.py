@@ -256,3 +256,80 @@ def test_self_contact_across_a_compressed_segment_rises_from_zero(turn):
     np.testing.assert_allclose(v[0], -(1.0 - t) * dt * force / m[0], rtol=1e-6, atol=1e-18)
     np.testing.assert_allclose(v[1], -t * dt * force / m[1], rtol=1e-6)
     np.testing.assert_allclose(v[3], 0.0, atol=1e-15)
+
+
+def free_chain(n_seg, substeps, dt, young=1e5):
+    """A bent free fiber of n_seg segments (its ends stretched, its middle node driven at
+    (0.5, 0.2)), gravity on, a tip load, one grain far away: the chain's springs alone act on it."""
+    kin = np.zeros(n_seg + 1, np.int32)
+    kin[n_seg // 2] = 1
+    fiber = straight_fiber((2.0, 10.0), (1.0, 0.0), n_seg, eta_young=young, kinematic=kin)
+    rest = fiber["node_x"].copy()
+    s = np.linspace(-1.0, 1.0, n_seg + 1)
+    fiber["node_x"] = rest + np.stack([0.02 * s ** 3, 0.3 * s ** 2], axis=1)  # bent, the end segments stretched
+    sim = make_sim([[40.0, 0.5]], [0.5], fiber=fiber, box_length=60.0, dt=dt, fiber_substeps=substeps)
+    sim.set_fiber_mode(kin, drive_v=(0.5, 0.2))
+    ext = np.zeros((1, n_seg + 1, 2))
+    ext[0, -1] = (0.0, -0.3)
+    sim.d.node_f_ext.assign(ext)
+    return sim
+
+
+def test_substepped_chain_is_the_chain_at_the_substep():
+    """time.fiber_substeps = n with only the chain's springs, loads and gravity on the fiber is
+    symplectic Euler of the chain at dt / n: the same trajectory as n times as many steps at
+    dt / n, to rounding (the forces are summed in another order), loads and gravity acting once
+    a step in all, the driven node carried as far."""
+    dt, n, steps = 4e-4, 4, 300
+    split = free_chain(10, n, dt)
+    fine = free_chain(10, 1, dt / n)
+    split.step(steps)
+    fine.step(n * steps)
+    moved = np.abs(fine.node_positions() - free_chain(10, 1, dt).node_positions()).max()
+    assert moved > 0.1  # the chain travelled and deformed
+    assert np.abs(split.node_positions() - fine.node_positions()).max() < 1e-10 * moved
+    assert np.abs(split.node_velocities() - fine.node_velocities()).max() < 1e-9
+
+
+def chain_energy(sim, fiber_k_axial, fiber_k_bend, rest, mass):
+    x, v = sim.node_positions(), sim.node_velocities()
+    seg = np.diff(x, axis=0)
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    a, b = seg[:-1], seg[1:]
+    theta = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(axis=1))
+    return (0.5 * fiber_k_axial * ((length - rest) ** 2).sum() + 0.5 * fiber_k_bend * (theta ** 2).sum()
+            + 0.5 * (mass[:, None] * v ** 2).sum())
+
+
+def test_substeps_make_the_chain_stable_beyond_its_critical_step():
+    """At 1.4 times the chain's critical step 2 / omega_max (`plan.chain_critical_step`) its highest
+    mode grows without bound; with 4 sub-steps it is stepped at 0.35 of it, omega_max h = 0.7, and
+    its energy stays bounded: symplectic Euler keeps the shadow energy H - (h / 2) omega^2 p q of
+    each mode exactly, so from a start at rest the energy H of (x_n, v_n) stays within
+    [1 / (1 + omega h / 2), 1 / (1 - omega h / 2)] of the start's (no drive, loads or gravity;
+    the chain's lower modes keep tighter bounds). 1 % for the springs' nonlinearity."""
+    from warpfiber.plan import chain_critical_step
+    from warpfiber.scene import FiberConstants
+
+    n_seg = 8
+    probe = straight_fiber((2.0, 10.0), (1.0, 0.0), n_seg)
+    crit = chain_critical_step(FiberConstants(E_f=1e5, n_seg=n_seg, rest_length=probe["rest_length"],
+                                              k_axial=probe["k_axial"], k_bend=probe["k_bend"], radius=0.25,
+                                              node_mass=probe["node_mass"]))
+    energies = {}
+    for n in (1, 4):
+        fiber = straight_fiber((2.0, 10.0), (1.0, 0.0), n_seg)
+        fiber["node_x"][::2, 0] += 2e-4  # every other node pushed: the highest axial mode
+        sim = make_sim([[40.0, 0.5]], [0.5], fiber=fiber, box_length=60.0, dt=1.4 * crit, gravity=(0.0, 0.0),
+                       fiber_substeps=n)
+        args = probe["k_axial"], probe["k_bend"], probe["rest_length"], probe["node_mass"]
+        e0 = chain_energy(sim, *args)
+        ratios = []
+        for _ in range(40):
+            sim.step(10)
+            ratios.append(chain_energy(sim, *args) / e0)
+        energies[n] = np.array(ratios)
+    assert not energies[1][-1] < 1e3  # blown up (or nan)
+    half = 0.5 * 2.0 / crit * (1.4 * crit / 4)  # omega_max h / 2
+    assert 1.0 / (1.0 + half) - 0.01 < energies[4].min() and energies[4].max() < 1.0 / (1.0 - half) + 0.01
+    assert energies[4].max() > 1.0 / (1.0 - half) - 0.1  # the highest mode was excited

@@ -99,7 +99,8 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
-CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False)}
+CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False),
+         "substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, None)}
 
 
 def dragged_bed(device, case="drag"):
@@ -146,7 +147,8 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
     block that finishes the step last, as the nodes are) and 4 threads per grain; both with the
     steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
-    step."""
+    step; "substeps": a stiffer fiber's chain stepped 4 times a step (`integrate.advance_nodes`, the
+    nodes' threads meeting at block barriers)."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     cpu, gpu = cpu_results()[case], advance(sim)

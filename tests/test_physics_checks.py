@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from warpfiber.config import load_config
+from warpfiber.config import ConfigError, load_config
 from warpfiber.experiment import run
 from warpfiber.prepare import fiber_centre
 from warpfiber.plan import critical_steps, damped_critical_step, time_steps
@@ -75,6 +75,23 @@ def test_dt_above_the_fibers_safe_fraction_is_warned():
         time_steps(load_config(None, stiff + [f"time.dt={0.1 * crit!r}"]))
         time_steps(load_config(None, stiff + ["time.dt=auto"]))
         time_steps(load_config(None, ["fiber.eta=0.1", f"time.dt={0.2 * crit!r}"]))
+
+
+def test_fiber_substeps_stretch_the_fibers_critical_step():
+    """With time.fiber_substeps = n the chain's springs step at dt / n: its critical step counts n
+    times (the contacts' do not), so the stiff fiber at 0.2 of its own step is at 0.05 with n = 4
+    and no longer warned about; bad values are refused naming the key."""
+    stiff = ["fiber.eta=1.0", "fiber.length=20.5"]
+    one = critical_steps(load_config(None, stiff))
+    four = critical_steps(load_config(None, stiff + ["time.fiber_substeps=4"]))
+    assert four["fiber"] == 4 * one["fiber"]
+    assert {k: v for k, v in four.items() if k != "fiber"} == {k: v for k, v in one.items() if k != "fiber"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        time_steps(load_config(None, stiff + ["time.fiber_substeps=4", f"time.dt={0.2 * one['fiber']!r}"]))
+    for bad in ("0", "65", "2.5", "true"):
+        with pytest.raises(ConfigError, match="time.fiber_substeps"):
+            load_config(None, [f"time.fiber_substeps={bad}"])
 
 
 @pytest.mark.parametrize("damping", ["contact.damping_ratio=0.3", "contact.gamma=50"])

@@ -152,6 +152,16 @@ def _nonneg_or_unset(unset: str):
     return _checker(f"a number >= 0 (unset: {unset})", lambda v: None if v is None else _nonneg(v))
 
 
+def _int_range(lo: int, hi: int):
+    """An integer in [lo, hi] (bools not)."""
+    def check(v):
+        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+            raise _Invalid
+        return v
+
+    return _checker(f"an integer in [{lo}, {hi}]", check)
+
+
 _checker("an integer >= 0", _int_ge0)
 _checker("true or false", _bool)
 _checker('one of "auto", "cpu", "cuda", "cuda:N"', _device)
@@ -272,6 +282,8 @@ class TimeConfig(_Section):
     dt: float | str = _k(2e-6, _dt, 'time step in sqrt(d/g), or "auto" = safety × critical step')
     safety: float = _k(0.1, _num(0.0, 1.0, hi_incl=True), 'fraction of the critical step used '
                        'by dt = "auto"')
+    fiber_substeps: int = _k(1, _int_range(1, 64), "steps of the fiber's axial and bending springs within "
+                             "one time step, the contact forces held (its critical step counts that many times)")
 
 
 @dataclass(frozen=True)

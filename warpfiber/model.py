@@ -43,6 +43,7 @@ class Physics:
     local_damping: float = 0.0
     skin: float = 0.2
     top_pressure: float = 0.0
+    fiber_substeps: int = 1  # the fiber's chain springs stepped n times a step (`integrate.advance_nodes`)
 
 
 @dataclasses.dataclass
@@ -210,6 +211,7 @@ class Model:
         q.rest_length = s.rest_length
         q.top_pressure = p.top_pressure
         q.wall_mass = s.wall_mass
+        q.fiber_substeps = p.fiber_substeps
         return q
 
     def set_physics(self, world: int | None = None, **changes) -> None:

@@ -110,7 +110,8 @@ def chain_critical_step(fc: FiberConstants) -> float:
 def critical_steps(cfg: Config) -> dict[str, float]:
     """Critical time steps of the stiffest springs present: the damped limit
     `damped_critical_step` of each contact spring with its smallest m_eff (smallest grains, the
-    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs."""
+    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs (times
+    time.fiber_substeps: they step at dt / n)."""
     e = cfg.contact.young
     r = 0.5 * (1.0 - cfg.bed.polydispersity)
     m = cfg.bed.density * 4.0 / 3.0 * math.pi * r * r * r
@@ -124,7 +125,7 @@ def critical_steps(cfg: Config) -> dict[str, float]:
     m_end = float(fc.node_mass.min())
     out["grain-fiber"] = damped_critical_step(k_gf, m * m_end / (m + m_end), cfg)
     if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
-        out["fiber"] = chain_critical_step(fc)
+        out["fiber"] = cfg.time.fiber_substeps * chain_critical_step(fc)  # its springs' own step is dt / n
         out["fiber-fiber"] = damped_critical_step(e * rf, 0.5 * m_end, cfg)
     return out
 

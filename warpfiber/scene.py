@@ -73,6 +73,7 @@ def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0) -> P
         dt=dt, young=c.young, kt_ratio=c.tangential_ratio, damping_ratio=c.damping_ratio, gamma=c.gamma,
         mu_grain=c.friction, mu_fiber=cfg.fiber.friction, gravity=(0.0, -cfg.gravity.g),
         local_damping=local_damping, skin=c.skin, top_pressure=cfg.bed.top_pressure,
+        fiber_substeps=cfg.time.fiber_substeps,
     )
 
 
