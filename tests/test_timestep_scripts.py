@@ -83,28 +83,38 @@ def test_a_heavier_fiber_keeps_its_weight_and_falls_slower():
             assert sim.m.node_inv_mass.numpy()[0, 0] == 0.0 and sim.node_velocities()[0, 1] == 0.0
 
 
-def test_summary_groups_realisations_by_mass_factor_and_step(tmp_path):
-    """Three realisations at two steps and one heavier fiber's in a subfolder: per (mass factor,
-    axial factor, dt) the realisations' mean ± sample sd / sqrt(n), the largest step first."""
+def test_summary_groups_realisations_by_mass_factor_substeps_and_step(tmp_path):
+    """Three realisations at two steps, one heavier fiber's in a subfolder and two sub-stepped
+    ones: per (mass factor, axial factor, sub-steps, dt) the realisations' mean ± sample sd /
+    sqrt(n), the largest step first; rows of older files (no sub-steps, no lambda) count as one
+    sub-step, their lambda nan."""
     import json
 
     jitter = load()
 
-    def row(dt, value, factor=None):
-        r = {"dt": dt, "fraction": dt / 1e-3, **{q: value for q in jitter.QUANTITIES}}
-        return r if factor is None else {**r, "mass_factor": factor}
+    def row(dt, value, **extra):
+        return {"dt": dt, "fraction": dt / 1e-3, **{q: value for q in jitter.QUANTITIES}, **extra}
 
     for k, v in enumerate((1.0, 2.0, 3.0)):
-        (tmp_path / f"jitter-{k}.json").write_text(json.dumps([row(2e-4, v), row(5e-5, 10 * v)]))
+        rows = [row(2e-4, v), row(5e-5, 10 * v)]
+        del rows[0]["lambda"]
+        (tmp_path / f"jitter-{k}.json").write_text(json.dumps(rows))
+        if k < 2:
+            (tmp_path / f"jitter-{k}-s4.json").write_text(json.dumps([row(2e-4, 5.0 + 2 * k, substeps=4)]))
     (tmp_path / "heavy").mkdir()
-    (tmp_path / "heavy" / "jitter-0-m4.json").write_text(json.dumps([row(2e-4, 7.0, 4.0)]))
+    (tmp_path / "heavy" / "jitter-0-m4.json").write_text(json.dumps([row(2e-4, 7.0, mass_factor=4.0)]))
     rows = jitter.records(tmp_path)
-    assert sorted(r["realisation"] for r in rows) == [0, 0, 0, 1, 1, 2, 2]
+    assert sorted(r["realisation"] for r in rows) == [0, 0, 0, 0, 1, 1, 1, 2, 2]
     lines = jitter.summary(rows).splitlines()[2:]
+    cols = [line.split(" | ") for line in lines]
     se = 1.0 / math.sqrt(3)  # sample sd 1 of (1, 2, 3)
-    assert [line.split(" | ")[3:5] for line in lines] == [["0.2", "3"], ["0.05", "3"], ["0.2", "1"]]
-    assert lines[0].split(" | ")[5] == f"2 ± {se:.2g}" and lines[1].split(" | ")[5] == f"20 ± {10 * se:.2g}"
-    assert lines[2].startswith("| 4 | 1 |") and lines[2].split(" | ")[5] == "7 ± nan"
+    assert [c[1:3] + c[4:6] for c in cols] == [["1", "1", "0.2", "3"], ["1", "1", "0.05", "3"],
+                                               ["1", "4", "0.2", "2"], ["1", "1", "0.2", "1"]]
+    assert cols[0][6] == f"2 ± {se:.2g}" and cols[1][6] == f"20 ± {10 * se:.2g}"
+    lam = 6 + jitter.QUANTITIES.index("lambda")
+    assert cols[0][lam] == "nan ± nan" and cols[1][lam] == f"20 ± {10 * se:.2g}"
+    assert cols[2][6] == f"6 ± {math.sqrt(2) / math.sqrt(2):.2g}"  # (5, 7): sd sqrt(2), n 2
+    assert lines[3].startswith("| 4 | 1 | 1 |") and cols[3][6] == "7 ± nan"
 
 
 def test_softer_axial_springs_stretch_a_loaded_fiber_four_times_as_far():

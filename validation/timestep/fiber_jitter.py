@@ -12,14 +12,16 @@ each dt the drag runs from the exported state as compare.py's does (the same tra
 window means of F_d and F_l agree with compare.py's to 0.05 %, their windows' first sample
 differing); --mass-factor F makes the fiber F times heavier in inertia with its weight kept (a
 numerical experiment: its critical step grows by sqrt(F)); --axial-factor F multiplies its axial
-springs alone (its axial modes, the highest, move by sqrt(F)). Over the
+springs alone (its axial modes, the highest, move by sqrt(F)); `--set time.fiber_substeps=N`
+steps its chain N times a step (its own step dt / N). Over the
 steady window every `--sample` time units (the same physical interval at every dt) it records
-the free nodes' velocities, the fiber's axial and bending energy, the force from the grains on
-the fiber over the interval, and every 50 samples the grains in contact with the fiber and the
-bed's kinetic energy. Writes OUT/jitter-K[-mF][-aF].json (window means per dt) and .png (the
-spectra of the free nodes' velocity and of the lift, both steps overlaid). With --summary:
-the table over OUT's realisations (OUT and its subfolders), per mass factor, axial factor and
-dt, of each quantity's mean ± standard error, and every realisation's row into OUT/jitter.csv.
+the free nodes' velocities and positions (lambda = S_x S_y / L_f and R_g, as `warpfiber.analysis`
+takes them), the fiber's axial and bending energy, the force from the grains on the fiber over
+the interval, and every 50 samples the grains in contact with the fiber and the bed's kinetic
+energy. Writes OUT/jitter-K[-mF][-aF][-sN].json (window means per dt) and .png (the spectra of
+the free nodes' velocity and of the lift, both steps overlaid). With --summary: the table over
+OUT's realisations (OUT and its subfolders), per mass factor, axial factor, sub-steps and dt, of
+each quantity's mean ± standard error, and every realisation's row into OUT/jitter.csv.
 
 Units: lengths in grain diameters d, masses in grain masses m, time in sqrt(d/g); energies in
 m g d, forces in m g.
@@ -43,6 +45,7 @@ sys.path.insert(0, str(HERE.parent / "yade"))
 import export  # noqa: E402  (the YADE comparison's exporter)
 from compare import perturbed  # noqa: E402
 
+from warpfiber.analysis import fiber_extents, gyration_radius  # noqa: E402
 from warpfiber.config import load_config  # noqa: E402
 from warpfiber.exact import fsum  # noqa: E402
 from warpfiber.plan import chain_critical_step  # noqa: E402
@@ -113,12 +116,13 @@ def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_fa
     total = round(cfg.drag.distance / (v * dt))
     sim.step(start)
     sim.take_segment_force_sum()
-    vel, force, axial, bend, contacts, overlap, bed_ke = [], [], [], [], [], [], []
+    vel, force, axial, bend, contacts, overlap, bed_ke, shapes = [], [], [], [], [], [], [], []
     for s in range((total - start) // every):
         sim.step(every)
         u = sim.node_velocities().copy()
         x = sim.node_positions()
         vel.append(u)
+        shapes.append(x.copy())
         force.append(fsum(sim.take_segment_force_sum()[0], axis=0) / every * (-1.0, 1.0))
         ea, eb = spring_energy(x, fc.k_axial, fc.k_bend, fc.rest_length)
         axial.append(ea)
@@ -131,9 +135,11 @@ def jitter(cfg, data: dict, sample_dt: float, mass_factor: float = 1.0, axial_fa
     vel, force = np.array(vel), np.array(force)
     rel = vel - np.array([v, 0.0])
     ke = 0.5 * fsum((mass[None, ~kin, None] * rel[:, ~kin] ** 2).reshape(len(rel), -1), axis=1)
+    sx, sy = fiber_extents(np.array(shapes), 2.0 * fc.radius)
     return dict(dt=dt, every=every, sample_dt=every * dt, vel=vel, force=force, fiber_ke=ke, axial=np.array(axial),
                 bend=np.array(bend), contacts=np.array(contacts), overlap=np.array(overlap), bed_ke=np.array(bed_ke),
-                kinematic=kin, crit=chain_critical_step(fc))
+                kinematic=kin, crit=chain_critical_step(fc), lam=mean(sx) * mean(sy) / cfg.fiber.length,
+                rg=mean(gyration_radius(np.array(shapes))))
 
 
 def spectrum(series: np.ndarray, sample_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -162,16 +168,16 @@ def band_energy(omega: np.ndarray, psd: np.ndarray, lo: float) -> float:
     return float(fsum(psd[omega > lo]) / fsum(psd))
 
 
-QUANTITIES = ("F_d", "F_l", "fiber_ke", "axial", "bend", "contacts", "overlap", "bed_ke", "velocity_above_quarter_top",
+QUANTITIES = ("F_d", "F_l", "lambda", "R_g", "fiber_ke", "axial", "bend", "contacts", "overlap", "bed_ke", "velocity_above_quarter_top",
               "lift_above_quarter_top")
 
 
 def records(out: Path) -> list[dict]:
-    """The rows of every jitter-K[-mF][-aF].json in OUT and below, each with its realisation K."""
+    """The rows of every jitter-K[-mF][-aF][-sN].json in OUT and below, each with its realisation K."""
     rows = []
     for path in sorted(out.rglob("jitter-*.json")):
         k = int(path.stem.split("-")[1])
-        rows += [{"realisation": k, "mass_factor": 1.0, "axial_factor": 1.0, **r}
+        rows += [{"realisation": k, "mass_factor": 1.0, "axial_factor": 1.0, "substeps": 1, **r}
                  for r in json.loads(path.read_text(encoding="utf-8"))]
     return rows
 
@@ -181,17 +187,18 @@ def summary(rows: list[dict]) -> str:
     the realisations ± its standard error from their spread (sample standard deviation / sqrt(n))."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
-        groups.setdefault((row["mass_factor"], row["axial_factor"], -row["dt"]), []).append(row)
-    lines = ["| fiber mass factor | axial factor | dt | of the fiber's critical step | n | " + " | ".join(QUANTITIES)
-             + " |", "|---" * (len(QUANTITIES) + 5) + "|"]
-    for (factor, axial, _), group in sorted(groups.items()):
+        groups.setdefault((row["mass_factor"], row["axial_factor"], row["substeps"], -row["dt"]), []).append(row)
+    lines = ["| fiber mass factor | axial factor | chain sub-steps | dt | of the fiber's critical step | n | "
+             + " | ".join(QUANTITIES) + " |", "|---" * (len(QUANTITIES) + 6) + "|"]
+    for (factor, axial, substeps, _), group in sorted(groups.items()):
         cells = []
         for q in QUANTITIES:
-            v = [r[q] for r in group]
-            se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else math.nan
+            v = [r.get(q, math.nan) for r in group]  # lambda and R_g: not in the rows of older files
+            known = len(v) > 1 and not any(map(math.isnan, v))
+            se = statistics.stdev(v) / math.sqrt(len(v)) if known else math.nan
             cells.append(f"{math.fsum(v) / len(v):.4g} ± {se:.2g}")
-        lines.append(f"| {factor:g} | {axial:g} | {group[0]['dt']:.4g} | {group[0]['fraction']:.3g} | {len(group)} | "
-                     + " | ".join(cells) + " |")
+        lines.append(f"| {factor:g} | {axial:g} | {substeps} | {group[0]['dt']:.4g} | {group[0]['fraction']:.3g} | "
+                     f"{len(group)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -214,9 +221,10 @@ def main(argv=None) -> int:
     if a.summary:
         rows = records(out)
         with open(out / "jitter.csv", "w", newline="", encoding="utf-8") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
             writer.writeheader()
-            order = sorted(rows, key=lambda r: (r["mass_factor"], r["axial_factor"], -r["dt"], r["realisation"]))
+            order = sorted(rows, key=lambda r: (r["mass_factor"], r["axial_factor"], r["substeps"], -r["dt"],
+                                                r["realisation"]))
             writer.writerows(order)
         print(summary(rows))
         return 0
@@ -242,17 +250,20 @@ def main(argv=None) -> int:
         wv, pv = spectrum(r["vel"][:, ~kin], r["sample_dt"])
         wf, pf = spectrum(r["force"][:, 1], r["sample_dt"])
         f = r["force"]
-        row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, fraction=dt / crit,
+        n = cfg.time.fiber_substeps
+        row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, substeps=n, fraction=dt / n / crit,
                    F_d=mean(f[:, 0]), F_l=mean(f[:, 1]), fiber_ke=mean(r["fiber_ke"]), axial=mean(r["axial"]),
                    bend=mean(r["bend"]), contacts=mean(r["contacts"]), overlap=mean(r["overlap"]),
                    bed_ke=mean(r["bed_ke"]),
                    velocity_above_quarter_top=band_energy(wv, pv, 0.25 * w_top),
-                   lift_above_quarter_top=band_energy(wf, pf, 0.25 * w_top), omega_top=w_top)
+                   lift_above_quarter_top=band_energy(wf, pf, 0.25 * w_top), omega_top=w_top, **{"lambda": r["lam"]},
+                   R_g=r["rg"])
         rows.append(row)
         spectra.append((row, wv, pv, wf, pf))
         print(" ".join(f"{k}={v:.4g}" for k, v in row.items()), flush=True)
     tag = (f"{a.realisation}" + (f"-m{a.mass_factor:g}" if a.mass_factor != 1.0 else "")
-           + (f"-a{a.axial_factor:g}" if a.axial_factor != 1.0 else ""))
+           + (f"-a{a.axial_factor:g}" if a.axial_factor != 1.0 else "")
+           + (f"-s{base.time.fiber_substeps}" if base.time.fiber_substeps != 1 else ""))
     (out / f"jitter-{tag}.json").write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
     import matplotlib
 
