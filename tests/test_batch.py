@@ -15,11 +15,11 @@ from test_experiment import TINY, bed_cache, poison_after  # noqa: F401 (the mod
 
 # three runs on the tiny bed: the tiny run, a longer and stiffer fiber (other node count, other
 # dt = "auto", so other steps per output interval and list-check interval) dragged a shorter way,
-# and a frictionless fiber at another depth
+# and a frictionless fiber at another depth, its chain sub-stepped
 RUNS = {
     "a": TINY,
     "b": TINY + ["fiber.length=5.5", "fiber.eta=3.0", "drag.distance=0.75", "drag.steady_from=0.25"],
-    "c": TINY + ["fiber.friction=0.0", "fiber.depth=3.0"],
+    "c": TINY + ["fiber.friction=0.0", "fiber.depth=3.0", "time.fiber_substeps=3"],
 }
 DATASETS = ("series/time", "series/displacement", "series/drag", "series/lift", "fiber/nodes", "fiber/segment_force",
             "bed/radii", "bed/positions", "bed/snapshot_time")
