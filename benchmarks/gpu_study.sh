@@ -8,7 +8,8 @@
 # [prepare_bed(c, 'cpu') for c in {c.bed_key(): c for _, c, _ in load_sweep(sys.argv[1]).runs}.values()]"
 # SWEEP`) runs on the CPU's beds: its runs pair with a CPU sweep's by name (validation/lift/groups.py
 # --against). Everything ends within SECONDS:
-# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine), with
+# 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine; GPU_TESTS=EXPR:
+# only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
 # with DIMS="64 128" the same state at those CUDA block sizes (AB_WORLDS worlds),
@@ -66,7 +67,7 @@ fi
 say "start: $(left) s; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader); $(python -c 'import warp; print("warp", warp.__version__)' 2>&1 | tail -1)"
 if [ ! -f .gpu_tests_done ] && [ -z "${SKIP_TESTS:-}" ]; then
   say "CPU/CUDA agreement tests"
-  WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py >> "$LOG" 2>&1 && touch .gpu_tests_done
+  WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) < 300 ? $(left) - 60 : 240 )) python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py ${GPU_TESTS:+-k "$GPU_TESTS"} >> "$LOG" 2>&1 && touch .gpu_tests_done
 fi
 bench() {  # bench BED WORLDS [LABEL]: one JSON line of `warpfiber bench` into bench.jsonl (false if none)
   [ "$(left)" -gt 25 ] || return 1
