@@ -622,6 +622,20 @@ def test_a_time_limit_starts_no_run_that_would_end_after_it(in_tmp, capsys, monk
     assert [r["status"] for r in again] == ["skipped", "finished", "finished"] and sweep_mod.exit_code(again) == 0
 
 
+def test_a_sweep_resumes_its_unfinished_runs_before_it_starts_new_ones(in_tmp, monkeypatch):
+    """An unfinished run (a sweep stopped by a time limit) goes before the runs not started yet,
+    wherever it is in the grid: with room for one run of 1 s under a limit of 1.6 s, the one
+    that runs is the resume."""
+    monkeypatch.setenv("FAKE_DRAG", "1.0")
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 2.0]\n'))
+    runs = {n: (c, o) for n, c, o in s.runs}
+    s.out_dir.mkdir(parents=True)
+    write_unfinished(runs["eta=2"][1], runs["eta=2"][0])
+    res = run_sweep(s, runner=fake_run, time_limit=1.6, progress=False)
+    assert [r["status"] for r in res] == ["interrupted", "interrupted", "resumed"]
+    assert [c["mode"] for c in calls(runs["eta=2"][1])] == ["resume"] and calls(runs["eta=0.1"][1]) == []
+
+
 def test_the_time_limit_stops_a_run_in_progress_as_sigterm_does(in_tmp):
     """At the limit the run in progress gets what SIGTERM gives it (a KeyboardInterrupt: its file
     closed as interrupted); the sweep returns, the run "interrupted", and SIGALRM is as before."""

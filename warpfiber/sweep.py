@@ -795,6 +795,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
         for t in tasks:
             t["out"] = str(Path(t["out"]).resolve())
             t["cfg"] = t["cfg"].replace(**{"run.out": t["out"]})
+    # unfinished runs first: they are the nearest done, so a time limit ends with the most runs finished
+    tasks.sort(key=lambda t: t["plan"] != "resume")
     if runner is None and sweep.batch != 1 and tasks:
         tasks = _batches(tasks, sweep.batch, sweep.devices)
         say(f"in {_batch_line(tasks)}")
