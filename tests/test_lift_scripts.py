@@ -61,6 +61,29 @@ def test_paired_runs_of_two_sweeps_give_their_relative_differences():
     assert groups.paired(a, b, min_arm=100.0).startswith("no run finished in both")
 
 
+def test_paired_on_columns_pairs_runs_named_differently():
+    """--against with --on COLS: runs paired by their values in those columns (1 and 1.0 one
+    value), whatever their names; two runs of one sweep with the same values are refused."""
+    groups = load("groups")
+    keys = [q for q, _ in groups.QUANTITIES]
+
+    def row(name, length, eta, value):
+        return {"name": name, "status": "finished", "chi": "0.2", "fiber.length": length, "fiber.eta": eta,
+                **{k: str(value) for k in keys}, "lambda": "2.0", "Rg": "1.0"}
+
+    a = [row("length=7.5,eta=1", "7.5", "1", 1.0), row("length=7.5,eta=10,dt=1e-05", "7.5", "10", 2.0)]
+    b = [row("eta=10,fiber_substeps=8,length=7.5", "7.5", "10.0", 3.0), row("eta=1,fiber_substeps=4,length=7.5", "7.5",
+                                                                             "1.0", 1.5)]
+    assert groups.paired(a, b).startswith("no run finished in both")  # by name: none
+    lines = groups.paired(a, b, on=["fiber.length", "fiber.eta"]).splitlines()
+    assert [line.split(" | ")[0] for line in lines[2:4]] == ["| length=7.5,eta=1", "| length=7.5,eta=10,dt=1e-05"]
+    assert [float(line.split(" | ")[2].rstrip("%")) for line in lines[2:4]] == pytest.approx([50.0, 50.0])
+    with pytest.raises(ValueError, match="share"):
+        groups.paired(a + [row("again", "7.5", "1.0", 1.0)], b, on=["fiber.length", "fiber.eta"])
+    with pytest.raises(ValueError, match="no column"):
+        groups.paired(a, b, on=["fiber.angle"])
+
+
 def test_fit_refits_the_laws_a_sweep_table_was_made_from():
     """--fit: a table of runs that follow the paper's shape and drag laws and a lift of C_l = 2.5
     exactly, at rho g h = 11 m g / d^2, refits to those coefficients (the pressure recovered from

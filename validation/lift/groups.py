@@ -6,11 +6,14 @@ differ in the rest (seeds).
 
     python validation/lift/groups.py runs/lift_deposit/sweep.csv --by prep.deposit,prep.deposit_friction
 
-With --against B.csv instead: the same runs (by name) of two sweeps, paired: each quantity's
+With --against B.csv instead: the same runs (by name, or with --on COLS by their values in those
+columns, for sweeps that name their runs differently) of two sweeps, paired: each quantity's
 relative difference B / A - 1 per run, and its mean ± standard error over the pairs (only those
 whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in both).
 
     python validation/lift/groups.py docs/study-half/sweep.csv --against runs/half_scale_study_gravity/sweep.csv --min-arm 3
+    python validation/lift/groups.py docs/study/runs/sweep.csv --against runs/fig2_fig4_stiff_substeps/sweep.csv \
+        --on fiber.length,fiber.eta
 
 With --fit: the flexible fibers' laws (Eqs. 3, 4, 6, 7, and Eq. 4 for each eta apart) refitted by
 warpfiber.fits to the table's finished runs, as `warpfiber report` fits them to the run files: for
@@ -63,17 +66,33 @@ def table(rows: list[dict], by: list[str]) -> str:
     return "\n".join(lines)
 
 
-def _done(rows: list[dict]) -> dict[str, dict]:
-    return {r["name"]: r for r in rows if r["status"] in DONE}
+def _done(rows: list[dict], on: list[str] | None = None) -> dict:
+    """The finished runs by name, or with `on` by their values in those columns (numbers as
+    numbers: 1 and 1.0 are one value); ValueError if two runs share a key."""
+    out = {}
+    for r in rows:
+        if r["status"] not in DONE:
+            continue
+        try:
+            key = r["name"] if on is None else tuple(_number(r[c]) for c in on)
+        except KeyError as e:
+            raise ValueError(f"--on: no column {e} in the sweep.csv") from None
+        if key in out:
+            raise ValueError(f"--on: runs {out[key]['name']} and {r['name']} share {dict(zip(on, key))}")
+        out[key] = r
+    return out
 
 
-def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0) -> str:
-    """The markdown table of the runs of both sweeps (by name, finished in both, lambda^2 / R_g
-    >= min_arm in A): chi and each quantity's B / A - 1 in %, then their mean ± standard error."""
-    a, b = _done(rows_a), _done(rows_b)
-    names = [n for n in a if n in b and float(a[n]["lambda"]) ** 2 / float(a[n]["Rg"]) >= min_arm]
-    if not names:
+def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: list[str] | None = None) -> str:
+    """The markdown table of the runs of both sweeps (paired by name, or by their values in the
+    columns `on`; finished in both, lambda^2 / R_g >= min_arm in A): chi and each quantity's
+    B / A - 1 in %, then their mean ± standard error; a run named as in A."""
+    a, b = _done(rows_a, on), _done(rows_b, on)
+    keys = [k for k in a if k in b and float(a[k]["lambda"]) ** 2 / float(a[k]["Rg"]) >= min_arm]
+    if not keys:
         return f"no run finished in both with lambda^2 / R_g >= {min_arm:g}"
+    names = [a[k]["name"] for k in keys]
+    a, b = {a[k]["name"]: a[k] for k in keys}, {a[k]["name"]: b[k] for k in keys}
     rel = {n: {q: float(b[n][q]) / float(a[n][q]) - 1.0 for q, _ in QUANTITIES} for n in names}
     head = "| run | χ | " + " | ".join(f"{label}: B / A − 1" for _, label in QUANTITIES) + " |"
     lines = [head, "|---" * (len(QUANTITIES) + 2) + "|"]
@@ -127,8 +146,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("csv")
     ap.add_argument("--by", help="comma-separated sweep.csv columns that make a variant")
-    ap.add_argument("--against", metavar="B.csv", help="another sweep's sweep.csv: its runs paired with these by name")
+    ap.add_argument("--against", metavar="B.csv", help="another sweep's sweep.csv: its runs paired with these (by name; --on)")
     ap.add_argument("--min-arm", type=float, default=0.0, help="with --against: only runs with lambda^2 / R_g >= this (d)")
+    ap.add_argument("--on", help="with --against: comma-separated columns that pair the runs (default: their names)")
     ap.add_argument("--fit", action="store_true", help="the flexible fibers' laws refitted to the table's runs")
     a = ap.parse_args(argv)
     if sum((a.by is not None, a.against is not None, a.fit)) != 1:
@@ -139,7 +159,13 @@ def main(argv=None) -> int:
         ap.error(f"{e.filename}: {e.strerror}")
     if a.fit and "fiber.length" not in (rows[0] if rows else {}):
         ap.error(f"{a.csv}: no fiber.length column (--fit needs a sweep that varies the fiber length)")
-    print(refit(rows) if a.fit else table(rows, a.by.split(",")) if a.by else paired(rows, against, a.min_arm))
+    if a.on and not a.against:
+        ap.error("--on pairs the runs of --against")
+    try:
+        print(refit(rows) if a.fit else table(rows, a.by.split(",")) if a.by
+              else paired(rows, against, a.min_arm, a.on.split(",") if a.on else None))
+    except ValueError as e:
+        ap.error(str(e))
     return 0
 
 
