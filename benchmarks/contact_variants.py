@@ -38,7 +38,7 @@ PASSIVE = part("if g == 0:\n                    if s > 0:")  # the fiber's items
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
-NODES = part("while k < node_count[w]:", "k < node_count[w]", "k < 0 * node_count[w]")  # the last block's nodes (the barriers kept)
+NODES = part("drive_v, node_count[w],", "node_count[w]", "0 * node_count[w]")  # the last block's nodes (the barriers kept)
 # the fiber contacts' wait for the nodes the last block of the step before advanced (timing only:
 # without it they may read the nodes of the step before)
 NODE_WAIT = part("if step > 0:  # the nodes of this step of a launch", "step > 0", "step < 0")
