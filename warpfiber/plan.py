@@ -147,8 +147,9 @@ def time_steps(cfg: Config) -> TimeSteps:
     of the grain contacts (the fiber is held rigid then, kinematic with infinite mass, so neither
     its springs nor its light end nodes count: a grain against it is softer than against another
     grain). A fixed dt above time.safety x the fiber's own critical step (its axial and bending
-    springs) is warned about: there a stiff fiber's drag and lift come out ~8 % low at 0.2, and they
-    converge from 0.1 of it down (docs/timestep.md, "A stiff fiber's own step")."""
+    springs, n times longer with time.fiber_substeps = n) is warned about: there a stiff fiber's
+    drag and lift come out ~8 % low at 0.2, and they converge from 0.1 of it down
+    (docs/timestep.md, "A stiff fiber's own step", "The chain sub-stepped")."""
     steps = critical_steps(cfg)
     stiffest = min(steps, key=steps.get)
     crit = steps[stiffest]
@@ -159,10 +160,10 @@ def time_steps(cfg: Config) -> TimeSteps:
         raise ValueError(
             f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
             f"({stiffest}, its damping included); use a smaller dt or dt = \"auto\"")
-    if "fiber" in steps and cfg.time.dt > cfg.time.safety * steps["fiber"]:
+    if "fiber" in steps and cfg.time.dt > cfg.time.safety * steps["fiber"]:  # warned here: once a process
         warnings.warn(f"time.dt = {cfg.time.dt:g} is {cfg.time.dt / steps['fiber']:.2f} of the fiber's critical step "
                       f"(its axial and bending springs), above time.safety = {cfg.time.safety:g}: a stiff fiber's "
-                      "forces come out low there (docs/timestep.md)")  # raised here: once a process, whichever caller
+                      "forces come out low there: a smaller dt or time.fiber_substeps (docs/timestep.md)")
     return TimeSteps(float(cfg.time.dt), crit, stiffest, prep)
 
 
