@@ -89,9 +89,35 @@ def test_fiber_substeps_stretch_the_fibers_critical_step():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         time_steps(load_config(None, stiff + ["time.fiber_substeps=4", f"time.dt={0.2 * one['fiber']!r}"]))
-    for bad in ("0", "65", "2.5", "true"):
+    for bad in ("0", "65", "2.5", "true", "fast"):
         with pytest.raises(ConfigError, match="time.fiber_substeps"):
             load_config(None, [f"time.fiber_substeps={bad}"])
+
+
+@pytest.mark.parametrize("dt", ["2e-5", "auto"])
+def test_auto_fiber_substeps_are_the_fewest_that_reach_the_safe_fraction(dt):
+    """time.fiber_substeps = "auto": the fewest n with dt / n <= time.safety x the chain's critical
+    step (n - 1 would not do), 1 for a soft fiber, no warning; with dt = "auto" the step is the
+    other springs' safe one, not the chain's; a physics built straight from such a config is
+    refused (only the plan resolves n)."""
+    from warpfiber.plan import chain_critical_step, plan_run
+    from warpfiber.scene import physics_from_config
+
+    counts = {}
+    for eta in (0.1, 1.0, 10.0):
+        cfg = load_config(None, [f"fiber.eta={eta}", "fiber.length=20.5", f"time.dt={dt}", "time.fiber_substeps=auto"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            plan = plan_run(cfg)
+        n, safe = plan.fiber_substeps, cfg.time.safety * chain_critical_step(plan.fiber)
+        assert plan.dt / n <= safe and (n == 1 or plan.dt / (n - 1) > safe)
+        contacts = {k: v for k, v in critical_steps(cfg, 1).items() if k != "fiber"}
+        assert plan.dt == (2e-5 if dt != "auto" else cfg.time.safety * min(contacts.values()))
+        assert plan.drag_physics().fiber_substeps == n
+        counts[eta] = n
+        with pytest.raises(ValueError, match="fiber_substeps"):
+            physics_from_config(cfg, plan.dt)
+    assert counts[0.1] == 1 and counts[10.0] > counts[1.0] and (dt == "auto" or counts[1.0] > 1)
 
 
 @pytest.mark.parametrize("damping", ["contact.damping_ratio=0.3", "contact.gamma=50"])

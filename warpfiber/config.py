@@ -152,20 +152,22 @@ def _nonneg_or_unset(unset: str):
     return _checker(f"a number >= 0 (unset: {unset})", lambda v: None if v is None else _nonneg(v))
 
 
-def _int_range(lo: int, hi: int):
-    """An integer in [lo, hi] (bools not)."""
-    def check(v):
-        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-            raise _Invalid
-        return v
+MAX_FIBER_SUBSTEPS = 64
 
-    return _checker(f"an integer in [{lo}, {hi}]", check)
+
+def _substeps(v):
+    if v == "auto" and isinstance(v, str):
+        return v
+    if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= MAX_FIBER_SUBSTEPS:
+        raise _Invalid
+    return v
 
 
 _checker("an integer >= 0", _int_ge0)
 _checker("true or false", _bool)
 _checker('one of "auto", "cpu", "cuda", "cuda:N"', _device)
 _checker('a number > 0 or "auto"', _dt)
+_checker(f'an integer in [1, {MAX_FIBER_SUBSTEPS}] or "auto"', _substeps)
 
 
 def _k(default: Any, check: Callable[[Any], Any], doc: str, shown: str | None = None):
@@ -282,8 +284,9 @@ class TimeConfig(_Section):
     dt: float | str = _k(2e-6, _dt, 'time step in sqrt(d/g), or "auto" = safety × critical step')
     safety: float = _k(0.1, _num(0.0, 1.0, hi_incl=True), 'fraction of the critical step used '
                        'by dt = "auto"')
-    fiber_substeps: int = _k(1, _int_range(1, 64), "steps of the fiber's axial and bending springs within "
-                             "one time step, the contact forces held (its critical step counts that many times)")
+    fiber_substeps: int | str = _k(1, _substeps, "steps of the fiber's axial and bending springs within one time "
+                                   "step, the contact forces held (its critical step counts that many times); "
+                                   '"auto" = the fewest that put them at safety × their critical step')
 
 
 @dataclass(frozen=True)

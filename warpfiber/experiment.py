@@ -248,7 +248,7 @@ def run_attrs(plan: RunPlan, sim: Simulation, world: int, phi: float, n_removed:
     l_f = cfg.fiber.disk_diameter if disk else cfg.fiber.length
     return {
         "config": cfg.to_toml(), "version": __version__, "device": sim.device, "dt": plan.dt,
-        "critical_dt": plan.critical_dt, "phi": phi, "rho": rho,
+        "critical_dt": plan.critical_dt, "fiber_substeps": plan.fiber_substeps, "phi": phi, "rho": rho,
         "chi": elastogranular_number(fc.E_f, rho, g, h_eff, d_f, l_f) if not disk else 0.0,
         "n_grains": int(sim.m.grain_counts[world]), "n_nodes": int(sim.m.node_counts[world]), "fiber_length": l_f,
         "fiber_diameter": d_f, "E_f": fc.E_f, "gravity": g, "depth_effective": h_eff,
@@ -275,8 +275,9 @@ def _fresh_batch(plans: list[RunPlan], paths: list[Path], device: str, progress:
 
 
 def _prepared_batch(plans, paths, device, progress, locks, t0):
-    for dt, crit in dict.fromkeys((p.dt, p.critical_dt) for p in plans):
-        progress.note(f"time step dt = {dt:.3g} (critical step {crit:.3g}, ratio {dt / crit:.3f})")
+    for dt, crit, n in dict.fromkeys((p.dt, p.critical_dt, p.fiber_substeps) for p in plans):
+        chain = f", the fiber's chain sub-stepped {n} times" if n > 1 else ""
+        progress.note(f"time step dt = {dt:.3g} (critical step {crit:.3g}, ratio {dt / crit:.3f}){chain}")
     beds, scenes, removed = [], [], []
     for plan in plans:
         bed = prepare_bed(plan.cfg, device, progress)

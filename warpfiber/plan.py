@@ -19,7 +19,7 @@ import warnings
 
 import numpy as np
 
-from .config import Config
+from .config import MAX_FIBER_SUBSTEPS, Config
 from .kernels.common import check_interval
 from .model import Physics
 from .scene import FiberConstants, driven_node, fiber_constants, physics_from_config
@@ -107,11 +107,15 @@ def chain_critical_step(fc: FiberConstants) -> float:
     return 2.0 / math.sqrt(omega2)
 
 
-def critical_steps(cfg: Config) -> dict[str, float]:
+def critical_steps(cfg: Config, fiber_substeps: int | None = None) -> dict[str, float]:
     """Critical time steps of the stiffest springs present: the damped limit
     `damped_critical_step` of each contact spring with its smallest m_eff (smallest grains, the
-    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs (times
-    time.fiber_substeps: they step at dt / n)."""
+    lightest fiber node), 2/omega_max of the fiber's undamped axial and bending springs times
+    the chain's sub-steps n (they step at dt / n): fiber_substeps, else time.fiber_substeps as
+    `time_steps` resolves it."""
+    if fiber_substeps is None:
+        n = cfg.time.fiber_substeps
+        fiber_substeps = time_steps(cfg).fiber_substeps if n == "auto" else n
     e = cfg.contact.young
     r = 0.5 * (1.0 - cfg.bed.polydispersity)
     m = cfg.bed.density * 4.0 / 3.0 * math.pi * r * r * r
@@ -125,7 +129,7 @@ def critical_steps(cfg: Config) -> dict[str, float]:
     m_end = float(fc.node_mass.min())
     out["grain-fiber"] = damped_critical_step(k_gf, m * m_end / (m + m_end), cfg)
     if cfg.fiber.kind == "fiber" and not cfg.fiber.rigid:
-        out["fiber"] = cfg.time.fiber_substeps * chain_critical_step(fc)  # its springs' own step is dt / n
+        out["fiber"] = fiber_substeps * chain_critical_step(fc)  # its springs' own step is dt / n
         out["fiber-fiber"] = damped_critical_step(e * rf, 0.5 * m_end, cfg)
     return out
 
@@ -138,6 +142,7 @@ class TimeSteps:
     critical: float  # the critical step of the stiffest spring of the drag
     stiffest: str  # which spring that is (`critical_steps`' key)
     prep: float  # the preparation's
+    fiber_substeps: int = 1  # the fiber's chain stepped that many times a step
 
 
 def time_steps(cfg: Config) -> TimeSteps:
@@ -149,13 +154,23 @@ def time_steps(cfg: Config) -> TimeSteps:
     grain). A fixed dt above time.safety x the fiber's own critical step (its axial and bending
     springs, n times longer with time.fiber_substeps = n) is warned about: there a stiff fiber's
     drag and lift come out ~8 % low at 0.2, and they converge from 0.1 of it down
-    (docs/timestep.md, "A stiff fiber's own step", "The chain sub-stepped")."""
-    steps = critical_steps(cfg)
+    (docs/timestep.md, "A stiff fiber's own step", "The chain sub-stepped"). time.fiber_substeps =
+    "auto": the fewest sub-steps n (at most MAX_FIBER_SUBSTEPS) with dt / n <= time.safety x the
+    chain's critical step, dt = "auto" then taken from the other springs alone."""
+    n = cfg.time.fiber_substeps
+    if n == "auto":
+        single = critical_steps(cfg, 1)
+        dt = cfg.time.dt
+        if dt == "auto":
+            dt = cfg.time.safety * min(v for k, v in single.items() if k != "fiber")
+        n = 1 if "fiber" not in single else min(
+            MAX_FIBER_SUBSTEPS, max(1, math.ceil(dt / (cfg.time.safety * single["fiber"]) - 1e-9)))
+    steps = critical_steps(cfg, n)
     stiffest = min(steps, key=steps.get)
     crit = steps[stiffest]
     prep = cfg.time.safety * min(steps["grain-grain"], steps["grain-wall"])
     if cfg.time.dt == "auto":
-        return TimeSteps(cfg.time.safety * crit, crit, stiffest, prep)
+        return TimeSteps(cfg.time.safety * crit, crit, stiffest, prep, n)
     if cfg.time.dt > crit:
         raise ValueError(
             f"time.dt: {cfg.time.dt:g} is above the critical time step {crit:.3g} of the stiffest spring "
@@ -164,7 +179,7 @@ def time_steps(cfg: Config) -> TimeSteps:
         warnings.warn(f"time.dt = {cfg.time.dt:g} is {cfg.time.dt / steps['fiber']:.2f} of the fiber's critical step "
                       f"(its axial and bending springs), above time.safety = {cfg.time.safety:g}: a stiff fiber's "
                       "forces come out low there: a smaller dt or time.fiber_substeps (docs/timestep.md)")
-    return TimeSteps(float(cfg.time.dt), crit, stiffest, prep)
+    return TimeSteps(float(cfg.time.dt), crit, stiffest, prep, n)
 
 
 # ---- the plan ----------------------------------------------------------------------------------
@@ -179,6 +194,7 @@ class RunPlan:
     dt: float  # the drag's time step
     critical_dt: float  # critical step of the stiffest spring of the drag
     prep_dt: float  # the preparation's time step (fiber held rigid)
+    fiber_substeps: int  # the fiber's chain stepped that many times a step (time.fiber_substeps, resolved)
     fiber: FiberConstants
     driven_node: int
     steps_per_sample: int  # steps of one output interval (sample_every of displacement)
@@ -197,11 +213,12 @@ class RunPlan:
 
     def drag_physics(self) -> Physics:
         """The drag's constants: dt, no local damping."""
-        return physics_from_config(self.cfg, self.dt)
+        return physics_from_config(self.cfg, self.dt, fiber_substeps=self.fiber_substeps)
 
     def prep_physics(self) -> Physics:
         """The preparation's constants: prep_dt and Cundall local damping prep.local_damping."""
-        return physics_from_config(self.cfg, self.prep_dt, local_damping=self.cfg.prep.local_damping)
+        return physics_from_config(self.cfg, self.prep_dt, local_damping=self.cfg.prep.local_damping,
+                                   fiber_substeps=self.fiber_substeps)
 
     def batch_key(self) -> tuple:
         """What runs that batch well share: the bed's size (the arrays are sized for the largest
@@ -226,7 +243,8 @@ def plan_run(cfg: Config) -> RunPlan:
     sps = max(1, int(round(cfg.output.sample_every / (v * dt))))
     sample_disp = sps * v * dt
     return RunPlan(
-        cfg=cfg, dt=dt, critical_dt=ts.critical, prep_dt=ts.prep, fiber=fiber_constants(cfg),
+        cfg=cfg, dt=dt, critical_dt=ts.critical, prep_dt=ts.prep, fiber_substeps=ts.fiber_substeps,
+        fiber=fiber_constants(cfg),
         driven_node=driven_node(cfg), steps_per_sample=sps,
         n_samples=int(math.ceil(cfg.drag.distance / sample_disp - 1e-9)),
         snapshot_every=max(1, int(round(cfg.output.snapshot_every / sample_disp))),

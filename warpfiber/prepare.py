@@ -105,7 +105,8 @@ def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> B
     if path.exists():
         z = np.load(path)
         return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
-    physics = physics_from_config(cfg, time_steps(cfg).prep, local_damping=cfg.prep.local_damping)
+    # the bed alone (its fiber parked): the fiber's settings, its sub-steps too, are not the bed's
+    physics = physics_from_config(cfg, time_steps(cfg).prep, local_damping=cfg.prep.local_damping, fiber_substeps=1)
     # a deposit with its surface a grain diameter above L_y everywhere: placed geometrically, or
     # fallen from a cloud under gravity; then dynamics until static
     top = cfg.bed.height + 1.0 + cfg.bed.polydispersity

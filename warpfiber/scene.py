@@ -67,13 +67,18 @@ def driven_node(cfg: Config) -> int:
     return 0 if cfg.fiber.kind == "disk" else cfg.fiber.n_segments // 2
 
 
-def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0) -> Physics:
+def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0, fiber_substeps: int | None = None) -> Physics:
+    """The scalar constants of a world at step dt; fiber_substeps: the chain's sub-steps, by
+    default time.fiber_substeps (`plan.time_steps` resolves "auto")."""
+    n = cfg.time.fiber_substeps if fiber_substeps is None else fiber_substeps
+    if n == "auto":
+        raise ValueError('time.fiber_substeps = "auto": resolved by plan.plan_run, pass fiber_substeps')
     c = cfg.contact
     return Physics(
         dt=dt, young=c.young, kt_ratio=c.tangential_ratio, damping_ratio=c.damping_ratio, gamma=c.gamma,
         mu_grain=c.friction, mu_fiber=cfg.fiber.friction, gravity=(0.0, -cfg.gravity.g),
         local_damping=local_damping, skin=c.skin, top_pressure=cfg.bed.top_pressure,
-        fiber_substeps=cfg.time.fiber_substeps,
+        fiber_substeps=n,
     )
 
 
