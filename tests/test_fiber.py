@@ -333,3 +333,25 @@ def test_substeps_make_the_chain_stable_beyond_its_critical_step():
     half = 0.5 * 2.0 / crit * (1.4 * crit / 4)  # omega_max h / 2
     assert 1.0 / (1.0 + half) - 0.01 < energies[4].min() and energies[4].max() < 1.0 / (1.0 - half) + 0.01
     assert energies[4].max() > 1.0 / (1.0 - half) - 0.1  # the highest mode was excited
+
+
+def test_a_grain_hitting_a_substepped_chain_keeps_the_momentum():
+    """A grain thrown at the middle of a free fiber (gravity off, no walls in reach): the contact
+    force, summed once a step and held over the chain's 4 sub-steps, gives the chain the impulse
+    F dt that the grain loses, so the momentum of grain and fiber together is kept to rounding
+    through the collision, in which the fiber (about as heavy) took most of the grain's."""
+    fiber = straight_fiber((4.0, 10.0), (1.0, 0.0), 8, eta_young=1e6)
+    mid = fiber["node_x"][4]
+    r = 0.5
+    v0 = np.array([0.3, -2.0])
+    sim = make_sim([[mid[0] + 0.1, mid[1] + 0.25 + r + 0.05]], [r], fiber=fiber, box_length=60.0, dt=2e-5,
+                   gravity=(0.0, 0.0), grain_v=[v0], fiber_substeps=4)
+    m_g = float(sphere_mass(r))
+
+    def momentum():
+        return m_g * sim.grain_velocities()[0] + (fiber["node_mass"][:, None] * sim.node_velocities()).sum(axis=0)
+
+    p0 = momentum()
+    sim.step(5000)
+    assert abs(sim.grain_velocities()[0][1]) < 0.25 * abs(v0[1])  # the collision happened
+    assert np.abs(momentum() - p0).max() < 1e-12 * np.abs(p0).max()
