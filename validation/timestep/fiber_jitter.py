@@ -48,7 +48,7 @@ from compare import perturbed  # noqa: E402
 from warpfiber.analysis import fiber_extents, gyration_radius  # noqa: E402
 from warpfiber.config import load_config  # noqa: E402
 from warpfiber.exact import fsum  # noqa: E402
-from warpfiber.plan import chain_critical_step  # noqa: E402
+from warpfiber.plan import chain_critical_step, plan_run  # noqa: E402
 from warpfiber.scene import fiber_constants  # noqa: E402
 
 CONTACT_EVERY = 50  # samples between two counts of the grains touching the fiber
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
         wv, pv = spectrum(r["vel"][:, ~kin], r["sample_dt"])
         wf, pf = spectrum(r["force"][:, 1], r["sample_dt"])
         f = r["force"]
-        n = cfg.time.fiber_substeps
+        n = plan_run(cfg).fiber_substeps  # time.fiber_substeps, "auto" resolved
         row = dict(dt=dt, mass_factor=a.mass_factor, axial_factor=a.axial_factor, substeps=n, fraction=dt / n / crit,
                    F_d=mean(f[:, 0]), F_l=mean(f[:, 1]), fiber_ke=mean(r["fiber_ke"]), axial=mean(r["axial"]),
                    bend=mean(r["bend"]), contacts=mean(r["contacts"]), overlap=mean(r["overlap"]),
