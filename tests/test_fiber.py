@@ -292,13 +292,11 @@ def test_substepped_chain_is_the_chain_at_the_substep():
 
 
 def chain_energy(sim, fiber_k_axial, fiber_k_bend, rest, mass):
-    x, v = sim.node_positions(), sim.node_velocities()
-    seg = np.diff(x, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    a, b = seg[:-1], seg[1:]
-    theta = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(axis=1))
-    return (0.5 * fiber_k_axial * ((length - rest) ** 2).sum() + 0.5 * fiber_k_bend * (theta ** 2).sum()
-            + 0.5 * (mass[:, None] * v ** 2).sum())
+    """The chain's spring energies (the time-step study's `fiber_jitter.spring_energy`) and kinetic energy."""
+    from test_timestep_scripts import load
+
+    axial, bend = load().spring_energy(sim.node_positions(), fiber_k_axial, fiber_k_bend, rest)
+    return axial + bend + 0.5 * (mass[:, None] * sim.node_velocities() ** 2).sum()
 
 
 def test_substeps_make_the_chain_stable_beyond_its_critical_step():

@@ -67,7 +67,8 @@ def driven_node(cfg: Config) -> int:
     return 0 if cfg.fiber.kind == "disk" else cfg.fiber.n_segments // 2
 
 
-def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0, fiber_substeps: int | None = None) -> Physics:
+def physics_from_config(cfg: Config, dt: float, local_damping: float = 0.0,
+                        fiber_substeps: int | None = None) -> Physics:
     """The scalar constants of a world at step dt; fiber_substeps: the chain's sub-steps, by
     default time.fiber_substeps (`plan.time_steps` resolves "auto")."""
     n = cfg.time.fiber_substeps if fiber_substeps is None else fiber_substeps

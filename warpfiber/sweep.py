@@ -31,8 +31,8 @@ values (``eta=0.001,length=7.5``) and writes ``<out_dir>/<name>.h5``. Every run'
 built and validated by :func:`load_sweep`, before anything runs.
 
 :func:`run_sweep` skips runs whose file is finished, resumes unfinished ones before it starts
-new ones (a fresh run if the resume fails), records a failing run and goes on, prints a progress line per run with the
-time elapsed and an ETA (:func:`sweep_eta`, each task weighted by its planned steps,
+new ones (a fresh run if the resume fails), records a failing run and goes on, prints a
+progress line per run with the time elapsed and an ETA (:func:`sweep_eta`, each task weighted by its planned steps,
 :func:`task_steps`; local workers: also each task's own progress lines, "[k/n] ..." for the
 k-th of n tasks), and writes ``<out_dir>/sweep.csv``. A file that exists with a different
 config is never touched (the run fails with a message). Each local worker process gets its

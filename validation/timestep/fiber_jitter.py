@@ -168,8 +168,8 @@ def band_energy(omega: np.ndarray, psd: np.ndarray, lo: float) -> float:
     return float(fsum(psd[omega > lo]) / fsum(psd))
 
 
-QUANTITIES = ("F_d", "F_l", "lambda", "R_g", "fiber_ke", "axial", "bend", "contacts", "overlap", "bed_ke", "velocity_above_quarter_top",
-              "lift_above_quarter_top")
+QUANTITIES = ("F_d", "F_l", "lambda", "R_g", "fiber_ke", "axial", "bend", "contacts", "overlap", "bed_ke",
+              "velocity_above_quarter_top", "lift_above_quarter_top")
 
 
 def records(out: Path) -> list[dict]:
@@ -183,8 +183,9 @@ def records(out: Path) -> list[dict]:
 
 
 def summary(rows: list[dict]) -> str:
-    """Markdown table of `records`: per fiber mass factor, axial factor and time step, each quantity's mean over
-    the realisations ± its standard error from their spread (sample standard deviation / sqrt(n))."""
+    """Markdown table of `records`: per fiber mass factor, axial factor, chain sub-steps and time
+    step, each quantity's mean over the realisations ± its standard error from their spread
+    (sample standard deviation / sqrt(n))."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["mass_factor"], row["axial_factor"], row["substeps"], -row["dt"]), []).append(row)
