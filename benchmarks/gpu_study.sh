@@ -12,7 +12,8 @@
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
-# with DIMS="64 128" the same state at those CUDA block sizes (AB_WORLDS worlds),
+# with DIMS="64 128 256" the same state at those CUDA block sizes (AB_WORLDS worlds, alternated), with NCU_WORLDS=N an
+# ncu profile of one step launch of N worlds of it (ncu.txt, ncu_source.csv.gz),
 # 2. the sweep until RESERVE s before the end (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
 # warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
@@ -88,9 +89,23 @@ if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) agains
     for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$AB"; done
   done
 fi
-for dim in ${DIMS:-}; do  # DIMS="64 128": the shipped state with other CUDA block sizes (AB_WORLDS worlds)
-  for n in ${AB_WORLDS:-1 64}; do bench "$STATE --block-dim $dim" $n "block_dim $dim"; done
-done
+if [ -n "${DIMS:-}" ]; then  # DIMS="64 128 256": the shipped state at those CUDA block sizes (AB_WORLDS worlds), alternated twice
+  for n in ${AB_WORLDS:-1 64}; do
+    for rep in 1 2; do for dim in $DIMS; do bench "$STATE --block-dim $dim" $n "block_dim $dim"; done; done
+  done
+fi
+if [ -n "${NCU_WORLDS:-}" ] && [ "$(left)" -gt 240 ]; then  # NCU_WORLDS=N: ncu (--set full) of one step launch of N worlds of the shipped state
+  say "ncu, $NCU_WORLDS worlds"
+  rm -f /tmp/ncu.ncu-rep
+  for mode in node graph; do  # as gpu_session.sh's fromrun: the plain graph of --profile, else the whole graph
+    pick=(-k regex:"^step_" -s 50); [ $mode = graph ] && pick=(-s 4)
+    timeout 180 /usr/local/cuda/bin/ncu --graph-profiling $mode "${pick[@]}" -c 1 --set full -o /tmp/ncu -f \
+      python3 -P -m warpfiber.cli bench --device cuda $STATE --worlds "$NCU_WORLDS" --steps 400 --profile >> "$LOG" 2>&1
+    [ -f /tmp/ncu.ncu-rep ] && break
+  done
+  /usr/local/cuda/bin/ncu --import /tmp/ncu.ncu-rep --page details > "$OUT/ncu.txt" 2>&1
+  /usr/local/cuda/bin/ncu --import /tmp/ncu.ncu-rep --page source --csv --print-source sass 2>&1 | gzip > "$OUT/ncu_source.csv.gz"
+fi
 RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"

@@ -401,6 +401,33 @@ def test_report_lists_the_runs_it_leaves_out(tmp_path):
     assert "| `flex0` |" in md.split("## Runs (12)")[1] and "`bad`" not in md.split("## Runs (12)")[1]
 
 
+def test_report_of_a_study_put_together_from_several_sources(tmp_path):
+    """Two directories and one file of a third: every run of the directories and the file given
+    (not its neighbours), named by their path below the sources' common directory, a sweep.csv
+    of a directory source still read; without --out it is refused, and a source that does not
+    exist is named."""
+    make_study(tmp_path / "a")
+    (tmp_path / "a" / "sweep.csv").write_text("name,status,out,error\nghost,failed,runs/ghost.h5,killed\n")
+    b, c = tmp_path / "b", tmp_path / "c"
+    b.mkdir()
+    c.mkdir()
+    write_run(b / "extra.h5", nodes=straight(40), eta=1.0, drag=lambda x: 500 + 0 * x, lift=lambda x: 90 + 0 * x)
+    given = write_run(c / "given.h5", nodes=straight(40), eta=3.0, drag=lambda x: 600 + 0 * x,
+                      lift=lambda x: 95 + 0 * x)
+    write_run(c / "not_given.h5", nodes=straight(40), drag=lambda x: 700 + 0 * x, lift=lambda x: 99 + 0 * x)
+    plots.report([tmp_path / "a", b, given], tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert md.splitlines()[2] == f"Runs from `{tmp_path / 'a'}`, `{b}`, 1 file of `{c}`: 14 (6 flexible fibers, " \
+        "6 rigid fibers, 2 disks)."
+    table = md.split("## Runs (14)\n")[1]
+    assert "| `b/extra` |" in table and "| `c/given` |" in table and "| `a/flex0` |" in table
+    assert "not_given" not in md and "- `ghost`: no file (sweep status failed)" in md
+    with pytest.raises(ValueError, match="needs an output directory"):
+        plots.report([tmp_path / "a", b])
+    with pytest.raises(FileNotFoundError, match="nope: no such directory or run file"):
+        plots.report([tmp_path / "a", tmp_path / "nope"], tmp_path / "out2")
+
+
 def test_report_only_disks(tmp_path):
     d = tmp_path / "runs"
     d.mkdir()

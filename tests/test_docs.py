@@ -93,8 +93,8 @@ PAGES = ["README.md"] + sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob
 @pytest.mark.parametrize("page", PAGES)
 def test_commands_parse(page):
     """Each command names a subcommand and options that the CLI accepts (parsed, not run); a config
-    it names exists, and `report` names a directory that a sweep of configs/sweeps writes (or the
-    placeholder DIR)."""
+    it names exists, and `report` names directories that a sweep of configs/sweeps writes, or run
+    files and directories of the repository (a shell pattern matching some), or the placeholder DIR."""
     commands = warpfiber_commands((ROOT / page).read_text())
     assert page != "README.md" or len(commands) >= 8
     for command in commands:
@@ -106,8 +106,10 @@ def test_commands_parse(page):
         for arg in argv:
             if arg.startswith("configs/"):
                 assert (ROOT / arg).exists(), f"{command}: no {arg}"
-        if args.command == "report" and not args.directory.isupper():  # DIR: a placeholder
-            assert args.directory in sweep_out_dirs(), f"{command}: no sweep writes {args.directory}"
+        if args.command == "report":
+            for src in args.sources:
+                if not src.isupper():  # DIR: a placeholder
+                    assert src in sweep_out_dirs() or list(ROOT.glob(src)), f"{command}: no sweep writes {src}"
 
 
 @pytest.mark.parametrize("page", PAGES)

@@ -329,8 +329,24 @@ def _window(f, steady_from, steady_to):
     return out
 
 
-def collect_runs(directory, skipped: list | None = None):
-    """One flat record per *.h5 under directory (recursively).
+def run_files(sources) -> list:
+    """The run files of sources (a path or a list of them): a directory's *.h5 (recursively), a
+    file itself; sorted, each once. A source that does not exist raises FileNotFoundError."""
+    paths = set()
+    for src in [sources] if isinstance(sources, (str, Path)) else sources:
+        src = Path(src)
+        if src.is_dir():
+            paths.update(src.rglob("*.h5"))
+        elif src.is_file():
+            paths.add(src)
+        else:
+            raise FileNotFoundError(f"{src}: no such file or directory")
+    return sorted(paths)
+
+
+def collect_runs(sources, skipped: list | None = None):
+    """One flat record per run file of sources (`run_files`: directories searched recursively,
+    files taken as they are).
 
     Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
@@ -341,7 +357,7 @@ def collect_runs(directory, skipped: list | None = None):
     skipped with a warning (and (path, reason) appended to `skipped` when given).
     """
     records = []
-    for path in sorted(Path(directory).rglob("*.h5")):
+    for path in run_files(sources):
         try:
             with open_run(path) as f:
                 if f.status not in (STATUS_FINISHED, None):  # None: a file without /status (not a run of ours)

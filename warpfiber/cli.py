@@ -119,7 +119,7 @@ def _sweep(args) -> int:
 def _report(args) -> int:
     from .plots import report
 
-    for path in report(args.directory, args.out or args.directory):
+    for path in report(args.sources, args.out):
         print(path)
     return 0
 
@@ -194,8 +194,10 @@ def parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("report", help="the paper's figures and laws refitted to a "
                         "directory of runs (fits.csv, report.md)")
-    rp.add_argument("directory", help="directory of run files (searched recursively for *.h5)")
-    rp.add_argument("--out", help="output directory (default: the run directory)")
+    rp.add_argument("sources", nargs="+", metavar="DIR",
+                    help="directory of run files (searched recursively for *.h5); several directories and "
+                    "run files: one study put together from several sweeps")
+    rp.add_argument("--out", help="output directory (default: the run directory; needed with several)")
     rp.set_defaults(func=_report)
 
     b = sub.add_parser("bench", help="engine speed on the reference run's state (or a lattice, or a run file)")

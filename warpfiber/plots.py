@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import csv
 import math
-from collections import defaultdict
+import os
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import matplotlib
@@ -426,21 +427,22 @@ LAW_FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # 
 FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES)
 
 
-def _left_out(directory, skipped: list) -> str:
+def _left_out(sources, skipped: list) -> str:
     """The markdown list of the runs not in the report: files skipped by `collect_runs` (why), and
-    runs of the directory's sweep.csv without a file; "" when there are none."""
+    runs of a source directory's sweep.csv without a file; "" when there are none."""
     lines = [f"- `{Path(p).name}`: {why}" for p, why in skipped]
-    table = Path(directory) / "sweep.csv"
-    if table.exists():
-        with open(table, newline="", encoding="utf-8") as fh:
-            for row in csv.DictReader(fh):
-                out = Path(row.get("out") or "")
-                if out.name and not out.exists() and not (Path(directory) / out.name).exists():
-                    lines.append(f"- `{row['name']}`: no file (sweep status {row.get('status', '?')})")
+    for directory in (Path(src) for src in sources if Path(src).is_dir()):
+        table = directory / "sweep.csv"
+        if table.exists():
+            with open(table, newline="", encoding="utf-8") as fh:
+                for row in csv.DictReader(fh):
+                    out = Path(row.get("out") or "")
+                    if out.name and not out.exists() and not (directory / out.name).exists():
+                        lines.append(f"- `{row['name']}`: no file (sweep status {row.get('status', '?')})")
     return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
 
 
-def _runs_table(directory, recs) -> str:
+def _runs_table(root, recs) -> str:
     """Every run of the report, one row each, by kind, L_f and chi: its parameters and steady
     values (forces in m g with their standard errors, lengths in d, the fiber's tilt from the
     vertical in degrees, `analysis.tilt`)."""
@@ -453,7 +455,7 @@ def _runs_table(directory, recs) -> str:
     rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
-        name = Path(r["path"]).relative_to(directory).with_suffix("")
+        name = Path(r["path"]).relative_to(root).with_suffix("")
         rows.append(f"| `{name}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
                     f"| {num(r.get('chi'), '{:.3g}')} "
                     f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
@@ -463,22 +465,41 @@ def _runs_table(directory, recs) -> str:
     return f"## Runs ({len(recs)})\n\n" + "\n".join(rows) + "\n"
 
 
-def report(directory, out_dir):
-    """The paper's figures from the runs under directory, each with the paper's law and the
-    one refitted to the runs (warpfiber.fits); PNGs, fits.csv and report.md in out_dir.
+def _sources_line(sources, n_runs: int) -> str:
+    """"Runs found under `DIR`: N" of one directory; of several sources, the directories and how
+    many files of each parent directory were given."""
+    dirs = [str(src) for src in sources if Path(src).is_dir()]
+    given = Counter(str(Path(src).parent) for src in sources if not Path(src).is_dir())
+    if len(sources) == 1 and dirs:
+        return f"Runs found under `{dirs[0]}`: {n_runs}"
+    parts = [f"`{d}`" for d in dirs] + [f"{n} file{'s' if n != 1 else ''} of `{d}`" for d, n in given.items()]
+    return f"Runs from {', '.join(parts)}: {n_runs}"
+
+
+def report(sources, out_dir=None):
+    """The paper's figures from the runs of sources (a directory, or a list of directories and
+    run files: a study put together from several sweeps), each with the paper's law and the one
+    refitted to the runs (warpfiber.fits); PNGs, fits.csv and report.md in out_dir (default: the
+    one directory given).
 
     Only figures with data are drawn. report.md also lists the run files left out (unfinished,
-    failed, unreadable) and, where the directory holds a sweep.csv, the sweep's runs that have no
+    failed, unreadable) and, where a directory holds a sweep.csv, the sweep's runs that have no
     file, checks the runs' standard errors (`fits.sem_check`) and ends with a table of the runs
     used. Returns the written paths (fits.csv, report.md last).
     """
-    if not Path(directory).is_dir():
-        raise FileNotFoundError(f"{directory}: no such directory (give the directory of a sweep's run files)")
+    sources = [sources] if isinstance(sources, (str, Path)) else list(sources)
+    for src in sources:
+        if not Path(src).exists():
+            raise FileNotFoundError(f"{src}: no such directory or run file (give the directory of a sweep's run files)")
+    if out_dir is None:
+        if len(sources) != 1 or not Path(sources[0]).is_dir():
+            raise ValueError("the report of several sources or of run files needs an output directory (--out)")
+        out_dir = sources[0]
     skipped: list = []
-    recs = an.collect_runs(directory, skipped)
-    if not recs and not skipped and not (Path(directory) / "sweep.csv").exists():
-        raise FileNotFoundError(f"{directory}: no run files (*.h5) and no sweep.csv in it (give the directory "
-                                "of a sweep's run files)")
+    recs = an.collect_runs(sources, skipped)
+    if not recs and not skipped and not any((Path(src) / "sweep.csv").exists() for src in sources):
+        raise FileNotFoundError(f"{', '.join(map(str, sources))}: no run files (*.h5) and no sweep.csv in it "
+                                "(give the directory of a sweep's run files)")
     runs = _Runs(recs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -494,11 +515,12 @@ def report(directory, out_dir):
         sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} run{'s' if nruns != 1 else ''})\n")
     written.append(str(fits.write_csv(runs.fits, out / "fits.csv")))
     md = out / "report.md"
-    md.write_text(f"# warpfiber report\n\nRuns found under `{directory}`: {len(recs)} "
+    root = os.path.commonpath([str(Path(src) if Path(src).is_dir() else Path(src).parent) for src in sources])
+    md.write_text(f"# warpfiber report\n\n{_sources_line(sources, len(recs))} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
-                  f"{len(runs.disks)} disks).\n\n" + _left_out(directory, skipped) + fits.markdown(runs.fits)
+                  f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
                   + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
                   + fits.markdown_sem_check(fits.sem_check(recs)) + "## Figures\n\n"
-                  + "\n".join(sections) + "\n" + _runs_table(directory, recs))
+                  + "\n".join(sections) + "\n" + _runs_table(root, recs))
     written.append(str(md))
     return written
