@@ -10,6 +10,7 @@ import warp as wp
 
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
+from warpfiber.model import BATCH_BLOCK_DIM, BLOCK_DIM
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
@@ -147,10 +148,11 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
     block that finishes the step last, as the nodes are) and 4 threads per grain; both with the
     steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
-    step; "substeps": a stiffer fiber's chain stepped 4 times a step (`integrate.advance_nodes`, the
+    step, in the smaller blocks of a batch; "substeps": a stiffer fiber's chain stepped 4 times a step (`integrate.advance_nodes`, the
     nodes' threads meeting at block barriers)."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
+    assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

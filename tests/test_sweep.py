@@ -678,23 +678,29 @@ SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))
 
 
 def test_the_study_runs_in_docs_are_runs_the_main_study_skips(tmp_path, monkeypatch):
-    """docs/study/runs holds compact copies of the main study's finished runs, from which the
-    study goes on on another machine (`DONE=docs/study/runs bash benchmarks/gpu_study.sh`): the
-    sweep must skip each as finished from its own config. A change of a default that the runs'
-    configs resolve (a physics change) makes them conflict instead: then the study is run again."""
+    """docs/study/runs (the runs at η <= 0.1; the single-rate stiff runs, no longer in the
+    config) and docs/study/substeps (the sub-stepped stiff runs) hold compact copies of the main
+    study's finished runs, from which the study goes on on another machine (`DONE=DIR bash
+    benchmarks/gpu_study.sh`): the sweep must skip each as finished from its own config, and then
+    has nothing left to run. A change of a default that the runs' configs resolve (a physics
+    change) makes them conflict instead: then the study is run again."""
     import shutil
 
-    copies = sorted((ROOT / "docs" / "study" / "runs").glob("*.h5"))
-    assert len(copies) >= 29
     monkeypatch.chdir(tmp_path)
     s = load_sweep(ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml")
+    names = {out.name for _, _, out in s.runs}
+    study = ROOT / "docs" / "study"
+    copies = sorted(p for d in ("runs", "substeps") for p in (study / d).glob("*.h5") if p.name in names)
+    single_rate = {p.name for p in (study / "runs").glob("*.h5")} - names
+    assert len(copies) == len(s.runs) == 32
+    assert single_rate and all(",eta=1" in n for n in single_rate)  # eta = 1 and 10 at one rate
     s.out_dir.mkdir(parents=True)
     for p in copies:
         shutil.copy(p, s.out_dir)
     results, tasks = sweep_mod._triage(s, True, None)
     status = {Path(r["out"]).name: r["status"] for r in results if r is not None}
     assert all(status.get(p.name) == "skip" for p in copies), status
-    assert len(tasks) == len(s.runs) - len(copies)
+    assert tasks == []
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: Path(p).name)

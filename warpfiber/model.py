@@ -19,7 +19,10 @@ from .kernels.common import (
     CELL_CAPACITY, CHECK_PERIOD, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params, check_interval,
 )
 
-BLOCK_DIM = 256  # CUDA threads per block of the engine's launches (see Model)
+# CUDA threads per block of the engine's launches (see Model): with one launch for several steps,
+# and with one launch a step (a batch too large for one launch)
+BLOCK_DIM = 256
+BATCH_BLOCK_DIM = 64
 CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
@@ -130,28 +133,33 @@ class Model:
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
-        # CUDA threads per block of every launch: 256 by default (faster than 128 and 64 on an H100:
-        # docs/performance.md); None (Warp's default) on the CPU
-        if block_dim is None and cuda:
-            block_dim = BLOCK_DIM
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
-        self.block_dim = block_dim
         # the step launch's items: the grains, then the fiber's (axial, bending, self-contact), in
         # n_blocks groups of items_per_thread x slot_threads threads, whole CUDA blocks per world
         self.n_fiber_items = max(self.n_nodes, self.n_seg * self.n_seg)
-        self.n_blocks = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
-        if block_dim is not None:
-            group = block_dim // slot_threads
-            self.n_blocks = -(-self.n_blocks // group) * group
+        items = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
+
+        def blocks(dim):  # n_blocks with whole CUDA blocks of dim threads per world
+            return items if dim is None else -(-items // (dim // slot_threads)) * (dim // slot_threads)
+
+        def resident(dim):  # whether every block of the launch is resident at once: the step kernel
+            # takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads
+            return 256 // dim * wp.get_device(device).sm_count >= self.nworld * blocks(dim) * slot_threads // dim
+
         # whether one launch holds all the steps between two list checks (`common.post_step`,
-        # `await_step`): on CUDA when every block of the launch is resident at once; the step kernel
-        # takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads,
-        # whatever else runs
+        # `await_step`): on CUDA when every block of the launch is resident at once
         if multi_step is None:
-            multi_step = cuda and (
-                256 // block_dim * wp.get_device(device).sm_count) >= (
-                self.nworld * self.n_blocks * slot_threads // block_dim)
+            multi_step = cuda and resident(block_dim or BLOCK_DIM)
+        # CUDA threads per block of every launch: BLOCK_DIM for one launch of several steps (a step
+        # lasts as long as its slowest block's chain; 256 is faster than 128 and 64 there), else
+        # BATCH_BLOCK_DIM: a batch's block waits at its barrier for its slowest warp, so small blocks
+        # keep more of an SM busy (64 steps 16 and 64 reference worlds 9-12 % faster than 256 on an
+        # H200: docs/performance.md); None (Warp's default) on the CPU
+        if block_dim is None and cuda:
+            block_dim = BLOCK_DIM if multi_step else BATCH_BLOCK_DIM
+        self.block_dim = block_dim
+        self.n_blocks = blocks(block_dim)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
