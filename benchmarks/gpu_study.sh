@@ -12,7 +12,8 @@
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
-# with DIMS="64 128 256" the same state at those CUDA block sizes (AB_WORLDS worlds, alternated), with NCU_WORLDS=N an
+# with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
+# (AB_WORLDS worlds, alternated), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
 # ncu profile of one step launch of N worlds of it (ncu.txt, ncu_source.csv.gz),
 # 2. the sweep until RESERVE s before the end (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
@@ -89,10 +90,18 @@ if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) agains
     for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$AB"; done
   done
 fi
-if [ -n "${DIMS:-}" ]; then  # DIMS="64 128 256": the shipped state at those CUDA block sizes (AB_WORLDS worlds), alternated twice
+# DIMS="64 128 256": the shipped state at those CUDA block sizes; OPTS="A|B": with the bench options A,
+# then B (e.g. "--block-dim 64|--slot-threads 1"); AB_WORLDS worlds, alternated twice
+[ -n "${DIMS:-}" ] && OPTS=$(for dim in $DIMS; do printf -- '--block-dim %s|' $dim; done)
+if [ -n "${OPTS:-}" ]; then
+  IFS='|' read -ra sets <<< "$OPTS"
   for n in ${AB_WORLDS:-1 64}; do
-    for rep in 1 2; do for dim in $DIMS; do bench "$STATE --block-dim $dim" $n "block_dim $dim"; done; done
+    for rep in 1 2; do for o in "${sets[@]}"; do [ -n "$o" ] && bench "$STATE $o" $n "$o"; done; done
   done
+fi
+if [ -n "${MIX:-}" ] && [ "$(left)" -gt 90 ]; then  # MIX="WORLDS STIFF N": benchmarks/batch_mix.py (sub-stepped worlds in a batch)
+  say "batch_mix $MIX"
+  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/batch_mix.py" $MIX 2000 2 >> "$OUT/bench.jsonl" 2>> "$LOG"
 fi
 if [ -n "${NCU_WORLDS:-}" ] && [ "$(left)" -gt 240 ]; then  # NCU_WORLDS=N: ncu (--set full) of one step launch of N worlds of the shipped state
   say "ncu, $NCU_WORLDS worlds"
@@ -147,11 +156,12 @@ fi
 if [ -n "${BENCH:-}" ]; then  # the engine's speed: 1 / 4 / 16 / 64 worlds of the reference run's state, then of the lattice
   beds=$STATE
   [ -f "$OUT/reference_state.h5" ] && beds="$beds --from-run=$OUT/reference_state.h5"
-  for bed in $beds --lattice; do
+  [ "$BENCH" = state ] || beds="$beds --lattice"  # BENCH=state: the state's rows only
+  for bed in $beds; do
     for n in 1 4 16 64; do bench "$bed" $n; done
   done
   # the GPU column of docs/yade.md's speed table: the YADE comparison's exported bed (1173 grains)
-  [ "$(left)" -gt 20 ] && timeout $(( $(left) - 5 )) python - "$REPO" >> "$OUT/bench.jsonl" 2>>"$LOG" <<'PY'
+  [ "$(left)" -gt 20 ] && [ "$BENCH" != state ] && timeout $(( $(left) - 5 )) python - "$REPO" >> "$OUT/bench.jsonl" 2>>"$LOG" <<'PY'
 import json, sys
 sys.path.insert(0, sys.argv[1] + "/validation/yade")
 import compare, export
