@@ -167,6 +167,19 @@ def test_a_sweep_deals_a_large_group_over_even_batches(tmp_path, capsys):
     assert f"would run in 3 batch(es) of 2, 2, 1 run(s): {5 * steps:.3g} world-steps of drag" in out
 
 
+def test_a_batch_puts_its_sub_stepped_runs_first(tmp_path):
+    """Runs with more chain sub-steps come first in their batch, the others in sweep order."""
+    from warpfiber.sweep import _batches, _triage, load_sweep
+
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(f'[sweep]\nname = "o"\nout_dir = "{tmp_path / "runs"}"\nbatch = 8\n\n[set]\n'
+                          '"run.device" = "cpu"\n\n[grid]\n"fiber.friction" = [0.0, 0.1]\n\n'
+                          '[[case]]\n"time.fiber_substeps" = [2, 4]\n')
+    _, tasks = _triage(load_sweep(sweep_file), False, None)
+    (batch,) = _batches(tasks, 8, ["cpu"])
+    assert [t["index"] for t in batch["members"]] == [3, 2, 0, 1]
+
+
 def test_auto_batches_fit_half_the_free_memory(monkeypatch):
     """batch = "auto" holds as many worlds as fill half the device's free memory, at the bound of
     WORLD_BYTES_PER_GRAIN per grain of the bed's capacity, within BATCH_LIMIT and at least one;

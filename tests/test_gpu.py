@@ -10,7 +10,7 @@ import warp as wp
 
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
-from warpfiber.model import BATCH_BLOCK_DIM, BLOCK_DIM
+from warpfiber.model import BATCH_BLOCK_DIM, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
@@ -148,11 +148,13 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
     block that finishes the step last, as the nodes are) and 4 threads per grain; both with the
     steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
-    step, in the smaller blocks of a batch; "substeps": a stiffer fiber's chain stepped 4 times a step (`integrate.advance_nodes`, the
-    nodes' threads meeting at block barriers)."""
+    step, with a batch's threads (one a grain, in blocks of 64); "substeps": a stiffer fiber's
+    chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
+    barriers)."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
+    assert sim.m.slot_threads == (CASES[case][1] or (CUDA_SLOT_THREADS if sim.m.multi_step else BATCH_SLOT_THREADS))
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

@@ -215,8 +215,10 @@ def parser() -> argparse.ArgumentParser:
                    help="runs with the viewer, each alternated with one without (default 3; the median counts)")
     b.add_argument("--profile", action="store_true", help="also time each kernel of a step alone")
     b.add_argument("--slot-threads", type=int,
-                   help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default 2 on CUDA, 1 on the CPU)")
-    b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch: a multiple of 32 up to 256 (default 256)")
+                   help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default on CUDA 2 where one "
+                        "launch holds several steps, else 1; 1 on the CPU)")
+    b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch: a multiple of 32 up to 256 "
+                   "(default 256 where one launch holds several steps, else 64)")
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")

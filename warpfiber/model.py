@@ -19,11 +19,12 @@ from .kernels.common import (
     CELL_CAPACITY, CHECK_PERIOD, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params, check_interval,
 )
 
-# CUDA threads per block of the engine's launches (see Model): with one launch for several steps,
-# and with one launch a step (a batch too large for one launch)
+# CUDA threads per block of the engine's launches and threads per grain of the step launch (see
+# Model): with one launch for several steps, and with one launch a step (a batch too large for one)
 BLOCK_DIM = 256
 BATCH_BLOCK_DIM = 64
-CUDA_SLOT_THREADS = 2  # threads per grain of the step launch on a GPU (see Model)
+CUDA_SLOT_THREADS = 2
+BATCH_SLOT_THREADS = 1
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
@@ -115,15 +116,6 @@ class Model:
         self.n_nodes = int(self.node_counts.max())
         self.n_seg = self.n_nodes - 1
         cuda = wp.get_device(device).is_cuda
-        # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
-        # one advancing the grain: 2 on a GPU (the fastest of 1, 2 and 4: docs/performance.md), 1 on
-        # the CPU; a power of two, so that a grain's threads share a warp; 1 and 2 give bitwise the
-        # same result (`contact.grain_contacts`), more threads the same up to round-off
-        if slot_threads is None:
-            slot_threads = CUDA_SLOT_THREADS if cuda else 1
-        if slot_threads not in SLOT_THREADS:
-            raise ValueError(f"slot_threads = {slot_threads}: must be one of {', '.join(map(str, SLOT_THREADS))}")
-        self.slot_threads = slot_threads
         # consecutive grains per thread of the contact kernels: 1 on a GPU; CPU_ITEMS_PER_THREAD on
         # the CPU, where each call of a large kernel has a fixed cost before any work (the generated
         # C++ zero-initialises its vector locals at entry) and threads run one after the other
@@ -133,6 +125,8 @@ class Model:
         if items_per_thread < 1:
             raise ValueError(f"items_per_thread = {items_per_thread}: must be at least 1")
         self.items_per_thread = items_per_thread
+        if slot_threads is not None and slot_threads not in SLOT_THREADS:
+            raise ValueError(f"slot_threads = {slot_threads}: must be one of {', '.join(map(str, SLOT_THREADS))}")
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
         # the step launch's items: the grains, then the fiber's (axial, bending, self-contact), in
@@ -140,26 +134,35 @@ class Model:
         self.n_fiber_items = max(self.n_nodes, self.n_seg * self.n_seg)
         items = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
 
-        def blocks(dim):  # n_blocks with whole CUDA blocks of dim threads per world
-            return items if dim is None else -(-items // (dim // slot_threads)) * (dim // slot_threads)
+        def blocks(dim, threads):  # n_blocks with whole CUDA blocks of dim threads per world
+            return items if dim is None else -(-items // (dim // threads)) * (dim // threads)
 
-        def resident(dim):  # whether every block of the launch is resident at once: the step kernel
-            # takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads
-            return 256 // dim * wp.get_device(device).sm_count >= self.nworld * blocks(dim) * slot_threads // dim
+        def resident(dim, threads):  # whether every block of the launch is resident at once: the step
+            # kernel takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads
+            return 256 // dim * wp.get_device(device).sm_count >= self.nworld * blocks(dim, threads) * threads // dim
 
         # whether one launch holds all the steps between two list checks (`common.post_step`,
         # `await_step`): on CUDA when every block of the launch is resident at once
         if multi_step is None:
-            multi_step = cuda and resident(block_dim or BLOCK_DIM)
-        # CUDA threads per block of every launch: BLOCK_DIM for one launch of several steps (a step
-        # lasts as long as its slowest block's chain; 256 is faster than 128 and 64 there), else
-        # BATCH_BLOCK_DIM: a batch's block waits at its barrier for its slowest warp, so small blocks
-        # keep more of an SM busy (64 steps 16 and 64 reference worlds 9-12 % faster than 256 on an
-        # H200: docs/performance.md); None (Warp's default) on the CPU
+            multi_step = cuda and resident(block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS)
+        # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
+        # one advancing the grain (a power of two, so that a grain's threads share a warp; 1 and 2
+        # give bitwise the same result, `contact.grain_contacts`, more threads the same up to
+        # round-off), and CUDA threads per block of every launch. A launch of several steps (one
+        # world) lasts as long as the chain of its slowest grain: 2 threads a grain in blocks of 256
+        # (faster than 1 and 4, and than 128 and 64). A batch's launch of one step is bound by how
+        # much work its resident warps keep in flight: 1 thread a grain (half the warps, each with
+        # its grain's whole list) in blocks of 64 (a block's warps wait at its barrier for its
+        # slowest one): 64 reference worlds step in 403 µs, against 476 with 2 threads a grain and
+        # 529 with 2 in blocks of 256 (H200, docs/performance.md). The CPU: 1 thread a grain, Warp's
+        # default blocks (None).
+        if slot_threads is None:
+            slot_threads = (CUDA_SLOT_THREADS if multi_step else BATCH_SLOT_THREADS) if cuda else 1
         if block_dim is None and cuda:
             block_dim = BLOCK_DIM if multi_step else BATCH_BLOCK_DIM
+        self.slot_threads = slot_threads
         self.block_dim = block_dim
-        self.n_blocks = blocks(block_dim)
+        self.n_blocks = blocks(block_dim, slot_threads)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)

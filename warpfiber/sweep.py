@@ -391,16 +391,24 @@ def _batches(tasks: list[dict], batch, devices) -> list[dict]:
     and time steps (`RunPlan.batch_key`), at most `batch` of them ("auto": `auto_batch_size`)
     each. A group larger than that is dealt out over as few batches as hold it, of
     sizes differing by at most one, in turn (run k to batch k mod n): a batch steps until its
-    slowest run is done, and each batch then holds runs from the whole grid, not one corner."""
+    slowest run is done, and each batch then holds runs from the whole grid, not one corner.
+    Within a batch the runs with the most chain sub-steps come first (stable otherwise): a
+    world's last block sub-steps its chain after the world's grains, and a launch's blocks start
+    in world order, so a first world's sub-steps run beside the later worlds' grains, a last
+    world's after everything (6 of 16 worlds sub-stepped 8 times: +0.4 % a step first, +16 %
+    last, H200: docs/performance.md)."""
     from .plan import plan_run
 
     groups: dict[tuple, list[dict]] = {}
     device: dict[tuple, str] = {}  # the device a group's size is planned for: its first run's
+    substeps: dict[int, int] = {}
     for t in tasks:
         dev = (devices[0] if devices else t["cfg"].run.device) or "auto"
         if dev == "auto":
             dev = "cuda" if _cuda_available() else "cpu"
-        key = (t["plan"], "cpu" if dev == "cpu" else "cuda", plan_run(t["cfg"]).batch_key())
+        plan = plan_run(t["cfg"])
+        substeps[id(t)] = plan.fiber_substeps
+        key = (t["plan"], "cpu" if dev == "cpu" else "cuda", plan.batch_key())
         groups.setdefault(key, []).append(t)
         device.setdefault(key, dev)
     out = []
@@ -409,7 +417,7 @@ def _batches(tasks: list[dict], batch, devices) -> list[dict]:
         size = auto_batch_size(members[0]["cfg"], device[key]) if batch == "auto" else batch
         n = -(-len(members) // size)
         for k in range(n):
-            chunk = members[k::n]
+            chunk = sorted(members[k::n], key=lambda t: -substeps[id(t)])
             out.append({"members": chunk, "name": chunk[0]["name"], "out": chunk[0]["out"], "plan": plan,
                         "device": None, "progress": False, "bed": chunk[0]["bed"],
                         "index": chunk[0]["index"]})
