@@ -119,7 +119,8 @@ RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and
 if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
 # --time-limit: no batch started that would end after it (judged by the batches this call has done),
-# the runs in progress stopped at it; the timeout 20 s later only catches a hang
+# the runs in progress stopped at it (at the end of their current output interval, checkpointed there:
+# the next call's resume repeats none of their drag); the timeout 20 s later only catches a hang
 limit=$(( $(left) - RESERVE ))
 timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit >> "$LOG" 2>&1
 say "sweep exit $?"

@@ -27,14 +27,18 @@ DATASETS = ("series/time", "series/displacement", "series/drag", "series/lift", 
 
 def contents(path):
     """Everything a run file records that the physics decides: series, shapes, snapshots, the
-    checkpoints' arrays, the summary, the root attributes but the device and timing ones."""
+    latest checkpoint (what a resume continues from: its arrays, scalars and the samples and
+    snapshots it counts; not its slot or sequence number, nor the older slot, which differ where
+    a stopped run wrote a checkpoint of its own), the summary, the root attributes but the device
+    and timing ones."""
     out = {}
     with h5py.File(path, "r") as f:
         for k in DATASETS:
             out[k] = f[k][()]
-        for slot in ("a", "b"):
-            for k, ds in f[f"checkpoint/{slot}"].items():
-                out[f"checkpoint/{slot}/{k}"] = ds[()]
+        metas = {slot: f[f"checkpoint/{slot}/_meta"][()] for slot in ("a", "b")}
+        latest = max((slot for slot in metas if metas[slot][0]), key=lambda slot: metas[slot][1])
+        for k, ds in f[f"checkpoint/{latest}"].items():
+            out[f"checkpoint/{k}"] = ds[2:] if k == "_meta" else ds[()]
         out["summary"] = dict(f["summary"].attrs)
         out["attrs"] = {k: v for k, v in f.attrs.items() if k not in ("prep_seconds", "writer", "resume_log")}
     return out
@@ -102,9 +106,13 @@ def test_a_failing_world_fails_alone(lone, tmp_path, monkeypatch):
 
 
 def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
-    """Runs stopped mid-drag (interrupted) and resumed together end bitwise as alone."""
+    """Runs stopped mid-drag (interrupted) and resumed together end bitwise as alone. The stop
+    is asked for as the sweep's time limit asks (`progress.request_stop`, no signal): the run
+    that has just ended an output interval keeps a checkpoint there (its resume repeats no
+    step); the other (another time step, mid-interval) its last periodic one."""
     from warpfiber import progress
     from warpfiber.experiment import WorldRun
+    from warpfiber.runfile import open_run
 
     real = WorldRun.record_sample
 
@@ -121,6 +129,11 @@ def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
             run_batch([load_config(None, RUNS[k]) for k in names], [str(p) for p in paths], progress=False)
     finally:
         progress.clear_stop()
+    kept = []
+    for p in paths:
+        with open_run(p) as f:
+            kept.append((f.checkpoint()[2][2], f.n_samples))  # (the checkpoint's samples, the samples written)
+    assert kept[0] == (12, 12) and kept[1][0] < kept[1][1]
     monkeypatch.setattr(WorldRun, "record_sample", real)
     results = run_batch(resume=[str(p) for p in paths], progress=False)
     assert all(isinstance(r, dict) for r in results)

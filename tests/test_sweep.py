@@ -636,21 +636,45 @@ def test_a_sweep_resumes_its_unfinished_runs_before_it_starts_new_ones(in_tmp, m
     assert [c["mode"] for c in calls(runs["eta=2"][1])] == ["resume"] and calls(runs["eta=0.1"][1]) == []
 
 
-def test_the_time_limit_stops_a_run_in_progress_as_sigterm_does(in_tmp):
-    """At the limit the run in progress gets what SIGTERM gives it (a KeyboardInterrupt: its file
-    closed as interrupted); the sweep returns, the run "interrupted", and SIGALRM is as before."""
+def test_the_time_limit_stops_a_run_that_does_not_stop_itself_as_sigterm_does(in_tmp, monkeypatch):
+    """At the limit the run in progress is asked to stop; one that does not (it waits without a
+    stop point) gets what SIGTERM gives it STOP_GRACE later (a KeyboardInterrupt: its file closed
+    as interrupted); the sweep returns, the run "interrupted", and SIGALRM is as before."""
     import signal
 
+    monkeypatch.setattr(sweep_mod, "STOP_GRACE", 0.5)
     before = signal.getsignal(signal.SIGALRM)
     s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [6.0, 0.1]\n'))
     t0 = time.time()
     res = run_sweep(s, runner=fake_run, progress=False, time_limit=0.5)
-    assert time.time() - t0 < 30                                  # the run waits 60 s unless stopped
+    assert 1.0 <= time.time() - t0 < 30                           # the run waits 60 s unless stopped
     assert [r["status"] for r in res] == ["interrupted", "interrupted"]
     assert calls(res[0]["out"]) == [{"mode": "stopped"}] and calls(res[1]["out"]) == []
     assert sweep_mod.exit_code(res) == 3 and signal.getsignal(signal.SIGALRM) is before
     from warpfiber.progress import stop_point
     stop_point()                                                  # the limit's stop request is gone
+
+
+def test_a_soft_time_limit_asks_first_and_stops_after_its_grace(monkeypatch):
+    """With one worker in this process the limit first only asks the work to stop (the drag
+    loop then stops at its block's end, checkpointing: test_batch's resume test), and stops it as
+    SIGTERM does STOP_GRACE later if it has not stopped."""
+    from warpfiber import progress
+
+    monkeypatch.setattr(sweep_mod, "STOP_GRACE", 0.3)
+    alarm = sweep_mod._alarm(0.05, soft=True)
+    t0 = time.time()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            while True:
+                if progress.stop_requested() and "asked" not in alarm:
+                    alarm["asked"] = time.time() - t0
+                time.sleep(0.01)
+    finally:
+        alarm["stop"]()
+        progress.clear_stop()
+    stopped = time.time() - t0
+    assert alarm["rang"] and 0.04 < alarm["asked"] < 0.25 and stopped >= alarm["asked"] + 0.29
 
 
 def test_local_workers_start_no_task_that_may_not_start(in_tmp):

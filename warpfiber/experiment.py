@@ -30,7 +30,7 @@ from .frame import Frame
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
 from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
-from .progress import Progress, eta_text, stop_point
+from .progress import Progress, eta_text, stop_point, stop_requested
 from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import driven_node, make_scene
 from .simulation import Simulation, SimulationError, resolve_device
@@ -396,7 +396,6 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                                   one.displacement_now() / one.cfg.drag.velocity))
         else:
             sim.step(k)
-            stop_point()
         failures = sim.failures()
         sampled = False
         for w in live:
@@ -409,6 +408,19 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                     viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
         if sampled:
             bar.update()
+        if stop_requested():  # asked between blocks (the sweep's time limit: `sweep._alarm`)
+            checkpoint_at_stop(sim, live)
+            raise KeyboardInterrupt
+
+
+def checkpoint_at_stop(sim: Simulation, worlds: list[WorldRun]) -> None:
+    """A checkpoint of every dragging world that has just ended an output interval and has none
+    there, so that a resume repeats no step of it (the state at an interval's end is what the
+    periodic checkpoints hold: the segment accumulator just emptied)."""
+    for w in worlds:
+        if (w.live and w.phase == "drag" and (w.sample == 0 or w.sample % w.plan.checkpoint_every != 0)
+                and w.next_step - sim.world_step(w.world) == w.plan.steps_per_sample):
+            w.checkpoint()
 
 
 def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None = None, resume=None,

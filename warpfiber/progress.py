@@ -30,6 +30,11 @@ def terminate(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def stop_requested() -> bool:
+    """Whether a stop was requested (`request_stop`)."""
+    return _stop.is_set()
+
+
 def stop_point() -> None:
     """Raise KeyboardInterrupt if a stop was requested. The preparation and drag loops call it
     between blocks of steps: the KeyboardInterrupt raised by a signal handler is lost when it lands

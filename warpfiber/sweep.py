@@ -723,7 +723,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     """Run every run of ``sweep``; return one dict per run (in sweep order).
 
     time_limit (seconds, e.g. a scheduler's wall time less a margin): at that time the runs in
-    progress stop as at SIGTERM (files closed, marked interrupted, resumable), and before it no
+    progress stop (files closed, marked interrupted, resumable; with one local worker at the end
+    of their current block of steps, each with a checkpoint there, else as at SIGTERM), and before it no
     task (a run or a batch) is started that would end after it, judged by the tasks done
     (`task_seconds`; the first task always starts); the runs not done are "interrupted". With a
     dask scheduler only the stop at the limit applies.
@@ -812,7 +813,10 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     for t in tasks:
         steps_left[t["name"]] = task_steps(t)
         task_of.update((m["name"], t["name"]) for m in t.get("members", [t]))
-    alarm = _alarm(time_limit) if time_limit is not None and tasks else None
+    # soft where the work runs in this process (one local worker): the runs stop at their next
+    # block of steps and lose none; with several workers or dask at once, as SIGTERM
+    in_process = client is None and not (sweep.workers > 1 and len(tasks) > 1)
+    alarm = _alarm(time_limit, soft=in_process) if time_limit is not None and tasks else None
     try:
         if client is not None:
             with client:
@@ -855,15 +859,26 @@ def _stopped(sweep: Sweep, results: list[dict | None], why: str, say) -> None:
         "(the same `warpfiber sweep` continues the rest)")
 
 
-def _alarm(seconds: float) -> dict:
+STOP_GRACE = 30.0  # seconds a soft stop of the time limit waits for the work to stop itself
+
+
+def _alarm(seconds: float, soft: bool = False) -> dict:
     """SIGALRM after `seconds`, handled as SIGTERM (`progress.terminate`: the work in progress
-    stops, its files closed and marked interrupted); "rang" says whether it did, "stop" cancels it
-    and restores the handler before. Unix, main thread."""
-    from .progress import terminate
+    stops, its files closed and marked interrupted); soft: first only a stop request, which the
+    drag loop takes at the end of its current block of steps, checkpointing the runs that have
+    just ended an output interval (`experiment.checkpoint_at_stop`: their resume repeats no step),
+    and SIGTERM's stop STOP_GRACE seconds later if the work has not stopped by then. "rang" says
+    whether it did, "stop" cancels it and restores the handler before. Unix, main thread."""
+    from .progress import request_stop, terminate
 
     state = {"rang": False}
 
     def ring(signum, frame):
+        if soft and not state["rang"]:
+            state["rang"] = True
+            request_stop()
+            signal.setitimer(signal.ITIMER_REAL, STOP_GRACE)
+            return
         state["rang"] = True
         terminate(signum, frame)
 
