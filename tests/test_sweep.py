@@ -677,6 +677,19 @@ def test_a_soft_time_limit_asks_first_and_stops_after_its_grace(monkeypatch):
     assert alarm["rang"] and 0.04 < alarm["asked"] < 0.25 and stopped >= alarm["asked"] + 0.29
 
 
+def test_a_soft_stop_no_work_took_is_forgotten(in_tmp, monkeypatch):
+    """The limit's stop request ringing during a run that never reaches a stop point (it ends
+    before the grace): the run finishes, and the request does not stop this process's next work."""
+    monkeypatch.setattr(sweep_mod, "STOP_GRACE", 5.0)
+    monkeypatch.setenv("FAKE_DRAG", "0.6")
+    s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1]\n'))
+    res = run_sweep(s, runner=fake_run, progress=False, time_limit=0.3)
+    from warpfiber import progress
+    stopped = progress.stop_requested()
+    progress.clear_stop()
+    assert [r["status"] for r in res] == ["finished"] and not stopped
+
+
 def test_local_workers_start_no_task_that_may_not_start(in_tmp):
     """The local executor asks may_start before each task and starts none after a refusal."""
     s = load_sweep(sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0, 2.0]\n'))

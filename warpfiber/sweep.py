@@ -840,6 +840,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     finally:
         if alarm:
             alarm["stop"]()
+            if alarm["rang"]:
+                clear_stop()  # a soft stop that no work took (it rang after the last stop point)
     if any(r is None for r in results):  # tasks not started before the time limit
         _stopped(sweep, results, "time limit", say)
         return results  # type: ignore[return-value]
