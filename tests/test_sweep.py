@@ -715,22 +715,19 @@ SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))
 
 
 def test_the_study_runs_in_docs_are_runs_the_main_study_skips(tmp_path, monkeypatch):
-    """docs/study/runs (the runs at η <= 0.1; the single-rate stiff runs, no longer in the
-    config) and docs/study/substeps (the sub-stepped stiff runs) hold compact copies of the main
-    study's finished runs, from which the study goes on on another machine (`DONE=DIR bash
-    benchmarks/gpu_study.sh`): the sweep must skip each as finished from its own config, and then
-    has nothing left to run. A change of a default that the runs' configs resolve (a physics
-    change) makes them conflict instead: then the study is run again."""
+    """docs/study/runs (the runs at η <= 0.1) and docs/study/substeps (the sub-stepped stiff
+    runs) hold compact copies of the main study's finished runs, from which the study goes on on
+    another machine (`DONE=DIR bash benchmarks/gpu_study.sh`): the sweep must skip each as
+    finished from its own config, and then has nothing left to run. A change of a default that
+    the runs' configs resolve (a physics change) makes them conflict instead: then the study is
+    run again."""
     import shutil
 
     monkeypatch.chdir(tmp_path)
     s = load_sweep(ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml")
-    names = {out.name for _, _, out in s.runs}
     study = ROOT / "docs" / "study"
-    copies = sorted(p for d in ("runs", "substeps") for p in (study / d).glob("*.h5") if p.name in names)
-    single_rate = {p.name for p in (study / "runs").glob("*.h5")} - names
-    assert len(copies) == len(s.runs) == 32
-    assert single_rate and all(",eta=1" in n for n in single_rate)  # eta = 1 and 10 at one rate
+    copies = sorted(p for d in ("runs", "substeps") for p in (study / d).glob("*.h5"))
+    assert sorted(p.name for p in copies) == sorted(out.name for _, _, out in s.runs) and len(copies) == 32
     s.out_dir.mkdir(parents=True)
     for p in copies:
         shutil.copy(p, s.out_dir)

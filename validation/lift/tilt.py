@@ -1,7 +1,7 @@
 """The fibers' tilt through the drag and their lift against the paper's whole prediction, from a
 directory of run files (docs/study/README.md, "The stiff fibers' tilt").
 
-    python validation/lift/tilt.py docs/study/runs --min-eta 1 --every 10
+    python validation/lift/tilt.py docs/study/substeps --min-eta 1 --every 10
 
 One row per flexible fiber of --min-eta <= fiber.eta <= --max-eta (by eta, then L_f): chi; its tilt
 (`warpfiber.analysis.tilt`: degrees from the vertical, positive where the upper end leads) in
