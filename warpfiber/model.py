@@ -102,6 +102,39 @@ def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
     return 0.4 * mass * radius**2
 
 
+def whole_blocks(items: int, block_dim: int | None, slot_threads: int) -> int:
+    """Item groups of a world's step launch, rounded up to whole CUDA blocks of block_dim threads
+    (items itself without blocks: the CPU)."""
+    group = None if block_dim is None else block_dim // slot_threads
+    return items if group is None else -(-items // group) * group
+
+
+def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | None = None,
+                  slot_threads: int | None = None, block_dim: int | None = None) -> tuple[bool, int, int]:
+    """(multi_step, slot_threads, block_dim) of a CUDA step launch of nworld worlds of `items`
+    items on a GPU of sm_count SMs, the ones given kept. multi_step, one launch holding all the
+    steps between two list checks (`common.post_step`, `await_step`): where every block of the
+    launch is resident at once (the step kernel takes at most 255 registers a thread, so an SM's
+    64k registers hold 256 of its threads). slot_threads, the threads per grain, each taking
+    every slot_threads-th list slot, the last one advancing the grain (a power of two, so that a
+    grain's threads share a warp; 1 and 2 give bitwise the same result, `contact.grain_contacts`,
+    more threads the same up to round-off), and block_dim, the CUDA threads per block of every
+    launch: a launch of several steps (one world) lasts as long as the chain of its slowest grain,
+    so 2 threads a grain in blocks of 256 (faster than 1 and 4, and than 128 and 64); a batch's
+    launch of one step is bound by how much work its resident warps keep in flight, so 1 thread a
+    grain (half the warps, each with its grain's whole list) in blocks of 64 (a block's warps wait
+    at its barrier for its slowest one): 64 reference worlds step in 403 µs, against 476 with 2
+    threads a grain and 529 with 2 in blocks of 256 (H200, docs/performance.md)."""
+    if multi_step is None:
+        dim, threads = block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS
+        multi_step = 256 // dim * sm_count >= nworld * whole_blocks(items, dim, threads) * threads // dim
+    if slot_threads is None:
+        slot_threads = CUDA_SLOT_THREADS if multi_step else BATCH_SLOT_THREADS
+    if block_dim is None:
+        block_dim = BLOCK_DIM if multi_step else BATCH_BLOCK_DIM
+    return bool(multi_step), slot_threads, block_dim
+
+
 class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
@@ -133,36 +166,14 @@ class Model:
         # n_blocks groups of items_per_thread x slot_threads threads, whole CUDA blocks per world
         self.n_fiber_items = max(self.n_nodes, self.n_seg * self.n_seg)
         items = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
-
-        def blocks(dim, threads):  # n_blocks with whole CUDA blocks of dim threads per world
-            return items if dim is None else -(-items // (dim // threads)) * (dim // threads)
-
-        def resident(dim, threads):  # whether every block of the launch is resident at once: the step
-            # kernel takes at most 255 registers a thread, so an SM's 64k registers hold 256 of its threads
-            return 256 // dim * wp.get_device(device).sm_count >= self.nworld * blocks(dim, threads) * threads // dim
-
-        # whether one launch holds all the steps between two list checks (`common.post_step`,
-        # `await_step`): on CUDA when every block of the launch is resident at once
-        if multi_step is None:
-            multi_step = cuda and resident(block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS)
-        # threads per grain of the step launch, each taking every slot_threads-th list slot, the last
-        # one advancing the grain (a power of two, so that a grain's threads share a warp; 1 and 2
-        # give bitwise the same result, `contact.grain_contacts`, more threads the same up to
-        # round-off), and CUDA threads per block of every launch. A launch of several steps (one
-        # world) lasts as long as the chain of its slowest grain: 2 threads a grain in blocks of 256
-        # (faster than 1 and 4, and than 128 and 64). A batch's launch of one step is bound by how
-        # much work its resident warps keep in flight: 1 thread a grain (half the warps, each with
-        # its grain's whole list) in blocks of 64 (a block's warps wait at its barrier for its
-        # slowest one): 64 reference worlds step in 403 µs, against 476 with 2 threads a grain and
-        # 529 with 2 in blocks of 256 (H200, docs/performance.md). The CPU: 1 thread a grain, Warp's
-        # default blocks (None).
-        if slot_threads is None:
-            slot_threads = (CUDA_SLOT_THREADS if multi_step else BATCH_SLOT_THREADS) if cuda else 1
-        if block_dim is None and cuda:
-            block_dim = BLOCK_DIM if multi_step else BATCH_BLOCK_DIM
+        if cuda:
+            multi_step, slot_threads, block_dim = launch_layout(
+                self.nworld, items, wp.get_device(device).sm_count, multi_step, slot_threads, block_dim)
+        elif slot_threads is None:
+            slot_threads = 1
         self.slot_threads = slot_threads
         self.block_dim = block_dim
-        self.n_blocks = blocks(block_dim, slot_threads)
+        self.n_blocks = whole_blocks(items, block_dim, slot_threads)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
