@@ -11,19 +11,8 @@ grains, a last world's only after them.
 (defaults 16 6 8 2000 2 cuda). One JSON line per timing: placement, µs a step, µs a world-step."""
 import json
 import sys
-import time
 
-from warpfiber.bench import REFERENCE_STATE, _run_file_bed
-
-
-def timed(sim, steps: int) -> float:
-    """Seconds for `steps` steps after a warm-up of two chunks (compile, capture, list build)."""
-    sim.step(2 * sim.chunk)
-    sim.synchronize()
-    t0 = time.perf_counter()
-    sim.step(steps)
-    sim.synchronize()
-    return time.perf_counter() - t0
+from warpfiber.bench import REFERENCE_STATE, _run_file_bed, timed_steps
 
 
 def main(worlds=16, stiff=6, n=8, steps=2000, repeats=2, device="cuda") -> None:
@@ -37,7 +26,7 @@ def main(worlds=16, stiff=6, n=8, steps=2000, repeats=2, device="cuda") -> None:
             p["fiber_substeps"][idx] = n
             sim.m.params.assign(p)
             sim.load_state(start)
-            seconds = timed(sim, steps)
+            seconds = timed_steps(sim, steps)
             sim.check()
             print(json.dumps({"placement": where, "worlds": worlds, "substepped": len(idx), "substeps": n,
                               "block_dim": sim.m.block_dim, "repeat": rep, "us_per_step": 1e6 * seconds / steps,

@@ -43,6 +43,16 @@ def lattice_bed(n_grains: int, aspect: float = 4.0, seed: int = 0):
     return x, r, float(cols), rows * math.sqrt(0.75)
 
 
+def timed_steps(sim: Simulation, steps: int) -> float:
+    """Seconds for `steps` steps after a warm-up of two chunks (compile, capture, first list build)."""
+    sim.step(2 * sim.chunk)
+    sim.synchronize()
+    t0 = time.perf_counter()
+    sim.step(steps)
+    sim.synchronize()
+    return time.perf_counter() - t0
+
+
 def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> tuple[float, int]:
     """(seconds, frames published) for `steps` steps in blocks, publishing a viewer frame between
     blocks when asked (the drag loop's `advance`)."""
@@ -156,12 +166,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
-    sim.step(2 * sim.chunk)  # compile, capture, first list build
-    sim.synchronize()
-    t0 = time.perf_counter()
-    sim.step(steps)
-    sim.synchronize()
-    seconds = time.perf_counter() - t0
+    seconds = timed_steps(sim, steps)
     sim.check()
     # one forced rebuild of the lists, at a step where every world checks them (the copies of one
     # bed share their check offset: a checkpoint's is its step count)

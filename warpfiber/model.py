@@ -105,8 +105,10 @@ def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
 def whole_blocks(items: int, block_dim: int | None, slot_threads: int) -> int:
     """Item groups of a world's step launch, rounded up to whole CUDA blocks of block_dim threads
     (items itself without blocks: the CPU)."""
-    group = None if block_dim is None else block_dim // slot_threads
-    return items if group is None else -(-items // group) * group
+    if block_dim is None:
+        return items
+    group = block_dim // slot_threads
+    return -(-items // group) * group
 
 
 def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | None = None,

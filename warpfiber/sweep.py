@@ -834,14 +834,13 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM, the time limit: sweep.csv holds what is done, the rest "interrupted"
         _stopped(sweep, results, "time limit" if alarm and alarm["rang"] else "interrupted", say)
         if alarm and alarm["rang"]:
-            clear_stop()  # the stop was the limit's: the next work of this process goes on
             return results  # type: ignore[return-value]
         raise
     finally:
         if alarm:
             alarm["stop"]()
-            if alarm["rang"]:
-                clear_stop()  # a soft stop that no work took (it rang after the last stop point)
+            if alarm["rang"]:  # the stop was the limit's (taken by the work or, soft, by none of it):
+                clear_stop()   # the next work of this process goes on
     if any(r is None for r in results):  # tasks not started before the time limit
         _stopped(sweep, results, "time limit", say)
         return results  # type: ignore[return-value]
