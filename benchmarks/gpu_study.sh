@@ -15,7 +15,8 @@
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
 # ncu profile of one step launch of N worlds of it (ncu.txt, ncu_source.csv.gz),
-# 2. the sweep until RESERVE s before the end (`--time-limit`: it starts no batch that would end
+# 2. the sweep until RESERVE s before the end (default 75, with BENCH 225; a call that will finish no
+# run needs ~20) (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
 # warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), with DONE=DIR (in the repo, carried) the compact copies of
@@ -115,7 +116,7 @@ if [ -n "${NCU_WORLDS:-}" ] && [ "$(left)" -gt 240 ]; then  # NCU_WORLDS=N: ncu 
   /usr/local/cuda/bin/ncu --import /tmp/ncu.ncu-rep --page details > "$OUT/ncu.txt" 2>&1
   /usr/local/cuda/bin/ncu --import /tmp/ncu.ncu-rep --page source --csv --print-source sass 2>&1 | gzip > "$OUT/ncu_source.csv.gz"
 fi
-RESERVE=$(( ${BENCH:+150} + 75 ))  # seconds kept for the report, the copies and the bench
+RESERVE=${RESERVE:-$(( ${BENCH:+150} + 75 ))}  # seconds kept for the report, the copies and the bench
 if [ "$SWEEP" != none ]; then
 say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
 # --time-limit: no batch started that would end after it (judged by the batches this call has done),

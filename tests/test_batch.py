@@ -108,8 +108,9 @@ def test_a_failing_world_fails_alone(lone, tmp_path, monkeypatch):
 def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
     """Runs stopped mid-drag (interrupted) and resumed together end bitwise as alone. The stop
     is asked for as the sweep's time limit asks (`progress.request_stop`, no signal): the run
-    that has just ended an output interval keeps a checkpoint there (its resume repeats no
-    step); the other (another time step, mid-interval) its last periodic one."""
+    that has just ended an output interval keeps a checkpoint there, the other (another time
+    step, mid-interval) steps on to the end of its interval and keeps one there, so neither
+    resume repeats an interval already written."""
     from warpfiber import progress
     from warpfiber.experiment import WorldRun
     from warpfiber.runfile import open_run
@@ -133,12 +134,30 @@ def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
     for p in paths:
         with open_run(p) as f:
             kept.append((f.checkpoint()[2][2], f.n_samples))  # (the checkpoint's samples, the samples written)
-    assert kept[0] == (12, 12) and kept[1][0] < kept[1][1]
+    assert kept[0][0] >= 12 and all(saved == written for saved, written in kept)
     monkeypatch.setattr(WorldRun, "record_sample", real)
     results = run_batch(resume=[str(p) for p in paths], progress=False)
     assert all(isinstance(r, dict) for r in results)
     for k, p in zip(names, paths):
         assert_same_file(lone / f"{k}.h5", p)
+
+
+def test_beds_prepared_together_equal_each_alone(tmp_path, monkeypatch):
+    """Beds of other seeds and deposits, deposited, trimmed and relaxed as the worlds of one
+    simulation (a batch's new beds), are bitwise the beds prepared one at a time."""
+    from warpfiber.prepare import prepare_bed, prepare_beds
+
+    cfgs = [load_config(None, TINY + over) for over in (["run.seed=3"], ["run.seed=4", "prep.deposit=geometric"])]
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "together"))
+    together = prepare_beds(cfgs + cfgs[:1], "cpu")
+    assert together[2] is together[0] and not any(b.cached for b in together)
+    assert len(together[0].r) != len(together[1].r)  # worlds of other sizes: the smaller one padded
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "alone"))
+    for bed, cfg in zip(together, cfgs):
+        alone = prepare_bed(cfg, "cpu")
+        for a, b in ((alone.x, bed.x), (alone.r, bed.r), (alone.wall_y, bed.wall_y), (alone.phi, bed.phi)):
+            assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    assert prepare_beds(cfgs, "cpu")[1].cached  # the alone ones' cache, read back
 
 
 def test_a_sweep_packs_its_runs_into_batches(tmp_path, capsys):

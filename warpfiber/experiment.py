@@ -29,7 +29,7 @@ from .exact import fsum
 from .frame import Frame
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
-from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_bed
+from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_beds
 from .progress import Progress, eta_text, stop_point, stop_requested
 from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import driven_node, make_scene
@@ -69,7 +69,8 @@ class WorldRun:
     """One run's life as world `world` of a batch: relaxation with the fiber held rigid (phase
     "relax"), then the drag ("drag"), until "done" or "failed". `next_step` is the world's own
     step count at which it next needs the host (a relaxation check or the end of an output
-    interval); `event()` does what is due then."""
+    interval); `event()` does what is due then: what reads or changes the simulation at once, its
+    file's writes queued (`pending`, done by `flush` while the device steps on)."""
 
     def __init__(self, plan: RunPlan, sim: Simulation, world: int, path: Path, progress: Progress | None = None,
                  phi: float = math.nan, n_removed: int = -1, t_start: float = 0.0, resume_sample: int | None = None,
@@ -81,6 +82,9 @@ class WorldRun:
         self.lock = lock  # the claim on a new run's file (`runfile.claim_output`), until the file is created
         self.error = ""
         self.summary: dict | None = None
+        self.pending: list = []  # (function, args) of the file writes of the last event, in order
+        self.checkpoint_due = False  # a checkpoint of the current step wanted (`queue_checkpoints`)
+        self.saved = resume_sample  # the output interval of the file's latest checkpoint
         self.last_seg = np.zeros((sim.m.node_counts[world] - 1, 2))
         self.drag_now = self.lift_now = math.nan
         if resume_sample is not None:
@@ -170,30 +174,44 @@ class WorldRun:
         disp = plan.displacement(self.sample)
         drag, lift = fsum(seg, axis=0)
         t = disp / self.cfg.drag.velocity
-        rec.append_sample(t, disp, float(drag), float(lift), sim.node_positions(w), seg)
+        self.later(rec.append_sample, t, disp, float(drag), float(lift), sim.node_positions(w), seg)
         self.last_seg = seg
         self.drag_now, self.lift_now = float(drag), float(lift)
         if self.sample % plan.snapshot_every == 0:
-            rec.append_snapshot(t, sim.grain_positions(w))
+            self.later(rec.append_snapshot, t, sim.grain_positions(w))
         if self.sample % plan.checkpoint_every == 0 and self.sample < plan.n_samples:
-            self.checkpoint()
+            self.checkpoint_due = True
         if self.sample >= plan.n_samples:
             self.finish()
         else:
             self.next_step += sps
 
-    def checkpoint(self) -> None:
+    def later(self, write, *args) -> None:
+        """Queue a write of this run's file (its arguments already read from the simulation)."""
+        self.pending.append((write, args))
+
+    def flush(self) -> None:
+        """Do the queued writes, in order."""
+        while self.pending:
+            write, args = self.pending.pop(0)
+            write(*args)
+
+    def checkpoint_scalars(self) -> dict:
         disp = self.plan.displacement(self.sample)
-        self.rec.write_checkpoint(self.sim.state(self.world), {
-            "sample": self.sample, "step": self.sim.world_step(self.world), "time": disp / self.cfg.drag.velocity,
-            "displacement": disp, "state_version": STATE_VERSION})
+        return {"sample": self.sample, "step": self.sim.world_step(self.world), "time": disp / self.cfg.drag.velocity,
+                "displacement": disp, "state_version": STATE_VERSION}
 
     # ---- the end
     def finish(self) -> None:
-        self.rec.mark_finished()
-        self.rec.close()
+        """The drag's last output interval is recorded: the world held still, its file (once the
+        queued writes are done) marked finished, closed and its summary written."""
         self.phase = "done"
         self.sim.hold(self.world)
+        self.later(self._close_finished)
+
+    def _close_finished(self) -> None:
+        self.rec.mark_finished()
+        self.rec.close()
         self.summary = analyze_file(self.path, write=True)
 
     def fail(self, message: str) -> None:
@@ -201,13 +219,16 @@ class WorldRun:
         self.phase, self.error = "failed", message
         self.sim.hold(self.world)
         if self.rec is not None:
+            self.flush()
             self.rec.mark_failed(message)
             self.rec.close()
         self.release()
 
     def interrupt(self, message: str, interrupted: bool) -> None:
-        """The batch stops (Ctrl-C, SIGTERM: `interrupted`; an error of the batch: failed)."""
-        if self.rec is not None and self.live:
+        """The batch stops (Ctrl-C, SIGTERM: `interrupted`; an error of the batch: failed). Writes
+        still queued are dropped: a resume continues from the file's last checkpoint."""
+        if self.rec is not None and (self.live or self.pending):
+            self.pending.clear()
             (self.rec.mark_interrupted if interrupted else self.rec.mark_failed)(message)
             self.rec.close()
         self.release()
@@ -278,13 +299,13 @@ def _prepared_batch(plans, paths, device, progress, locks, t0):
     for dt, crit, n in dict.fromkeys((p.dt, p.critical_dt, p.fiber_substeps) for p in plans):
         chain = f", the fiber's chain sub-stepped {n} times" if n > 1 else ""
         progress.note(f"time step dt = {dt:.3g} (critical step {crit:.3g}, ratio {dt / crit:.3f}){chain}")
-    beds, scenes, removed = [], [], []
-    for plan in plans:
-        bed = prepare_bed(plan.cfg, device, progress)
-        if progress:
+    beds = prepare_beds([p.cfg for p in plans], device, progress)
+    if progress:
+        for bed in {bed.key: bed for bed in beds}.values():
             progress.note(f"bed {'from cache' if bed.cached else 'prepared'}: {len(bed.r)} grains, phi = {bed.phi:.3f}")
+    scenes, removed = [], []
+    for plan, bed in zip(plans, beds):
         scene, n_removed = insert_fiber(plan.cfg, bed)
-        beds.append(bed)
         scenes.append(scene)
         removed.append(n_removed)
     sim = Simulation(scenes, [p.prep_physics() for p in plans], device=device)
@@ -382,12 +403,15 @@ class BatchProgress:
 def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=None, until_drag: bool = False) -> None:
     """Step the batch from event to event (each world's next relaxation check or output interval)
     until no world goes on (until_drag: until none is relaxing); with a viewer (one world),
-    frames between blocks of steps."""
+    frames between blocks of steps. The file writes of an event are done once the steps to the
+    next are launched: on a GPU, while it runs them."""
     bar = BatchProgress(worlds, progress, viewer)
     one = worlds[0]
     while True:
         live = [w for w in worlds if w.live]
         if not live or (until_drag and not any(w.phase == "relax" for w in live)):
+            for w in worlds:
+                w.flush()
             return
         k = min(w.next_step - sim.world_step(w.world) for w in live)
         if viewer is not None and one.phase == "drag":
@@ -396,6 +420,8 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                                   one.displacement_now() / one.cfg.drag.velocity))
         else:
             sim.step(k)
+        for w in worlds:
+            w.flush()
         failures = sim.failures()
         sampled = False
         for w in live:
@@ -406,21 +432,36 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                     bar.restart()
                 if viewer is not None and w.phase in ("drag", "done") and w.sample > 0:
                     viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
+        queue_checkpoints(sim, worlds)
         if sampled:
             bar.update()
-        if stop_requested():  # asked between blocks (the sweep's time limit: `sweep._alarm`)
-            checkpoint_at_stop(sim, live)
+        if stop_requested() and checkpoint_at_stop(sim, worlds):  # asked between blocks (`sweep._alarm`)
             raise KeyboardInterrupt
 
 
-def checkpoint_at_stop(sim: Simulation, worlds: list[WorldRun]) -> None:
-    """A checkpoint of every dragging world that has just ended an output interval and has none
-    there, so that a resume repeats no step of it (the state at an interval's end is what the
-    periodic checkpoints hold: the segment accumulator just emptied)."""
+def queue_checkpoints(sim: Simulation, worlds: list[WorldRun]) -> None:
+    """Queue the checkpoints due now (`WorldRun.checkpoint_due`), their states read together."""
+    due = [w for w in worlds if w.checkpoint_due]
+    for w, state in zip(due, sim.states([w.world for w in due])):
+        w.checkpoint_due = False
+        w.saved = w.sample
+        w.later(w.rec.write_checkpoint, state, w.checkpoint_scalars())
+
+
+def checkpoint_at_stop(sim: Simulation, worlds: list[WorldRun]) -> bool:
+    """On a stop request, at each event: a checkpoint of every dragging world that has just ended
+    an output interval and has none there (the state at an interval's end is what the periodic
+    checkpoints hold: the segment accumulator just emptied), every queued write done. True once
+    every dragging world has its checkpoint at the last interval it ended, each within one
+    interval of the request: then the batch can stop, and its resume repeats no interval."""
     for w in worlds:
-        if (w.live and w.phase == "drag" and (w.sample == 0 or w.sample % w.plan.checkpoint_every != 0)
+        if (w.live and w.phase == "drag" and w.saved != w.sample
                 and w.next_step - sim.world_step(w.world) == w.plan.steps_per_sample):
-            w.checkpoint()
+            w.checkpoint_due = True
+    queue_checkpoints(sim, worlds)
+    for w in worlds:
+        w.flush()
+    return all(w.saved == w.sample for w in worlds if w.live and w.phase == "drag")
 
 
 def run_batch(cfgs: list[Config] | None = None, outs=None, *, device: str | None = None, resume=None,

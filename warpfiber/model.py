@@ -395,7 +395,12 @@ class Data:
         which is what a run file's checkpoint holds."""
         if world is None:
             return {k: getattr(self, k).numpy().copy() for k in self.STATE}
-        return {k: getattr(self, k).numpy()[self._world_index(k, world)].copy() for k in self.STATE}
+        return self.states([world])[0]
+
+    def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
+        """`state(w)` of each world in `worlds`, every array read from the device once for all."""
+        full = {k: getattr(self, k).numpy() for k in self.STATE}
+        return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
 
     def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
         """Load `state()`'s arrays: the whole batch's, or one world's (a lone run's layout)."""

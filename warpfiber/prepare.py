@@ -89,52 +89,99 @@ class Relaxation:
 def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = None, fiber: bool = False) -> float:
     """Step a one-world simulation with local damping until static (`Relaxation`); returns the
     simulated time it took."""
-    r = Relaxation(sim, cfg, label, relax_steps(cfg, sim.m.physics[0].dt), fiber=fiber, progress=progress)
-    while True:
-        sim.step(r.steps)
+    return relax_worlds(sim, [cfg], [label], progress, fiber)[0]
+
+
+def relax_worlds(sim: Simulation, cfgs: list[Config], labels: list[str], progress: Progress | None = None,
+                 fiber: bool = False) -> list[float]:
+    """Step the worlds of a simulation (world w with cfgs[w]) with local damping until each is
+    static (`Relaxation`, each judged at its own checks); of several, each is held still from
+    then on, so that each ends as it would alone. Returns the simulated time each took. Raises
+    SimulationError if a world's state becomes invalid."""
+    rel = [Relaxation(sim, c, label, relax_steps(c, sim.m.physics[w].dt), world=w, fiber=fiber, progress=progress)
+           for w, (c, label) in enumerate(zip(cfgs, labels))]
+    due = [r.steps for r in rel]  # each world's own step count at its next check
+    going = list(range(len(rel)))
+    while going:
+        sim.step(min(due[w] - sim.world_step(w) for w in going))
         stop_point()
         sim.check()
-        if r.check():
-            return r.t
+        for w in [w for w in going if sim.world_step(w) == due[w]]:
+            if rel[w].check():
+                going.remove(w)
+                if len(rel) > 1:
+                    sim.hold(w)
+            else:
+                due[w] += rel[w].steps
+    return [r.t for r in rel]
 
 
 def prepare_bed(cfg: Config, device: str, progress: Progress | None = None) -> Bed:
     """Deposited, trimmed and relaxed bed for cfg (from the cache when present)."""
-    key = cfg.bed_key()
-    path = bed_cache_path(key)
-    if path.exists():
-        z = np.load(path)
-        return Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
-    # the bed alone (its fiber parked): the fiber's settings, its sub-steps too, are not the bed's
-    physics = physics_from_config(cfg, time_steps(cfg).prep, local_damping=cfg.prep.local_damping, fiber_substeps=1)
+    return prepare_beds([cfg], device, progress)[0]
+
+
+def prepare_beds(cfgs: list[Config], device: str, progress: Progress | None = None) -> list[Bed]:
+    """The bed of each config (`Config.bed_key`; from the cache when present): the distinct beds
+    not cached yet deposited, trimmed and relaxed together as the worlds of one simulation, each
+    as it would be alone, then cached."""
+    keys = [c.bed_key() for c in cfgs]
+    beds = {}
+    for key in keys:
+        path = bed_cache_path(key)
+        if key not in beds and path.exists():
+            z = np.load(path)
+            beds[key] = Bed(z["x"], z["r"], float(z["phi"]), float(z["wall_y"]), key, cached=True)
+    todo = list({k: c for k, c in zip(keys, cfgs) if k not in beds}.values())
+    if todo:
+        for bed in _new_beds(todo, device, progress):
+            beds[bed.key] = bed
+    return [beds[k] for k in keys]
+
+
+def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> list[Bed]:
+    """Deposit, trim and relax the beds of cfgs (distinct bed keys) together; cache each."""
+    # a bed alone (its fiber parked): the fiber's settings, its sub-steps too, are not the bed's
+    physics = [physics_from_config(c, time_steps(c).prep, local_damping=c.prep.local_damping, fiber_substeps=1)
+               for c in cfgs]
     # a deposit with its surface a grain diameter above L_y everywhere: placed geometrically, or
     # fallen from a cloud under gravity; then dynamics until static
-    top = cfg.bed.height + 1.0 + cfg.bed.polydispersity
-    x, r = geometric_deposit(cfg, top) if cfg.prep.deposit == "geometric" else random_cloud(cfg, top)
-    settling = physics if cfg.prep.deposit_friction is None else dataclasses.replace(
-        physics, mu_grain=cfg.prep.deposit_friction)
-    sim = Simulation(make_scene(cfg, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0), settling, device=device)
-    relax(sim, cfg, f"deposit ({len(r)} grains)", progress)
-    x = sim.grain_positions()
-    low = surface_low(x, r, cfg.bed.length)
-    if low < cfg.bed.height:
-        raise SimulationError(f"prep.deposit = {cfg.prep.deposit!r}: the deposit's surface dips to "
-                              f"{low:.2f} d, below bed.height = {cfg.bed.height:g}")
-    keep = x[:, 1] + r <= cfg.bed.height
-    if keep.sum() == len(r):
-        raise SimulationError(
-            f"bed.height: the deposit ({(x[:, 1] + r).max():.1f} d) is lower than bed.height = {cfg.bed.height:g}")
-    x, r = x[keep], r[keep]
-    sim = Simulation(make_scene(cfg, x, r), physics, device=device)
-    relax(sim, cfg, f"trimmed bed ({len(r)} grains)", progress)
-    x = sim.grain_positions()
-    wall_y = float(sim.d.wall_y.numpy()[0])
-    bed = Bed(x, r, solid_fraction(x, r, cfg.bed.length, cfg.bed.height), wall_y, key)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # per process: concurrent runs never clash
-    np.savez(tmp, x=bed.x, r=bed.r, phi=bed.phi, wall_y=bed.wall_y, config=cfg.to_toml())
-    os.replace(tmp, path)
-    return bed
+    scenes, settling, radii = [], [], []
+    for c, p in zip(cfgs, physics):
+        top = c.bed.height + 1.0 + c.bed.polydispersity
+        x, r = geometric_deposit(c, top) if c.prep.deposit == "geometric" else random_cloud(c, top)
+        scenes.append(make_scene(c, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0))
+        settling.append(p if c.prep.deposit_friction is None else dataclasses.replace(p, mu_grain=c.prep.deposit_friction))
+        radii.append(r)
+    sim = Simulation(scenes, settling, device=device)
+    relax_worlds(sim, cfgs, [f"deposit ({len(r)} grains)" for r in radii], progress)
+    scenes = []
+    for w, (c, r) in enumerate(zip(cfgs, radii)):
+        x = sim.grain_positions(w)
+        low = surface_low(x, r, c.bed.length)
+        if low < c.bed.height:
+            raise SimulationError(f"prep.deposit = {c.prep.deposit!r}: the deposit's surface dips to "
+                                  f"{low:.2f} d, below bed.height = {c.bed.height:g}")
+        keep = x[:, 1] + r <= c.bed.height
+        if keep.sum() == len(r):
+            raise SimulationError(
+                f"bed.height: the deposit ({(x[:, 1] + r).max():.1f} d) is lower than bed.height = {c.bed.height:g}")
+        scenes.append(make_scene(c, x[keep], r[keep]))
+        radii[w] = r[keep]
+    sim = Simulation(scenes, physics, device=device)
+    relax_worlds(sim, cfgs, [f"trimmed bed ({len(r)} grains)" for r in radii], progress)
+    wall = sim.d.wall_y.numpy()
+    beds = []
+    for w, (c, r) in enumerate(zip(cfgs, radii)):
+        x = sim.grain_positions(w)
+        bed = Bed(x, r, solid_fraction(x, r, c.bed.length, c.bed.height), float(wall[w]), c.bed_key())
+        path = bed_cache_path(bed.key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # per process: concurrent runs never clash
+        np.savez(tmp, x=bed.x, r=bed.r, phi=bed.phi, wall_y=bed.wall_y, config=c.to_toml())
+        os.replace(tmp, path)
+        beds.append(bed)
+    return beds
 
 
 def fiber_centre(cfg: Config) -> tuple[float, float]:

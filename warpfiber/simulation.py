@@ -155,10 +155,14 @@ class Simulation:
 
     def hold(self, world: int) -> None:
         """Hold a world still from now on (its run is finished or failed): its state stays as it
-        is, and no kernel touches it any more."""
+        is (the grains' too, copied into both buffers, which the steps alternate), and no kernel
+        touches it any more."""
         active = self.m.active.numpy().copy()
         active[world] = 0
         self.m.active.assign(active)
+        now = self.d.parity
+        for buf in (self.d.grain_x_buf, self.d.grain_v_buf, self.d.grain_w_buf):
+            wp.copy(buf[1 - now][world], buf[now][world])
 
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
@@ -183,11 +187,12 @@ class Simulation:
         self.d.node_v.assign(nv)
 
     # ---- read-back (numpy) ----------------------------------------------------------------
+    # copies: on the CPU numpy() is a view of the memory the next step writes
     def _grains(self, a: wp.array, world: int) -> np.ndarray:
-        return a.numpy()[world, :self.m.grain_counts[world]]
+        return a.numpy()[world, :self.m.grain_counts[world]].copy()
 
     def _nodes(self, a: wp.array, world: int) -> np.ndarray:
-        return a.numpy()[world, :self.m.node_counts[world]]
+        return a.numpy()[world, :self.m.node_counts[world]].copy()
 
     def grain_positions(self, world: int = 0) -> np.ndarray:
         """Grain positions (d), (n, 2), of one world's own grains."""
@@ -273,11 +278,21 @@ class Simulation:
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
         """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
         one world's in the layout of a lone run (`Data.state`)."""
-        s = self.d.state(world)
-        kin = self.m.node_kinematic.numpy()
-        s["node_kinematic"] = kin.copy() if world is None else kin[world:world + 1, :self.m.node_counts[world]].copy()
-        s["step_count"] = np.array([self.step_count if world is None else self.world_step(world)], np.int64)
+        if world is not None:
+            return self.states([world])[0]
+        s = self.d.state()
+        s["node_kinematic"] = self.m.node_kinematic.numpy().copy()
+        s["step_count"] = np.array([self.step_count], np.int64)
         return s
+
+    def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
+        """`state(w)` of each world in `worlds`, every device array read once for all of them."""
+        kin = self.m.node_kinematic.numpy()
+        out = self.d.states(worlds)
+        for w, s in zip(worlds, out):
+            s["node_kinematic"] = kin[w:w + 1, :self.m.node_counts[w]].copy()
+            s["step_count"] = np.array([self.world_step(w)], np.int64)
+        return out
 
     def world_step(self, world: int) -> int:
         """World `world`'s own step count (the batch's, plus the offset of a run resumed in it)."""

@@ -723,8 +723,8 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     """Run every run of ``sweep``; return one dict per run (in sweep order).
 
     time_limit (seconds, e.g. a scheduler's wall time less a margin): at that time the runs in
-    progress stop (files closed, marked interrupted, resumable; with one local worker at the end
-    of their current block of steps, each with a checkpoint there, else as at SIGTERM), and before it no
+    progress stop (files closed, marked interrupted, resumable; with one local worker each at the
+    end of its current output interval, with a checkpoint there, else as at SIGTERM), and before it no
     task (a run or a batch) is started that would end after it, judged by the tasks done
     (`task_seconds`; the first task always starts); the runs not done are "interrupted". With a
     dask scheduler only the stop at the limit applies.
@@ -866,9 +866,9 @@ STOP_GRACE = 30.0  # seconds a soft stop of the time limit waits for the work to
 def _alarm(seconds: float, soft: bool = False) -> dict:
     """SIGALRM after `seconds`, handled as SIGTERM (`progress.terminate`: the work in progress
     stops, its files closed and marked interrupted); soft: first only a stop request, which the
-    drag loop takes at the end of its current block of steps, checkpointing the runs that have
-    just ended an output interval (`experiment.checkpoint_at_stop`: their resume repeats no step),
-    and SIGTERM's stop STOP_GRACE seconds later if the work has not stopped by then. "rang" says
+    drag loop takes by stepping each run on to the end of its current output interval and
+    checkpointing it there (`experiment.checkpoint_at_stop`: the resumes repeat no interval), and
+    SIGTERM's stop STOP_GRACE seconds later if the work has not stopped by then. "rang" says
     whether it did, "stop" cancels it and restores the handler before. Unix, main thread."""
     from .progress import request_stop, terminate
 
