@@ -10,7 +10,8 @@
 # --against). Everything ends within SECONDS:
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine; GPU_TESTS=EXPR:
 # only those pytest -k selects), with
-# QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (once per machine),
+# QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
+# those worlds; once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
@@ -26,7 +27,8 @@
 # (15 MiB parts), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
 # YADE comparison's bed (bench.jsonl). At most 8 files come back: log.txt (everything printed),
-# sweep.csv, bench.jsonl, reference_state.h5, report.tgz, runs.tgz.* .
+# sweep.csv, bench.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
+# reference_state.h5, report.tgz, runs.tgz.* .
 # Here, before: `bash ../shared/device-kit/stage.sh`, `rm -f .whl/warpfiber-*.whl && pip wheel
 # --no-deps . -w .whl && python tests/test_gpu.py .whl/cpu_reference.npz` (the kit has no CPU
 # compiler); then device call 1 `bash .kit1/recv1.sh` (carry .kit1), call 2 at once `bash
@@ -82,7 +84,8 @@ bench() {  # bench BED WORLDS [LABEL]: one JSON line of `warpfiber bench` into b
 }
 STATE="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; print(REFERENCE_STATE)')"
 if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers first: 1 and 64 worlds of the shipped state
-  bench "$STATE" 1 && bench "$STATE" 64 && touch .quick_done  # not marked done if time ran out first
+  [ "$QUICK" = 1 ] && QUICK="1 64"
+  for n in $QUICK; do bench "$STATE" $n || break; done && touch .quick_done  # not marked done if time ran out first
 fi
 if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
@@ -123,8 +126,14 @@ say "sweep $NAME (BATCH=${BATCH:-auto}) for $(( $(left) - RESERVE )) s"
 # the runs in progress stopped at it (at the end of their current output interval, checkpointed there:
 # the next call's resume repeats none of their drag); the timeout 20 s later only catches a hang
 limit=$(( $(left) - RESERVE ))
+# the GPU's utilization (the share of time a kernel ran) every second during the sweep: the device's
+# idle time between the steps (the driver's own work, graph captures) is 100 % less its mean
+nvidia-smi --query-gpu=timestamp,utilization.gpu --format=csv,noheader -l 1 >> "$OUT/gpu_util.csv" 2>/dev/null &
+smi=$!
 timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit >> "$LOG" 2>&1
 say "sweep exit $?"
+kill $smi 2>/dev/null
+say "GPU utilization during the sweep: $(awk -F', ' '{gsub(/ %/, "", $2); n++; s += $2} END {if (n) printf "%.1f %% mean of %d samples", s / n, n}' "$OUT/gpu_util.csv")"
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
 python - "$RUNS" compact "$OUT/reference_state.h5" >> "$LOG" 2>&1 <<'PY'
 # compact copies of the finished runs; the first finished reference run's state
