@@ -16,7 +16,7 @@ from warpfiber.bench import REFERENCE_STATE, _run_file_bed, timed_steps
 
 
 def main(worlds=16, stiff=6, n=8, steps=2000, repeats=2, device="cuda") -> None:
-    sim, _, _, _ = _run_file_bed(REFERENCE_STATE, worlds, device, {})
+    sim, _, _, _ = _run_file_bed([REFERENCE_STATE] * worlds, device, {})
     start = sim.state()
     plain = sim.m.params.numpy()
     placements = {"none": [], "first": list(range(stiff)), "last": list(range(worlds - stiff, worlds))}

@@ -22,7 +22,8 @@
 # warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), with DONE=DIR (in the repo, carried) the compact copies of
 # the runs an earlier machine finished (an earlier runs.tgz unpacked) put in the sweep's out_dir
-# first, where the sweep skips them, 3. the report of what is finished and compact copies of the
+# first, where the sweep skips them; with RUNS_BENCH=1 then its runs benched as one batch from their
+# checkpoints, and as many copies of the shipped state, 3. the report of what is finished and compact copies of the
 # finished runs (`runfile.compact_copy`: what `warpfiber report` reads) in runs.tgz.aa, .ab, ...
 # (15 MiB parts), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
@@ -135,6 +136,13 @@ say "sweep exit $?"
 kill $smi 2>/dev/null
 say "GPU utilization during the sweep: $(awk -F', ' '{gsub(/ %/, "", $2); n++; s += $2} END {if (n) printf "%.1f %% mean of %d samples", s / n, n}' "$OUT/gpu_util.csv")"
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
+# RUNS_BENCH=1: the sweep's runs as one batch, from their latest checkpoints (their own states
+# without the sweep's recording), beside the same number of copies of the shipped state
+files=$(ls "$RUNS"/*.h5 2>/dev/null | tr '\n' ' ')
+if [ -n "${RUNS_BENCH:-}" ] && [ -n "$files" ]; then
+  n=$(wc -w <<< "$files")
+  bench "--from-run $files" "$n" runs && bench "$STATE" "$n" shipped
+fi
 python - "$RUNS" compact "$OUT/reference_state.h5" >> "$LOG" 2>&1 <<'PY'
 # compact copies of the finished runs; the first finished reference run's state
 import glob, os, shutil, sys

@@ -148,6 +148,17 @@ def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tm
     assert path.read_bytes() == before
     two = bench("cpu", steps=40, from_run=str(path), worlds=2)  # two copies of the run's state
     assert two["n_grains"] == out["n_grains"] and two["n_worlds"] == 2
+    # a batch of other runs, one world each: another fiber length and time step, from its checkpoint
+    other = tmp_path / "other.h5"
+    run(load_config(None, TINY + ["fiber.length=5.5", "fiber.eta=3.0", "drag.distance=0.5", "drag.steady_from=0.25"]),
+        out=str(other), progress=False)
+    mixed = bench("cpu", steps=40, from_run=[str(path), str(other)])
+    states = [read_checkpoint(p)[0] for p in (path, other)]
+    counts = [a["grain_x"].shape[1] for a in states]
+    nodes = [a["node_x"].shape[1] for a in states]
+    assert nodes[0] != nodes[1] and mixed["n_nodes"] == max(nodes)  # the batch padded to the longer fiber
+    assert mixed["n_worlds"] == 2 and "2 run files" in mixed["bed"]
+    assert mixed["grain_steps_per_s"] == pytest.approx(40 * sum(counts) / mixed["seconds"])
     assert main(["bench", "--device", "cpu", "--from-run", str(tmp_path / "none.h5")]) == 2
     assert "none.h5" in capsys.readouterr().err
 

@@ -110,12 +110,16 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
     return {pipe.step_launch.kernel.key: 1e6 * (time.perf_counter() - t0) / (repeats * steps)}
 
 
-def _run_file_bed(path, worlds: int, device, options):
-    """(sim, cfg, dt, label): `worlds` copies of a run file's latest checkpoint, at its dt."""
+def _run_file_bed(paths: list, device, options):
+    """(sim, cfg, dt, label): a world of the latest checkpoint of each run file in paths (each at
+    its dt); cfg and dt the first's."""
     from .experiment import checkpoint_simulation
 
-    plans, sim, _, scalars = checkpoint_simulation([path] * worlds, device, **options)
-    return sim, plans[0].cfg, plans[0].dt, f"{path}, checkpoint at step {int(scalars[0]['step'])}"
+    plans, sim, _, scalars = checkpoint_simulation(paths, device, **options)
+    first = f"{paths[0]}, checkpoint at step {int(scalars[0]['step'])}"
+    distinct = list(dict.fromkeys(str(p) for p in paths))
+    label = first if len(distinct) == 1 else f"{len(distinct)} run files' latest checkpoints: {', '.join(distinct)}"
+    return sim, plans[0].cfg, plans[0].dt, label
 
 
 def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, options):
@@ -137,9 +141,9 @@ def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, option
 
 
 def bench(device: str = "auto", n_grains: int | None = None, steps: int | None = None, fiber_length: float = 20.5,
-          view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int = 1,
+          view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int | None = None,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
-          multi_step: bool | None = None, from_run: str | None = None, lattice: bool = False) -> dict:
+          multi_step: bool | None = None, from_run: str | list[str] | None = None, lattice: bool = False) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
@@ -148,8 +152,12 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
     slot_threads, block_dim, multi_step: see `Model` (None: the device's default). The bed: the
     latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
-    its dt; the file is only read; `worlds` copies of it), by default `REFERENCE_STATE`'s; with
-    lattice (or n_grains given) the lattice of n_grains (default 10000) grains."""
+    its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
+    of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
+    turn to `worlds` worlds when given); with lattice (or n_grains given) the lattice of n_grains
+    (default 10000) grains."""
+    paths = [from_run] if isinstance(from_run, str) else list(from_run or [REFERENCE_STATE])
+    worlds = worlds if worlds is not None else len(paths) if from_run is not None else 1
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")
     if view and view_repeats < 1:
@@ -162,19 +170,20 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         sim, cfg, dt = _lattice_sim(n_grains or 10000, fiber_length, worlds, device, options)
         bed = "lattice"
     else:
-        sim, cfg, dt, bed = _run_file_bed(from_run or REFERENCE_STATE, worlds, device, options)
+        sim, cfg, dt, bed = _run_file_bed([paths[w % len(paths)] for w in range(worlds)], device, options)
     box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
     seconds = timed_steps(sim, steps)
     sim.check()
-    # one forced rebuild of the lists, at a step where every world checks them (the copies of one
-    # bed share their check offset: a checkpoint's is its step count)
+    # one forced rebuild of every world's lists, at the steps where they check them (the copies of
+    # one bed share their check offset, a checkpoint's being its step count; other runs' differ)
     sim.d.rebuild.fill_(1)
     sim.synchronize()
     t1 = time.perf_counter()
     with wp.ScopedDevice(sim.device):
-        sim.pipeline.collide(sim.m.check_step(0))
+        for step in sorted({sim.m.check_step(w) for w in range(sim.m.nworld)}):
+            sim.pipeline.collide(step)
     sim.synchronize()
     rebuild = time.perf_counter() - t1
     if sim.d.rebuild.numpy().any():
@@ -203,7 +212,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         "steps": int(steps),
         "seconds": seconds,
         "steps_per_s": steps / seconds,
-        "grain_steps_per_s": steps * sim.m.n_grains * worlds / seconds,
+        "grain_steps_per_s": steps * int(sim.m.grain_counts.sum()) / seconds,
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
         "dt": dt,

@@ -207,7 +207,8 @@ def parser() -> argparse.ArgumentParser:
                         "run's state")
     b.add_argument("--grains", type=int, help="grains of the lattice bed (default 10000; implies --lattice)")
     b.add_argument("--steps", type=int, help="timed steps (default 20000 on CUDA, 2000 on the CPU)")
-    b.add_argument("--worlds", type=int, default=1, help="copies of the bed stepped together in one batch (default 1)")
+    b.add_argument("--worlds", type=int, help="copies of the bed stepped together in one batch (default 1; with "
+                   "several --from-run files one world each)")
     b.add_argument("--view", action="store_true", help="also measure the cost of a live viewer")
     b.add_argument("--view-client", choices=("browser", "socket"), default="browser",
                    help="client of --view: headless Chromium, or a websocket client without a browser")
@@ -222,10 +223,11 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")
-    b.add_argument("--from-run", metavar="FILE",
+    b.add_argument("--from-run", metavar="FILE", nargs="+",
                    help="time the latest checkpoint of this run file (its bed, fiber and contacts as the run left "
-                        "them, its dt; the file is only read; --worlds copies of it); default: the reference run's "
-                        "state shipped with warpfiber")
+                        "them, its dt; the file is only read; --worlds copies of it); of several files, a batch of "
+                        "them, one world each (a sweep's batch); default: the reference run's state shipped with "
+                        "warpfiber")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
 
