@@ -238,7 +238,7 @@ def test_auto_batches_fit_half_the_free_memory(monkeypatch):
     from warpfiber import bench, sweep
     from warpfiber.scene import grain_capacity
 
-    sim, cfg, _, _ = bench._run_file_bed(bench.REFERENCE_STATE, 1, "cpu", {})
+    sim, cfg, _, _ = bench._run_file_bed([bench.REFERENCE_STATE], "cpu", {})
     arrays = [v for part in (sim.m, sim.d) for v in vars(part).values() if isinstance(v, wp.array)]
     n = sim.m.grain_counts[0]
     per_grain = sum(a.capacity for a in arrays) / n
