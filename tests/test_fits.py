@@ -149,6 +149,22 @@ def test_fit_recovers_the_true_coefficients(study, law):
         assert ("errors scaled by" in res.method) == (res.chi2_dof > 1), res.method  # PDG's rule
 
 
+def test_bootstrap_errors_do_not_depend_on_the_order_of_the_runs(study):
+    """The same runs in another order (or under other paths) give the same bootstrap errors
+    (Eqs. 6, 7) and the same check of the runs' own errors."""
+    recs = study[0]
+    shuffled = [recs[i] for i in np.random.default_rng(7).permutation(len(recs))]
+    for fit in (fits.fit_lambda_chi, fits.fit_rg_chi):
+        a, b = fit(recs), fit(shuffled)
+        assert "bootstrap" in a.method
+        assert [c.stderr for c in a.coefficients] == [c.stderr for c in b.coefficients]
+    rng = np.random.default_rng(8)
+    halves = [base(f"r{i}", drag_half_diff=rng.normal(0, 2.0), drag_half_sem=1.0 + i % 3,
+                   lift_half_diff=rng.normal(0, 1.0), lift_half_sem=1.0) for i in range(12)]
+    checks = fits.sem_check(halves)
+    assert len(checks) == 2 and checks == fits.sem_check(halves[::-1])
+
+
 def test_errors_cover_the_truth_at_the_normal_rate():
     """Over 200 noise draws the C_l and Eq. 3 fits land within 1 sigma of the truth 68 % of the
     time (binomial sd 3.3 %: bounds at ~3 sd) and within 2 sigma 95 %: the errors are the true

@@ -201,7 +201,10 @@ def _weighted(law, model, recs, x, y, sigma, p0, names=None, derived=None):
 def _bootstrap(law, model, recs, x, y, p0, n_boot=N_BOOTSTRAP, seed=0):
     """Unweighted least squares of y(x) = model(x, *p), standard errors from a bootstrap over
     runs (n_boot resamples with replacement; resamples with too few distinct x, or that do not
-    converge, are left out and counted in `method`)."""
+    converge, are left out and counted in `method`). The points are resampled in the order of
+    their values, so the same runs give the same errors whatever their order or paths."""
+    order = np.lexsort((y, x))
+    x, y = x[order], y[order]
     p, _ = _solve(model, x, y, p0)
     rng = np.random.default_rng(seed)
     reps = []
@@ -413,7 +416,8 @@ class SemCheck:
 def sem_check(records, n_boot=N_BOOTSTRAP, seed=0) -> list[SemCheck]:
     """`SemCheck` of drag and lift over the records with finite window halves (every kind of
     run: the check is of the block errors, not of a law); a force with fewer than 2 such runs is
-    left out. Fixed bootstrap seed: a report is reproducible."""
+    left out. Fixed bootstrap seed, the runs resampled in the order of their values: a report is
+    reproducible, whatever the order of the runs."""
     out = []
     for q in ("drag", "lift"):
         pts = np.array([(r[f"{q}_half_diff"], r[f"{q}_half_sem"]) for r in records
@@ -421,6 +425,7 @@ def sem_check(records, n_boot=N_BOOTSTRAP, seed=0) -> list[SemCheck]:
                         and r.get(f"{q}_half_sem", math.nan) > 0], dtype=float).reshape(-1, 2)
         if len(pts) < 2:
             continue
+        pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
         d2, s2 = pts[:, 0] ** 2, pts[:, 1] ** 2
         rng = np.random.default_rng(seed)
         boot = [d2[i].sum() / s2[i].sum() for i in (rng.integers(0, len(pts), len(pts)) for _ in range(n_boot))]
