@@ -153,8 +153,10 @@ def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> lis
         scenes.append(make_scene(c, x, r, bed_top=float((x[:, 1] + r).max()) + 2.0))
         settling.append(p if c.prep.deposit_friction is None else dataclasses.replace(p, mu_grain=c.prep.deposit_friction))
         radii.append(r)
+    # the progress lines of several beds named by their number
+    name = [f" {w + 1}/{len(cfgs)}" if len(cfgs) > 1 else "" for w in range(len(cfgs))]
     sim = Simulation(scenes, settling, device=device)
-    relax_worlds(sim, cfgs, [f"deposit ({len(r)} grains)" for r in radii], progress)
+    relax_worlds(sim, cfgs, [f"deposit{name[w]} ({len(r)} grains)" for w, r in enumerate(radii)], progress)
     scenes = []
     for w, (c, r) in enumerate(zip(cfgs, radii)):
         x = sim.grain_positions(w)
@@ -169,7 +171,7 @@ def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> lis
         scenes.append(make_scene(c, x[keep], r[keep]))
         radii[w] = r[keep]
     sim = Simulation(scenes, physics, device=device)
-    relax_worlds(sim, cfgs, [f"trimmed bed ({len(r)} grains)" for r in radii], progress)
+    relax_worlds(sim, cfgs, [f"trimmed bed{name[w]} ({len(r)} grains)" for w, r in enumerate(radii)], progress)
     wall = sim.d.wall_y.numpy()
     beds = []
     for w, (c, r) in enumerate(zip(cfgs, radii)):
