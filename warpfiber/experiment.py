@@ -395,9 +395,10 @@ class BatchProgress:
             return
         disps = [w.plan.displacement(w.sample) for w in self.worlds if w.rec is not None]
         failed = sum(w.phase == "failed" for w in self.worlds)
+        cost = f" ({1e6 / (rate * len(live)):.2f} µs a world-step)" if live and rate > 0 else ""
         self.progress.update(
             f"batch of {len(self.worlds)}: drag {min(disps):6.2f} .. {max(disps):6.2f} d (slowest .. fastest), "
-            f"{len(live)} going on, {failed} failed  {rate:8.0f} steps/s  ETA {eta_text(left)}", force=not live)
+            f"{len(live)} going on, {failed} failed  {rate:8.0f} steps/s{cost}  ETA {eta_text(left)}", force=not live)
 
 
 def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=None, until_drag: bool = False) -> None:
