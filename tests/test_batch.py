@@ -142,6 +142,35 @@ def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
         assert_same_file(lone / f"{k}.h5", p)
 
 
+def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypatch):
+    """Between checkpoints an output interval reads its forces and shapes, not the batch's state:
+    the contacts' histories (which only a checkpoint needs) are read from the device once for the
+    file's checkpoint layout and once for each of the run's checkpoints, not at every interval."""
+    import collections
+
+    from warpfiber.simulation import Simulation
+
+    sims, reads = [], collections.Counter()
+    init, numpy = Simulation.__init__, wp.array.numpy
+
+    def keep(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        sims.append(self)
+
+    def counted(self):
+        reads[id(self)] += 1
+        return numpy(self)
+
+    monkeypatch.setattr(Simulation, "__init__", keep)
+    monkeypatch.setattr(wp.array, "numpy", counted)
+    out = tmp_path / "a.h5"
+    run(load_config(None, TINY), out=str(out), progress=False)
+    with h5py.File(out, "r") as f:
+        samples = f["series/drag"].shape[0]
+    assert samples == 20  # 1 d at 0.05 d: checkpoints after samples 5, 10 and 15 (0.25 d), none at the end
+    assert reads[id(sims[-1].d.nbr_hist)] == 1 + 3
+
+
 def test_beds_prepared_together_equal_each_alone(tmp_path, monkeypatch):
     """Beds of other seeds and deposits, deposited, trimmed and relaxed as the worlds of one
     simulation (a batch's new beds), are bitwise the beds prepared one at a time."""

@@ -398,7 +398,10 @@ class Data:
         return self.states([world])[0]
 
     def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
-        """`state(w)` of each world in `worlds`, every array read from the device once for all."""
+        """`state(w)` of each world in `worlds`, every array read from the device once for all
+        (none when `worlds` is empty: the driver asks at every event)."""
+        if not worlds:
+            return []
         full = {k: getattr(self, k).numpy() for k in self.STATE}
         return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
 

@@ -286,7 +286,10 @@ class Simulation:
         return s
 
     def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
-        """`state(w)` of each world in `worlds`, every device array read once for all of them."""
+        """`state(w)` of each world in `worlds`, every device array read once for all of them (none
+        for no world)."""
+        if not worlds:
+            return []
         kin = self.m.node_kinematic.numpy()
         out = self.d.states(worlds)
         for w, s in zip(worlds, out):
