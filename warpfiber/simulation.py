@@ -154,9 +154,9 @@ class Simulation:
                 where.format(w) + msg for w, msg in bad.items()))
 
     def hold(self, world: int) -> None:
-        """Hold a world still from now on (its run is finished or failed): its state stays as it
-        is (the grains' too, copied into both buffers, which the steps alternate), and no kernel
-        touches it any more."""
+        """Hold a world still from now on (its run finished or failed, its bed static): its state
+        stays as it is (the grains' too, copied into both buffers, which the steps alternate), and
+        no kernel touches it any more."""
         active = self.m.active.numpy().copy()
         active[world] = 0
         self.m.active.assign(active)
