@@ -141,10 +141,10 @@ say "GPU utilization during the sweep: $(awk -F', ' '{gsub(/ %/, "", $2); n++; s
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
 # RUNS_BENCH=1: the sweep's runs as one batch, from their latest checkpoints (their own states
 # without the sweep's recording), beside the same number of copies of the shipped state
-files=$(ls "$RUNS"/*.h5 2>/dev/null | tr '\n' ' ')
-if [ -n "${RUNS_BENCH:-}" ] && [ -n "$files" ]; then
+if [ -n "${RUNS_BENCH:-}" ]; then
+  files=$(ls "$RUNS"/*.h5 2>/dev/null | tr '\n' ' ')
   n=$(wc -w <<< "$files")
-  bench "--from-run $files" "$n" runs && bench "$STATE" "$n" shipped
+  [ "$n" -gt 0 ] && bench "--from-run $files" "$n" runs && bench "$STATE" "$n" shipped
 fi
 python - "$RUNS" compact "$OUT/reference_state.h5" >> "$LOG" 2>&1 <<'PY'
 # compact copies of the finished runs; the first finished reference run's state

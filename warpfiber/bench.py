@@ -156,7 +156,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
     turn to `worlds` worlds when given); with lattice (or n_grains given) the lattice of n_grains
     (default 10000) grains."""
-    paths = [from_run] if isinstance(from_run, str) else list(from_run or [REFERENCE_STATE])
+    paths = [from_run] if isinstance(from_run, (str, Path)) else list(from_run or [REFERENCE_STATE])
     worlds = worlds if worlds is not None else len(paths) if from_run is not None else 1
     if worlds < 1:
         raise ValueError(f"--worlds: {worlds} must be at least 1")

@@ -95,8 +95,8 @@ def relax(sim: Simulation, cfg: Config, label: str, progress: Progress | None = 
 def relax_worlds(sim: Simulation, cfgs: list[Config], labels: list[str], progress: Progress | None = None,
                  fiber: bool = False) -> list[float]:
     """Step the worlds of a simulation (world w with cfgs[w]) with local damping until each is
-    static (`Relaxation`, each judged at its own checks); of several, each is held still from
-    then on, so that each ends as it would alone. Returns the simulated time each took. Raises
+    static (`Relaxation`, each judged at its own checks), each held still from then on while
+    others step on, so that each ends as it would alone. Returns the simulated time each took. Raises
     SimulationError if a world's state becomes invalid."""
     rel = [Relaxation(sim, c, label, relax_steps(c, sim.m.physics[w].dt), world=w, fiber=fiber, progress=progress)
            for w, (c, label) in enumerate(zip(cfgs, labels))]
@@ -109,7 +109,7 @@ def relax_worlds(sim: Simulation, cfgs: list[Config], labels: list[str], progres
         for w in [w for w in going if sim.world_step(w) == due[w]]:
             if rel[w].check():
                 going.remove(w)
-                if len(rel) > 1:
+                if going:
                     sim.hold(w)
             else:
                 due[w] += rel[w].steps

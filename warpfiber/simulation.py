@@ -288,10 +288,8 @@ class Simulation:
     def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
         """`state(w)` of each world in `worlds`, every device array read once for all of them (none
         for no world)."""
-        if not worlds:
-            return []
-        kin = self.m.node_kinematic.numpy()
         out = self.d.states(worlds)
+        kin = self.m.node_kinematic.numpy() if out else None
         for w, s in zip(worlds, out):
             s["node_kinematic"] = kin[w:w + 1, :self.m.node_counts[w]].copy()
             s["step_count"] = np.array([self.world_step(w)], np.int64)

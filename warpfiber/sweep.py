@@ -813,8 +813,9 @@ def run_sweep(sweep: Sweep, *, dry_run: bool = False, progress: bool = True,
     for t in tasks:
         steps_left[t["name"]] = task_steps(t)
         task_of.update((m["name"], t["name"]) for m in t.get("members", [t]))
-    # soft where the work runs in this process (one local worker): the runs stop at their next
-    # block of steps and lose none; with several workers or dask at once, as SIGTERM
+    # soft where the work runs in this process (one local worker): each run stops at the end of
+    # its output interval, checkpointed there, and loses none; with several workers or dask at
+    # once, as SIGTERM
     in_process = client is None and not (sweep.workers > 1 and len(tasks) > 1)
     alarm = _alarm(time_limit, soft=in_process) if time_limit is not None and tasks else None
     try:
