@@ -657,8 +657,8 @@ def test_the_time_limit_stops_a_run_that_does_not_stop_itself_as_sigterm_does(in
 
 def test_a_soft_time_limit_asks_first_and_stops_after_its_grace(monkeypatch):
     """With one worker in this process the limit first only asks the work to stop (the drag
-    loop then stops at its block's end, checkpointing: test_batch's resume test), and stops it as
-    SIGTERM does STOP_GRACE later if it has not stopped."""
+    loop then steps each run to the end of its output interval and checkpoints it: test_batch's
+    resume test), and stops it as SIGTERM does STOP_GRACE later if it has not stopped."""
     from warpfiber import progress
 
     monkeypatch.setattr(sweep_mod, "STOP_GRACE", 0.3)
