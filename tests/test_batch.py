@@ -232,16 +232,16 @@ def test_a_cuda_launch_takes_the_threads_of_its_kind():
     """`model.launch_layout` on a GPU of 132 SMs (an H100's, an H200's) for the reference bed's
     launch (10,148 grains and 40 x 40 self-contact items): one world fits at once, so one launch
     holds several steps, 2 threads a grain in blocks of 256; two worlds do not, so a launch a
-    step, 1 thread a grain in blocks of 64; what is given is kept (and sets the residency)."""
+    step, 1 thread a grain in blocks of 128; what is given is kept (and sets the residency)."""
     from warpfiber.model import launch_layout, whole_blocks
 
     items = 10148 + 40 * 40
     assert whole_blocks(items, 256, 2) == 92 * 128 and whole_blocks(items, None, 1) == items
     assert launch_layout(1, items, 132) == (True, 2, 256)
-    assert launch_layout(2, items, 132) == (False, 1, 64)
-    assert launch_layout(64, items, 132) == (False, 1, 64)
-    assert launch_layout(1, items, 132, multi_step=False) == (False, 1, 64)
-    assert launch_layout(1, items, 132, slot_threads=4) == (False, 4, 64)   # 184 blocks of 256
+    assert launch_layout(2, items, 132) == (False, 1, 128)
+    assert launch_layout(64, items, 132) == (False, 1, 128)
+    assert launch_layout(1, items, 132, multi_step=False) == (False, 1, 128)
+    assert launch_layout(1, items, 132, slot_threads=4) == (False, 4, 128)   # 184 blocks of 256
     assert launch_layout(1, items, 132, block_dim=128) == (True, 2, 128)     # 184 of 128: 2 an SM
     assert launch_layout(2, items, 264) == (True, 2, 256)
 

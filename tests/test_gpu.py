@@ -148,7 +148,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     "drag": the default threads per grain; "pressed": a top wall under pressure (advanced by the
     block that finishes the step last, as the nodes are) and 4 threads per grain; both with the
     steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
-    step, with a batch's threads (one a grain, in blocks of 64); "substeps": a stiffer fiber's
+    step, with a batch's threads (one a grain, in blocks of 128); "substeps": a stiffer fiber's
     chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
     barriers)."""
     sim = dragged_bed("cuda", case)

@@ -22,7 +22,7 @@ from .kernels.common import (
 # CUDA threads per block of the engine's launches and threads per grain of the step launch (see
 # Model): with one launch for several steps, and with one launch a step (a batch too large for one)
 BLOCK_DIM = 256
-BATCH_BLOCK_DIM = 64
+BATCH_BLOCK_DIM = 128
 CUDA_SLOT_THREADS = 2
 BATCH_SLOT_THREADS = 1
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
@@ -124,9 +124,10 @@ def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | Non
     launch: a launch of several steps (one world) lasts as long as the chain of its slowest grain,
     so 2 threads a grain in blocks of 256 (faster than 1 and 4, and than 128 and 64); a batch's
     launch of one step is bound by how much work its resident warps keep in flight, so 1 thread a
-    grain (half the warps, each with its grain's whole list) in blocks of 64 (a block's warps wait
-    at its barrier for its slowest one): 64 reference worlds step in 403 µs, against 476 with 2
-    threads a grain and 529 with 2 in blocks of 256 (H200, docs/performance.md)."""
+    grain (half the warps, each with its grain's whole list) in blocks of 128 (a block's warps wait
+    at its barrier for its slowest one): on an H100 the main study's 32 runs step in 232 µs, against
+    236 in blocks of 64 and 245 in blocks of 256, and 64 reference worlds in 394 µs (64: 404; 2
+    threads a grain in blocks of 256 on an H200: 529) (docs/performance.md)."""
     if multi_step is None:
         dim, threads = block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS
         multi_step = 256 // dim * sm_count >= nworld * whole_blocks(items, dim, threads) * threads // dim
