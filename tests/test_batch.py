@@ -117,8 +117,8 @@ def test_resume_of_a_batch_continues_every_run(lone, tmp_path, monkeypatch):
 
     real = WorldRun.record_sample
 
-    def record(self):
-        real(self)
+    def record(self, staged):
+        real(self, staged)
         if self.world == 0 and self.sample == 12:  # past a's first checkpoint (0.25 d)
             progress.request_stop()
 
@@ -169,6 +169,39 @@ def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypa
         samples = f["series/drag"].shape[0]
     assert samples == 20  # 1 d at 0.05 d: checkpoints after samples 5, 10 and 15 (0.25 d), none at the end
     assert reads[id(sims[-1].d.nbr_hist)] == 1 + 3
+
+
+def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
+    """An output interval's end is staged, the steps to the next event are launched, and only
+    then is the staged state read (on a GPU the host records the interval while the device
+    steps on), except where the event decides from the state: the relaxation checks, the
+    checkpoints (the state at the interval's end), the run's last interval (nothing follows)."""
+    from warpfiber.simulation import Simulation
+
+    log = []
+    stage, step = Simulation.stage, Simulation.step
+
+    def staged(self, *args, **kwargs):
+        finish = stage(self, *args, **kwargs)
+        log.append("stage")
+
+        def read():
+            log.append("read")
+            return finish()
+
+        return read
+
+    def stepped(self, n=1):
+        log.append("step")
+        step(self, n)
+
+    monkeypatch.setattr(Simulation, "stage", staged)
+    monkeypatch.setattr(Simulation, "step", stepped)
+    run(load_config(None, TINY), out=str(tmp_path / "a.h5"), progress=False)
+    events = "".join("s" if e == "stage" else "r" if e == "read" else "x" for e in log)
+    ahead, behind = events.count("sxr"), events.count("sr")
+    # 20 intervals: checkpoints after 5, 10 and 15, and the 20th, with the state read first
+    assert ahead == 20 - 4 and behind >= 4 + 1  # and at least one relaxation check
 
 
 def test_beds_prepared_together_equal_each_alone(tmp_path, monkeypatch):

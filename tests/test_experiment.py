@@ -308,19 +308,20 @@ def test_stop_requested_by_a_lost_interrupt_still_stops_the_drag(tmp_path, monke
 
 
 def poison_after(monkeypatch, sample: int, world: int = 0):
-    """Make world `world`'s grain 0 position NaN right after its output interval `sample` is written."""
+    """Make world `world`'s grain 0 position NaN right after the end of its output interval
+    `sample` (once the event has staged the state there, before the steps after it)."""
     from warpfiber.experiment import WorldRun
 
-    real = WorldRun.record_sample
+    real = WorldRun.pass_interval
 
-    def record(self):
+    def passed(self):
         real(self)
         if self.world == world and self.sample == sample:
             x = self.sim.d.grain_x.numpy().copy()
             x[world, 0, 0] = np.nan
             self.sim.d.grain_x.assign(x)
 
-    monkeypatch.setattr(WorldRun, "record_sample", record)
+    monkeypatch.setattr(WorldRun, "pass_interval", passed)
 
 
 def test_instability_stops_run_and_keeps_data(tmp_path, monkeypatch):

@@ -33,7 +33,7 @@ from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_beds
 from .progress import Progress, eta_text, stop_point, stop_requested
 from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import driven_node, make_scene
-from .simulation import Simulation, SimulationError, resolve_device
+from .simulation import Simulation, SimulationError, Staged, resolve_device
 
 SCALARS = ["sample", "step", "time", "displacement", "state_version"]
 
@@ -142,18 +142,35 @@ class WorldRun:
         """The drive's displacement at the current step (d), for viewer frames."""
         return (self.sim.world_step(self.world) - self.origin_step) * self.cfg.drag.velocity * self.plan.dt
 
-    def event(self, failure: str | None) -> bool:
-        """What is due at `next_step`: a relaxation check, or the end of an output interval; a
-        world whose state became invalid (`failure`) fails instead. True if a sample was written."""
+    def pass_interval(self) -> None:
+        """The drag has reached the end of an output interval (`next_step`): the interval counted,
+        a checkpoint marked due where one is, the next interval's end scheduled, or after the last
+        the world held still. Counters only, done before the steps after it are launched; the
+        interval's data are recorded from what the event staged (`record_sample`)."""
+        plan = self.plan
+        self.sample += 1
+        if self.sample % plan.checkpoint_every == 0 and self.sample < plan.n_samples:
+            self.checkpoint_due = True
+        if self.sample >= plan.n_samples:
+            self.sim.hold(self.world)
+        else:
+            self.next_step += plan.steps_per_sample
+
+    def event(self, failure: str | None, staged: Staged) -> bool:
+        """What is due at `next_step`, from the state staged there: a relaxation check, or the
+        record of the output interval just passed (`pass_interval`); a world whose state became
+        invalid (`failure`) fails instead. True if a sample was written."""
         if failure is not None:
-            where = f"displacement {self.plan.displacement(self.sample):.3f} d; " if self.phase == "drag" else ""
+            step = staged.world_step(self.world)
+            where = ""
+            if self.phase == "drag":
+                where = f"displacement {(step - self.origin_step) * self.cfg.drag.velocity * self.plan.dt:.3f} d; "
             dt = self.sim.m.physics[self.world].dt
-            self.fail(f"at step {self.sim.world_step(self.world)}: {failure} ({where}dt = {dt:.3g}, "
-                      f"critical step {self.plan.critical_dt:.3g})")
+            self.fail(f"at step {step}: {failure} ({where}dt = {dt:.3g}, critical step {self.plan.critical_dt:.3g})")
             return False
         if self.phase == "relax":
             try:
-                relaxed = self.relaxation.check()
+                relaxed = self.relaxation.check(staged)
             except SimulationError as e:
                 self.fail(str(e))
                 return False
@@ -162,29 +179,25 @@ class WorldRun:
             else:
                 self.next_step += self.plan.relax_steps
             return False
-        self.record_sample()
+        self.record_sample(staged)
         return True
 
-    def record_sample(self) -> None:
-        sim, w, plan, rec = self.sim, self.world, self.plan, self.rec
-        sps = plan.steps_per_sample
+    def record_sample(self, staged: Staged) -> None:
+        """The output interval just passed, from the staged state: its mean local forces, the fiber's
+        nodes, every snapshot_every-th interval the grains' positions, queued for the file."""
+        plan, rec = self.plan, self.rec
         # local (f_d, f_l): force from grains opposing the drag (-x) and lifting (+y), per segment
-        seg = sim.take_segment_force_sum([w])[w, :self.n_seg] / sps * (-1.0, 1.0)
-        self.sample += 1
+        seg = staged.segment_force_sum(self.world) / plan.steps_per_sample * (-1.0, 1.0)
         disp = plan.displacement(self.sample)
         drag, lift = fsum(seg, axis=0)
         t = disp / self.cfg.drag.velocity
-        self.later(rec.append_sample, t, disp, float(drag), float(lift), sim.node_positions(w), seg)
+        self.later(rec.append_sample, t, disp, float(drag), float(lift), staged.node_positions(self.world), seg)
         self.last_seg = seg
         self.drag_now, self.lift_now = float(drag), float(lift)
         if self.sample % plan.snapshot_every == 0:
-            self.later(rec.append_snapshot, t, sim.grain_positions(w))
-        if self.sample % plan.checkpoint_every == 0 and self.sample < plan.n_samples:
-            self.checkpoint_due = True
+            self.later(rec.append_snapshot, t, staged.grain_positions(self.world))
         if self.sample >= plan.n_samples:
             self.finish()
-        else:
-            self.next_step += sps
 
     def later(self, write, *args) -> None:
         """Queue a write of this run's file (its arguments already read from the simulation)."""
@@ -203,10 +216,9 @@ class WorldRun:
 
     # ---- the end
     def finish(self) -> None:
-        """The drag's last output interval is recorded: the world held still, its file (once the
-        queued writes are done) marked finished, closed and its summary written."""
+        """The drag's last output interval is recorded (the world held still since it passed it):
+        its file, once the queued writes are done, marked finished, closed and its summary written."""
         self.phase = "done"
-        self.sim.hold(self.world)
         self.later(self._close_finished)
 
     def _close_finished(self) -> None:
@@ -217,6 +229,7 @@ class WorldRun:
     def fail(self, message: str) -> None:
         """Stop this world: held still, its file (if any) marked failed with the reason."""
         self.phase, self.error = "failed", message
+        self.checkpoint_due = False
         self.sim.hold(self.world)
         if self.rec is not None:
             self.flush()
@@ -404,40 +417,67 @@ class BatchProgress:
 def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=None, until_drag: bool = False) -> None:
     """Step the batch from event to event (each world's next relaxation check or output interval)
     until no world goes on (until_drag: until none is relaxing); with a viewer (one world),
-    frames between blocks of steps. The file writes of an event are done once the steps to the
-    next are launched: on a GPU, while it runs them."""
+    frames between blocks of steps. At an event the state the worlds due read is staged
+    (`Simulation.stage`) and their counters advanced (`WorldRun.pass_interval`); where the event
+    decides nothing from the state (no relaxation check, checkpoint or stop due: most of the drag)
+    the steps to the next event are launched before the staged state is read, so that on a GPU
+    the host records the event while the device steps on; a world found failed then is stopped
+    one block of steps later, which touches no other world. The file writes of an event are done
+    once the steps to the next are launched."""
     bar = BatchProgress(worlds, progress, viewer)
     one = worlds[0]
+    launched = False  # the steps to this event launched at the last one
     while True:
         live = [w for w in worlds if w.live]
         if not live or (until_drag and not any(w.phase == "relax" for w in live)):
             for w in worlds:
                 w.flush()
             return
-        k = min(w.next_step - sim.world_step(w.world) for w in live)
-        if viewer is not None and one.phase == "drag":
-            advance(sim, k, min(k, sim.chunk), viewer,
-                    lambda: frame(sim, one.cfg, one.last_seg, one.displacement_now(),
-                                  one.displacement_now() / one.cfg.drag.velocity))
-        else:
-            sim.step(k)
+        if not launched:
+            _launch(sim, live, viewer, one)
+        due = [w for w in live if w.next_step == sim.world_step(w.world)]
+        checks = any(w.phase == "relax" for w in due)
+        staged = sim.stage([w.world for w in due], motion=checks)
+        for w in due:
+            if w.phase == "drag":
+                w.pass_interval()
+        going = [w for w in live if w.next_step > sim.world_step(w.world)]
+        launched = (viewer is None and not until_drag and not checks and bool(going) and not stop_requested()
+                    and not any(w.checkpoint_due for w in worlds))
+        if launched:
+            _launch(sim, going, None, one)
         for w in worlds:
             w.flush()
-        failures = sim.failures()
+        state = staged()
+        failures = state.failures()
         sampled = False
         for w in live:
-            if w.next_step == sim.world_step(w.world) or w.world in failures:
+            if w in due or w.world in failures:
                 relaxing = w.phase == "relax"
-                sampled |= w.event(failures.get(w.world))
+                sampled |= w.event(failures.get(w.world), state)
                 if relaxing and w.phase == "drag":
                     bar.restart()
                 if viewer is not None and w.phase in ("drag", "done") and w.sample > 0:
                     viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
-        queue_checkpoints(sim, worlds)
         if sampled:
             bar.update()
+        if launched:
+            continue
+        queue_checkpoints(sim, worlds)
         if stop_requested() and checkpoint_at_stop(sim, worlds):  # asked between blocks (`sweep._alarm`)
             raise KeyboardInterrupt
+
+
+def _launch(sim: Simulation, going: list[WorldRun], viewer, one: WorldRun) -> None:
+    """Launch the steps to the next event of the worlds `going` (with a viewer, in blocks with
+    frames between them)."""
+    k = min(w.next_step - sim.world_step(w.world) for w in going)
+    if viewer is not None and one.phase == "drag":
+        advance(sim, k, min(k, sim.chunk), viewer,
+                lambda: frame(sim, one.cfg, one.last_seg, one.displacement_now(),
+                              one.displacement_now() / one.cfg.drag.velocity))
+    else:
+        sim.step(k)
 
 
 def queue_checkpoints(sim: Simulation, worlds: list[WorldRun]) -> None:

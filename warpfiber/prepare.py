@@ -25,7 +25,7 @@ from .scene import (
     driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, random_cloud, remove_overlapping,
     surface_low,
 )
-from .simulation import Simulation, SimulationError
+from .simulation import Simulation, SimulationError, Staged
 
 
 @dataclasses.dataclass
@@ -57,20 +57,24 @@ class Relaxation:
         self.sim, self.cfg, self.label, self.steps, self.world, self.fiber = sim, cfg, label, steps, world, fiber
         self.progress = progress
         self.dt = sim.m.physics[world].dt
-        mass = 1.0 / sim.m.grain_inv_mass.numpy()[world, :sim.m.grain_counts[world]]
+        mass = 1.0 / sim.constant("grain_inv_mass")[world, :sim.m.grain_counts[world]]
         self.weight = fsum(mass) * cfg.gravity.g + cfg.bed.top_pressure * cfg.bed.length
         self.t = 0.0
         sim.take_floor_force_sum([world])
         sim.take_segment_force_sum([world])
 
-    def check(self) -> bool:
-        """After `steps` more steps: whether the world is static; raises SimulationError past prep.max_time."""
+    def check(self, staged: Staged | None = None) -> bool:
+        """After `steps` more steps: whether the world is static, judged on `staged` (staged with
+        motion, this world's sums taken: `Simulation.stage`), else on the state now; raises
+        SimulationError past prep.max_time."""
         sim, w, n = self.sim, self.world, self.steps
+        if staged is None:
+            staged = sim.stage([w], motion=True)()
         self.t += n * self.dt
-        support = sim.take_floor_force_sum([w])[w] / n
+        support = staged.floor_force_sum(w) / n
         if self.fiber:
-            support -= fsum(sim.take_segment_force_sum([w])[w, :sim.m.node_counts[w] - 1, 1]) / n
-        ke = sim.kinetic_energy(w) / sim.m.grain_counts[w]
+            support -= fsum(staged.segment_force_sum(w)[:, 1]) / n
+        ke = staged.kinetic_energy(w) / sim.m.grain_counts[w]
         err = support / self.weight - 1.0  # > 0: the supports carry more than the weight (still decelerating)
         line = f"{self.label}: t = {self.t:7.2f}  KE/grain = {ke:.2e}  supports/weight - 1 = {err:+.1e}"
         if ke < self.cfg.prep.ke_threshold and abs(err) < self.cfg.prep.weight_tolerance:
@@ -105,9 +109,11 @@ def relax_worlds(sim: Simulation, cfgs: list[Config], labels: list[str], progres
     while going:
         sim.step(min(due[w] - sim.world_step(w) for w in going))
         stop_point()
-        sim.check()
-        for w in [w for w in going if sim.world_step(w) == due[w]]:
-            if rel[w].check():
+        now = [w for w in going if sim.world_step(w) == due[w]]
+        staged = sim.stage(now, motion=True)()
+        sim.check(staged)
+        for w in now:
+            if rel[w].check(staged):
                 going.remove(w)
                 if going:
                     sim.hold(w)

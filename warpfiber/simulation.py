@@ -73,6 +73,8 @@ class Simulation:
         self.frame_lag = FRAME_LAG_BLOCKS if self._use_graph else 1
         self._host = None  # host buffers of `snapshot`
         self._host_radius = None  # grain radii (constant), read once by `snapshot`
+        self._staging = {}  # host buffers of `stage`
+        self._constants = {}  # host copies of Model arrays read for kinetic energies (`constant`)
 
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self, start: int) -> None:
@@ -129,29 +131,46 @@ class Simulation:
     def failures(self) -> dict[int, str]:
         """The worlds whose state became invalid, with the cause: a table overflowed, or positions
         are NaN or a grain left the box. Each world is judged on its own grains and nodes alone."""
-        flags = self.d.overflow.numpy()
-        x = self.d.grain_x.numpy()
-        nodes = self.d.node_x.numpy()
-        top = self.m.ny * self.m.cell_width.min()
-        out = {}
-        for w in range(self.m.nworld):
-            xw, nw = x[w, :self.m.grain_counts[w]], nodes[w, :self.m.node_counts[w]]
-            if flags[w]:
-                out[w] = "; ".join(msg for bit, msg in OVERFLOW_MESSAGES.items() if flags[w] & bit)
-            elif not (np.isfinite(xw).all() and np.isfinite(nw).all()):
-                out[w] = "positions are NaN/inf (time step above critical?)"
-            elif (xw[:, 1] < -1.0).any() or (xw[:, 1] > top).any():
-                out[w] = (f"a grain left the box (y outside [-1, {top:.1f}]); the time step may be above critical or "
-                          "the contacts too soft")
-        return out
+        return self.stage()().failures()
 
-    def check(self) -> None:
-        """Raise SimulationError if a world's table overflowed or its state holds NaN / escaped grains."""
-        bad = self.failures()
+    def check(self, staged: Staged | None = None) -> None:
+        """Raise SimulationError if a world's table overflowed or its state holds NaN / escaped grains
+        (judged on `staged`, else on the state now)."""
+        bad = (staged if staged is not None else self.stage()()).failures()
         if bad:
             where = "" if self.m.nworld == 1 else "world {}: "
             raise SimulationError(f"at step {self.step_count}: " + "; ".join(
                 where.format(w) + msg for w, msg in bad.items()))
+
+    def stage(self, take=(), motion: bool = False):
+        """Start copying what an event of the driver reads to host memory, queued behind the steps
+        launched so far (on a GPU into pinned buffers, without waiting for the device): the overflow
+        flags, the grains' and nodes' positions and the segment force sums; with `motion` also the
+        grains' velocities and spins and the floor force sums (a relaxation check). The segment
+        sums of the worlds in `take` (with `motion` their floor sums too) are then cleared on the
+        device, in the same order, so the steps launched after this count from zero. Returns a function that waits for the copies and
+        gives them as a `Staged` (host copies). Steps launched in between keep the device busy while
+        the host waits and reads."""
+        names = ["overflow", "grain_x", "node_x", "seg_acc"] + (["grain_v", "grain_w", "floor_acc"] if motion else [])
+        cuda = self._use_graph
+        with wp.ScopedDevice(self.device):
+            for n in names:
+                if n not in self._staging:
+                    self._staging[n] = wp.empty_like(getattr(self.d, n), device="cpu", pinned=cuda)
+                wp.copy(self._staging[n], getattr(self.d, n))
+            for w in take:
+                self.d.seg_acc[w].zero_()
+                if motion:
+                    self.d.floor_acc[w].zero_()
+            event = wp.record_event() if cuda else None
+        step_count = self.step_count
+
+        def finish() -> Staged:
+            if event is not None:
+                wp.synchronize_event(event)
+            return Staged(self, step_count, {n: self._staging[n].numpy().copy() for n in names})
+
+        return finish
 
     def hold(self, world: int) -> None:
         """Hold a world still from now on (its run finished or failed, its bed static): its state
@@ -244,36 +263,30 @@ class Simulation:
 
         return finish
 
-    @staticmethod
-    def _take(acc: wp.array, worlds) -> np.ndarray:
-        """The accumulator's values, its rows of `worlds` (None: all) then cleared."""
-        full = acc.numpy().copy()  # on the CPU numpy() is a view of the array
-        if worlds is None:
-            acc.zero_()
-        else:
-            kept = full.copy()
-            kept[list(worlds)] = 0
-            acc.assign(kept)
-        return full
-
     def take_segment_force_sum(self, worlds=None) -> np.ndarray:
         """Sum over the steps since the last call of the force from grains on each segment,
         (nworld, n_seg, 2) (a world's rows past its own segments are 0); the accumulators of
         `worlds` (None: all) are cleared."""
-        return self._take(self.d.seg_acc, worlds)
+        return self.stage(range(self.m.nworld) if worlds is None else worlds)().a["seg_acc"]
 
     def take_floor_force_sum(self, worlds=None) -> np.ndarray:
         """Sum over the steps since the last call of the floor's normal force, (nworld,), exactly
-        rounded (`exact.fsum`); the accumulators of `worlds` are cleared."""
-        return fsum(self._take(self.d.floor_acc, worlds), axis=1)
+        rounded (`exact.fsum`); the accumulators of `worlds` (None: all) are cleared."""
+        staged = self.stage(motion=True)
+        with wp.ScopedDevice(self.device):
+            for w in range(self.m.nworld) if worlds is None else worlds:
+                self.d.floor_acc[w].zero_()
+        return fsum(staged().a["floor_acc"], axis=1)
 
     def kinetic_energy(self, world: int = 0) -> float:
         """Translational + rotational kinetic energy of one world's grains (m g d), exactly rounded."""
-        m = 1.0 / self._grains(self.m.grain_inv_mass, world)
-        inertia = 1.0 / self._grains(self.m.grain_inv_inertia, world)
-        v = self.grain_velocities(world)
-        spin = self.grain_spins(world)
-        return 0.5 * fsum(np.concatenate([m * v[:, 0] * v[:, 0], m * v[:, 1] * v[:, 1], inertia * spin * spin]))
+        return self.stage(motion=True)().kinetic_energy(world)
+
+    def constant(self, name: str) -> np.ndarray:
+        """A Model array that never changes (e.g. "grain_inv_mass"), read from the device once."""
+        if name not in self._constants:
+            self._constants[name] = getattr(self.m, name).numpy().copy()
+        return self._constants[name]
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
         """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
@@ -312,3 +325,54 @@ class Simulation:
             if offset != self.m.check_offsets[world]:  # the captured steps check this world's lists elsewhere
                 self.m.set_check_offset(world, offset)
                 self._graphs = {}
+
+
+class Staged:
+    """What an event read from a batch at batch step `step` (`Simulation.stage`): `a`, the staged
+    arrays of the whole batch by name (numpy; the accessors below give copies of one world's part)."""
+
+    def __init__(self, sim: Simulation, step: int, arrays: dict[str, np.ndarray]):
+        self.sim, self.step, self.a = sim, step, arrays
+
+    def world_step(self, world: int) -> int:
+        """World `world`'s own step count at the copy (`Simulation.world_step`)."""
+        return self.step + int(self.sim.m.check_offsets[world])
+
+    def failures(self) -> dict[int, str]:
+        """`Simulation.failures` of the staged state."""
+        m = self.sim.m
+        flags, x, nodes = self.a["overflow"], self.a["grain_x"], self.a["node_x"]
+        top = m.ny * m.cell_width.min()
+        out = {}
+        for w in range(m.nworld):
+            xw, nw = x[w, :m.grain_counts[w]], nodes[w, :m.node_counts[w]]
+            if flags[w]:
+                out[w] = "; ".join(msg for bit, msg in OVERFLOW_MESSAGES.items() if flags[w] & bit)
+            elif not (np.isfinite(xw).all() and np.isfinite(nw).all()):
+                out[w] = "positions are NaN/inf (time step above critical?)"
+            elif (xw[:, 1] < -1.0).any() or (xw[:, 1] > top).any():
+                out[w] = (f"a grain left the box (y outside [-1, {top:.1f}]); the time step may be above critical or "
+                          "the contacts too soft")
+        return out
+
+    def grain_positions(self, world: int) -> np.ndarray:
+        return self.a["grain_x"][world, :self.sim.m.grain_counts[world]].copy()
+
+    def node_positions(self, world: int) -> np.ndarray:
+        return self.a["node_x"][world, :self.sim.m.node_counts[world]].copy()
+
+    def segment_force_sum(self, world: int) -> np.ndarray:
+        """The force from grains on each of the world's own segments summed since its last clearing, (n_seg, 2)."""
+        return self.a["seg_acc"][world, :self.sim.m.node_counts[world] - 1].copy()
+
+    def floor_force_sum(self, world: int) -> float:
+        """The floor's normal force summed since its last clearing (staged with `motion`), exactly rounded."""
+        return fsum(self.a["floor_acc"][world])
+
+    def kinetic_energy(self, world: int) -> float:
+        """`Simulation.kinetic_energy` of the staged state (staged with `motion`)."""
+        ng = self.sim.m.grain_counts[world]
+        m = 1.0 / self.sim.constant("grain_inv_mass")[world, :ng]
+        inertia = 1.0 / self.sim.constant("grain_inv_inertia")[world, :ng]
+        v, spin = self.a["grain_v"][world, :ng], self.a["grain_w"][world, :ng]
+        return 0.5 * fsum(np.concatenate([m * v[:, 0] * v[:, 0], m * v[:, 1] * v[:, 1], inertia * spin * spin]))
