@@ -171,6 +171,39 @@ def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypa
     assert reads[id(sims[-1].d.nbr_hist)] == 1 + 3
 
 
+def test_runs_that_relax_alike_relax_once(lone, tmp_path, monkeypatch):
+    """Runs whose fibers differ only in stiffness (eta, the chain's sub-steps) relax bitwise alike
+    with the fiber held rigid: a batch relaxes one of them, the other takes its relaxed state, and
+    both files equal the runs alone; a leader's failure in its relaxation fails its followers."""
+    from warpfiber.prepare import Relaxation
+
+    stiff = TINY + ["run.name=stiff", "fiber.eta=3.0", "time.fiber_substeps=3"]
+    run(load_config(None, stiff), out=str(tmp_path / "stiff-alone.h5"), progress=False)
+    checked = []
+    check = Relaxation.check
+
+    def counted(self, staged=None):
+        checked.append(self.world)
+        return check(self, staged)
+
+    monkeypatch.setattr(Relaxation, "check", counted)
+    paths = [tmp_path / "a.h5", tmp_path / "stiff.h5"]
+    results = run_batch([load_config(None, TINY), load_config(None, stiff)], [str(p) for p in paths],
+                        progress=False)
+    assert all(isinstance(r, dict) for r in results)
+    assert checked and set(checked) == {0}  # the fiber inserted: only world 0 relaxed
+    assert_same_file(lone / "a.h5", paths[0])
+    assert_same_file(tmp_path / "stiff-alone.h5", paths[1])
+
+    def never(self, staged=None):
+        raise SimulationError("not relaxed")
+
+    monkeypatch.setattr(Relaxation, "check", never)
+    results = run_batch([load_config(None, TINY), load_config(None, stiff)],
+                        [str(tmp_path / "a2.h5"), str(tmp_path / "stiff2.h5")], progress=False)
+    assert all(isinstance(r, SimulationError) and "not relaxed" in str(r) for r in results)
+
+
 def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
     """An output interval's end is staged, the steps to the next event are launched, and only
     then is the staged state read (on a GPU the host records the interval while the device

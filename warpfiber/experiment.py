@@ -29,7 +29,7 @@ from .exact import fsum
 from .frame import Frame
 from .model import STATE_VERSION
 from .plan import RunPlan, plan_run
-from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_beds
+from .prepare import Relaxation, drag_kinematics, insert_fiber, prepare_beds, relaxation_key
 from .progress import Progress, eta_text, stop_point, stop_requested
 from .runfile import STATUS_FINISHED, Recorder, claim_output, open_run
 from .scene import driven_node, make_scene
@@ -83,6 +83,7 @@ class WorldRun:
         self.error = ""
         self.summary: dict | None = None
         self.pending: list = []  # (function, args) of the file writes of the last event, in order
+        self.followers: list[WorldRun] = []  # worlds that take this one's relaxed state (`follow`)
         self.checkpoint_due = False  # a checkpoint of the current step wanted (`queue_checkpoints`)
         self.saved = resume_sample  # the output interval of the file's latest checkpoint
         self.last_seg = np.zeros((sim.m.node_counts[world] - 1, 2))
@@ -101,6 +102,20 @@ class WorldRun:
     @property
     def live(self) -> bool:
         return self.phase in ("relax", "drag")
+
+    def lead(self, follower: WorldRun) -> None:
+        """`follower` relaxes as this world does (the same `prepare.relaxation_key`): it is held
+        still (phase "follow") until this world is relaxed, then takes its state (`follow`)."""
+        follower.phase = "follow"
+        self.sim.hold(follower.world)
+        self.followers.append(follower)
+
+    def follow(self, leader: WorldRun) -> None:
+        """Take the relaxed state of `leader` (at its own step count, which is this world's) and
+        start the drag from it, as this run alone would have from its own relaxation."""
+        self.sim.copy_world(leader.world, self.world)
+        self.sim.activate(self.world)
+        self.start_drag()
 
     @property
     def n_seg(self) -> int:
@@ -175,6 +190,9 @@ class WorldRun:
                 self.fail(str(e))
                 return False
             if relaxed:
+                for f in self.followers:
+                    f.follow(self)
+                self.followers = []
                 self.start_drag()
             else:
                 self.next_step += self.plan.relax_steps
@@ -231,6 +249,9 @@ class WorldRun:
         self.phase, self.error = "failed", message
         self.checkpoint_due = False
         self.sim.hold(self.world)
+        for f in self.followers:  # their relaxation was this one
+            f.fail(message)
+        self.followers = []
         if self.rec is not None:
             self.flush()
             self.rec.mark_failed(message)
@@ -321,9 +342,15 @@ def _prepared_batch(plans, paths, device, progress, locks, t0):
         scene, n_removed = insert_fiber(plan.cfg, bed)
         scenes.append(scene)
         removed.append(n_removed)
-    sim = Simulation(scenes, [p.prep_physics() for p in plans], device=device)
+    physics = [p.prep_physics() for p in plans]
+    sim = Simulation(scenes, physics, device=device)
     worlds = [WorldRun(p, sim, w, path, progress if len(plans) == 1 else None, bed.phi, n, t0, lock=lock)
               for w, (p, path, bed, n, lock) in enumerate(zip(plans, paths, beds, removed, locks))]
+    leaders = {}  # the runs that relax alike relax once (their fibers differ only in stiffness)
+    for run, scene, phys in zip(worlds, scenes, physics):
+        leader = leaders.setdefault(relaxation_key(scene, phys, run.cfg), run)
+        if leader is not run:
+            leader.lead(run)
     return sim, worlds
 
 

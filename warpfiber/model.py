@@ -406,6 +406,20 @@ class Data:
         full = {k: getattr(self, k).numpy() for k in self.STATE}
         return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
 
+    def copy_world(self, src: int, dst: int) -> None:
+        """World dst takes world src's whole state, copied on the device (two worlds of one size:
+        their padding copied as well)."""
+        for k in self.STATE:
+            a = getattr(self, k)
+            if k == "rebuild":  # [0]: some world's lists are due a rebuild
+                flags = a.numpy().copy()
+                flags[1 + dst] = flags[1 + src]
+                flags[0] |= flags[1 + dst]
+                a.assign(flags)
+                continue
+            n = a.size // a.shape[0]
+            wp.copy(a, a, dest_offset=dst * n, src_offset=src * n, count=n)
+
     def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
         """Load `state()`'s arrays: the whole batch's, or one world's (a lone run's layout)."""
         for k in self.STATE:

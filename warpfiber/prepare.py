@@ -12,6 +12,7 @@ each bed once.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 
@@ -25,6 +26,7 @@ from .scene import (
     driven_node, fiber_nodes, geometric_deposit, make_scene, physics_from_config, random_cloud, remove_overlapping,
     surface_low,
 )
+from .model import Physics, Scene
 from .simulation import Simulation, SimulationError, Staged
 
 
@@ -207,6 +209,23 @@ def insert_fiber(cfg: Config, bed: Bed) -> tuple:
     if cfg.bed.top_pressure > 0:
         scene.wall_y = bed.wall_y
     return scene, int((~keep).sum())
+
+
+def relaxation_key(scene: Scene, physics: Physics, cfg: Config) -> str:
+    """What the relaxation of a bed with its fiber inserted and held rigid (`insert_fiber`,
+    `Relaxation`) depends on: the whole scene (grains, nodes and their masses, the fiber's radius
+    and rest length, the wall), the preparation's constants and criteria, but not the chain's
+    springs (k_axial, k_bend) nor their sub-steps: with every node kinematic those move nothing,
+    so runs that differ only in the fiber's stiffness relax bitwise alike (a test checks it) and a
+    batch relaxes one of them for all."""
+    h = hashlib.sha256()
+    for f in dataclasses.fields(scene):
+        if f.name not in ("k_axial", "k_bend"):
+            v = getattr(scene, f.name)
+            h.update(f.name.encode() + (np.ascontiguousarray(v).tobytes() if isinstance(v, np.ndarray) else
+                                        repr(v).encode()))
+    h.update(repr((dataclasses.replace(physics, fiber_substeps=1), cfg.prep)).encode())
+    return h.hexdigest()
 
 
 def prepare_run(cfg: Config, device: str, progress: Progress | None = None) -> tuple[Simulation, Bed, int]:

@@ -183,6 +183,22 @@ class Simulation:
         for buf in (self.d.grain_x_buf, self.d.grain_v_buf, self.d.grain_w_buf):
             wp.copy(buf[1 - now][world], buf[now][world])
 
+    def copy_world(self, src: int, dst: int) -> None:
+        """World dst takes world src's state and kinematic flags, on the device: two worlds of one
+        size (the same bed and fiber) at one own step count."""
+        if self.world_step(src) != self.world_step(dst) or self.m.grain_counts[src] != self.m.grain_counts[dst] or \
+                self.m.node_counts[src] != self.m.node_counts[dst]:
+            raise ValueError(f"worlds {src} and {dst} differ in size or step count: no copy of one into the other")
+        with wp.ScopedDevice(self.device):
+            self.d.copy_world(src, dst)
+            self.m.set_kinematic(self.m.node_kinematic.numpy()[src, :self.m.node_counts[src]], world=dst)
+
+    def activate(self, world: int) -> None:
+        """Let a held world step again (from its state as it is, e.g. as `load_state` left it)."""
+        active = self.m.active.numpy().copy()
+        active[world] = 1
+        self.m.active.assign(active)
+
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
         """Change scalar constants (`Physics` fields, e.g. dt, local_damping) of one world or of all."""
