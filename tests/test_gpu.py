@@ -169,3 +169,46 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
 
 if __name__ == "__main__":
     np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
+
+
+@needs_cuda
+def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
+    """On CUDA the batch's driver as on the CPU (tests/test_batch.py): a run and its stiffer twin
+    relax once, the twin taking the relaxed state by a device copy (both files' first snapshot
+    the same positions, bitwise), 16 of the 20 output intervals recorded from pinned copies while
+    the next steps run, both runs finished with every sample finite."""
+    import h5py
+
+    from test_experiment import TINY
+    from warpfiber.experiment import run_batch
+    from warpfiber.runfile import STATUS_FINISHED, read_status
+
+    monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "beds"))
+    log = []
+    stage, step = Simulation.stage, Simulation.step
+
+    def staged(self, *args, **kwargs):
+        finish = stage(self, *args, **kwargs)
+        log.append("s")
+        return lambda: (log.append("r"), finish())[1]
+
+    def stepped(self, n=1):
+        log.append("x")
+        step(self, n)
+
+    monkeypatch.setattr(Simulation, "stage", staged)
+    monkeypatch.setattr(Simulation, "step", stepped)
+    cuda = [kv.replace("run.device=cpu", "run.device=cuda") for kv in TINY]
+    cfgs = [load_config(None, cuda), load_config(None, cuda + ["run.name=stiff", "fiber.eta=3.0",
+                                                               "time.fiber_substeps=3"])]
+    paths = [tmp_path / "a.h5", tmp_path / "stiff.h5"]
+    results = run_batch(cfgs, [str(p) for p in paths], progress=False)
+    assert all(isinstance(r, dict) for r in results), results
+    assert "".join(log).count("sxr") == 16
+    snaps = []
+    for p in paths:
+        assert read_status(p)[0] == STATUS_FINISHED
+        with h5py.File(p, "r") as f:
+            assert f["series/drag"].shape[0] == 20 and np.isfinite(f["series/drag"][()]).all()
+            snaps.append(f["bed/positions"][0])
+    assert snaps[0].tobytes() == snaps[1].tobytes()
