@@ -417,6 +417,18 @@ class BatchProgress:
         """Count steps/s from now (a run's drag starts)."""
         self.t0, self.steps0 = time.perf_counter(), self.worlds[0].sim.step_count
 
+    def relaxing(self) -> None:
+        """After a relaxation check of a batch's fibers: how many relaxations go on (a lone run's
+        `Relaxation` prints its own line)."""
+        relax = [w for w in self.worlds if w.phase == "relax"]
+        if len(self.worlds) == 1 or not relax:
+            return
+        following = sum(len(w.followers) for w in relax)
+        dragging = sum(w.phase == "drag" for w in self.worlds)
+        self.progress.update(
+            f"batch of {len(self.worlds)}: {len(relax)} fiber relaxation(s) going on (held rigid, t = "
+            f"{max(w.relaxation.t for w in relax):.2f}; {following} more run(s) take their state), {dragging} dragging")
+
     def update(self) -> None:
         """After an output interval of some run."""
         sim = self.worlds[0].sim
@@ -488,6 +500,8 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                     viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
         if sampled:
             bar.update()
+        if checks:
+            bar.relaxing()
         if launched:
             continue
         queue_checkpoints(sim, worlds)
