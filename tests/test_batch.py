@@ -151,7 +151,7 @@ def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypa
     from warpfiber.simulation import Simulation
 
     sims, reads = [], collections.Counter()
-    init, numpy = Simulation.__init__, wp.array.numpy
+    init, numpy, copy = Simulation.__init__, wp.array.numpy, wp.copy
 
     def keep(self, *args, **kwargs):
         init(self, *args, **kwargs)
@@ -161,8 +161,13 @@ def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypa
         reads[id(self)] += 1
         return numpy(self)
 
+    def copied(dest, src, *args, **kwargs):  # a checkpoint's arrays staged for the host (`Simulation.stage`)
+        reads[id(src)] += 1
+        return copy(dest, src, *args, **kwargs)
+
     monkeypatch.setattr(Simulation, "__init__", keep)
     monkeypatch.setattr(wp.array, "numpy", counted)
+    monkeypatch.setattr(wp, "copy", copied)
     out = tmp_path / "a.h5"
     run(load_config(None, TINY), out=str(out), progress=False)
     with h5py.File(out, "r") as f:
@@ -205,10 +210,10 @@ def test_runs_that_relax_alike_relax_once(lone, tmp_path, monkeypatch):
 
 
 def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
-    """An output interval's end is staged, the steps to the next event are launched, and only
-    then is the staged state read (on a GPU the host records the interval while the device
-    steps on), except where the event decides from the state: the relaxation checks, the
-    checkpoints (the state at the interval's end), the run's last interval (nothing follows)."""
+    """An output interval's end is staged (a checkpoint's state with it), the steps to the next
+    event are launched, and only then is the staged state read (on a GPU the host records the
+    interval while the device steps on), except where the event decides from the state (the
+    relaxation checks) and at the run's last interval (nothing follows)."""
     from warpfiber.simulation import Simulation
 
     log = []
@@ -233,8 +238,8 @@ def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
     run(load_config(None, TINY), out=str(tmp_path / "a.h5"), progress=False)
     events = "".join("s" if e == "stage" else "r" if e == "read" else "x" for e in log)
     ahead, behind = events.count("sxr"), events.count("sr")
-    # 20 intervals: checkpoints after 5, 10 and 15, and the 20th, with the state read first
-    assert ahead == 20 - 4 and behind >= 4 + 1  # and at least one relaxation check
+    # 20 intervals, all but the last recorded ahead (the checkpoints after 5, 10 and 15 too)
+    assert ahead == 20 - 1 and behind >= 1 + 1  # and at least one relaxation check
 
 
 def test_beds_prepared_together_equal_each_alone(tmp_path, monkeypatch):

@@ -175,13 +175,14 @@ if __name__ == "__main__":
 def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     """On CUDA the batch's driver as on the CPU (tests/test_batch.py): a run and its stiffer twin
     relax once, the twin taking the relaxed state by a device copy (both files' first snapshot
-    the same positions, bitwise), 16 of the 20 output intervals recorded from pinned copies while
-    the next steps run, both runs finished with every sample finite."""
+    the same positions, bitwise), 19 of the 20 output intervals (their checkpoints too) recorded
+    from pinned copies while the next steps run, both runs finished with every sample finite, the
+    last checkpoint at the end of interval 15 with its own step count and the state there."""
     import h5py
 
     from test_experiment import TINY
     from warpfiber.experiment import run_batch
-    from warpfiber.runfile import STATUS_FINISHED, read_status
+    from warpfiber.runfile import STATUS_FINISHED, open_run, read_status
 
     monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "beds"))
     log = []
@@ -204,11 +205,16 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     paths = [tmp_path / "a.h5", tmp_path / "stiff.h5"]
     results = run_batch(cfgs, [str(p) for p in paths], progress=False)
     assert all(isinstance(r, dict) for r in results), results
-    assert "".join(log).count("sxr") == 16
+    assert "".join(log).count("sxr") == 19
     snaps = []
     for p in paths:
         assert read_status(p)[0] == STATUS_FINISHED
         with h5py.File(p, "r") as f:
             assert f["series/drag"].shape[0] == 20 and np.isfinite(f["series/drag"][()]).all()
             snaps.append(f["bed/positions"][0])
+            nodes_15 = f["fiber/nodes"][14]  # the nodes at the end of interval 15
+        with open_run(p) as f:
+            arrays, scalars, _ = f.checkpoint()
+        assert scalars["sample"] == 15 and scalars["step"] == arrays["step_count"][0]
+        assert arrays["node_x"][0].tobytes() == nodes_15.tobytes()
     assert snaps[0].tobytes() == snaps[1].tobytes()

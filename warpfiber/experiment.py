@@ -164,12 +164,17 @@ class WorldRun:
         interval's data are recorded from what the event staged (`record_sample`)."""
         plan = self.plan
         self.sample += 1
-        if self.sample % plan.checkpoint_every == 0 and self.sample < plan.n_samples:
+        if self.checkpoints_at(self.sample):
             self.checkpoint_due = True
         if self.sample >= plan.n_samples:
             self.sim.hold(self.world)
         else:
             self.next_step += plan.steps_per_sample
+
+    def checkpoints_at(self, sample: int) -> bool:
+        """Whether the drag keeps a checkpoint at the end of output interval `sample` (every
+        checkpoint_every-th, the last one excepted)."""
+        return sample % self.plan.checkpoint_every == 0 and sample < self.plan.n_samples
 
     def event(self, failure: str | None, staged: Staged) -> bool:
         """What is due at `next_step`, from the state staged there: a relaxation check, or the
@@ -227,9 +232,10 @@ class WorldRun:
             write, args = self.pending.pop(0)
             write(*args)
 
-    def checkpoint_scalars(self) -> dict:
+    def checkpoint_scalars(self, step: int) -> dict:
+        """A checkpoint's scalars at the end of the current output interval, the world's own step `step`."""
         disp = self.plan.displacement(self.sample)
-        return {"sample": self.sample, "step": self.sim.world_step(self.world), "time": disp / self.cfg.drag.velocity,
+        return {"sample": self.sample, "step": step, "time": disp / self.cfg.drag.velocity,
                 "displacement": disp, "state_version": STATE_VERSION}
 
     # ---- the end
@@ -457,12 +463,12 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
     """Step the batch from event to event (each world's next relaxation check or output interval)
     until no world goes on (until_drag: until none is relaxing); with a viewer (one world),
     frames between blocks of steps. At an event the state the worlds due read is staged
-    (`Simulation.stage`) and their counters advanced (`WorldRun.pass_interval`); where the event
-    decides nothing from the state (no relaxation check, checkpoint or stop due: most of the drag)
-    the steps to the next event are launched before the staged state is read, so that on a GPU
-    the host records the event while the device steps on; a world found failed then is stopped
-    one block of steps later, which touches no other world. The file writes of an event are done
-    once the steps to the next are launched."""
+    (`Simulation.stage`, with the checkpoints due there) and their counters advanced
+    (`WorldRun.pass_interval`); where the event decides nothing from the state (no relaxation check
+    or stop due: the whole drag) the steps to the next event are launched before the staged state
+    is read, so that on a GPU the host records the event while the device steps on; a world found
+    failed then is stopped one block of steps later, which touches no other world. The file
+    writes of an event are done once the steps to the next are launched."""
     bar = BatchProgress(worlds, progress, viewer)
     one = worlds[0]
     launched = False  # the steps to this event launched at the last one
@@ -476,13 +482,13 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
             _launch(sim, live, viewer, one)
         due = [w for w in live if w.next_step == sim.world_step(w.world)]
         checks = any(w.phase == "relax" for w in due)
-        staged = sim.stage([w.world for w in due], motion=checks)
+        saved = [w.world for w in due if w.phase == "drag" and w.checkpoints_at(w.sample + 1)]
+        staged = sim.stage([w.world for w in due], motion=checks, states=saved)
         for w in due:
             if w.phase == "drag":
                 w.pass_interval()
         going = [w for w in live if w.next_step > sim.world_step(w.world)]
-        launched = (viewer is None and not until_drag and not checks and bool(going) and not stop_requested()
-                    and not any(w.checkpoint_due for w in worlds))
+        launched = viewer is None and not until_drag and not checks and bool(going) and not stop_requested()
         if launched:
             _launch(sim, going, None, one)
         for w in worlds:
@@ -502,10 +508,8 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
             bar.update()
         if checks:
             bar.relaxing()
-        if launched:
-            continue
-        queue_checkpoints(sim, worlds)
-        if stop_requested() and checkpoint_at_stop(sim, worlds):  # asked between blocks (`sweep._alarm`)
+        queue_checkpoints(sim, worlds, state)
+        if not launched and stop_requested() and checkpoint_at_stop(sim, worlds):  # asked between blocks
             raise KeyboardInterrupt
 
 
@@ -521,13 +525,19 @@ def _launch(sim: Simulation, going: list[WorldRun], viewer, one: WorldRun) -> No
         sim.step(k)
 
 
-def queue_checkpoints(sim: Simulation, worlds: list[WorldRun]) -> None:
-    """Queue the checkpoints due now (`WorldRun.checkpoint_due`), their states read together."""
+def queue_checkpoints(sim: Simulation, worlds: list[WorldRun], staged: Staged | None = None) -> None:
+    """Queue the checkpoints due (`WorldRun.checkpoint_due`): of the state `staged` holds for a world
+    (staged at the event, `Simulation.stage`), else of the state now, read together."""
     due = [w for w in worlds if w.checkpoint_due]
-    for w, state in zip(due, sim.states([w.world for w in due])):
+    now = [w for w in due if staged is None or w.world not in staged.states]
+    read = dict(zip((w.world for w in now), sim.states([w.world for w in now])))
+    for w in due:
         w.checkpoint_due = False
         w.saved = w.sample
-        w.later(w.rec.write_checkpoint, state, w.checkpoint_scalars())
+        if w.world in read:
+            w.later(w.rec.write_checkpoint, read[w.world], w.checkpoint_scalars(sim.world_step(w.world)))
+        else:
+            w.later(w.rec.write_checkpoint, staged.states[w.world], w.checkpoint_scalars(staged.world_step(w.world)))
 
 
 def checkpoint_at_stop(sim: Simulation, worlds: list[WorldRun]) -> bool:

@@ -398,12 +398,13 @@ class Data:
             return {k: getattr(self, k).numpy().copy() for k in self.STATE}
         return self.states([world])[0]
 
-    def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
+    def states(self, worlds: list[int], full: dict[str, np.ndarray] | None = None) -> list[dict[str, np.ndarray]]:
         """`state(w)` of each world in `worlds`, every array read from the device once for all
-        (none when `worlds` is empty: the driver asks at every event)."""
+        (none when `worlds` is empty), or cut from `full`, the STATE arrays already read (their
+        parts of these worlds at least: `Simulation.stage`)."""
         if not worlds:
             return []
-        full = {k: getattr(self, k).numpy() for k in self.STATE}
+        full = full if full is not None else {k: getattr(self, k).numpy() for k in self.STATE}
         return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
 
     def copy_world(self, src: int, dst: int) -> None:

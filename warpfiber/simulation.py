@@ -142,15 +142,16 @@ class Simulation:
             raise SimulationError(f"at step {self.step_count}: " + "; ".join(
                 where.format(w) + msg for w, msg in bad.items()))
 
-    def stage(self, take=(), motion: bool = False):
+    def stage(self, take=(), motion: bool = False, states=()):
         """Start copying what an event of the driver reads to host memory, queued behind the steps
         launched so far (on a GPU into pinned buffers, without waiting for the device): the overflow
         flags, the grains' and nodes' positions and the segment force sums; with `motion` also the
         grains' velocities and spins and the floor force sums (a relaxation check). The segment
         sums of the worlds in `take` (with `motion` their floor sums too) are then cleared on the
-        device, in the same order, so the steps launched after this count from zero. Returns a function that waits for the copies and
-        gives them as a `Staged` (host copies). Steps launched in between keep the device busy while
-        the host waits and reads."""
+        device, in the same order, so the steps launched after this count from zero. With `states`,
+        then every checkpoint array's part of those worlds (`state`: their sums as just cleared).
+        Returns a function that waits for the copies and gives them as a `Staged` (host copies).
+        Steps launched in between keep the device busy while the host waits and reads."""
         names = ["overflow", "grain_x", "node_x", "seg_acc"] + (["grain_v", "grain_w", "floor_acc"] if motion else [])
         cuda = self._use_graph
         with wp.ScopedDevice(self.device):
@@ -162,13 +163,34 @@ class Simulation:
                 self.d.seg_acc[w].zero_()
                 if motion:
                     self.d.floor_acc[w].zero_()
+            for k in (Data.STATE if states else ()):  # each world's part: arrays with the world first
+                a = getattr(self.d, k)
+                key = "state/" + k
+                if key not in self._staging:
+                    self._staging[key] = wp.empty_like(a, device="cpu", pinned=cuda)
+                if k == "rebuild":
+                    wp.copy(self._staging[key], a)
+                    continue
+                n = a.size // a.shape[0]
+                for w in states:
+                    wp.copy(self._staging[key], a, dest_offset=w * n, src_offset=w * n, count=n)
+            if states:
+                if "node_kinematic" not in self._staging:
+                    self._staging["node_kinematic"] = wp.empty_like(self.m.node_kinematic, device="cpu", pinned=cuda)
+                wp.copy(self._staging["node_kinematic"], self.m.node_kinematic)
             event = wp.record_event() if cuda else None
         step_count = self.step_count
 
         def finish() -> Staged:
             if event is not None:
                 wp.synchronize_event(event)
-            return Staged(self, step_count, {n: self._staging[n].numpy().copy() for n in names})
+            staged = Staged(self, step_count, {n: self._staging[n].numpy().copy() for n in names})
+            if states:
+                full = {k: self._staging["state/" + k].numpy() for k in Data.STATE}
+                kin = self._staging["node_kinematic"].numpy()
+                staged.states = dict(zip(states, self._with_counts(self.d.states(list(states), full), list(states), kin,
+                                                                   staged.world_step)))
+            return staged
 
         return finish
 
@@ -318,10 +340,14 @@ class Simulation:
         """`state(w)` of each world in `worlds`, every device array read once for all of them (none
         for no world)."""
         out = self.d.states(worlds)
-        kin = self.m.node_kinematic.numpy() if out else None
+        return self._with_counts(out, worlds, self.m.node_kinematic.numpy() if out else None, self.world_step)
+
+    def _with_counts(self, out: list[dict], worlds: list[int], kin: np.ndarray, world_step) -> list[dict]:
+        """Checkpoint dicts of `worlds` completed with each one's kinematic flags (from kin, the
+        batch's) and own step count (world_step(w))."""
         for w, s in zip(worlds, out):
             s["node_kinematic"] = kin[w:w + 1, :self.m.node_counts[w]].copy()
-            s["step_count"] = np.array([self.world_step(w)], np.int64)
+            s["step_count"] = np.array([world_step(w)], np.int64)
         return out
 
     def world_step(self, world: int) -> int:
@@ -349,6 +375,7 @@ class Staged:
 
     def __init__(self, sim: Simulation, step: int, arrays: dict[str, np.ndarray]):
         self.sim, self.step, self.a = sim, step, arrays
+        self.states: dict[int, dict[str, np.ndarray]] = {}  # world -> its checkpoint arrays (`stage(states=...)`)
 
     def world_step(self, world: int) -> int:
         """World `world`'s own step count at the copy (`Simulation.world_step`)."""
