@@ -198,9 +198,7 @@ class Simulation:
         """Hold a world still from now on (its run finished or failed, its bed static): its state
         stays as it is (the grains' too, copied into both buffers, which the steps alternate), and
         no kernel touches it any more."""
-        active = self.m.active.numpy().copy()
-        active[world] = 0
-        self.m.active.assign(active)
+        self.m.active[world:world + 1].zero_()  # on the device, in order: no wait for the steps queued
         now = self.d.parity
         for buf in (self.d.grain_x_buf, self.d.grain_v_buf, self.d.grain_w_buf):
             wp.copy(buf[1 - now][world], buf[now][world])
@@ -217,9 +215,7 @@ class Simulation:
 
     def activate(self, world: int) -> None:
         """Let a held world step again (from its state as it is, e.g. as `load_state` left it)."""
-        active = self.m.active.numpy().copy()
-        active[world] = 1
-        self.m.active.assign(active)
+        self.m.active[world:world + 1].fill_(1)
 
     # ---- parameters -----------------------------------------------------------------------
     def set_physics(self, world: int | None = None, **changes) -> None:
