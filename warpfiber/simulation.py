@@ -188,8 +188,10 @@ class Simulation:
             if states:
                 full = {k: self._staging["state/" + k].numpy() for k in Data.STATE}
                 kin = self._staging["node_kinematic"].numpy()
-                staged.states = dict(zip(states, self._with_counts(self.d.states(list(states), full), list(states), kin,
-                                                                   staged.world_step)))
+                for w, s in zip(states, self.d.states(list(states), full)):  # with the flags and own step count
+                    s["node_kinematic"] = kin[w:w + 1, :self.m.node_counts[w]].copy()
+                    s["step_count"] = np.array([staged.world_step(w)], np.int64)
+                    staged.states[w] = s
             return staged
 
         return finish
@@ -333,18 +335,12 @@ class Simulation:
         return s
 
     def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
-        """`state(w)` of each world in `worlds`, every device array read once for all of them (none
-        for no world)."""
-        out = self.d.states(worlds)
-        return self._with_counts(out, worlds, self.m.node_kinematic.numpy() if out else None, self.world_step)
-
-    def _with_counts(self, out: list[dict], worlds: list[int], kin: np.ndarray, world_step) -> list[dict]:
-        """Checkpoint dicts of `worlds` completed with each one's kinematic flags (from kin, the
-        batch's) and own step count (world_step(w))."""
-        for w, s in zip(worlds, out):
-            s["node_kinematic"] = kin[w:w + 1, :self.m.node_counts[w]].copy()
-            s["step_count"] = np.array([world_step(w)], np.int64)
-        return out
+        """`state(w)` of each world in `worlds`: only their parts of the device arrays read
+        (`stage`; none for no world)."""
+        if not worlds:
+            return []
+        staged = self.stage(states=list(worlds))()
+        return [staged.states[w] for w in worlds]
 
     def world_step(self, world: int) -> int:
         """World `world`'s own step count (the batch's, plus the offset of a run resumed in it)."""
