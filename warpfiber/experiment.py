@@ -135,8 +135,7 @@ class WorldRun:
         as its checkpoint template), the bed's snapshot 0 written, the drag's output intervals
         counted from this step."""
         sim, w, plan = self.sim, self.world, self.plan
-        sim.take_segment_force_sum([w])
-        sim.take_floor_force_sum([w])
+        sim.clear_force_sums([w])
         state = sim.state(w)
         self.rec = Recorder.create(
             self.path, attrs=run_attrs(plan, sim, w, self.phi, self.n_removed, time.perf_counter() - self.t_start),

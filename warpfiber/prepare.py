@@ -62,8 +62,7 @@ class Relaxation:
         mass = 1.0 / sim.constant("grain_inv_mass")[world, :sim.m.grain_counts[world]]
         self.weight = fsum(mass) * cfg.gravity.g + cfg.bed.top_pressure * cfg.bed.length
         self.t = 0.0
-        sim.take_floor_force_sum([world])
-        sim.take_segment_force_sum([world])
+        sim.clear_force_sums([world])
 
     def check(self, staged: Staged | None = None) -> bool:
         """After `steps` more steps: whether the world is static, judged on `staged` (staged with

@@ -299,6 +299,13 @@ class Simulation:
 
         return finish
 
+    def clear_force_sums(self, worlds) -> None:
+        """Clear the segment and floor force sums of `worlds` (on the device, nothing read)."""
+        with wp.ScopedDevice(self.device):
+            for w in worlds:
+                self.d.seg_acc[w].zero_()
+                self.d.floor_acc[w].zero_()
+
     def take_segment_force_sum(self, worlds=None) -> np.ndarray:
         """Sum over the steps since the last call of the force from grains on each segment,
         (nworld, n_seg, 2) (a world's rows past its own segments are 0); the accumulators of
