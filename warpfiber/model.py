@@ -390,21 +390,14 @@ class Data:
             return slice(w, w + 1), slice(0, nn - 1), slice(0, nn - 1)
         return (slice(w, w + 1),)
 
-    def state(self, world: int | None = None) -> dict[str, np.ndarray]:
-        """Every array needed to continue the run exactly (plain numpy, float64 / int32): the whole
-        batch's arrays, or one world's in the layout of a lone run (a world axis of 1, no padding),
-        which is what a run file's checkpoint holds."""
-        if world is None:
-            return {k: getattr(self, k).numpy().copy() for k in self.STATE}
-        return self.states([world])[0]
+    def state(self) -> dict[str, np.ndarray]:
+        """Every array needed to continue the batch exactly (plain numpy, float64 / int32)."""
+        return {k: getattr(self, k).numpy().copy() for k in self.STATE}
 
-    def states(self, worlds: list[int], full: dict[str, np.ndarray] | None = None) -> list[dict[str, np.ndarray]]:
-        """`state(w)` of each world in `worlds`, every array read from the device once for all
-        (none when `worlds` is empty), or cut from `full`, the STATE arrays already read (their
-        parts of these worlds at least: `Simulation.stage`)."""
-        if not worlds:
-            return []
-        full = full if full is not None else {k: getattr(self, k).numpy() for k in self.STATE}
+    def states(self, worlds: list[int], full: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
+        """Each world's part of `full` (the STATE arrays as read from the device, at least these
+        worlds' parts of them: `Simulation.stage`) in the layout of a lone run (a world axis of 1,
+        no padding), which is what a run file's checkpoint holds."""
         return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
 
     def copy_world(self, src: int, dst: int) -> None:

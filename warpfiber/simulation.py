@@ -333,7 +333,7 @@ class Simulation:
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
         """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
-        one world's in the layout of a lone run (`Data.state`)."""
+        one world's in the layout of a lone run (`Data.states`)."""
         if world is not None:
             return self.states([world])[0]
         s = self.d.state()
