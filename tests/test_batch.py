@@ -177,12 +177,13 @@ def test_the_drive_reads_the_whole_state_only_for_checkpoints(tmp_path, monkeypa
 
 
 def test_runs_that_relax_alike_relax_once(lone, tmp_path, monkeypatch):
-    """Runs whose fibers differ only in stiffness (eta, the chain's sub-steps) relax bitwise alike
-    with the fiber held rigid: a batch relaxes one of them, the other takes its relaxed state, and
-    both files equal the runs alone; a leader's failure in its relaxation fails its followers."""
+    """Runs whose fibers differ only in stiffness (eta 0.3 and 10, 1 and 8 chain sub-steps) relax
+    bitwise alike with the fiber held rigid: a batch relaxes one of them, the other takes its
+    relaxed state, and both files equal the runs alone; a leader's failure in its relaxation
+    fails its followers."""
     from warpfiber.prepare import Relaxation
 
-    stiff = TINY + ["run.name=stiff", "fiber.eta=3.0", "time.fiber_substeps=3"]
+    stiff = TINY + ["run.name=stiff", "fiber.eta=10.0", "time.fiber_substeps=8"]  # the study's stiffest
     run(load_config(None, stiff), out=str(tmp_path / "stiff-alone.h5"), progress=False)
     checked = []
     check = Relaxation.check

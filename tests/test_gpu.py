@@ -200,8 +200,8 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     monkeypatch.setattr(Simulation, "stage", staged)
     monkeypatch.setattr(Simulation, "step", stepped)
     cuda = [kv.replace("run.device=cpu", "run.device=cuda") for kv in TINY]
-    cfgs = [load_config(None, cuda), load_config(None, cuda + ["run.name=stiff", "fiber.eta=3.0",
-                                                               "time.fiber_substeps=3"])]
+    cfgs = [load_config(None, cuda), load_config(None, cuda + ["run.name=stiff", "fiber.eta=10.0",
+                                                               "time.fiber_substeps=8"])]
     paths = [tmp_path / "a.h5", tmp_path / "stiff.h5"]
     results = run_batch(cfgs, [str(p) for p in paths], progress=False)
     assert all(isinstance(r, dict) for r in results), results
