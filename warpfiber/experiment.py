@@ -528,15 +528,13 @@ def queue_checkpoints(sim: Simulation, worlds: list[WorldRun], staged: Staged | 
     """Queue the checkpoints due (`WorldRun.checkpoint_due`): of the state `staged` holds for a world
     (staged at the event, `Simulation.stage`), else of the state now, read together."""
     due = [w for w in worlds if w.checkpoint_due]
-    now = [w for w in due if staged is None or w.world not in staged.states]
-    read = dict(zip((w.world for w in now), sim.states([w.world for w in now])))
+    now = [w.world for w in due if staged is None or w.world not in staged.states]
+    fresh = sim.stage(states=now)() if now else None
     for w in due:
+        src = fresh if w.world in now else staged
         w.checkpoint_due = False
         w.saved = w.sample
-        if w.world in read:
-            w.later(w.rec.write_checkpoint, read[w.world], w.checkpoint_scalars(sim.world_step(w.world)))
-        else:
-            w.later(w.rec.write_checkpoint, staged.states[w.world], w.checkpoint_scalars(staged.world_step(w.world)))
+        w.later(w.rec.write_checkpoint, src.states[w.world], w.checkpoint_scalars(src.world_step(w.world)))
 
 
 def checkpoint_at_stop(sim: Simulation, worlds: list[WorldRun]) -> bool:

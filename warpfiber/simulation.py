@@ -71,8 +71,7 @@ class Simulation:
         # a GPU, enough queued work (8 x 200 steps, ~20 ms) that the device stays busy while the
         # host finishes a frame and a viewer thread holds the GIL; the CPU steps synchronously
         self.frame_lag = FRAME_LAG_BLOCKS if self._use_graph else 1
-        self._host = None  # host buffers of `snapshot`
-        self._host_radius = None  # grain radii (constant), read once by `snapshot`
+        self._host = {}  # host buffers of `snapshot` (`_pinned`)
         self._staging = {}  # host buffers of `stage`
         self._constants = {}  # host copies of Model arrays read for kinetic energies (`constant`)
 
@@ -136,7 +135,7 @@ class Simulation:
     def check(self, staged: Staged | None = None) -> None:
         """Raise SimulationError if a world's table overflowed or its state holds NaN / escaped grains
         (judged on `staged`, else on the state now)."""
-        bad = (staged if staged is not None else self.stage()()).failures()
+        bad = staged.failures() if staged is not None else self.failures()
         if bad:
             where = "" if self.m.nworld == 1 else "world {}: "
             raise SimulationError(f"at step {self.step_count}: " + "; ".join(
@@ -153,32 +152,22 @@ class Simulation:
         Returns a function that waits for the copies and gives them as a `Staged` (host copies).
         Steps launched in between keep the device busy while the host waits and reads."""
         names = ["overflow", "grain_x", "node_x", "seg_acc"] + (["grain_v", "grain_w", "floor_acc"] if motion else [])
-        cuda = self._use_graph
         with wp.ScopedDevice(self.device):
             for n in names:
-                if n not in self._staging:
-                    self._staging[n] = wp.empty_like(getattr(self.d, n), device="cpu", pinned=cuda)
-                wp.copy(self._staging[n], getattr(self.d, n))
-            for w in take:
-                self.d.seg_acc[w].zero_()
-                if motion:
-                    self.d.floor_acc[w].zero_()
+                wp.copy(self._pinned(self._staging, n, getattr(self.d, n)), getattr(self.d, n))
+            self.clear_force_sums(take, floor=motion)
             for k in (Data.STATE if states else ()):  # each world's part: arrays with the world first
                 a = getattr(self.d, k)
-                key = "state/" + k
-                if key not in self._staging:
-                    self._staging[key] = wp.empty_like(a, device="cpu", pinned=cuda)
+                buf = self._pinned(self._staging, "state/" + k, a)
                 if k == "rebuild":
-                    wp.copy(self._staging[key], a)
+                    wp.copy(buf, a)
                     continue
                 n = a.size // a.shape[0]
                 for w in states:
-                    wp.copy(self._staging[key], a, dest_offset=w * n, src_offset=w * n, count=n)
+                    wp.copy(buf, a, dest_offset=w * n, src_offset=w * n, count=n)
             if states:
-                if "node_kinematic" not in self._staging:
-                    self._staging["node_kinematic"] = wp.empty_like(self.m.node_kinematic, device="cpu", pinned=cuda)
-                wp.copy(self._staging["node_kinematic"], self.m.node_kinematic)
-            event = wp.record_event() if cuda else None
+                wp.copy(self._pinned(self._staging, "node_kinematic", self.m.node_kinematic), self.m.node_kinematic)
+            event = wp.record_event() if self._use_graph else None
         step_count = self.step_count
 
         def finish() -> Staged:
@@ -279,14 +268,11 @@ class Simulation:
         the arrays as a dict of numpy copies. Steps launched in between keep the device busy, so a
         viewer frame costs the run no stall. Finish one snapshot before starting the next."""
         names = ("grain_x", "grain_v", "grain_f", "node_x", "wall_y")
-        cuda = wp.get_device(self.device).is_cuda
+        radius = self.constant("grain_radius")
         with wp.ScopedDevice(self.device):
-            if self._host is None:
-                self._host = {n: wp.empty_like(getattr(self.d, n), device="cpu", pinned=cuda) for n in names}
-                self._host_radius = self.m.grain_radius.numpy()
             for n in names:
-                wp.copy(self._host[n], getattr(self.d, n))
-            event = wp.record_event() if cuda else None
+                wp.copy(self._pinned(self._host, n, getattr(self.d, n)), getattr(self.d, n))
+            event = wp.record_event() if self._use_graph else None
 
         def finish() -> dict[str, np.ndarray]:
             if event is not None:
@@ -294,17 +280,26 @@ class Simulation:
             ng, nn = self.m.grain_counts[world], self.m.node_counts[world]
             out = {n: self._host[n].numpy()[world].copy() for n in names}
             out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else a[:ng] for n, a in out.items()}
-            out["grain_radius"] = self._host_radius[world, :ng].copy()
+            out["grain_radius"] = radius[world, :ng].copy()
             return out
 
         return finish
 
-    def clear_force_sums(self, worlds) -> None:
-        """Clear the segment and floor force sums of `worlds` (on the device, nothing read)."""
+    def _pinned(self, buffers: dict, key: str, like: wp.array) -> wp.array:
+        """Host buffer `key` of `buffers`, shaped as the device array `like` (pinned on a GPU, so
+        that copies into it are queued behind the steps), made on first use."""
+        if key not in buffers:
+            buffers[key] = wp.empty_like(like, device="cpu", pinned=self._use_graph)
+        return buffers[key]
+
+    def clear_force_sums(self, worlds, segments: bool = True, floor: bool = True) -> None:
+        """Clear the segment and/or floor force sums of `worlds` (on the device, in order; nothing read)."""
         with wp.ScopedDevice(self.device):
             for w in worlds:
-                self.d.seg_acc[w].zero_()
-                self.d.floor_acc[w].zero_()
+                if segments:
+                    self.d.seg_acc[w].zero_()
+                if floor:
+                    self.d.floor_acc[w].zero_()
 
     def take_segment_force_sum(self, worlds=None) -> np.ndarray:
         """Sum over the steps since the last call of the force from grains on each segment,
@@ -316,9 +311,7 @@ class Simulation:
         """Sum over the steps since the last call of the floor's normal force, (nworld,), exactly
         rounded (`exact.fsum`); the accumulators of `worlds` (None: all) are cleared."""
         staged = self.stage(motion=True)
-        with wp.ScopedDevice(self.device):
-            for w in range(self.m.nworld) if worlds is None else worlds:
-                self.d.floor_acc[w].zero_()
+        self.clear_force_sums(range(self.m.nworld) if worlds is None else worlds, segments=False)
         return fsum(staged().a["floor_acc"], axis=1)
 
     def kinetic_energy(self, world: int = 0) -> float:
@@ -333,21 +326,13 @@ class Simulation:
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
         """Checkpoint arrays (state, plus the kinematic flags and step count): the whole batch's, or
-        one world's in the layout of a lone run (`Data.states`)."""
+        one world's in the layout of a lone run (`Data.states`; only its parts of the arrays read)."""
         if world is not None:
-            return self.states([world])[0]
+            return self.stage(states=[world])().states[world]
         s = self.d.state()
         s["node_kinematic"] = self.m.node_kinematic.numpy().copy()
         s["step_count"] = np.array([self.step_count], np.int64)
         return s
-
-    def states(self, worlds: list[int]) -> list[dict[str, np.ndarray]]:
-        """`state(w)` of each world in `worlds`: only their parts of the device arrays read
-        (`stage`; none for no world)."""
-        if not worlds:
-            return []
-        staged = self.stage(states=list(worlds))()
-        return [staged.states[w] for w in worlds]
 
     def world_step(self, world: int) -> int:
         """World `world`'s own step count (the batch's, plus the offset of a run resumed in it)."""
