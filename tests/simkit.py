@@ -41,3 +41,29 @@ def make_sim(grain_x, grain_r, fiber=None, box_length=20.0, grain_v=None, grain_
     physics.setdefault("dt", 1e-5)
     physics.setdefault("young", 1e5)
     return Simulation(scene, Physics(**physics), device="cpu")
+
+
+def drive_order(monkeypatch) -> list:
+    """The order in which the driver stages an event's state ("s", `Simulation.stage`), launches
+    steps ("x", `Simulation.step`) and reads the staged copies ("r"), logged into the returned
+    list: "sxr" is an event recorded while the next steps run."""
+    log = []
+    stage, step = Simulation.stage, Simulation.step
+
+    def staged(self, *args, **kwargs):
+        finish = stage(self, *args, **kwargs)
+        log.append("s")
+
+        def read():
+            log.append("r")
+            return finish()
+
+        return read
+
+    def stepped(self, n=1):
+        log.append("x")
+        step(self, n)
+
+    monkeypatch.setattr(Simulation, "stage", staged)
+    monkeypatch.setattr(Simulation, "step", stepped)
+    return log

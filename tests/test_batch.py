@@ -215,29 +215,11 @@ def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
     event are launched, and only then is the staged state read (on a GPU the host records the
     interval while the device steps on), except where the event decides from the state (the
     relaxation checks) and at the run's last interval (nothing follows)."""
-    from warpfiber.simulation import Simulation
+    from simkit import drive_order
 
-    log = []
-    stage, step = Simulation.stage, Simulation.step
-
-    def staged(self, *args, **kwargs):
-        finish = stage(self, *args, **kwargs)
-        log.append("stage")
-
-        def read():
-            log.append("read")
-            return finish()
-
-        return read
-
-    def stepped(self, n=1):
-        log.append("step")
-        step(self, n)
-
-    monkeypatch.setattr(Simulation, "stage", staged)
-    monkeypatch.setattr(Simulation, "step", stepped)
+    log = drive_order(monkeypatch)
     run(load_config(None, TINY), out=str(tmp_path / "a.h5"), progress=False)
-    events = "".join("s" if e == "stage" else "r" if e == "read" else "x" for e in log)
+    events = "".join(log)
     ahead, behind = events.count("sxr"), events.count("sr")
     # 20 intervals, all but the last recorded ahead (the checkpoints after 5, 10 and 15 too)
     assert ahead == 20 - 1 and behind >= 1 + 1  # and at least one relaxation check

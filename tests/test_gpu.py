@@ -180,25 +180,13 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     last checkpoint at the end of interval 15 with its own step count and the state there."""
     import h5py
 
+    from simkit import drive_order
     from test_experiment import TINY
     from warpfiber.experiment import run_batch
     from warpfiber.runfile import STATUS_FINISHED, open_run, read_status
 
     monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "beds"))
-    log = []
-    stage, step = Simulation.stage, Simulation.step
-
-    def staged(self, *args, **kwargs):
-        finish = stage(self, *args, **kwargs)
-        log.append("s")
-        return lambda: (log.append("r"), finish())[1]
-
-    def stepped(self, n=1):
-        log.append("x")
-        step(self, n)
-
-    monkeypatch.setattr(Simulation, "stage", staged)
-    monkeypatch.setattr(Simulation, "step", stepped)
+    log = drive_order(monkeypatch)
     cuda = [kv.replace("run.device=cpu", "run.device=cuda") for kv in TINY]
     cfgs = [load_config(None, cuda), load_config(None, cuda + ["run.name=stiff", "fiber.eta=10.0",
                                                                "time.fiber_substeps=8"])]
