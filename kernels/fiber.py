@@ -152,6 +152,38 @@ def bending(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), w: int, j: int):
     return perp(a) / wp.dot(a, a), perp(b) / wp.dot(b, b), prm.k_bend * theta
 
 
+def fiber_items(n_seg: int) -> int:
+    """Work items of a fiber of n_seg segments (`fiber_passive`): n_seg, the first of them also the
+    chain's springs, then one for each pair (a, b) with a >= 1 and b >= a + 2 (they share no node)."""
+    rows = max(n_seg - 3, 0)
+    return n_seg + rows * (rows + 1) // 2
+
+
+@wp.func
+def self_pair(n_seg: int, j: int):
+    """The pair of segments (a, b), b >= a + 2, of fiber item j, (-1, -1) for none: items are the
+    pairs in row-major order, row a = 0 (b = j) on items 2 .. n_seg - 1, then rows a = 1 .. n_seg - 3
+    of n_seg - 2 - a pairs each (`fiber_items`)."""
+    a = int(-1)
+    b = int(-1)
+    if j < n_seg:
+        if j >= 2:
+            a = 0
+            b = j
+    else:
+        m = j - n_seg
+        row = int(1)
+        count = n_seg - 3
+        while count > 0 and m >= count:
+            m -= count
+            row += 1
+            count -= 1
+        if count > 0:
+            a = row
+            b = row + 2 + m
+    return wp.vec2i(a, b)
+
+
 @wp.func
 def fiber_passive(
     prm: Params,
@@ -164,15 +196,14 @@ def fiber_passive(
     w: int,
     j: int,
 ):
-    """Fiber work item j of world w, for j < max(n_nodes, n_seg^2): the self-contact of the
-    segment pair (j // n_seg, j % n_seg) if they share no node; for j < n_nodes also the axial
-    spring of segment j (nodes j, j+1) and the bending spring at node j. Short items, many
-    threads: the fiber is small, so serial loops are what would cost."""
+    """Fiber work item j of world w, for j < `fiber_items(n_seg)`: the self-contact of the
+    segment pair `self_pair(n_seg, j)`; for j < n_nodes also the axial spring of segment j
+    (nodes j, j+1) and the bending spring at node j. Short items, many threads: the fiber is
+    small, so serial loops are what would cost."""
     n_seg = n_nodes - 1
-    sa = j // n_seg
-    sb = j - sa * n_seg
-    if sa < n_seg and sb > sa + 1:
-        self_contact(prm, node_inv_mass, n_seg, node_x, node_v, self_hist, node_f, w, sa, sb)
+    pair = self_pair(n_seg, j)
+    if pair[0] >= 0:
+        self_contact(prm, node_inv_mass, n_seg, node_x, node_v, self_hist, node_f, w, pair[0], pair[1])
     if prm.fiber_substeps > 1:  # the chain's springs are stepped with the nodes (`integrate.advance_nodes`)
         return
     if j < n_nodes - 1 and prm.k_axial > ZERO:

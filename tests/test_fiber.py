@@ -4,6 +4,9 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
+
+from warpfiber.kernels.fiber import fiber_items, self_pair
 
 from simkit import make_sim, sphere_mass, straight_fiber
 
@@ -190,6 +193,26 @@ def test_fiber_self_contact_between_segments_sharing_no_node():
     np.testing.assert_allclose(v[0], (0.0, -impulse / m[0]), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(v[3], (0.0, impulse / m[3]), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(v[1:3], 0.0, atol=1e-15)
+
+
+@wp.kernel
+def _self_pairs(n_seg: int, out: wp.array(dtype=wp.vec2i)):
+    j = wp.tid()
+    out[j] = self_pair(n_seg, j)
+
+
+@pytest.mark.parametrize("n_seg", [1, 2, 3, 4, 5, 17, 60])
+def test_fiber_items_take_every_pair_sharing_no_node_once_in_row_major_order(n_seg):
+    """The step's fiber items (`fiber_items`, `self_pair`) evaluate each pair of segments (a, b),
+    b >= a + 2, exactly once, in the order a, then b (the order in which a CPU step adds their
+    forces), and items past fiber_items(n_seg) none."""
+    n = fiber_items(n_seg)
+    out = wp.zeros(n + 3, dtype=wp.vec2i, device="cpu")
+    wp.launch(_self_pairs, dim=n + 3, inputs=[n_seg, out], device="cpu")
+    pairs = out.numpy()
+    assert [tuple(p) for p in pairs if p[0] >= 0] == [(a, b) for a in range(n_seg) for b in range(a + 2, n_seg)]
+    assert (pairs[n:] == -1).all()
+    assert (pairs[:min(2, n)] == -1).all()  # items 0 and 1 carry only the chain's springs
 
 
 def test_self_contact_across_a_node_folded_beyond_90_degrees():

@@ -18,6 +18,7 @@ import warp as wp
 from .kernels.common import (
     CELL_CAPACITY, CHECK_PERIOD, MAX_BLOCK_DIM, MAX_FIBER_CONTACTS, MAX_NEIGHBOURS, MAX_SEGMENTS, Params, check_interval,
 )
+from .kernels.fiber import fiber_items
 
 # CUDA threads per block of the engine's launches and threads per grain of the step launch (see
 # Model): with one launch for several steps, and with one launch a step (a batch too large for one)
@@ -167,7 +168,7 @@ class Model:
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
         # the step launch's items: the grains, then the fiber's (axial, bending, self-contact), in
         # n_blocks groups of items_per_thread x slot_threads threads, whole CUDA blocks per world
-        self.n_fiber_items = max(self.n_nodes, self.n_seg * self.n_seg)
+        self.n_fiber_items = max(self.n_nodes, fiber_items(self.n_seg))
         items = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
         if cuda:
             multi_step, slot_threads, block_dim = launch_layout(
