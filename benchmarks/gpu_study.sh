@@ -20,7 +20,8 @@
 # run needs ~20) (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
 # warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
-# so that a batch ends within a call), with DONE=DIR (in the repo, carried) the compact copies of
+# so that a batch ends within a call), with ONLY="PATTERN ..." only the runs whose names match one (`sweep
+# --only`: the study in parts), with DONE=DIR (in the repo, carried) the compact copies of
 # the runs an earlier machine finished (an earlier runs.tgz unpacked) put in the sweep's out_dir
 # first, where the sweep skips them; with RUNS_BENCH=1 then its runs benched as one batch from their
 # checkpoints, and as many copies of the shipped state, 3. the report of what is finished and compact copies of the
@@ -135,7 +136,8 @@ limit=$(( $(left) - RESERVE ))
 # idle time between the steps (the driver's own work, graph captures) is 100 % less its mean
 nvidia-smi --query-gpu=timestamp,utilization.gpu --format=csv,noheader -l 1 >> "$OUT/gpu_util.csv" 2>/dev/null &
 smi=$!
-timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit >> "$LOG" 2>&1
+read -ra pats <<< "${ONLY:-}"; only=(); for p in "${pats[@]}"; do only+=(--only "$p"); done
+timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit ${only[@]+"${only[@]}"} >> "$LOG" 2>&1
 say "sweep exit $?"
 kill $smi 2>/dev/null
 say "GPU utilization during the sweep: $(awk -F', ' '{gsub(/ %/, "", $2); n++; s += $2} END {if (n) printf "%.1f %% mean of %d samples", s / n, n}' "$OUT/gpu_util.csv")"

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 from warpfiber.analysis import chi
+from warpfiber.cli import main
 from warpfiber.config import ConfigError, load_config
 from warpfiber.progress import Progress
 from warpfiber.runfile import (STATUS_FINISHED, STATUS_KILLED, Recorder, read_status,
                                 write_summary)
 from warpfiber import sweep as sweep_mod
-from warpfiber.sweep import SweepError, exit_code, load_sweep, run_sweep
+from warpfiber.sweep import SweepError, exit_code, load_sweep, run_sweep, select_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -328,6 +329,27 @@ def test_existing_file_with_other_config_is_not_touched(in_tmp):
     res = run_sweep(s, runner=fake_run, progress=False)
     assert res[0]["status"] == "failed" and "drag.velocity" in res[0]["error"]
     assert out.read_bytes() == before and len(calls(out)) == 1
+
+
+def test_only_runs_the_runs_whose_names_match(in_tmp, capsys):
+    """`sweep --only`: a study in parts with one file. The runs matching a pattern, in the file's
+    order, under the names and files of the whole sweep; the part run later skips the files of
+    the earlier one; a pattern matching nothing is a one-line error before anything runs."""
+    path = sweep_file(in_tmp, '[grid]\n"fiber.eta" = [0.1, 1.0]\n"fiber.length" = [10.5, 20.5]\n')
+    whole = load_sweep(path)
+    assert main(["sweep", str(path), "--only", "*length=20.5*", "--only", "eta=1,*", "--dry-run"]) == 0
+    listed = [line.split()[-1] for line in capsys.readouterr().out.splitlines() if line.startswith("  new")]
+    assert listed == [str(o) for n, _, o in whole.runs if "length=20.5" in n or n.startswith("eta=1,")]
+    part = select_runs(whole, ["*length=20.5*"])
+    assert [r[0] for r in part.runs] == ["eta=0.1,length=20.5", "eta=1,length=20.5"]
+    res = run_sweep(part, runner=fake_run, progress=False)
+    assert [r["status"] for r in res] == ["finished"] * 2
+    rest = run_sweep(whole, runner=fake_run, progress=False)
+    assert [r["status"] for r in rest] == ["finished", "skipped", "finished", "skipped"]
+    with pytest.raises(SweepError, match=r"--only: 'length=8\*' matches none of its 4 runs"):
+        select_runs(whole, ["length=8*"])
+    assert main(["sweep", str(path), "--only", "length=8*"]) == 2
+    assert "matches none" in capsys.readouterr().err
 
 
 def test_dry_run_runs_nothing(in_tmp, capsys):

@@ -111,9 +111,12 @@ def _seconds(text: str) -> float:
 
 
 def _sweep(args) -> int:
-    from .sweep import exit_code, load_sweep, run_sweep
+    from .sweep import exit_code, load_sweep, run_sweep, select_runs
 
-    return exit_code(run_sweep(load_sweep(args.file), dry_run=args.dry_run, time_limit=args.time_limit))
+    sweep = load_sweep(args.file)
+    if args.only:
+        sweep = select_runs(sweep, args.only)
+    return exit_code(run_sweep(sweep, dry_run=args.dry_run, time_limit=args.time_limit))
 
 
 def _report(args) -> int:
@@ -186,6 +189,8 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="run many configs from a sweep file")
     s.add_argument("file", help="sweep file (TOML: [sweep], [set], [grid], [[case]])")
     s.add_argument("--dry-run", action="store_true", help="list the runs without running them")
+    s.add_argument("--only", action="append", metavar="PATTERN",
+                   help="only the runs whose names match this shell pattern (repeatable; e.g. '*length=7.5*')")
     s.add_argument("--time-limit", type=_seconds, metavar="TIME",
                    help="stop by then (seconds, or with m or h: 50m, 2h): start no batch that would end later "
                         "(judged by those done) and stop the runs in progress at it as SIGTERM does; exit 3 "

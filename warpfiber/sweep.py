@@ -44,6 +44,7 @@ each bed is prepared once. With dask, the out paths (made absolute) and the bed 
 from __future__ import annotations
 
 import csv
+import fnmatch
 import heapq
 import importlib
 import itertools
@@ -55,7 +56,7 @@ import signal
 import sys
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -233,6 +234,19 @@ def load_sweep(path) -> Sweep:
         cfg = _apply(cfg0, {**p, "run.name": unique, "run.out": str(out)}, desc, path)
         sweep.runs.append((unique, cfg, out))
     return sweep
+
+
+def select_runs(sweep: Sweep, patterns: list[str]) -> Sweep:
+    """The sweep with only the runs whose names match one of the shell-style patterns (fnmatch:
+    "*length=7.5*", "eta=1,*"), in the file's order: a study run in parts with the same file, its
+    out_dir and run names unchanged (the part run later skips the files of the earlier one).
+    SweepError for a pattern that matches no run."""
+    for p in patterns:
+        if not any(fnmatch.fnmatchcase(name, p) for name, _, _ in sweep.runs):
+            raise SweepError("--only", f"{p!r} matches none of its {len(sweep.runs)} runs (`warpfiber sweep "
+                                       f"--dry-run` lists them)", label=f"{sweep.path}: --only")
+    runs = [r for r in sweep.runs if any(fnmatch.fnmatchcase(r[0], p) for p in patterns)]
+    return replace(sweep, runs=runs)
 
 
 # ----------------------------------------------------------------------------- one run
