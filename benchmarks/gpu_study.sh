@@ -26,7 +26,7 @@
 # first, where the sweep skips them; with RUNS_BENCH=1 then its runs benched as one batch from their
 # checkpoints, and as many copies of the shipped state, 3. the report of what is finished and compact copies of the
 # finished runs (`runfile.compact_copy`: what `warpfiber report` reads) in runs.tgz.aa, .ab, ...
-# (15 MiB parts), the reference run's state (reference_state.h5: what `bench --from-run` reads),
+# (15 MiB parts; the beds in compact/beds), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
 # YADE comparison's bed (bench.jsonl). At most 8 files come back: log.txt (everything printed),
 # sweep.csv, bench.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
@@ -173,6 +173,8 @@ if ref:
     compact_copy(f"{runs}/{ref[0]}.h5", state, state=True)
     print("reference state:", ref[0])
 PY
+# the beds (the cache's): a sweep in parts runs its later part on the same beds (put them in .whl/beds)
+mkdir -p compact/beds && cp "$WARPFIBER_CACHE"/bed-*.npz compact/beds/ 2>/dev/null
 rm -f "$OUT"/runs.tgz.*
 tar czf - compact | split -b 15M - "$OUT/runs.tgz."
 say "report"
