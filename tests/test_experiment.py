@@ -161,6 +161,12 @@ def test_bench_from_a_run_file_times_its_checkpoint_and_leaves_the_file_alone(tm
     assert mixed["grain_steps_per_s"] == pytest.approx(40 * sum(counts) / mixed["seconds"])
     assert main(["bench", "--device", "cpu", "--from-run", str(tmp_path / "none.h5")]) == 2
     assert "none.h5" in capsys.readouterr().err
+    # a thinner skin: the lists rebuilt with it hold fewer entries, checked more often; never a thicker one
+    thin = bench("cpu", steps=40, from_run=str(path), skin=0.05)
+    assert out["skin"] == load_config(None, TINY).contact.skin and thin["skin"] == 0.05
+    assert 0 < thin["list_entries_per_grain"] < out["list_entries_per_grain"]
+    assert main(["bench", "--device", "cpu", "--from-run", str(path), "--skin", "0.5"]) == 2
+    assert "--skin: 0.5 must be > 0 and at most the bed's 0.2 d" in capsys.readouterr().err
 
 
 def test_a_compact_copy_reads_as_its_run(tmp_path, capsys):

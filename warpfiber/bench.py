@@ -53,6 +53,23 @@ def timed_steps(sim: Simulation, steps: int) -> float:
     return time.perf_counter() - t0
 
 
+def rebuild_lists(sim: Simulation) -> float:
+    """Seconds of one forced rebuild of every world's lists, at the steps where they check them
+    (the copies of one bed share their check offset, a checkpoint's being its step count; other
+    runs' differ)."""
+    sim.d.rebuild.fill_(1)
+    sim.synchronize()
+    t0 = time.perf_counter()
+    with wp.ScopedDevice(sim.device):
+        for step in sorted({sim.m.check_step(w) for w in range(sim.m.nworld)}):
+            sim.pipeline.collide(step)
+    sim.synchronize()
+    seconds = time.perf_counter() - t0
+    if sim.d.rebuild.numpy().any():
+        raise RuntimeError("bench: the forced list rebuild did not run in every world")
+    return seconds
+
+
 def timed_blocks(sim: Simulation, steps: int, block: int, viewer=None, cfg=None) -> tuple[float, int]:
     """(seconds, frames published) for `steps` steps in blocks, publishing a viewer frame between
     blocks when asked (the drag loop's `advance`)."""
@@ -143,7 +160,8 @@ def _lattice_sim(n_grains: int, fiber_length: float, worlds: int, device, option
 def bench(device: str = "auto", n_grains: int | None = None, steps: int | None = None, fiber_length: float = 20.5,
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int | None = None,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
-          multi_step: bool | None = None, from_run: str | list[str] | None = None, lattice: bool = False) -> dict:
+          multi_step: bool | None = None, from_run: str | list[str] | None = None, lattice: bool = False,
+          skin: float | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
@@ -155,7 +173,10 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
     of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
     turn to `worlds` worlds when given); with lattice (or n_grains given) the lattice of n_grains
-    (default 10000) grains."""
+    (default 10000) grains. skin: the Verlet lists' skin (d) instead of the bed's, at most the bed's
+    (its binning cells are sized for that one); the lists are rebuilt with it before the timing, and
+    checked at its interval: fewer list entries a grain against more checks and rebuilds (the
+    forces are the same, their sums in another order)."""
     paths = [from_run] if isinstance(from_run, (str, Path)) else list(from_run or [REFERENCE_STATE])
     worlds = worlds if worlds is not None else len(paths) if from_run is not None else 1
     if worlds < 1:
@@ -171,23 +192,18 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         bed = "lattice"
     else:
         sim, cfg, dt, bed = _run_file_bed([paths[w % len(paths)] for w in range(worlds)], device, options)
+    if skin is not None:
+        largest = max(p.skin for p in sim.m.physics)
+        if not 0.0 < skin <= largest:
+            raise ValueError(f"--skin: {skin:g} must be > 0 and at most the bed's {largest:g} d (its cells' size)")
+        sim.set_physics(skin=skin)
+        rebuild_lists(sim)  # now: lists of the old skin would be stale for the new one
     box, height, depth = cfg.bed.length, cfg.bed.height, cfg.fiber.depth
     if steps is None:
         steps = 20000 if sim.device.startswith("cuda") else 2000
     seconds = timed_steps(sim, steps)
     sim.check()
-    # one forced rebuild of every world's lists, at the steps where they check them (the copies of
-    # one bed share their check offset, a checkpoint's being its step count; other runs' differ)
-    sim.d.rebuild.fill_(1)
-    sim.synchronize()
-    t1 = time.perf_counter()
-    with wp.ScopedDevice(sim.device):
-        for step in sorted({sim.m.check_step(w) for w in range(sim.m.nworld)}):
-            sim.pipeline.collide(step)
-    sim.synchronize()
-    rebuild = time.perf_counter() - t1
-    if sim.d.rebuild.numpy().any():
-        raise RuntimeError("bench: the forced list rebuild did not run in every world")
+    rebuild = rebuild_lists(sim)
     if view:
         block = sim.chunk  # as `Drag` steps with a viewer: a frame can follow every chunk
         # every timing starts from the same state: the dragged bed's rebuilds and contacts change
@@ -216,6 +232,8 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         "us_per_step": 1e6 * seconds / steps,
         "rebuild_ms": 1e3 * rebuild,
         "dt": dt,
+        "skin": float(sim.m.physics[0].skin),
+        "list_entries_per_grain": float(sim.d.nbr_count.numpy().sum() / sim.m.grain_counts.sum()),
         "bed": bed,
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,

@@ -133,7 +133,7 @@ def _bench(args) -> int:
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
                    block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
-                   from_run=args.from_run, lattice=args.lattice)
+                   from_run=args.from_run, lattice=args.lattice, skin=args.skin)
     if args.json:
         print(json.dumps(result))
     else:
@@ -233,6 +233,9 @@ def parser() -> argparse.ArgumentParser:
                         "them, its dt; the file is only read; --worlds copies of it); of several files, a batch of "
                         "them, one world each (a sweep's batch); default: the reference run's state shipped with "
                         "warpfiber")
+    b.add_argument("--skin", type=float, metavar="D",
+                   help="the Verlet lists' skin in d instead of the bed's (at most the bed's): fewer list entries, "
+                        "more checks and rebuilds")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
 
