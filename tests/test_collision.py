@@ -54,6 +54,28 @@ def test_neighbour_list_equals_brute_force_periodic():
         assert set(cand[i, : ccount[i]].tolist()) == want
 
 
+def test_a_thinner_skin_steps_a_real_bed_the_same_to_rounding():
+    """The skin only sets which non-touching pairs the lists carry: the shipped reference state
+    (10,148 grains, a dragged fiber) with its lists rebuilt at skin 0.05 instead of 0.2 holds 15 %
+    fewer entries and, after 10 steps, the same positions and velocities to rounding (sums in
+    another order: 1e-14 against velocities ~1; one pair missed or counted twice would differ by
+    its contact impulse, k_n delta dt / m ~ 1e-2)."""
+    from warpfiber.bench import REFERENCE_STATE, _run_file_bed, rebuild_lists
+
+    options = dict(slot_threads=None, block_dim=None, multi_step=None)
+    thick, *_ = _run_file_bed([REFERENCE_STATE], "cpu", options)
+    thin, *_ = _run_file_bed([REFERENCE_STATE], "cpu", options)
+    thin.set_physics(skin=0.05)
+    rebuild_lists(thin)
+    entries = [s.d.nbr_count.numpy().sum() for s in (thick, thin)]
+    assert entries[1] < 0.9 * entries[0]
+    thick.step(10)
+    thin.step(10)
+    for name in ("grain_x", "grain_v", "grain_w", "node_x", "node_v"):
+        np.testing.assert_allclose(getattr(thin.d, name).numpy(), getattr(thick.d, name).numpy(), rtol=0, atol=1e-14,
+                                   err_msg=name)
+
+
 def test_lists_rebuilt_when_grains_move_half_skin():
     """Grains falling under gravity trigger rebuilds; the lists stay complete throughout."""
     box, skin = 12.0, 0.2
