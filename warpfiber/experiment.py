@@ -154,7 +154,11 @@ class WorldRun:
 
     def displacement_now(self) -> float:
         """The drive's displacement at the current step (d), for viewer frames."""
-        return (self.sim.world_step(self.world) - self.origin_step) * self.cfg.drag.velocity * self.plan.dt
+        return self.displacement_at(self.sim.world_step(self.world))
+
+    def displacement_at(self, step: int) -> float:
+        """The drive's displacement at this world's own step `step` (d)."""
+        return (step - self.origin_step) * self.cfg.drag.velocity * self.plan.dt
 
     def pass_interval(self) -> None:
         """The drag has reached the end of an output interval (`next_step`): the interval counted,
@@ -183,7 +187,7 @@ class WorldRun:
             step = staged.world_step(self.world)
             where = ""
             if self.phase == "drag":
-                where = f"displacement {(step - self.origin_step) * self.cfg.drag.velocity * self.plan.dt:.3f} d; "
+                where = f"displacement {self.displacement_at(step):.3f} d; "
             dt = self.sim.m.physics[self.world].dt
             self.fail(f"at step {step}: {failure} ({where}dt = {dt:.3g}, critical step {self.plan.critical_dt:.3g})")
             return False
