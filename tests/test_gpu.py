@@ -167,10 +167,6 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     assert int(cpu["step_count"]) == int(gpu["step_count"]) == 2000
 
 
-if __name__ == "__main__":
-    np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
-
-
 @needs_cuda
 def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     """On CUDA the batch's driver as on the CPU (tests/test_batch.py): a run and its stiffer twin
@@ -206,3 +202,7 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
         assert scalars["sample"] == 15 and scalars["step"] == arrays["step_count"][0]
         assert arrays["node_x"][0].tobytes() == nodes_15.tobytes()
     assert snaps[0].tobytes() == snaps[1].tobytes()
+
+
+if __name__ == "__main__":
+    np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
