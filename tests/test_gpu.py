@@ -101,7 +101,8 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
 CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False),
-         "substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, None)}
+         "substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, None),
+         "batch_substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, False)}
 
 
 def dragged_bed(device, case="drag"):
@@ -150,7 +151,8 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     steps between two list checks in one launch (a grid barrier a step); "one_step": one launch a
     step, with a batch's threads (one a grain, in blocks of 128); "substeps": a stiffer fiber's
     chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
-    barriers)."""
+    barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
+    the study's stiff runs step."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
