@@ -242,6 +242,25 @@ def test_the_lift_law_by_stiffness_finds_a_stiffness_that_lifts_more():
     assert "| 10 | 6 | 2.0" in md and "| 3 | 1 | not fitted" in md and fits.markdown_by_eta([]) == ""
 
 
+def test_a_finer_grid_about_a_skewed_peak_narrows_the_parabola():
+    """A lift that rises steeply from theta = 0 and falls slowly (theta e^(1 - theta / 18), its
+    peak at 18 deg, as Fig. A1's measured lift is skewed): on the 15-degree grid the parabola over
+    0-45 deg puts the vertex ~8 deg too far out (its bias without noise: 26.1 deg); with
+    figA1_lift_peak.toml's angles 5, 10, 20, 25 added the window is 5-25 deg and the vertex lies
+    within 3.5 deg (the noise-free bias of that window, 1.5 deg, plus twice the spread the noise
+    gives, 0.8)."""
+    def study(angles):
+        rng = np.random.default_rng(7)
+        return [base(f"r{th}", **{"fiber.rigid": True, "fiber.angle": float(th)}, L_f=20.5, drag_mean=1.0,
+                     drag_sem=1.0, lift_mean=1500 * th / 18 * math.exp(1 - th / 18) + rng.normal(0, 40),
+                     lift_sem=40.0) for th in angles]
+
+    coarse = fits.fit_rigid_angle(study(range(0, 181, 15)), "lift")
+    fine = fits.fit_rigid_angle(study(sorted([*range(0, 181, 15), 5, 10, 20, 25])), "lift")
+    assert coarse.n_runs == 4 and coarse["theta_max"].value - 18 > 5
+    assert fine.n_runs == 5 and abs(fine["theta_max"].value - 18) < 3.5
+
+
 def test_too_few_runs_are_reported_as_skipped():
     rng = np.random.default_rng(1)
     few = flexible_study(rng, lengths=(20.5,), etas=(1e-3, 1.0, 10.0))  # 3 runs, 3 coefficients

@@ -59,7 +59,7 @@ TITLES = {
 }
 
 RIGID_ANGLE_LENGTH = 20.5  # the paper's rigid fiber of Fig. A1 [d]
-PEAK_HALF_WIDTH = 30.0  # Fig. A1 peak: a parabola over the angles within this of the largest [deg]
+PEAK_NEIGHBOURS = 2  # Fig. A1 peak: a parabola over the largest force's angle and this many on each side
 N_BOOTSTRAP = 200  # resamples for the shape laws: their standard error to ~5 % (1/sqrt(2 N))
 
 
@@ -343,10 +343,11 @@ def fit_rigid_angle(records, force="drag") -> LawFit:
     """Fig. A1 on the rigid frictional fibers of the paper's length (L_f = 20.5 d) at fixed
     angles theta: the angle of the largest mean drag (force="drag") or lift ("lift"), the
     vertex of a parabola a + b t + c t^2 (t = theta - theta_0) fitted, weighted by drag_sem /
-    lift_sem, to the runs within PEAK_HALF_WIDTH degrees of the angle theta_0 of the largest
-    force; its error by the delta method. The parabola is the local form of a smooth peak (its
-    vertex is biased where the peak is skewed within the window); the paper gives these angles
-    only roughly."""
+    lift_sem, to the runs at the angle theta_0 of the largest force and at the PEAK_NEIGHBOURS
+    distinct angles run on each side of it (on the 15-degree grid of Fig. A1, theta_0 +- 30; a finer
+    grid about the peak narrows the window); its error by the delta method. The parabola is the
+    local form of a smooth peak (its vertex is biased where the peak is skewed within the window,
+    less so in a narrower one); the paper gives these angles only roughly."""
     law = f"rigid_{force}_angle"
     key, sem = f"{force}_mean", f"{force}_sem"
     runs = [r for r in records if is_rigid(r) and _reference_friction(r)
@@ -355,8 +356,10 @@ def fit_rigid_angle(records, force="drag") -> LawFit:
     if not recs:
         return _skip(law, f"no rigid fiber of L_f = {RIGID_ANGLE_LENGTH} d at reference friction")
     th0 = float(th[int(np.argmax(y))])
-    near = abs(th - th0) <= PEAK_HALF_WIDTH + 1e-9
-    lo, hi = th[near].min(), th[near].max()
+    grid = np.unique(th)
+    k = int(np.searchsorted(grid, th0))
+    lo, hi = grid[max(k - PEAK_NEIGHBOURS, 0)], grid[min(k + PEAK_NEIGHBOURS, len(grid) - 1)]
+    near = (th >= lo) & (th <= hi)
 
     def vertex(p, cov):
         a, b, c = p
