@@ -185,3 +185,31 @@ def test_variant_means_and_the_lift_plot(tmp_path):
     assert m["a"]["Cl"][0] == 5.0 and math.isnan(m["a"]["Cl"][1])
     stress.plot_lift(rows, tmp_path / "lift.png")
     assert (tmp_path / "lift.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_windows_pair_runs_by_name_and_show_where_a_difference_arises(tmp_path, capsys):
+    """Two sets of three runs (two flexible, one stiff): the second's drag 10 % higher from 20 d on
+    in the flexible runs, its lift 2 m g lower in the stiff one throughout; the windows' drag ratios
+    and lift differences are those, the unpaired run is left out, and sets without a common name are an error."""
+    from test_analysis import straight, write_run
+
+    windows = load("windows")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for name, eta in (("f1", 1e-3), ("f2", 0.1), ("s", 10.0), ("only_a", 0.1)):
+        write_run(tmp_path / "a" / f"{name}.h5", nodes=straight(5), eta=eta, drag=lambda x: 100 + 0 * x,
+                  lift=lambda x: 40 + 0 * x)
+        if name != "only_a":
+            up = 1.1 if eta < 1 else 1.0
+            write_run(tmp_path / "b" / f"{name}.h5", nodes=straight(5), eta=eta,
+                      drag=lambda x, up=up: np.where(x > 20, 100 * up, 100.0),
+                      lift=lambda x, eta=eta: (38.0 if eta >= 1 else 40.0) + 0 * x)
+    pairs = windows.paired([tmp_path / "a"], tmp_path / "b")
+    assert [len(v) for v in pairs["flexible"].values()] == [2] * 4 and len(pairs["stiff"][0.0, 10.0]) == 1
+    assert pairs["flexible"][0.0, 10.0] == [(0.0, 0.0)] * 2
+    assert pairs["flexible"][40.0, 60.0] == [pytest.approx((0.1, 0.0))] * 2
+    assert pairs["stiff"][40.0, 60.0] == [pytest.approx((0.0, -2.0))]
+    assert windows.main([str(tmp_path / "a"), "--against", str(tmp_path / "b")]) == 0
+    assert "| flexible | 40–60 | 2 | +10.0 ± 0.0 % | +0.0 ± 0.0 |" in capsys.readouterr().out
+    assert windows.main([str(tmp_path / "b"), "--against", str(tmp_path / "a" / "x")]) == 2
+    assert "no run file" in capsys.readouterr().err
