@@ -17,10 +17,8 @@ import statistics
 import sys
 from pathlib import Path
 
-import h5py
-
-from warpfiber.config import load_config_text
 from warpfiber.exact import fsum
+from warpfiber.runfile import open_run
 
 WINDOWS = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 60.0))  # displacement windows [d]
 STIFF_ETA = 1.0  # eta from which a fiber counts as stiff (the sub-stepped plateau of the main study)
@@ -29,9 +27,10 @@ STIFF_ETA = 1.0  # eta from which a fiber counts as stiff (the sub-stepped plate
 def window_means(path: Path) -> tuple[float, dict[tuple[float, float], tuple[float, float]]]:
     """A run file's eta and, for each window (lo, hi], the mean drag and lift of its samples there
     (m g; exactly rounded sums)."""
-    with h5py.File(path, "r") as f:
-        eta = load_config_text(f.attrs["config"]).fiber.eta
-        x, drag, lift = (f["series/" + k][()] for k in ("displacement", "drag", "lift"))
+    with open_run(path) as f:
+        eta = f.config().fiber.eta
+        rows = slice(0, f.n_samples)
+        x, drag, lift = (f.read("series/" + k, rows) for k in ("displacement", "drag", "lift"))
     out = {}
     for lo, hi in WINDOWS:
         keep = (x > lo) & (x <= hi)
