@@ -389,6 +389,24 @@ def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):
     assert err.startswith(f"warpfiber report: error: {tmp_path / 'nope'}: no such directory") and "\n" not in err
 
 
+def test_report_of_runs_none_of_which_finished_is_a_one_line_error(tmp_path, capsys):
+    """A directory whose only run files are a run whose writer died and a damaged file (a copy cut
+    short) names what it left out (each file warned of, the first in the error) and writes no empty
+    report."""
+    d = tmp_path / "runs"
+    d.mkdir()
+    run = write_run(d / "a.h5", nodes=straight(40), drag=np.ones_like, lift=np.ones_like)
+    with h5py.File(run, "r+") as f:
+        f["status"] = 0  # STATUS_RUNNING
+    (d / "b.h5").write_bytes(b"\x89HDF\r\n cut short")
+    assert cli.main(["report", str(d)]) == 2
+    *warned, err = capsys.readouterr().err.strip().splitlines()
+    assert err == f"warpfiber report: error: {d}: no finished run to report (2 left out, first a.h5: " \
+        "its run is killed (its writer died) (no message))"
+    assert len(warned) == 2 and "b.h5 is not an HDF5 file" in warned[1]
+    assert sorted(p.name for p in d.iterdir()) == ["a.h5", "b.h5"]
+
+
 def test_report_of_a_directory_without_runs_is_a_one_line_error(tmp_path, capsys):
     """A directory with neither run files nor a sweep's sweep.csv (a wrong path) writes nothing."""
     (tmp_path / "notes.txt").write_text("not a run")

@@ -428,8 +428,14 @@ FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES)
 
 
 def _left_out(sources, skipped: list) -> str:
-    """The markdown list of the runs not in the report: files skipped by `collect_runs` (why), and
-    runs of a source directory's sweep.csv without a file; "" when there are none."""
+    """The markdown list of the runs not in the report (`_left_out_lines`); "" when there are none."""
+    lines = _left_out_lines(sources, skipped)
+    return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
+
+
+def _left_out_lines(sources, skipped: list) -> list:
+    """The runs not in the report, one markdown item each: files skipped by `collect_runs` (why),
+    and runs of a source directory's sweep.csv without a file."""
     lines = [f"- `{Path(p).name}`: {why}" for p, why in skipped]
     for directory in (Path(src) for src in sources if Path(src).is_dir()):
         table = directory / "sweep.csv"
@@ -439,7 +445,7 @@ def _left_out(sources, skipped: list) -> str:
                     out = Path(row.get("out") or "")
                     if out.name and not out.exists() and not (directory / out.name).exists():
                         lines.append(f"- `{row['name']}`: no file (sweep status {row.get('status', '?')})")
-    return f"## Runs not in this report ({len(lines)})\n\n" + "\n".join(lines) + "\n\n" if lines else ""
+    return lines
 
 
 def _runs_table(root, recs) -> str:
@@ -485,7 +491,8 @@ def report(sources, out_dir=None):
     Only figures with data are drawn. report.md also lists the run files left out (unfinished,
     failed, unreadable) and, where a directory holds a sweep.csv, the sweep's runs that have no
     file, checks the runs' standard errors (`fits.sem_check`) and ends with a table of the runs
-    used. Returns the written paths (fits.csv, report.md last).
+    used. Returns the written paths (fits.csv, report.md last). Sources without a run to use
+    (none finished, or all unreadable) are an error and write nothing.
     """
     sources = [sources] if isinstance(sources, (str, Path)) else list(sources)
     for src in sources:
@@ -500,6 +507,11 @@ def report(sources, out_dir=None):
     if not recs and not skipped and not any((Path(src) / "sweep.csv").exists() for src in sources):
         raise FileNotFoundError(f"{', '.join(map(str, sources))}: no run files (*.h5) and no sweep.csv in it "
                                 "(give the directory of a sweep's run files)")
+    if not recs:
+        left = _left_out_lines(sources, skipped)
+        raise ValueError(f"{', '.join(map(str, sources))}: no finished run to report ({len(left)} left out, "
+                         f"first {left[0][2:].replace('`', '')})" if left else
+                         f"{', '.join(map(str, sources))}: no finished run to report")
     runs = _Runs(recs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
