@@ -401,11 +401,11 @@ def test_report_lists_the_runs_it_leaves_out(tmp_path):
     assert "| `flex0` |" in md.split("## Runs (12)")[1] and "`bad`" not in md.split("## Runs (12)")[1]
 
 
-def test_report_of_a_study_put_together_from_several_sources(tmp_path):
+def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypatch):
     """Two directories and one file of a third: every run of the directories and the file given
     (not its neighbours), named by their path below the sources' common directory, a sweep.csv
-    of a directory source still read; without --out it is refused, and a source that does not
-    exist is named."""
+    of a directory source still read, relative and absolute sources mixed alike; without --out it
+    is refused, and a source that does not exist is named."""
     make_study(tmp_path / "a")
     (tmp_path / "a" / "sweep.csv").write_text("name,status,out,error\nghost,failed,runs/ghost.h5,killed\n")
     b, c = tmp_path / "b", tmp_path / "c"
@@ -422,6 +422,9 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path):
     table = md.split("## Runs (14)\n")[1]
     assert "| `b/extra` |" in table and "| `c/given` |" in table and "| `a/flex0` |" in table
     assert "not_given" not in md and "- `ghost`: no file (sweep status failed)" in md
+    monkeypatch.chdir(tmp_path)  # a relative source beside absolute ones: named alike
+    plots.report(["a", b, given], tmp_path / "out")
+    assert (tmp_path / "out" / "report.md").read_text().split("## Runs (14)\n")[1] == table
     with pytest.raises(ValueError, match="needs an output directory"):
         plots.report([tmp_path / "a", b])
     with pytest.raises(FileNotFoundError, match="nope: no such directory or run file"):

@@ -461,7 +461,7 @@ def _runs_table(root, recs) -> str:
     rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
-        name = Path(r["path"]).relative_to(root).with_suffix("")
+        name = Path(os.path.abspath(r["path"])).relative_to(root).with_suffix("")
         rows.append(f"| `{name}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
                     f"| {num(r.get('chi'), '{:.3g}')} "
                     f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
@@ -527,7 +527,7 @@ def report(sources, out_dir=None):
         sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} run{'s' if nruns != 1 else ''})\n")
     written.append(str(fits.write_csv(runs.fits, out / "fits.csv")))
     md = out / "report.md"
-    root = os.path.commonpath([str(Path(src) if Path(src).is_dir() else Path(src).parent) for src in sources])
+    root = os.path.commonpath([os.path.abspath(src if Path(src).is_dir() else Path(src).parent) for src in sources])
     md.write_text(f"# warpfiber report\n\n{_sources_line(sources, len(recs))} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
