@@ -48,16 +48,22 @@ def test_paired_runs_of_two_sweeps_give_their_relative_differences():
 
     def row(name, value, status="finished", lam=2.0):
         return {"name": name, "status": status, "chi": "0.2", **{k: str(value) for k in keys}, "lambda": str(lam),
-                "Rg": "1.0"}
+                "Rg": "1.0", "drag_sem": "0.1", "lift_sem": "0.1"}
 
     a = [row("r1", 1.0), row("r2", 2.0), row("r3", 1.0), row("r4", 1.0, status="failed"), row("short", 1.0, lam=1.0),
          row("only_a", 1.0)]
     b = [row("r1", 1.1), row("r2", 2.6), row("r3", 1.2), row("r4", 5.0), row("short", 9.0)]
     lines = groups.paired(a, b, min_arm=3.0).splitlines()
-    assert [line.split(" | ")[0] for line in lines[2:]] == ["| r1", "| r2", "| r3", "| mean ± s.e. (3 runs)"]
-    cl = [float(line.split(" | ")[-1].split("%")[0].split(" ±")[0]) for line in lines[2:]]
+    assert [line.split(" | ")[0] for line in lines[2:6]] == ["| r1", "| r2", "| r3", "| mean ± s.e. (3 runs)"]
+    cl = [float(line.split(" | ")[-1].split("%")[0].split(" ±")[0]) for line in lines[2:6]]
     assert cl == pytest.approx([10.0, 30.0, 20.0, 20.0])  # C_l: +10%, +30%, +20%; mean +20%
-    assert lines[-1].endswith(f"+20.0 ± {100 * 0.1 / math.sqrt(3):.1f}% |")  # sample sd 10% / sqrt 3
+    assert lines[5].endswith(f"+20.0 ± {100 * 0.1 / math.sqrt(3):.1f}% |")  # sample sd 10% / sqrt 3
+    # z: differences 0.1, 0.6, 0.2 over sqrt(0.1^2 + 0.1^2) = 0.707, 4.243, 1.414
+    z = [0.1 / math.hypot(0.1, 0.1), 0.6 / math.hypot(0.1, 0.1), 0.2 / math.hypot(0.1, 0.1)]
+    mean, rms = sum(z) / 3, math.sqrt(sum(v * v for v in z) / 3)
+    assert lines[-1] == (f"z = (B − A) / √(s_A² + s_B²) over the 3 runs: F_d mean {mean:+.2f}, rms {rms:.2f}; "
+                         f"F_l mean {mean:+.2f}, rms {rms:.2f} (rms 1 ± {1 / math.sqrt(6):.2f} where the runs' "
+                         "standard errors hold)")
     assert groups.paired(a, b, min_arm=100.0).startswith("no run finished in both")
 
 
@@ -114,6 +120,41 @@ def test_fit_refits_the_laws_a_sweep_table_was_made_from():
               if line.startswith("| 0.1 ") or line.startswith("| 1 ")]
     assert [(c[0], c[1], float(c[2])) for c in by_eta] == [("| 0.1", "5", pytest.approx(Cl)),
                                                           ("| 1", "5", pytest.approx(Cl))]
+
+
+def test_fit_of_several_tables_counts_each_realisation(tmp_path, capsys):
+    """--fit of two tables (two realisations of the same runs, the same names): every run of both
+    counted, --only keeping the runs whose names match; the refit recovers the laws the tables were
+    made from. Several tables without --fit are refused."""
+    groups = load("groups")
+    from warpfiber import analysis as an
+    P, Cl = 11.0, 2.5
+    cols = ["name", "fiber.length", "fiber.eta", "status", "drag_mean", "drag_sem", "lift_mean", "lift_sem",
+            "lambda", "Rg", "chi", "Cd", "Cl"]
+    paths = []
+    for k, scale in enumerate((1.02, 0.98)):  # realisations 2 % above and below the laws
+        lines = [",".join(cols)]
+        for eta in (0.1, 1.0):
+            for L in (4.0, 6.0, 9.0, 13.0, 18.0):
+                chi = eta * (10.0 / L) ** 3
+                lam = 0.5 * L * (1 - 0.85 * math.exp(-chi / 0.17))
+                rg = L / math.sqrt(12) * (1 - 0.5 * math.exp(-chi / 0.13))
+                cd = float(an.cd_law(lam, Cinf=3.8, alpha0=2.6, lam_tilde=2.0))
+                lines.append(f'"length={L:g},eta={eta:g}",{L!r},{eta!r},finished,{scale * cd * P * lam!r},1.0,'
+                             f"{scale * Cl * P * lam ** 2 / rg!r},1.0,{lam!r},{rg!r},{chi!r},{scale * cd!r},{scale * Cl!r}")
+        lines.append('"length=4,eta=10",4.0,10.0,finished,1e9,1.0,1e9,1.0,2.0,1.0,1e3,1.0,1.0')  # not --only
+        paths.append(tmp_path / f"sweep{k}.csv")
+        paths[-1].write_text("\n".join(lines) + "\n")
+    assert groups.main([str(p) for p in paths] + ["--fit", "--only", "*,eta=0.1", "--only", "*,eta=1"]) == 0
+    out = capsys.readouterr().out
+    values = {c[1]: (float(c[2]), c[7]) for c in (line.split(" | ") for line in out.splitlines())
+              if len(c) > 8 and c[1] in ("Cinf", "Cl")}
+    # the two realisations' mean is the law: C_d within the +-2 % spread's effect, C_l exactly
+    assert values["Cinf"][0] == pytest.approx(3.8, rel=1e-3) and values["Cinf"][1] == "20"
+    assert values["Cl"][0] == pytest.approx(Cl, rel=1e-3) and values["Cl"][1] == "20"
+    with pytest.raises(SystemExit):
+        groups.main([str(p) for p in paths] + ["--by", "fiber.eta"])
+    assert "several tables only with --fit" in capsys.readouterr().err
 
 
 def test_window_tilts_follow_a_turning_fiber():

@@ -17,14 +17,18 @@ whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in bo
 
 With --fit: the flexible fibers' laws (Eqs. 3, 4, 6, 7, and Eq. 4 for each eta apart) refitted by
 warpfiber.fits to the table's finished runs, as `warpfiber report` fits them to the run files: for
-a study whose run files are gone and whose sweep.csv is kept.
+a study whose run files are gone and whose sweep.csv is kept; of several tables, their runs
+together (a run of two tables counts twice: two realisations). --only PATTERN (repeatable): only
+the runs whose names match.
 
     python validation/lift/groups.py docs/study-half-gravity/sweep.csv --fit
+    python validation/lift/groups.py docs/study/substeps/sweep.csv docs/study/rerun/sweep.csv --fit --only 'eta=*'
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import fnmatch
 import math
 import statistics
 import sys
@@ -86,7 +90,9 @@ def _done(rows: list[dict], on: list[str] | None = None) -> dict:
 def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: list[str] | None = None) -> str:
     """The markdown table of the runs of both sweeps (paired by name, or by their values in the
     columns `on`; finished in both, lambda^2 / R_g >= min_arm in A): chi and each quantity's
-    B / A - 1 in %, then their mean ± standard error; a run named as in A."""
+    B / A - 1 in %, then their mean ± standard error; a run named as in A. Where the tables hold
+    the forces' standard errors, then the mean and rms over the runs of z = (B - A) / sqrt(s_A^2 +
+    s_B^2) of drag and lift: rms 1 where the runs' errors describe the spread of two realisations."""
     a, b = _done(rows_a, on), _done(rows_b, on)
     keys = [k for k in a if k in b and float(a[k]["lambda"]) ** 2 / float(a[k]["Rg"]) >= min_arm]
     if not keys:
@@ -102,6 +108,14 @@ def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: lis
     stats = [mean_se([rel[n][q] for n in names]) for q, _ in QUANTITIES]
     lines.append(f"| mean ± s.e. ({len(names)} runs) | | " + " | ".join(f"{100 * m:+.1f} ± {100 * se:.1f}%"
                                                                      for m, se in stats) + " |")
+    z = []
+    for q in (q for q in ("drag", "lift") if all(f"{q}_sem" in r[n] for r in (a, b) for n in names)):
+        zs = [(float(b[n][f"{q}_mean"]) - float(a[n][f"{q}_mean"]))
+              / math.hypot(float(a[n][f"{q}_sem"]), float(b[n][f"{q}_sem"])) for n in names]
+        z.append(f"F_{q[0]} mean {math.fsum(zs) / len(zs):+.2f}, rms {math.sqrt(math.fsum(v * v for v in zs) / len(zs)):.2f}")
+    if z:  # the tables hold the runs' standard errors
+        lines.append(f"\nz = (B − A) / √(s_A² + s_B²) over the {len(names)} runs: {'; '.join(z)} "
+                     f"(rms 1 ± {1 / math.sqrt(2 * len(names)):.2f} where the runs' standard errors hold)")
     return "\n".join(lines)
 
 
@@ -137,14 +151,17 @@ def refit(rows: list[dict]) -> str:
     return fits.markdown(laws) + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs)).rstrip()
 
 
-def _rows(path: str) -> list[dict]:
+def _rows(path: str, only: list[str] | None = None) -> list[dict]:
+    """The rows of a sweep.csv; with `only` those whose name matches one of the shell patterns."""
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        return [r for r in csv.DictReader(f) if not only or any(fnmatch.fnmatchcase(r["name"], p) for p in only)]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("csv")
+    ap.add_argument("csv", nargs="+", help="a sweep's sweep.csv (several with --fit: one study from several tables)")
+    ap.add_argument("--only", action="append", metavar="PATTERN",
+                    help="only the runs whose names match this shell pattern (repeatable)")
     ap.add_argument("--by", help="comma-separated sweep.csv columns that make a variant")
     ap.add_argument("--against", metavar="B.csv", help="another sweep's sweep.csv: its runs paired with these (by name; --on)")
     ap.add_argument("--min-arm", type=float, default=0.0, help="with --against: only runs with lambda^2 / R_g >= this (d)")
@@ -153,12 +170,17 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if sum((a.by is not None, a.against is not None, a.fit)) != 1:
         ap.error("give one of --by, --against, --fit")
+    if len(a.csv) > 1 and not a.fit:
+        ap.error("several tables only with --fit")
     try:
-        rows, against = _rows(a.csv), (_rows(a.against) if a.against else None)
+        tables, against = [_rows(p, a.only) for p in a.csv], (_rows(a.against, a.only) if a.against else None)
     except OSError as e:
         ap.error(f"{e.filename}: {e.strerror}")
-    if a.fit and "fiber.length" not in (rows[0] if rows else {}):
-        ap.error(f"{a.csv}: no fiber.length column (--fit needs a sweep that varies the fiber length)")
+    for path, rows in zip(a.csv, tables):
+        if a.fit and "fiber.length" not in (rows[0] if rows else {}):
+            ap.error(f"{path}: no fiber.length column or no run (--fit needs a sweep that varies the fiber length)")
+    # the runs of several tables named by table too: two realisations of one run are two runs
+    rows = tables[0] if len(tables) == 1 else [dict(r, name=f"{p}:{r['name']}") for p, t in zip(a.csv, tables) for r in t]
     if a.on and not a.against:
         ap.error("--on pairs the runs of --against")
     try:
