@@ -39,7 +39,7 @@ def test_groups_give_means_standard_errors_and_differences_in_them():
     assert b[1] == "3" and b[-1].startswith(f"4 ± {se:.2g} (+100.0%, {2 / math.hypot(se, se):+.1f} σ)")
 
 
-def test_paired_runs_of_two_sweeps_give_their_relative_differences():
+def test_paired_runs_of_two_sweeps_give_their_relative_differences(tmp_path):
     """--against: runs of the same name in two sweeps, paired; each quantity's B / A - 1 per run
     and their mean ± standard error; runs failed in either sweep, only in one, or with a lever arm
     lambda^2 / R_g below --min-arm are left out."""
@@ -65,6 +65,10 @@ def test_paired_runs_of_two_sweeps_give_their_relative_differences():
                          f"F_l mean {mean:+.2f}, rms {rms:.2f} (rms 1 ± {1 / math.sqrt(6):.2f} where the runs' "
                          "standard errors hold)")
     assert groups.paired(a, b, min_arm=100.0).startswith("no run finished in both")
+    assert groups.plot_pairs(a, b, tmp_path / "pairs.png", min_arm=3.0) == 3  # the same three runs drawn
+    assert (tmp_path / "pairs.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no run finished in both"):
+        groups.plot_pairs(a, b, tmp_path / "none.png", min_arm=100.0)
 
 
 def test_paired_on_columns_pairs_runs_named_differently():
@@ -154,7 +158,7 @@ def test_fit_of_several_tables_counts_each_realisation(tmp_path, capsys):
     assert values["Cl"][0] == pytest.approx(Cl, rel=1e-3) and values["Cl"][1] == "20"
     with pytest.raises(SystemExit):
         groups.main([str(p) for p in paths] + ["--by", "fiber.eta"])
-    assert "several tables only with --fit" in capsys.readouterr().err
+    assert "several tables only with --fit or --against" in capsys.readouterr().err
 
 
 def test_window_tilts_follow_a_turning_fiber():

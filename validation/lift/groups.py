@@ -9,7 +9,8 @@ differ in the rest (seeds).
 With --against B.csv instead: the same runs (by name, or with --on COLS by their values in those
 columns, for sweeps that name their runs differently) of two sweeps, paired: each quantity's
 relative difference B / A - 1 per run, and its mean ± standard error over the pairs (only those
-whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in both).
+whose lever arm lambda^2 / R_g in A is at least --min-arm d; runs finished in both); several A
+tables: one sweep in parts; --plot PNG: each run's drag and lift in B against A.
 
     python validation/lift/groups.py docs/study-half/sweep.csv --against runs/half_scale_study_gravity/sweep.csv --min-arm 3
     python validation/lift/groups.py docs/study/runs/sweep.csv --against runs/fig2_fig4_stiff_substeps/sweep.csv \
@@ -82,9 +83,17 @@ def _done(rows: list[dict], on: list[str] | None = None) -> dict:
         except KeyError as e:
             raise ValueError(f"--on: no column {e} in the sweep.csv") from None
         if key in out:
-            raise ValueError(f"--on: runs {out[key]['name']} and {r['name']} share {dict(zip(on, key))}")
+            raise ValueError(f"two runs named {key}" if on is None else
+                             f"--on: runs {out[key]['name']} and {r['name']} share {dict(zip(on, key))}")
         out[key] = r
     return out
+
+
+def _pairs(rows_a: list[dict], rows_b: list[dict], min_arm: float, on: list[str] | None):
+    """The finished runs of both sweeps by key (`_done`) and the keys of those in both with
+    lambda^2 / R_g >= min_arm in A, in A's order."""
+    a, b = _done(rows_a, on), _done(rows_b, on)
+    return a, b, [k for k in a if k in b and float(a[k]["lambda"]) ** 2 / float(a[k]["Rg"]) >= min_arm]
 
 
 def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: list[str] | None = None) -> str:
@@ -93,8 +102,7 @@ def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: lis
     B / A - 1 in %, then their mean ± standard error; a run named as in A. Where the tables hold
     the forces' standard errors, then the mean and rms over the runs of z = (B - A) / sqrt(s_A^2 +
     s_B^2) of drag and lift: rms 1 where the runs' errors describe the spread of two realisations."""
-    a, b = _done(rows_a, on), _done(rows_b, on)
-    keys = [k for k in a if k in b and float(a[k]["lambda"]) ** 2 / float(a[k]["Rg"]) >= min_arm]
+    a, b, keys = _pairs(rows_a, rows_b, min_arm, on)
     if not keys:
         return f"no run finished in both with lambda^2 / R_g >= {min_arm:g}"
     names = [a[k]["name"] for k in keys]
@@ -117,6 +125,38 @@ def paired(rows_a: list[dict], rows_b: list[dict], min_arm: float = 0.0, on: lis
         lines.append(f"\nz = (B − A) / √(s_A² + s_B²) over the {len(names)} runs: {'; '.join(z)} "
                      f"(rms 1 ± {1 / math.sqrt(2 * len(names)):.2f} where the runs' standard errors hold)")
     return "\n".join(lines)
+
+
+def plot_pairs(rows_a: list[dict], rows_b: list[dict], path: str, title: str = "", min_arm: float = 0.0,
+               on: list[str] | None = None) -> int:
+    """The runs `paired` pairs (finished in both, lambda^2 / R_g >= min_arm): each one's steady drag
+    and lift in B against A [m g], with both standard errors as bars, coloured by χ, beside the
+    line B = A; a PNG at path. Returns the number of runs drawn."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    a, b, keys = _pairs(rows_a, rows_b, min_arm, on)
+    if not keys:
+        raise ValueError(f"no run finished in both with lambda^2 / R_g >= {min_arm:g}")
+    chi = [float(a[k]["chi"]) for k in keys]
+    fig, axes = plt.subplots(1, 2, figsize=(10.5, 4.6), layout="constrained")
+    for ax, q, label in zip(axes, ("drag", "lift"), ("F_d", "F_l")):
+        x, y = ([float(t[k][f"{q}_mean"]) for k in keys] for t in (a, b))
+        ax.errorbar(x, y, xerr=[float(a[k][f"{q}_sem"]) for k in keys], yerr=[float(b[k][f"{q}_sem"]) for k in keys],
+                    fmt="none", ecolor="0.65", lw=0.8)
+        dots = ax.scatter(x, y, c=chi, norm=LogNorm(min(chi), max(chi)), cmap="viridis", s=22, zorder=3)
+        lo, hi = min(x + y), max(x + y)
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="B = A")
+        ax.set(xlabel=f"${label}$ in A [m g]", ylabel=f"${label}$ in B [m g]")
+        ax.legend(loc="upper left")
+    fig.colorbar(dots, ax=axes, label="χ")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return len(keys)
 
 
 def _number(text: str):
@@ -167,11 +207,14 @@ def main(argv=None) -> int:
     ap.add_argument("--min-arm", type=float, default=0.0, help="with --against: only runs with lambda^2 / R_g >= this (d)")
     ap.add_argument("--on", help="with --against: comma-separated columns that pair the runs (default: their names)")
     ap.add_argument("--fit", action="store_true", help="the flexible fibers' laws refitted to the table's runs")
+    ap.add_argument("--plot", metavar="PNG", help="with --against: also each run's drag and lift in B against A")
     a = ap.parse_args(argv)
     if sum((a.by is not None, a.against is not None, a.fit)) != 1:
         ap.error("give one of --by, --against, --fit")
-    if len(a.csv) > 1 and not a.fit:
-        ap.error("several tables only with --fit")
+    if len(a.csv) > 1 and not (a.fit or a.against):
+        ap.error("several tables only with --fit or --against")
+    if a.plot and not a.against:
+        ap.error("--plot draws the runs of --against")
     try:
         tables, against = [_rows(p, a.only) for p in a.csv], (_rows(a.against, a.only) if a.against else None)
     except OSError as e:
@@ -179,13 +222,17 @@ def main(argv=None) -> int:
     for path, rows in zip(a.csv, tables):
         if a.fit and "fiber.length" not in (rows[0] if rows else {}):
             ap.error(f"{path}: no fiber.length column or no run (--fit needs a sweep that varies the fiber length)")
-    # the runs of several tables named by table too: two realisations of one run are two runs
-    rows = tables[0] if len(tables) == 1 else [dict(r, name=f"{p}:{r['name']}") for p, t in zip(a.csv, tables) for r in t]
+    # the runs of several tables to fit named by table too: two realisations of one run are two
+    # runs; against another sweep's, one sweep in parts
+    rows = [dict(r, name=f"{p}:{r['name']}") if a.fit and len(tables) > 1 else r for p, t in zip(a.csv, tables) for r in t]
     if a.on and not a.against:
         ap.error("--on pairs the runs of --against")
     try:
-        print(refit(rows) if a.fit else table(rows, a.by.split(",")) if a.by
-              else paired(rows, against, a.min_arm, a.on.split(",") if a.on else None))
+        on = a.on.split(",") if a.on else None
+        print(refit(rows) if a.fit else table(rows, a.by.split(",")) if a.by else paired(rows, against, a.min_arm, on))
+        if a.plot:
+            n = plot_pairs(rows, against, a.plot, f"A: {', '.join(a.csv)}   B: {a.against}", a.min_arm, on)
+            print(f"\n{a.plot}: {n} runs")
     except ValueError as e:
         ap.error(str(e))
     return 0
