@@ -422,6 +422,8 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypat
     table = md.split("## Runs (14)\n")[1]
     assert "| `b/extra` |" in table and "| `c/given` |" in table and "| `a/flex0` |" in table
     assert "not_given" not in md and "- `ghost`: no file (sweep status failed)" in md
+    used = md.split("## Runs used\n")[1].split("\n## ")[0]  # the fits' runs named as in the table
+    assert "c/given" in used and "b/extra" in used and "a/flex0" in used
     monkeypatch.chdir(tmp_path)  # a relative source beside absolute ones: named alike
     plots.report(["a", b, given], tmp_path / "out")
     assert (tmp_path / "out" / "report.md").read_text().split("## Runs (14)\n")[1] == table

@@ -132,7 +132,9 @@ def _flexible(records):
 
 
 def _name(r) -> str:
-    return Path(r["path"]).stem
+    """A run's name in the lists of runs used: the record's own (`plots.report`: its path below
+    the sources' common directory; a sweep table's run name), else its file's stem."""
+    return r.get("name") or Path(r["path"]).stem
 
 
 # ----------------------------------------------------------------------------- fitting core

@@ -448,10 +448,10 @@ def _left_out_lines(sources, skipped: list) -> list:
     return lines
 
 
-def _runs_table(root, recs) -> str:
-    """Every run of the report, one row each, by kind, L_f and chi: its parameters and steady
-    values (forces in m g with their standard errors, lengths in d, the fiber's tilt from the
-    vertical in degrees, `analysis.tilt`)."""
+def _runs_table(recs) -> str:
+    """Every run of the report, one row each (by its name), by kind, L_f and chi: its parameters
+    and steady values (forces in m g with their standard errors, lengths in d, the fiber's tilt
+    from the vertical in degrees, `analysis.tilt`)."""
     def kind(r):
         return "disk" if fits.is_disk(r) else "rigid" if fits.is_rigid(r) else "fiber"
 
@@ -461,8 +461,7 @@ def _runs_table(root, recs) -> str:
     rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
-        name = Path(os.path.abspath(r["path"])).relative_to(root).with_suffix("")
-        rows.append(f"| `{name}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
+        rows.append(f"| `{r['name']}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
                     f"| {num(r.get('chi'), '{:.3g}')} "
                     f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
                     f"| {num(r.get('lift_mean'))} ± {num(r.get('lift_sem'), '{:.2g}')} "
@@ -512,6 +511,9 @@ def report(sources, out_dir=None):
         raise ValueError(f"{', '.join(map(str, sources))}: no finished run to report ({len(left)} left out, "
                          f"first {left[0][2:].replace('`', '')})" if left else
                          f"{', '.join(map(str, sources))}: no finished run to report")
+    root = os.path.commonpath([os.path.abspath(src if Path(src).is_dir() else Path(src).parent) for src in sources])
+    for r in recs:  # a run's name in the report: its path below the sources' common directory
+        r["name"] = str(Path(os.path.abspath(r["path"])).relative_to(root).with_suffix(""))
     runs = _Runs(recs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -527,12 +529,11 @@ def report(sources, out_dir=None):
         sections.append(f"![{fname}]({fname})\n\n{text} ({nruns} run{'s' if nruns != 1 else ''})\n")
     written.append(str(fits.write_csv(runs.fits, out / "fits.csv")))
     md = out / "report.md"
-    root = os.path.commonpath([os.path.abspath(src if Path(src).is_dir() else Path(src).parent) for src in sources])
     md.write_text(f"# warpfiber report\n\n{_sources_line(sources, len(recs))} "
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
                   + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
                   + fits.markdown_sem_check(fits.sem_check(recs)) + "## Figures\n\n"
-                  + "\n".join(sections) + "\n" + _runs_table(root, recs))
+                  + "\n".join(sections) + "\n" + _runs_table(recs))
     written.append(str(md))
     return written
