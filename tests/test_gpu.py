@@ -208,3 +208,28 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
 
 if __name__ == "__main__":
     np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
+
+
+@needs_cuda
+def test_a_cuda_bed_does_not_depend_on_its_place_in_the_batch(tmp_path, monkeypatch):
+    """Two beds prepared on CUDA as the worlds of one simulation, in both orders: each bed bitwise
+    the same as world 0 and as world 1. A grain's forces are gathered by its own threads over its
+    index-sorted list (no atomics on grains, `kernels/contact.py`) and the parked fiber touches
+    nothing, so nothing of the deposit depends on where in the batch a world sits (on the GPU too).
+    The study's seed-1 and seed-2 beds prepared again on an H200 as worlds 0 and 1 differed from
+    those prepared as worlds 1 and 2 (docs/study/README.md, "Two realisations"): this tells a world's
+    place from the GPU's scheduling."""
+    from test_experiment import TINY
+    from warpfiber.prepare import prepare_beds
+
+    cfgs = [load_config(None, TINY + over) for over in (["run.seed=3"], ["run.seed=4"])]
+    beds = []
+    for order in ((0, 1), (1, 0)):
+        monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "".join(map(str, order))))
+        got = prepare_beds([cfgs[k] for k in order], "cuda")
+        beds.append({k: bed for k, bed in zip(order, got)})
+    for k in (0, 1):
+        a, b = beds[0][k], beds[1][k]
+        assert not a.cached and not b.cached
+        for name in ("x", "r", "wall_y", "phi"):
+            assert np.asarray(getattr(a, name)).tobytes() == np.asarray(getattr(b, name)).tobytes(), (k, name)
