@@ -1,6 +1,7 @@
 """The lift studies' scripts (validation/lift/): means over realisations, refits from a sweep's table, the
 fibers' tilt and the bed's stress."""
 
+import csv
 import importlib.util
 import math
 from pathlib import Path
@@ -94,13 +95,11 @@ def test_paired_on_columns_pairs_runs_named_differently():
         groups.paired(a, b, on=["fiber.angle"])
 
 
-def test_fit_refits_the_laws_a_sweep_table_was_made_from():
-    """--fit: a table of runs that follow the paper's shape and drag laws and a lift of C_l = 2.5
-    exactly, at rho g h = 11 m g / d^2, refits to those coefficients (the pressure recovered from
-    each run's C_d), for all runs and for each eta apart; an interrupted run is left out."""
-    groups = load("groups")
+def law_rows(P: float, Cl: float, scale: float = 1.0) -> list[dict]:
+    """sweep.csv rows (text cells) of ten runs (eta 0.1 and 1, L_f 4-18 d) that follow the paper's
+    shape laws (Eqs. 6, 7) and drag law (Eq. 3) at rho g h = P m g / d^2 and a lift of C_l = Cl,
+    their forces (and C_d, C_l) times scale; standard errors 1 m g."""
     from warpfiber import analysis as an
-    P, Cl = 11.0, 2.5
     rows = []
     for eta in (0.1, 1.0):
         for L in (4.0, 6.0, 9.0, 13.0, 18.0):
@@ -109,9 +108,19 @@ def test_fit_refits_the_laws_a_sweep_table_was_made_from():
             rg = L / math.sqrt(12) * (1 - 0.5 * math.exp(-chi / 0.13))
             cd = float(an.cd_law(lam, Cinf=3.8, alpha0=2.6, lam_tilde=2.0))
             rows.append({"name": f"length={L:g},eta={eta:g}", "fiber.length": repr(L), "fiber.eta": repr(eta),
-                         "status": "finished", "drag_mean": repr(cd * P * lam), "drag_sem": "1.0",
-                         "lift_mean": repr(Cl * P * lam ** 2 / rg), "lift_sem": "1.0", "lambda": repr(lam),
-                         "Rg": repr(rg), "chi": repr(chi), "Cd": repr(cd), "Cl": repr(Cl)})
+                         "status": "finished", "drag_mean": repr(scale * cd * P * lam), "drag_sem": "1.0",
+                         "lift_mean": repr(scale * Cl * P * lam ** 2 / rg), "lift_sem": "1.0", "lambda": repr(lam),
+                         "Rg": repr(rg), "chi": repr(chi), "Cd": repr(scale * cd), "Cl": repr(scale * Cl)})
+    return rows
+
+
+def test_fit_refits_the_laws_a_sweep_table_was_made_from():
+    """--fit: a table of runs that follow the paper's shape and drag laws and a lift of C_l = 2.5
+    exactly, at rho g h = 11 m g / d^2, refits to those coefficients (the pressure recovered from
+    each run's C_d), for all runs and for each eta apart; an interrupted run is left out."""
+    groups = load("groups")
+    P, Cl = 11.0, 2.5
+    rows = law_rows(P, Cl)
     rows.append({**rows[0], "name": "interrupted", "status": "interrupted", "lift_mean": "1e9"})
     recs = groups.records(rows)
     assert len(recs) == 10 and all(r["rho_g_h"] == pytest.approx(P, rel=1e-12) for r in recs)
@@ -131,24 +140,15 @@ def test_fit_of_several_tables_counts_each_realisation(tmp_path, capsys):
     counted, --only keeping the runs whose names match; the refit recovers the laws the tables were
     made from. Several tables without --fit are refused."""
     groups = load("groups")
-    from warpfiber import analysis as an
     P, Cl = 11.0, 2.5
-    cols = ["name", "fiber.length", "fiber.eta", "status", "drag_mean", "drag_sem", "lift_mean", "lift_sem",
-            "lambda", "Rg", "chi", "Cd", "Cl"]
     paths = []
     for k, scale in enumerate((1.02, 0.98)):  # realisations 2 % above and below the laws
-        lines = [",".join(cols)]
-        for eta in (0.1, 1.0):
-            for L in (4.0, 6.0, 9.0, 13.0, 18.0):
-                chi = eta * (10.0 / L) ** 3
-                lam = 0.5 * L * (1 - 0.85 * math.exp(-chi / 0.17))
-                rg = L / math.sqrt(12) * (1 - 0.5 * math.exp(-chi / 0.13))
-                cd = float(an.cd_law(lam, Cinf=3.8, alpha0=2.6, lam_tilde=2.0))
-                lines.append(f'"length={L:g},eta={eta:g}",{L!r},{eta!r},finished,{scale * cd * P * lam!r},1.0,'
-                             f"{scale * Cl * P * lam ** 2 / rg!r},1.0,{lam!r},{rg!r},{chi!r},{scale * cd!r},{scale * Cl!r}")
-        lines.append('"length=4,eta=10",4.0,10.0,finished,1e9,1.0,1e9,1.0,2.0,1.0,1e3,1.0,1.0')  # not --only
-        paths.append(tmp_path / f"sweep{k}.csv")
-        paths[-1].write_text("\n".join(lines) + "\n")
+        rows = law_rows(P, Cl, scale) + [{**law_rows(P, Cl)[0], "name": "length=4,eta=10", "lift_mean": "1e9"}]
+        paths.append(tmp_path / f"sweep{k}.csv")  # the last run not --only's
+        with open(paths[-1], "w", newline="") as f:
+            out = csv.DictWriter(f, fieldnames=list(rows[0]))
+            out.writeheader()
+            out.writerows(rows)
     assert groups.main([str(p) for p in paths] + ["--fit", "--only", "*,eta=0.1", "--only", "*,eta=1"]) == 0
     out = capsys.readouterr().out
     values = {c[1]: (float(c[2]), c[7]) for c in (line.split(" | ") for line in out.splitlines())
