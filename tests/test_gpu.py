@@ -211,25 +211,26 @@ if __name__ == "__main__":
 
 
 @needs_cuda
-def test_a_cuda_bed_does_not_depend_on_its_place_in_the_batch(tmp_path, monkeypatch):
-    """Two beds prepared on CUDA as the worlds of one simulation, in both orders: each bed bitwise
-    the same as world 0 and as world 1. A grain's forces are gathered by its own threads over its
-    index-sorted list (no atomics on grains, `kernels/contact.py`) and the parked fiber touches
-    nothing, so nothing of the deposit depends on where in the batch a world sits (on the GPU too).
-    The study's seed-1 and seed-2 beds prepared again on an H200 as worlds 0 and 1 differed from
-    those prepared as worlds 1 and 2 (docs/study/README.md, "Two realisations"): this tells a world's
-    place from the GPU's scheduling."""
+def test_a_cuda_bed_does_not_depend_on_the_beds_beside_it(tmp_path, monkeypatch):
+    """Two beds prepared on CUDA alone and as the worlds of one simulation in both orders: each
+    bitwise the same all three ways. A grain's forces are gathered by its own threads over its
+    index-sorted list (no atomics on grains, `kernels/contact.py`), the parked fiber touches
+    nothing, and every preparation runs one launch a step (`prepare._new_beds`), alone too: so
+    nothing of the deposit depends on the company or the place of a world (on the GPU as on the
+    CPU, `tests/test_batch.py`). Beds deposited alone by a launch of several steps came out other
+    beds than in a batch on an H200 (docs/study/README.md, "Two realisations")."""
     from test_experiment import TINY
     from warpfiber.prepare import prepare_beds
 
     cfgs = [load_config(None, TINY + over) for over in (["run.seed=3"], ["run.seed=4"])]
-    beds = []
-    for order in ((0, 1), (1, 0)):
+    ways = []
+    for order in ((0,), (1,), (0, 1), (1, 0)):
         monkeypatch.setenv("WARPFIBER_CACHE", str(tmp_path / "".join(map(str, order))))
-        got = prepare_beds([cfgs[k] for k in order], "cuda")
-        beds.append({k: bed for k, bed in zip(order, got)})
-    for k in (0, 1):
-        a, b = beds[0][k], beds[1][k]
-        assert not a.cached and not b.cached
-        for name in ("x", "r", "wall_y", "phi"):
-            assert np.asarray(getattr(a, name)).tobytes() == np.asarray(getattr(b, name)).tobytes(), (k, name)
+        ways.append(dict(zip(order, prepare_beds([cfgs[k] for k in order], "cuda"))))
+    alone = {**ways[0], **ways[1]}
+    for way in ways[2:]:
+        for k, bed in way.items():
+            assert not bed.cached
+            for name in ("x", "r", "wall_y", "phi"):
+                assert np.asarray(getattr(bed, name)).tobytes() == np.asarray(getattr(alone[k], name)).tobytes(), \
+                    (k, name)

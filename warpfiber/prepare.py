@@ -147,7 +147,11 @@ def prepare_beds(cfgs: list[Config], device: str, progress: Progress | None = No
 
 
 def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> list[Bed]:
-    """Deposit, trim and relax the beds of cfgs (distinct bed keys) together; cache each."""
+    """Deposit, trim and relax the beds of cfgs (distinct bed keys) together; cache each. One
+    launch a step whatever the number of beds (`multi_step=False`; the CPU's only way): on CUDA
+    the launch of several steps that one world would get is other compiled code, and a bed
+    deposited alone by it came out another bed than in a batch (docs/study/README.md), where a
+    bed's preparation must not depend on the beds beside it."""
     # a bed alone (its fiber parked): the fiber's settings, its sub-steps too, are not the bed's
     physics = [physics_from_config(c, time_steps(c).prep, local_damping=c.prep.local_damping, fiber_substeps=1)
                for c in cfgs]
@@ -162,7 +166,7 @@ def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> lis
         radii.append(r)
     # the progress lines of several beds named by their number
     name = [f" {w + 1}/{len(cfgs)}" if len(cfgs) > 1 else "" for w in range(len(cfgs))]
-    sim = Simulation(scenes, settling, device=device)
+    sim = Simulation(scenes, settling, device=device, multi_step=False)
     relax_worlds(sim, cfgs, [f"deposit{name[w]} ({len(r)} grains)" for w, r in enumerate(radii)], progress)
     scenes = []
     for w, (c, r) in enumerate(zip(cfgs, radii)):
@@ -177,7 +181,7 @@ def _new_beds(cfgs: list[Config], device: str, progress: Progress | None) -> lis
                 f"bed.height: the deposit ({(x[:, 1] + r).max():.1f} d) is lower than bed.height = {c.bed.height:g}")
         scenes.append(make_scene(c, x[keep], r[keep]))
         radii[w] = r[keep]
-    sim = Simulation(scenes, physics, device=device)
+    sim = Simulation(scenes, physics, device=device, multi_step=False)
     relax_worlds(sim, cfgs, [f"trimmed bed{name[w]} ({len(r)} grains)" for w, r in enumerate(radii)], progress)
     wall = sim.d.wall_y.numpy()
     beds = []
