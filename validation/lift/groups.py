@@ -199,7 +199,8 @@ def _rows(path: str, only: list[str] | None = None) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("csv", nargs="+", help="a sweep's sweep.csv (several: with --fit one study from several tables, with --against one sweep in parts)")
+    ap.add_argument("csv", nargs="+", help="a sweep's sweep.csv (several: with --fit one study from several "
+                    "tables, with --against one sweep in parts)")
     ap.add_argument("--only", action="append", metavar="PATTERN",
                     help="only the runs whose names match this shell pattern (repeatable)")
     ap.add_argument("--by", help="comma-separated sweep.csv columns that make a variant")
