@@ -433,6 +433,31 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypat
         plots.report([tmp_path / "a", tmp_path / "nope"], tmp_path / "out2")
 
 
+def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_output(tmp_path):
+    """physics_key: one key for configs that differ in [run] (name, seed, device) and [output],
+    another for another fiber stiffness or time step. A report of two realisations of one config
+    and a run of another checks the runs' standard errors against the realisations' spread: one
+    config, two runs, one degree of freedom."""
+    from warpfiber.config import load_config_text
+
+    def key(text):
+        return an.physics_key(load_config_text(text).to_dict())
+
+    one = key('[run]\nname = "a"\nseed = 0\n[fiber]\neta = 0.1\n')
+    assert key('[run]\nname = "b"\nseed = 2\ndevice = "cuda:0"\n[output]\nsample_every = 0.1\n[fiber]\neta = 0.1\n') == one
+    assert key('[fiber]\neta = 1.0\n') != one and key('[fiber]\neta = 0.1\n[time]\ndt = 1e-5\n') != one
+    d = tmp_path / "runs"
+    d.mkdir()
+    for name, eta, seed in (("a", 0.1, 1), ("b", 0.1, 2), ("other", 1.0, 3)):
+        noise = np.random.default_rng(seed)
+        write_run(d / f"{name}.h5", nodes=straight(40), eta=eta, drag=lambda x: 500 + noise.normal(0, 20, len(x)),
+                  lift=lambda x: 80 + noise.normal(0, 10, len(x)))
+    plots.report(d, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    section = md.split("## The runs' standard errors against their realisations")[1].split("\n## ")[0]
+    assert "| F_d | 1 | 2 | 1 |" in section and "| F_l | 1 | 2 | 1 |" in section
+
+
 def test_report_only_disks(tmp_path):
     d = tmp_path / "runs"
     d.mkdir()

@@ -217,6 +217,26 @@ def test_sem_check_finds_by_how_much_the_runs_understate_their_errors(understate
     assert "## The runs' standard errors" in md and f"| F_l | 400 | {checks[1].ratio:.2f} |" in md
 
 
+def test_realisation_check_is_the_chi2_of_each_configs_runs_about_their_weighted_mean():
+    """Config A run twice (10 ± 1, 12 ± 1: mean 11, χ² 2), config B three times (5 ± 2, 5 ± 2,
+    8 ± 1: weighted mean 7, χ² 1 + 1 + 1), config C once (not a realisation of anything):
+    χ²/dof = 5 / 3 for the drag; the lift of a run without a standard error left out (A's lift
+    then one run: B's alone, 2 dof). Without a config run twice there is no check."""
+    def run(name, physics, drag, drag_sem, lift=1.0, lift_sem=1.0):
+        return base(name, physics=physics, drag_mean=drag, drag_sem=drag_sem, lift_mean=lift, lift_sem=lift_sem)
+
+    recs = [run("a1", "A", 10.0, 1.0), run("a2", "A", 12.0, 1.0, lift_sem=math.nan), run("b1", "B", 5.0, 2.0, 0.0),
+            run("b2", "B", 5.0, 2.0, 0.0), run("b3", "B", 8.0, 1.0, 3.0), run("c", "C", 99.0, 1.0)]
+    drag, lift = fits.realisation_check(recs)
+    assert (drag.force, drag.n_configs, drag.n_runs, drag.dof) == ("drag", 2, 5, 3)
+    assert drag.chi2_dof == pytest.approx(5 / 3, rel=1e-12) and drag.factor == pytest.approx(math.sqrt(5 / 3))
+    # lift of B: weights 1, 1, 1 about the mean 1: chi2 1 + 1 + 4
+    assert (lift.n_configs, lift.n_runs, lift.dof) == (1, 3, 2) and lift.chi2_dof == pytest.approx(3.0)
+    assert fits.realisation_check([recs[0], recs[-1]]) == []
+    md = fits.markdown_realisation_check([drag, lift])
+    assert "| F_d | 2 | 5 | 3 | 1.67 | ×1.29 |" in md and fits.markdown_realisation_check([]) == ""
+
+
 def test_the_lift_law_by_stiffness_finds_a_stiffness_that_lifts_more():
     """Eq. 4 fitted per bending stiffness: where the stiffest fibers lift 20 % more than the law
     (C_l 2.04 instead of 1.7), their group's C_l is that, the others' the true one, each within

@@ -344,11 +344,18 @@ def run_files(sources) -> list:
     return sorted(paths)
 
 
+def physics_key(cfg: dict) -> str:
+    """What makes two runs realisations of one config: every section of the resolved config but
+    [run] (name, seed, device, file) and [output] (what is recorded), as canonical JSON."""
+    return json.dumps({sec: v for sec, v in cfg.items() if sec not in ("run", "output")}, sort_keys=True)
+
+
 def collect_runs(sources, skipped: list | None = None):
     """One flat record per run file of sources (`run_files`: directories searched recursively,
     files taken as they are).
 
-    Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", the root
+    Keys: path, the config sections fiber/bed/drag/contact/gravity as "section.key", physics
+    (`physics_key`: the same for the realisations of one config), the root
     attrs phi, rho, chi, version, device, dt, n_grains, n_nodes when present, rho_g_h (pressure
     at the fiber, m g/d^2), the /summary values (computed, not written, when absent), the
     halves of the steady window (`window_halves`: drag_half_diff, drag_half_sem, lift_half_diff,
@@ -374,6 +381,7 @@ def collect_runs(sources, skipped: list | None = None):
                         rec[k] = _attr(f, k)
                 for sec in ("fiber", "bed", "drag", "contact", "gravity"):
                     rec.update({f"{sec}.{k}": v for k, v in cfg.get(sec, {}).items()})
+                rec["physics"] = physics_key(cfg)
                 rec.update(d_f=d_f, L_f=L_f, E_f=E_f, rho=rho, g=g, h=h, rho_g_h=rho * g * h)
                 rec.update(_window(f, s0, s1))
                 summ = {k: _attr(f["summary"], k) for k in f["summary"].attrs} \

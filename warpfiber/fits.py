@@ -457,6 +457,66 @@ def markdown_sem_check(checks) -> str:
     return "\n".join(rows) + "\n\n"
 
 
+@dataclass
+class RealisationCheck:
+    """The runs' standard errors of one steady force against the spread between realisations of
+    one config (runs whose configs differ only in [run] and [output]: other seeds, or the same
+    seed stepped again on a GPU, whose sums come in another order): chi2 = sum over the configs
+    run more than once of sum_i (F_i - F_w)^2 / s_i^2 about each config's weighted mean F_w, with
+    dof = sum (n - 1); chi2 / dof is 1 (± sqrt(2 / dof)) where the errors hold."""
+    force: str  # "drag" or "lift"
+    n_configs: int
+    n_runs: int
+    dof: int
+    chi2_dof: float
+
+    @property
+    def factor(self) -> float:
+        """How many times the runs' errors understate the spread between realisations."""
+        return math.sqrt(self.chi2_dof)
+
+
+def realisation_check(records) -> list[RealisationCheck]:
+    """`RealisationCheck` of drag and lift over the configs with more than one finished run (by
+    `analysis.physics_key`), runs with a finite value and a positive standard error; [] where no
+    config was run twice."""
+    groups: dict[str, list] = {}
+    for r in records:
+        groups.setdefault(r.get("physics", r["path"]), []).append(r)
+    out = []
+    for q in ("drag", "lift"):
+        chi2, dof, n_configs, n_runs = [], 0, 0, 0
+        for runs in groups.values():
+            pts = [(r[f"{q}_mean"], r[f"{q}_sem"]) for r in runs
+                   if math.isfinite(r.get(f"{q}_mean", math.nan)) and r.get(f"{q}_sem", math.nan) > 0]
+            if len(pts) < 2:
+                continue
+            w = [1.0 / s ** 2 for _, s in pts]
+            mean = math.fsum(wi * x for wi, (x, _) in zip(w, pts)) / math.fsum(w)
+            chi2 += [((x - mean) / s) ** 2 for x, s in pts]
+            dof, n_configs, n_runs = dof + len(pts) - 1, n_configs + 1, n_runs + len(pts)
+        if dof:
+            out.append(RealisationCheck(q, n_configs, n_runs, dof, math.fsum(chi2) / dof))
+    return out
+
+
+def markdown_realisation_check(checks) -> str:
+    """`realisation_check`'s result as a markdown section (empty without checks)."""
+    if not checks:
+        return ""
+    rows = ["## The runs' standard errors against their realisations\n",
+            "Configs run more than once (other seeds, or the same seed stepped again: on a GPU its sums come in "
+            "another order): where the runs' standard errors hold, the realisations of a config scatter about "
+            "their weighted mean by them, and χ²/dof over those configs is 1 (± √(2/dof)); above 1 a run's ± "
+            "understates how far another realisation may fall, by √(χ²/dof).\n",
+            "| force | configs | runs | dof | χ²/dof | errors understated by |",
+            "|---|---|---|---|---|---|"]
+    for c in checks:
+        name = {"drag": "F_d", "lift": "F_l"}[c.force]
+        rows.append(f"| {name} | {c.n_configs} | {c.n_runs} | {c.dof} | {c.chi2_dof:.2f} | ×{c.factor:.2f} |")
+    return "\n".join(rows) + "\n\n"
+
+
 # ----------------------------------------------------------------------------- output
 CSV_COLUMNS = ("law", "coefficient", "value", "stderr", "paper", "deviation_pct",
                "deviation_sigma", "n_runs", "chi2_dof", "method")

@@ -533,7 +533,8 @@ def report(sources, out_dir=None):
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
                   + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
-                  + fits.markdown_sem_check(fits.sem_check(recs)) + "## Figures\n\n"
+                  + fits.markdown_sem_check(fits.sem_check(recs))
+                  + fits.markdown_realisation_check(fits.realisation_check(recs)) + "## Figures\n\n"
                   + "\n".join(sections) + "\n" + _runs_table(recs))
     written.append(str(md))
     return written
