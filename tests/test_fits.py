@@ -229,7 +229,7 @@ def test_realisation_check_is_the_chi2_of_each_configs_runs_about_their_weighted
             run("b2", "B", 5.0, 2.0, 0.0), run("b3", "B", 8.0, 1.0, 3.0), run("c", "C", 99.0, 1.0)]
     drag, lift = fits.realisation_check(recs)
     assert (drag.force, drag.n_configs, drag.n_runs, drag.dof) == ("drag", 2, 5, 3)
-    assert drag.chi2_dof == pytest.approx(5 / 3, rel=1e-12) and drag.factor == pytest.approx(math.sqrt(5 / 3))
+    assert drag.chi2_dof == pytest.approx(5 / 3, rel=1e-12)
     # lift of B: weights 1, 1, 1 about the mean 1: chi2 1 + 1 + 4
     assert (lift.n_configs, lift.n_runs, lift.dof) == (1, 3, 2) and lift.chi2_dof == pytest.approx(3.0)
     assert fits.realisation_check([recs[0], recs[-1]]) == []

@@ -439,22 +439,29 @@ def sem_check(records, n_boot=N_BOOTSTRAP, seed=0) -> list[SemCheck]:
     return out
 
 
+FORCE_NAMES = {"drag": "F_d", "lift": "F_l"}
+
+
+def _check_section(title: str, text: str, columns: list[str], rows: list[list[str]]) -> str:
+    """A markdown section of a check of the runs' errors: its title, what it checks, a table."""
+    lines = [f"## {title}\n", f"{text}\n", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in rows]) + "\n\n"
+
+
 def markdown_sem_check(checks) -> str:
     """`sem_check`'s result as a markdown section (empty without checks)."""
     if not checks:
         return ""
-    rows = ["## The runs' standard errors\n",
-            "Each run's steady window cut into two halves: where the runs' standard errors (block averages "
-            f"of {an.BLOCK:g} d, SPEC §3) hold, the difference d of the halves' means scatters by its "
-            "standard error s, and Σd²/Σs² over the runs is 1 (± √(2/runs)). Above 1, the forces fluctuate "
-            "(or drift) on scales longer than a block, and the runs' errors understate their uncertainty "
-            "by √(Σd²/Σs²); the weighted fits above take that in through their χ²/dof.\n",
-            "| force | runs | Σd²/Σs² | 16–84 % (bootstrap over runs) | errors understated by |",
-            "|---|---|---|---|---|"]
-    for c in checks:
-        name = {"drag": "F_d", "lift": "F_l"}[c.force]
-        rows.append(f"| {name} | {c.n_runs} | {c.ratio:.2f} | {c.low:.2f}–{c.high:.2f} | ×{c.factor:.2f} |")
-    return "\n".join(rows) + "\n\n"
+    return _check_section(
+        "The runs' standard errors",
+        "Each run's steady window cut into two halves: where the runs' standard errors (block averages "
+        f"of {an.BLOCK:g} d, SPEC §3) hold, the difference d of the halves' means scatters by its "
+        "standard error s, and Σd²/Σs² over the runs is 1 (± √(2/runs)). Above 1, the forces fluctuate "
+        "(or drift) on scales longer than a block, and the runs' errors understate their uncertainty "
+        "by √(Σd²/Σs²); the weighted fits above take that in through their χ²/dof.",
+        ["force", "runs", "Σd²/Σs²", "16–84 % (bootstrap over runs)", "errors understated by"],
+        [[FORCE_NAMES[c.force], str(c.n_runs), f"{c.ratio:.2f}", f"{c.low:.2f}–{c.high:.2f}", f"×{c.factor:.2f}"]
+         for c in checks])
 
 
 @dataclass
@@ -463,17 +470,13 @@ class RealisationCheck:
     one config (runs whose configs differ only in [run] and [output]: other seeds, or the same
     seed stepped again on a GPU, whose sums come in another order): chi2 = sum over the configs
     run more than once of sum_i (F_i - F_w)^2 / s_i^2 about each config's weighted mean F_w, with
-    dof = sum (n - 1); chi2 / dof is 1 (± sqrt(2 / dof)) where the errors hold."""
+    dof = sum (n - 1); chi2 / dof is 1 (± sqrt(2 / dof)) where the errors hold, and its square
+    root how many times they understate the spread between realisations."""
     force: str  # "drag" or "lift"
     n_configs: int
     n_runs: int
     dof: int
     chi2_dof: float
-
-    @property
-    def factor(self) -> float:
-        """How many times the runs' errors understate the spread between realisations."""
-        return math.sqrt(self.chi2_dof)
 
 
 def realisation_check(records) -> list[RealisationCheck]:
@@ -504,17 +507,15 @@ def markdown_realisation_check(checks) -> str:
     """`realisation_check`'s result as a markdown section (empty without checks)."""
     if not checks:
         return ""
-    rows = ["## The runs' standard errors against their realisations\n",
-            "Configs run more than once (other seeds, or the same seed stepped again: on a GPU its sums come in "
-            "another order): where the runs' standard errors hold, the realisations of a config scatter about "
-            "their weighted mean by them, and χ²/dof over those configs is 1 (± √(2/dof)); above 1 a run's ± "
-            "understates how far another realisation may fall, by √(χ²/dof).\n",
-            "| force | configs | runs | dof | χ²/dof | errors understated by |",
-            "|---|---|---|---|---|---|"]
-    for c in checks:
-        name = {"drag": "F_d", "lift": "F_l"}[c.force]
-        rows.append(f"| {name} | {c.n_configs} | {c.n_runs} | {c.dof} | {c.chi2_dof:.2f} | ×{c.factor:.2f} |")
-    return "\n".join(rows) + "\n\n"
+    return _check_section(
+        "The runs' standard errors against their realisations",
+        "Configs run more than once (other seeds, or the same seed stepped again: on a GPU its sums come in "
+        "another order): where the runs' standard errors hold, the realisations of a config scatter about "
+        "their weighted mean by them, and χ²/dof over those configs is 1 (± √(2/dof)); above 1 a run's ± "
+        "understates how far another realisation may fall, by √(χ²/dof).",
+        ["force", "configs", "runs", "dof", "χ²/dof", "errors understated by"],
+        [[FORCE_NAMES[c.force], str(c.n_configs), str(c.n_runs), str(c.dof), f"{c.chi2_dof:.2f}",
+          f"×{math.sqrt(c.chi2_dof):.2f}"] for c in checks])
 
 
 # ----------------------------------------------------------------------------- output
