@@ -206,9 +206,6 @@ def test_a_cuda_batch_runs_through_the_driver(tmp_path, monkeypatch):
     assert snaps[0].tobytes() == snaps[1].tobytes()
 
 
-if __name__ == "__main__":
-    np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
-
 
 @needs_cuda
 def test_a_cuda_bed_does_not_depend_on_the_beds_beside_it(tmp_path, monkeypatch):
@@ -218,7 +215,7 @@ def test_a_cuda_bed_does_not_depend_on_the_beds_beside_it(tmp_path, monkeypatch)
     nothing, and every preparation runs one launch a step (`prepare._new_beds`), alone too: so
     nothing of the deposit depends on the company or the place of a world (on the GPU as on the
     CPU, `tests/test_batch.py`). Beds deposited alone by a launch of several steps came out other
-    beds than in a batch on an H200 (docs/study/README.md, "Two realisations")."""
+    beds than in a batch on the GPU (docs/study/README.md, "Two realisations")."""
     from test_experiment import TINY
     from warpfiber.prepare import prepare_beds
 
@@ -234,3 +231,7 @@ def test_a_cuda_bed_does_not_depend_on_the_beds_beside_it(tmp_path, monkeypatch)
             for name in ("x", "r", "wall_y", "phi"):
                 assert np.asarray(getattr(bed, name)).tobytes() == np.asarray(getattr(alone[k], name)).tobytes(), \
                     (k, name)
+
+
+if __name__ == "__main__":
+    np.savez(sys.argv[1], **{f"{case}:{k}": v for case, res in cpu_results().items() for k, v in res.items()})
