@@ -180,6 +180,42 @@ def test_errors_cover_the_truth_at_the_normal_rate():
         assert 0.58 < np.mean(zs < 1) < 0.78 and np.mean(zs < 2) > 0.90, (name, np.mean(zs < 1))
 
 
+def test_the_coefficients_covariance_covers_the_truth_jointly():
+    """Eq. 3's three coefficients against the truth as one point, chi^2 = d^T C^-1 d with the
+    fit's covariance C (its correlations too): over 200 noise draws chi-square with 3 degrees of
+    freedom where C is right: mean 3 (s.e. sqrt(6/200) = 0.17; the errors scaled up where
+    chi^2/dof > 1, in about half the draws, lower it a little: bounds 2.4-3.6) and 5 % above its
+    95th percentile 7.81 (binomial sd 1.5 %: bounds 1-10 %). The correlations are those of C."""
+    chi2s = []
+    for seed in range(200):
+        res = fits.fit_drag_cd(flexible_study(np.random.default_rng(seed)))
+        d = np.array([c.value - TRUE["drag_cd"][c.name] for c in res.coefficients])
+        cov = np.array(res.cov)
+        chi2s.append(d @ np.linalg.solve(cov, d))
+        sd = np.sqrt(np.diag(cov))
+        assert np.allclose(sd, [c.stderr for c in res.coefficients], rtol=1e-12)
+    assert [(a, b) for a, b, _ in res.correlations()] == [("Cinf", "alpha0"), ("Cinf", "lam_tilde"),
+                                                          ("alpha0", "lam_tilde")]
+    assert [r for _, _, r in res.correlations()] == pytest.approx(
+        [cov[0, 1] / (sd[0] * sd[1]), cov[0, 2] / (sd[0] * sd[2]), cov[1, 2] / (sd[1] * sd[2])])
+    assert 2.4 < np.mean(chi2s) < 3.6 and 0.01 < np.mean(np.array(chi2s) > 7.81) < 0.10, np.mean(chi2s)
+
+
+def test_the_paper_s_law_as_one_point_against_a_world_that_differs():
+    """The synthetic world's coefficients lie away from the paper's (Eq. 3: 3.3, 3.2, 2.5 against
+    3.8, 2.6, 2.0), many standard errors jointly: p far below 1e-6, the chi^2 that of d = refit -
+    paper; a law of one coefficient has no joint test (its deviation / sigma says it)."""
+    recs = flexible_study(np.random.default_rng(3))
+    res = fits.fit_drag_cd(recs)
+    chi2, p = res.joint_deviation()
+    d = np.array([c.value - c.paper for c in res.coefficients])
+    assert chi2 == pytest.approx(d @ np.linalg.solve(np.array(res.cov), d)) and p < 1e-6
+    one = fits.fit_lift_cl(recs)
+    assert one.cov is None and one.correlations() == [] and all(map(math.isnan, one.joint_deviation()))
+    md = fits.markdown([res, one])
+    assert f"- **drag_cd**: correlations Cinf–alpha0 {res.correlations()[0][2]:+.2f}" in md and "**lift_cl**: corr" not in md
+
+
 def test_errors_understated_by_the_runs_are_scaled_by_the_scatter():
     """Runs whose stated drag_sem is a third of their true scatter: chi^2/dof ~ 9, so the
     errors are scaled by sqrt(chi^2/dof) ~ 3 and again cover the truth."""

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import OptimizeWarning, curve_fit
+from scipy.stats import chi2 as chi2_dist
 
 from .config import Config
 from . import analysis as an
@@ -89,6 +90,27 @@ class LawFit:
     chi2_dof: float = math.nan  # weighted fits only
     method: str = ""
     skipped: str | None = None
+    cov: tuple[tuple[float, ...], ...] | None = None  # the coefficients' covariance (fits of several)
+
+    def correlations(self) -> list[tuple[str, str, float]]:
+        """(a, b, r): the correlation coefficient of each pair of coefficients ([] for one)."""
+        if self.cov is None:
+            return []
+        c, names = np.array(self.cov), [k.name for k in self.coefficients]
+        sd = np.sqrt(np.diag(c))
+        return [(names[i], names[j], float(c[i, j] / (sd[i] * sd[j])))
+                for i in range(len(names)) for j in range(i + 1, len(names))]
+
+    def joint_deviation(self) -> tuple[float, float]:
+        """(chi2, p): the paper's coefficients against the refit with its covariance,
+        chi2 = d^T C^-1 d (d = refit - paper), and the chance of a chi2 that large (k
+        coefficients: chi-square with k degrees of freedom) if the paper's law were the runs'.
+        (nan, nan) for one coefficient: its deviation / sigma says it."""
+        if self.cov is None:
+            return math.nan, math.nan
+        d = np.array([k.value - k.paper for k in self.coefficients])
+        chi2 = float(d @ np.linalg.solve(np.array(self.cov), d))
+        return chi2, float(chi2_dist.sf(chi2, len(d)))
 
     @property
     def title(self) -> str:
@@ -197,7 +219,14 @@ def _weighted(law, model, recs, x, y, sigma, p0, names=None, derived=None):
     ref = PAPER[law]
     coefs = tuple(Coefficient(n, float(v), float(s) * scale, ref[n])
                   for n, v, s in zip(names or ref, vals, ses))
-    return LawFit(law, coefs, tuple(_name(r) for r in recs), chi2 / dof, method)
+    joint = _cov(cov * scale ** 2) if derived is None else None
+    return LawFit(law, coefs, tuple(_name(r) for r in recs), chi2 / dof, method, cov=joint)
+
+
+def _cov(cov):
+    """A covariance matrix as LawFit keeps it: nested tuples, None for one coefficient."""
+    cov = np.atleast_2d(cov)
+    return tuple(tuple(float(v) for v in row) for row in cov) if len(cov) > 1 else None
 
 
 def _bootstrap(law, model, recs, x, y, p0, n_boot=N_BOOTSTRAP, seed=0):
@@ -220,11 +249,12 @@ def _bootstrap(law, model, recs, x, y, p0, n_boot=N_BOOTSTRAP, seed=0):
             continue
     if len(reps) < n_boot // 2:
         raise RuntimeError(f"only {len(reps)} of {n_boot} bootstrap refits converged")
-    se = np.std(np.array(reps), axis=0, ddof=1)
+    reps = np.array(reps)
+    se = np.std(reps, axis=0, ddof=1)
     ref = PAPER[law]
     coefs = tuple(Coefficient(n, float(v), float(s), ref[n]) for n, v, s in zip(ref, p, se))
     method = f"unweighted least squares, bootstrap over runs ({len(reps)}/{n_boot} resamples)"
-    return LawFit(law, coefs, tuple(_name(r) for r in recs), math.nan, method)
+    return LawFit(law, coefs, tuple(_name(r) for r in recs), math.nan, method, cov=_cov(np.cov(reps.T)))
 
 
 def _fit(law, model, selected, x, y, sigma=None, p0=None, **kw):
@@ -568,6 +598,17 @@ def markdown(results) -> str:
                         f"| {c.deviation_pct:+.1f} % | {c.deviation_sigma:+.1f} | {res.n_runs} "
                         f"| {chi2} |")
     out = ["## Refitted coefficients\n", "\n".join(rows), ""]
+    several = [r for r in results if r.cov is not None]
+    if several:
+        out.append("Laws of several coefficients: the coefficients' correlations, and the paper's coefficients "
+                   "against the refit as one point (χ² = dᵀ C⁻¹ d with the refit's covariance C, d = refit − "
+                   "paper; p: the chance of a χ² that large were the paper's law the runs')\n")
+        for r in several:
+            chi2, pval = r.joint_deviation()
+            corr = ", ".join(f"{a}–{b} {v:+.2f}" for a, b, v in r.correlations())
+            out.append(f"- **{r.law}**: correlations {corr}; χ² = {chi2:.3g} for {len(r.coefficients)} "
+                       f"coefficients, p = {pval:.2g}")
+        out.append("")
     skipped = [r for r in results if r.skipped]
     if skipped:
         out.append("## Laws not fitted\n")
