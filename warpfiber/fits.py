@@ -98,18 +98,22 @@ class LawFit:
             return []
         c, names = np.array(self.cov), [k.name for k in self.coefficients]
         sd = np.sqrt(np.diag(c))
-        return [(names[i], names[j], float(c[i, j] / (sd[i] * sd[j])))
+        return [(names[i], names[j], float(c[i, j] / (sd[i] * sd[j])) if sd[i] * sd[j] > 0 else math.nan)
                 for i in range(len(names)) for j in range(i + 1, len(names))]
 
     def joint_deviation(self) -> tuple[float, float]:
         """(chi2, p): the paper's coefficients against the refit with its covariance,
         chi2 = d^T C^-1 d (d = refit - paper), and the chance of a chi2 that large (k
         coefficients: chi-square with k degrees of freedom) if the paper's law were the runs'.
-        (nan, nan) for one coefficient: its deviation / sigma says it."""
+        (nan, nan) for one coefficient (its deviation / sigma says it) and for a singular
+        covariance (runs without scatter)."""
         if self.cov is None:
             return math.nan, math.nan
         d = np.array([k.value - k.paper for k in self.coefficients])
-        chi2 = float(d @ np.linalg.solve(np.array(self.cov), d))
+        try:
+            chi2 = float(d @ np.linalg.solve(np.array(self.cov), d))
+        except np.linalg.LinAlgError:
+            return math.nan, math.nan
         return chi2, float(chi2_dist.sf(chi2, len(d)))
 
     @property
@@ -606,8 +610,9 @@ def markdown(results) -> str:
         for r in several:
             chi2, pval = r.joint_deviation()
             corr = ", ".join(f"{a}–{b} {v:+.2f}" for a, b, v in r.correlations())
-            out.append(f"- **{r.law}**: correlations {corr}; χ² = {chi2:.3g} for {len(r.coefficients)} "
-                       f"coefficients, p = {pval:.2g}")
+            joint = f"χ² = {chi2:.3g} for {len(r.coefficients)} coefficients, p = {pval:.2g}" \
+                if math.isfinite(chi2) else "no joint test (a singular covariance)"
+            out.append(f"- **{r.law}**: correlations {corr}; {joint}")
         out.append("")
     skipped = [r for r in results if r.skipped]
     if skipped:
