@@ -12,13 +12,14 @@ ones (eta >= 1), from each run's config.
 from __future__ import annotations
 
 import argparse
-import math
-import statistics
 import sys
 from pathlib import Path
 
-from warpfiber.exact import fsum
-from warpfiber.runfile import open_run
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from groups import mean_se  # noqa: E402  (this folder's means over runs)
+
+from warpfiber.exact import fsum  # noqa: E402
+from warpfiber.runfile import open_run  # noqa: E402
 
 WINDOWS = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 60.0))  # displacement windows [d]
 STIFF_ETA = 1.0  # eta from which a fiber counts as stiff (the sub-stepped plateau of the main study)
@@ -67,9 +68,8 @@ def table(pairs) -> str:
         for (lo, hi), ratios in windows.items():
             cells = []
             for k, scale, unit in ((0, 100, " %"), (1, 1, "")):
-                v = [r[k] for r in ratios]
-                se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else math.nan
-                cells.append(f"{scale * statistics.fmean(v):+.1f} ± {scale * se:.1f}{unit}")
+                mean, se = mean_se([r[k] for r in ratios])
+                cells.append(f"{scale * mean:+.1f} ± {scale * se:.1f}{unit}")
             lines.append(f"| {group} | {lo:g}–{hi:g} | {len(ratios)} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
 
