@@ -270,7 +270,26 @@ def test_realisation_check_is_the_chi2_of_each_configs_runs_about_their_weighted
     assert (lift.n_configs, lift.n_runs, lift.dof) == (1, 3, 2) and lift.chi2_dof == pytest.approx(3.0)
     assert fits.realisation_check([recs[0], recs[-1]]) == []
     md = fits.markdown_realisation_check([drag, lift])
-    assert "| F_d | 2 | 5 | 3 | 1.67 | ×1.29 |" in md and fits.markdown_realisation_check([]) == ""
+    assert "| F_d | all | 2 | 5 | 3 | 1.67 | ×1.29 |" in md and fits.markdown_realisation_check([]) == ""
+
+
+def test_realisations_on_one_bed_are_told_from_those_on_other_beds():
+    """Config A five times: twice on bed p (10 ± 1 both), twice on bed q (14 ± 1 both), the beds
+    told apart by their phi, and once (12 ± 1) from a file without phi, a bed of its own: all five
+    scatter about 12 by χ² 16 for 4 dof, the pairs on one bed not at all (0 for 2), so the beds'
+    own spread is what "all" adds. Where every config's realisations share their bed, the rows on
+    one bed would repeat the others' and are left out."""
+    def run(name, phi, drag):
+        return base(name, physics="A", phi=phi, drag_mean=drag, drag_sem=1.0, lift_mean=1.0, lift_sem=1.0)
+
+    recs = [run("p1", 0.80, 10.0), run("p2", 0.80, 10.0), run("q1", 0.81, 14.0), run("q2", 0.81, 14.0),
+            run("none", math.nan, 12.0)]
+    checks = fits.realisation_check(recs)
+    drag_all, drag_one = (next(c for c in checks if c.force == "drag" and c.beds == b) for b in ("any", "same"))
+    assert (drag_all.n_runs, drag_all.dof) == (5, 4) and drag_all.chi2_dof == pytest.approx(16 / 4, rel=1e-12)
+    assert (drag_one.n_configs, drag_one.n_runs, drag_one.dof, drag_one.chi2_dof) == (2, 4, 2, 0.0)
+    assert "| F_d | on one bed | 2 | 4 | 2 | 0.00 | ×0.00 |" in fits.markdown_realisation_check(checks)
+    assert [c.beds for c in fits.realisation_check(recs[:2])] == ["any", "any"]
 
 
 def test_the_lift_law_by_stiffness_finds_a_stiffness_that_lifts_more():

@@ -505,35 +505,52 @@ class RealisationCheck:
     seed stepped again on a GPU, whose sums come in another order): chi2 = sum over the configs
     run more than once of sum_i (F_i - F_w)^2 / s_i^2 about each config's weighted mean F_w, with
     dof = sum (n - 1); chi2 / dof is 1 (± sqrt(2 / dof)) where the errors hold, and its square
-    root how many times they understate the spread between realisations."""
+    root how many times they understate the spread between realisations. beds "same": only the
+    realisations on one bed compared (`bed_id`), so that only their trajectories differ; "any":
+    all of a config's."""
     force: str  # "drag" or "lift"
     n_configs: int
     n_runs: int
     dof: int
     chi2_dof: float
+    beds: str = "any"
+
+
+def bed_id(record):
+    """Which bed a run stood on: its root attribute phi, the packing fraction of its prepared bed
+    (to all its digits: two beds share it only if they are the same bed), or its path where a file
+    has none (a bed of its own)."""
+    phi = record.get("phi", math.nan)
+    return phi if math.isfinite(phi) else record["path"]
 
 
 def realisation_check(records) -> list[RealisationCheck]:
     """`RealisationCheck` of drag and lift over the configs with more than one finished run (by
-    `analysis.physics_key`), runs with a finite value and a positive standard error; [] where no
-    config was run twice."""
-    groups: dict[str, list] = {}
-    for r in records:
-        groups.setdefault(r.get("physics", r["path"]), []).append(r)
+    `analysis.physics_key`), runs with a finite value and a positive standard error; then the same
+    over the realisations on one bed (beds "same"), where some config's realisations stood on
+    different beds and some on one; [] where no config was run twice."""
     out = []
-    for q in ("drag", "lift"):
-        chi2, dof, n_configs, n_runs = [], 0, 0, 0
-        for runs in groups.values():
-            pts = [(r[f"{q}_mean"], r[f"{q}_sem"]) for r in runs
-                   if math.isfinite(r.get(f"{q}_mean", math.nan)) and r.get(f"{q}_sem", math.nan) > 0]
-            if len(pts) < 2:
-                continue
-            w = [1.0 / s ** 2 for _, s in pts]
-            mean = math.fsum(wi * x for wi, (x, _) in zip(w, pts)) / math.fsum(w)
-            chi2 += [((x - mean) / s) ** 2 for x, s in pts]
-            dof, n_configs, n_runs = dof + len(pts) - 1, n_configs + 1, n_runs + len(pts)
-        if dof:
-            out.append(RealisationCheck(q, n_configs, n_runs, dof, math.fsum(chi2) / dof))
+    for beds in ("any", "same"):
+        groups: dict = {}
+        for r in records:
+            config = r.get("physics", r["path"])
+            groups.setdefault(config if beds == "any" else (config, bed_id(r)), []).append(r)
+        for q in ("drag", "lift"):
+            chi2, dof, n_configs, n_runs = [], 0, 0, 0
+            for runs in groups.values():
+                pts = [(r[f"{q}_mean"], r[f"{q}_sem"]) for r in runs
+                       if math.isfinite(r.get(f"{q}_mean", math.nan)) and r.get(f"{q}_sem", math.nan) > 0]
+                if len(pts) < 2:
+                    continue
+                w = [1.0 / s ** 2 for _, s in pts]
+                mean = math.fsum(wi * x for wi, (x, _) in zip(w, pts)) / math.fsum(w)
+                chi2 += [((x - mean) / s) ** 2 for x, s in pts]
+                dof, n_configs, n_runs = dof + len(pts) - 1, n_configs + 1, n_runs + len(pts)
+            if dof:
+                out.append(RealisationCheck(q, n_configs, n_runs, dof, math.fsum(chi2) / dof, beds))
+    same = [c for c in out if c.beds == "same"]
+    if [c.dof for c in same] == [c.dof for c in out if c.beds == "any"]:  # no config on several beds
+        return [c for c in out if c.beds == "any"]
     return out
 
 
@@ -546,10 +563,12 @@ def markdown_realisation_check(checks) -> str:
         "Configs run more than once (other seeds, or the same seed stepped again: on a GPU its sums come in "
         "another order): where the runs' standard errors hold, the realisations of a config scatter about "
         "their weighted mean by them, and χ²/dof over those configs is 1 (± √(2/dof)); above 1 a run's ± "
-        "understates how far another realisation may fall, by √(χ²/dof).",
-        ["force", "configs", "runs", "dof", "χ²/dof", "errors understated by"],
-        [[FORCE_NAMES[c.force], str(c.n_configs), str(c.n_runs), str(c.dof), f"{c.chi2_dof:.2f}",
-          f"×{math.sqrt(c.chi2_dof):.2f}"] for c in checks])
+        "understates how far another realisation may fall, by √(χ²/dof). \"on one bed\": only the "
+        "realisations on the same prepared bed (the same root attribute phi), so only their trajectories "
+        "differ; where \"all\" exceeds it, the beds themselves scatter the forces.",
+        ["force", "realisations", "configs", "runs", "dof", "χ²/dof", "errors understated by"],
+        [[FORCE_NAMES[c.force], "all" if c.beds == "any" else "on one bed", str(c.n_configs), str(c.n_runs),
+          str(c.dof), f"{c.chi2_dof:.2f}", f"×{math.sqrt(c.chi2_dof):.2f}"] for c in checks])
 
 
 # ----------------------------------------------------------------------------- output
