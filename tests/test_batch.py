@@ -335,3 +335,31 @@ def test_auto_batches_fit_half_the_free_memory(monkeypatch):
     monkeypatch.setattr(sweep, "_free_memory", lambda device: 10 * world)
     longer = cfg.replace(**{"bed.length": 2 * cfg.bed.length})
     assert sweep.auto_batch_size(longer, "cuda") == 2  # room for 2.5 beds of twice the size
+
+
+def test_the_batch_line_costs_a_world_step_by_the_runs_going_on(monkeypatch):
+    """The progress line's rates over its window: four runs step 1000 steps in 10 s (100
+    steps/s, 2.5 ms a world-step), two of them ending there (at the event that updates the line);
+    the batch then steps faster, 2000 steps in the next 10 s (two runs: still 2.5 ms a
+    world-step), so over both 150 steps/s at 2.5 ms; a window later the first 10 s are out of it
+    (200 steps/s, 2.5 ms)."""
+    from types import SimpleNamespace
+
+    from warpfiber.experiment import BatchProgress
+
+    clock, sim = [0.0], SimpleNamespace(step_count=0)
+    monkeypatch.setattr("warpfiber.experiment.time.perf_counter", lambda: clock[0])
+    worlds = [SimpleNamespace(live=True, sim=sim) for _ in range(4)]
+    bar = BatchProgress(worlds, progress=None)
+
+    def after(seconds, steps):
+        clock[0] += seconds
+        sim.step_count += steps
+        return bar.rates()
+
+    worlds[0].live = worlds[1].live = False
+    assert after(10.0, 1000) == pytest.approx((100.0, 2.5e-3), rel=1e-12)
+    assert after(10.0, 2000) == pytest.approx((150.0, 2.5e-3), rel=1e-12)
+    for _ in range(4):
+        rate, world_step = after(10.0, 2000)
+    assert (rate, world_step) == pytest.approx((200.0, 2.5e-3), rel=1e-12)

@@ -416,7 +416,11 @@ def _resumed_batch(paths: list[Path], device: str | None, progress: Progress | N
 
 class BatchProgress:
     """The progress line of a batch: one run's own line, or the slowest and fastest run's
-    displacement, how many runs go on, steps/s and the ETA of the slowest."""
+    displacement, how many runs go on, steps/s and the cost of a world-step (a time step of one
+    run going on: the runs done or failed are held still and cost nothing) over the latest
+    `WINDOW` seconds, and the ETA of the slowest at that rate."""
+
+    WINDOW = 30.0  # s: long enough to average over several output intervals, short enough to follow the runs ending
 
     def __init__(self, worlds: list[WorldRun], progress: Progress, viewer=None):
         self.worlds, self.progress, self.viewer = worlds, progress, viewer
@@ -424,7 +428,8 @@ class BatchProgress:
 
     def restart(self) -> None:
         """Count steps/s from now (a run's drag starts)."""
-        self.t0, self.steps0 = time.perf_counter(), self.worlds[0].sim.step_count
+        self.live = sum(w.live for w in self.worlds)
+        self.marks = [(time.perf_counter(), self.worlds[0].sim.step_count, 0)]  # (time, steps, world-steps)
 
     def relaxing(self) -> None:
         """After a relaxation check of a batch's fibers: how many relaxations go on (a lone run's
@@ -438,10 +443,22 @@ class BatchProgress:
             f"batch of {len(self.worlds)}: {len(relax)} fiber relaxation(s) going on (held rigid, t = "
             f"{max(w.relaxation.t for w in relax):.2f}; {following} more run(s) take their state), {dragging} dragging")
 
+    def rates(self) -> tuple[float, float]:
+        """(steps/s, seconds a world-step) over the latest WINDOW s (at least the last update's
+        interval): the steps since each update counted for the runs that went on at it."""
+        t, steps = time.perf_counter(), self.worlds[0].sim.step_count
+        t1, steps1, ws1 = self.marks[-1]
+        self.marks.append((t, steps, ws1 + (steps - steps1) * self.live))
+        self.live = sum(w.live for w in self.worlds)
+        while len(self.marks) > 2 and t - self.marks[1][0] >= self.WINDOW:
+            self.marks.pop(0)
+        (t0, steps0, ws0), (_, _, ws) = self.marks[0], self.marks[-1]
+        return (steps - steps0) / max(t - t0, 1e-9), (t - t0) / (ws - ws0) if ws > ws0 else math.nan
+
     def update(self) -> None:
         """After an output interval of some run."""
         sim = self.worlds[0].sim
-        rate = (sim.step_count - self.steps0) / max(time.perf_counter() - self.t0, 1e-9)
+        rate, world_step = self.rates()
         live = [w for w in self.worlds if w.live]
         left = max([(w.plan.n_samples - w.sample) * w.plan.steps_per_sample for w in live if w.phase == "drag"] or [0])
         left /= max(rate, 1e-9)
@@ -456,7 +473,7 @@ class BatchProgress:
             return
         disps = [w.plan.displacement(w.sample) for w in self.worlds if w.rec is not None]
         failed = sum(w.phase == "failed" for w in self.worlds)
-        cost = f" ({1e6 / (rate * len(live)):.2f} µs a world-step)" if live and rate > 0 else ""
+        cost = f" ({1e6 * world_step:.2f} µs a world-step)" if math.isfinite(world_step) else ""
         self.progress.update(
             f"batch of {len(self.worlds)}: drag {min(disps):6.2f} .. {max(disps):6.2f} d (slowest .. fastest), "
             f"{len(live)} going on, {failed} failed  {rate:8.0f} steps/s{cost}  ETA {eta_text(left)}", force=not live)
