@@ -455,7 +455,7 @@ def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_o
     plots.report(d, tmp_path / "out")
     md = (tmp_path / "out" / "report.md").read_text()
     section = md.split("## The runs' standard errors against their realisations")[1].split("\n## ")[0]
-    assert "| F_d | 1 | 2 | 1 |" in section and "| F_l | 1 | 2 | 1 |" in section
+    assert "| F_d | all | 1 | 2 | 1 |" in section and "| F_l | all | 1 | 2 | 1 |" in section
 
 
 def test_report_only_disks(tmp_path):
