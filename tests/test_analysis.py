@@ -436,8 +436,8 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypat
 def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_output(tmp_path):
     """physics_key: one key for configs that differ in [run] (name, seed, device) and [output],
     another for another fiber stiffness or time step. A report of two realisations of one config
-    and a run of another checks the runs' standard errors against the realisations' spread: one
-    config, two runs, one degree of freedom."""
+    and a run of another checks the runs' standard errors against the realisations' spread (one
+    config, two runs, one degree of freedom) and draws the two (realisations.png)."""
     from warpfiber.config import load_config_text
 
     def key(text):
@@ -456,6 +456,9 @@ def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_o
     md = (tmp_path / "out" / "report.md").read_text()
     section = md.split("## The runs' standard errors against their realisations")[1].split("\n## ")[0]
     assert "| F_d | all | 1 | 2 | 1 |" in section and "| F_l | all | 1 | 2 | 1 |" in section
+    # the figure of the realisations: the one config run twice, its two runs
+    assert (tmp_path / "out" / "realisations.png").stat().st_size > 10_000
+    assert "![realisations.png](realisations.png)" in md and md.split("![realisations.png]")[1].split("\n\n")[1].endswith("(2 runs)")
 
 
 def test_report_only_disks(tmp_path):

@@ -524,6 +524,29 @@ def bed_id(record):
     return phi if math.isfinite(phi) else record["path"]
 
 
+def realisation_groups(records, beds: str = "any") -> dict:
+    """The runs of each config (`analysis.physics_key`; beds "same": of each config and bed,
+    `bed_id`) that was run more than once, in the order of the records."""
+    groups: dict = {}
+    for r in records:
+        config = r.get("physics", r["path"])
+        groups.setdefault(config if beds == "any" else (config, bed_id(r)), []).append(r)
+    return {k: runs for k, runs in groups.items() if len(runs) > 1}
+
+
+def weighted_mean(points) -> float:
+    """The mean of (value, standard error) points weighted by 1 / s^2."""
+    w = [1.0 / s ** 2 for _, s in points]
+    return math.fsum(wi * x for wi, (x, _) in zip(w, points)) / math.fsum(w)
+
+
+def force_points(runs, q: str) -> list:
+    """(value, standard error) of steady force q ("drag", "lift") of the runs with a finite value
+    and a positive standard error."""
+    return [(r[f"{q}_mean"], r[f"{q}_sem"]) for r in runs
+            if math.isfinite(r.get(f"{q}_mean", math.nan)) and r.get(f"{q}_sem", math.nan) > 0]
+
+
 def realisation_check(records) -> list[RealisationCheck]:
     """`RealisationCheck` of drag and lift over the configs with more than one finished run (by
     `analysis.physics_key`), runs with a finite value and a positive standard error; then the same
@@ -531,19 +554,14 @@ def realisation_check(records) -> list[RealisationCheck]:
     different beds and some on one; [] where no config was run twice."""
     out = []
     for beds in ("any", "same"):
-        groups: dict = {}
-        for r in records:
-            config = r.get("physics", r["path"])
-            groups.setdefault(config if beds == "any" else (config, bed_id(r)), []).append(r)
+        groups = realisation_groups(records, beds)
         for q in ("drag", "lift"):
             chi2, dof, n_configs, n_runs = [], 0, 0, 0
             for runs in groups.values():
-                pts = [(r[f"{q}_mean"], r[f"{q}_sem"]) for r in runs
-                       if math.isfinite(r.get(f"{q}_mean", math.nan)) and r.get(f"{q}_sem", math.nan) > 0]
+                pts = force_points(runs, q)
                 if len(pts) < 2:
                     continue
-                w = [1.0 / s ** 2 for _, s in pts]
-                mean = math.fsum(wi * x for wi, (x, _) in zip(w, pts)) / math.fsum(w)
+                mean = weighted_mean(pts)
                 chi2 += [((x - mean) / s) ** 2 for x, s in pts]
                 dof, n_configs, n_runs = dof + len(pts) - 1, n_configs + 1, n_runs + len(pts)
             if dof:

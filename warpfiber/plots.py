@@ -203,6 +203,7 @@ class _Runs:
     """The runs of a directory by kind, and the laws refitted to them."""
 
     def __init__(self, records):
+        self.all = records
         self.flex = [r for r in records if fits.is_flexible(r)]
         self.disks = [r for r in records if fits.is_disk(r)]
         self.rigid = [r for r in records if fits.is_rigid(r)]
@@ -423,8 +424,40 @@ def _fig1a7(runs):
         "and the local drag and lift along the fiber over 10 d of displacement each"), 1
 
 
+def _realisations(runs):
+    """The realisations of each config run more than once (`fits.realisation_groups`): each run's
+    steady drag and lift as a fraction of its config's weighted mean (`fits.weighted_mean`) with
+    its standard error, the configs side by side in order of chi, each bed of a config a colour
+    (`fits.bed_id`: the same colour, the same prepared bed, only the trajectory apart)."""
+    groups = sorted(fits.realisation_groups(runs.all).values(), key=lambda g: (g[0].get("chi", math.nan), g[0]["path"]))
+    if not groups:
+        return None
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.28 * len(groups) + 2.0), 6.0), sharex=True,
+                             constrained_layout=True)
+    for ax, q in zip(axes, ("drag", "lift")):
+        for x, group in enumerate(groups):
+            usable = [r for r in group if fits.force_points([r], q)]
+            if len(usable) < 2:
+                continue
+            mean = fits.weighted_mean(fits.force_points(usable, q))
+            beds = list(dict.fromkeys(fits.bed_id(r) for r in group))
+            for k, r in enumerate(usable):
+                ax.errorbar(x + 0.5 * (k / (len(usable) - 1) - 0.5), 100 * (r[f"{q}_mean"] / mean - 1),
+                            yerr=100 * r[f"{q}_sem"] / mean, fmt="o", ms=3, color=f"C{beds.index(fits.bed_id(r)) % 10}")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_ylabel(f"${fits.FORCE_NAMES[q]}$ / weighted mean − 1 [%]")
+    axes[1].set_xticks(range(len(groups)), [f"{g[0].get('chi', math.nan):.2g}" for g in groups], rotation=90,
+                       fontsize=7)
+    axes[1].set_xlim(-0.6, len(groups) - 0.4)
+    axes[1].set_xlabel(r"config (its $\chi$)")
+    return fig, "realisations.png", (
+        "The realisations of each config run more than once: each run's steady drag and lift against the "
+        "config's weighted mean, with its standard error; one colour a bed within a config"), \
+        sum(len(g) for g in groups)
+
+
 LAW_FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # each with the paper's law and ours
-FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES)
+FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES, _realisations)
 
 
 def _left_out(sources, skipped: list) -> str:
