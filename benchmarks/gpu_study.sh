@@ -19,7 +19,7 @@
 # 2. the sweep until RESERVE s before the end (default 75, with BENCH 225; a call that will finish no
 # run needs ~20) (`--time-limit`: it starts no batch that would end
 # later, and stops the runs in progress there, which keep their checkpoints; the next call on the
-# warm machine resumes them), with BATCH=N at most N runs a batch (dealt out evenly,
+# warm machine resumes them; log.txt says the sweep's seconds over this machine's calls), with BATCH=N at most N runs a batch (dealt out evenly,
 # so that a batch ends within a call), with ONLY="PATTERN ..." only the runs whose names match one (`sweep
 # --only`: the study in parts), with DONE=DIR (in the repo, carried) the compact copies of
 # the runs an earlier machine finished (an earlier runs.tgz unpacked) put in the sweep's out_dir
@@ -137,8 +137,12 @@ limit=$(( $(left) - RESERVE ))
 nvidia-smi --query-gpu=timestamp,utilization.gpu --format=csv,noheader -l 1 >> "$OUT/gpu_util.csv" 2>/dev/null &
 smi=$!
 read -ra pats <<< "${ONLY:-}"; only=(); for p in "${pats[@]}"; do only+=(--only "$p"); done
+t_sweep=$(date +%s)
 timeout -s TERM $(( limit + 20 )) python -m warpfiber.cli sweep "$NAME.toml" --time-limit $limit ${only[@]+"${only[@]}"} >> "$LOG" 2>&1
-say "sweep exit $?"
+rc=$?
+# the sweep's seconds in each call on this machine (a sweep in parts: its total so far)
+echo $(( $(date +%s) - t_sweep )) >> "$NAME.seconds"
+say "sweep exit $rc; $(awk '{s += $1} END {printf "%d s of sweep in %d call(s) on this machine", s, NR}' "$NAME.seconds")"
 kill $smi 2>/dev/null
 say "GPU utilization during the sweep: $(awk -F', ' '{gsub(/ %/, "", $2); n++; s += $2} END {if (n) printf "%.1f %% mean of %d samples", s / n, n}' "$OUT/gpu_util.csv")"
 cp "$RUNS/sweep.csv" "$OUT/" 2>/dev/null
