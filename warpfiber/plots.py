@@ -429,7 +429,11 @@ def _realisations(runs):
     steady drag and lift as a fraction of its config's weighted mean (`fits.weighted_mean`) with
     its standard error, the configs side by side in order of chi, each bed of a config a colour
     (`fits.bed_id`: the same colour, the same prepared bed, only the trajectory apart)."""
-    groups = sorted(fits.realisation_groups(runs.all).values(), key=lambda g: (g[0].get("chi", math.nan), g[0]["path"]))
+    def order(group):  # by chi, those without one (rigid fibers, disks) last
+        chi = group[0].get("chi", math.nan)
+        return (not math.isfinite(chi), chi if math.isfinite(chi) else 0.0, group[0]["path"])
+
+    groups = sorted(fits.realisation_groups(runs.all).values(), key=order)
     if not groups:
         return None
     fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.28 * len(groups) + 2.0), 6.0), sharex=True,
@@ -446,10 +450,10 @@ def _realisations(runs):
                             yerr=100 * r[f"{q}_sem"] / mean, fmt="o", ms=3, color=f"C{beds.index(fits.bed_id(r)) % 10}")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_ylabel(f"${fits.FORCE_NAMES[q]}$ / weighted mean − 1 [%]")
-    axes[1].set_xticks(range(len(groups)), [f"{g[0].get('chi', math.nan):.2g}" for g in groups], rotation=90,
-                       fontsize=7)
+    labels = [f"{c:.2g}" if math.isfinite(c := g[0].get("chi", math.nan)) else Path(g[0]["path"]).stem for g in groups]
+    axes[1].set_xticks(range(len(groups)), labels, rotation=90, fontsize=7)
     axes[1].set_xlim(-0.6, len(groups) - 0.4)
-    axes[1].set_xlabel(r"config (its $\chi$)")
+    axes[1].set_xlabel(r"config (its $\chi$, or its first run's name)")
     return fig, "realisations.png", (
         "The realisations of each config run more than once: each run's steady drag and lift against the "
         "config's weighted mean, with its standard error; one colour a bed within a config"), \
