@@ -445,7 +445,8 @@ class BatchProgress:
 
     def rates(self) -> tuple[float, float]:
         """(steps/s, seconds a world-step) over the latest WINDOW s (at least the last update's
-        interval): the steps since each update counted for the runs that went on at it."""
+        interval), this update kept as the window's newest mark: the steps since each update
+        counted for the runs that went on at it. Called once an update."""
         t, steps = time.perf_counter(), self.worlds[0].sim.step_count
         t1, steps1, ws1 = self.marks[-1]
         self.marks.append((t, steps, ws1 + (steps - steps1) * self.live))
