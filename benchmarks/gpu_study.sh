@@ -14,7 +14,8 @@
 # those worlds; once per machine),
 # with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
-# (AB_WORLDS worlds, alternated), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
+# (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
+# the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
 # ncu profile of one step launch of N worlds of it (ncu.txt, ncu_source.csv.gz),
 # 2. the sweep until RESERVE s before the end (default 75, with BENCH 225; a call that will finish no
 # run needs ~20) (`--time-limit`: it starts no batch that would end
@@ -108,6 +109,25 @@ if [ -n "${OPTS:-}" ]; then
   for n in ${AB_WORLDS:-1 64}; do
     for rep in 1 2; do for o in "${sets[@]}"; do [ -n "$o" ] && bench "$STATE $o" $n "$o"; done; done
   done
+fi
+# PICK=W after OPTS of "--min-blocks N|...": the fastest N at W worlds is this machine's batch
+# step kernel bound from now on (/root/runs/min_blocks; MIN_BLOCKS=N sets it): the installed
+# copy's model.BATCH_MIN_BLOCKS, for the sweep of this call and of the later ones
+if [ -n "${PICK:-}" ] && [ -f "$OUT/bench.jsonl" ]; then
+  python - "$OUT/bench.jsonl" "$PICK" > min_blocks <<'PY'
+import collections, json, re, sys
+times = collections.defaultdict(list)
+for r in map(json.loads, open(sys.argv[1])):
+    if re.fullmatch(r"--min-blocks \d+", r.get("variant", "")) and r["n_worlds"] == int(sys.argv[2]):
+        times[r["min_blocks"]].append(r["us_per_step"])
+print(min(times, key=lambda k: sum(times[k]) / len(times[k])))
+PY
+  say "batch step kernel bound from the A/B at $PICK worlds: $(cat min_blocks) blocks an SM"
+fi
+[ -n "${MIN_BLOCKS:-}" ] && echo "$MIN_BLOCKS" > min_blocks
+if [ -s min_blocks ]; then
+  sed -i "s/^BATCH_MIN_BLOCKS = .*/BATCH_MIN_BLOCKS = $(cat min_blocks)/" /tmp/wf/warpfiber/model.py
+  say "installed copy: $(grep '^BATCH_MIN_BLOCKS' /tmp/wf/warpfiber/model.py)"
 fi
 if [ -n "${MIX:-}" ] && [ "$(left)" -gt 90 ]; then  # MIX="WORLDS STIFF N": benchmarks/batch_mix.py (sub-stepped worlds in a batch)
   say "batch_mix $MIX"

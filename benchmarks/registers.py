@@ -34,7 +34,16 @@ import tempfile
 
 import warp as wp
 
-MODULES = ("warpfiber.kernels.collision", "warpfiber.kernels.step")
+BOUNDS = (3, 4)  # a batch's step kernel compiled for that many resident blocks of 128 an SM
+
+
+def modules():
+    """(name, module) of the Warp modules with kernels: collision, step, and the batches' step
+    kernels with a register bound (`kernels.step.bounded_step`)."""
+    from warpfiber.kernels import collision, step
+
+    return [("collision", collision), ("step", step),
+            *((f"step_bounded_128_{k}", step.bounded_step(128, k).module) for k in BOUNDS)]
 
 
 def find_tool(name: str) -> str:
@@ -180,9 +189,8 @@ def main() -> None:
     ptxas = find_tool("ptxas")
     work = tempfile.mkdtemp(prefix="wf_registers_")
     try:
-        for name in MODULES:
+        for name, module in modules():
             out = os.path.join(work, name)
-            module = __import__(name, fromlist=["_"])
             wp.compile_aot_module(module, arch=90, module_dir=out, use_ptx=True)
             ptx = glob.glob(os.path.join(out, "*.ptx"))[0]
             clean = ptx + ".clean.ptx"  # Warp's PTX ends in a NUL byte, which ptxas rejects
@@ -204,12 +212,12 @@ def main() -> None:
             if where:
                 for (op, lines), n in sorted(spill_lines(cubin).items(), key=lambda kv: kv[0][1]):
                     print(f"    {op} x{n}: {' <- '.join(lines)}")
-            if sizes and name.endswith(".step"):
+            if sizes and name == "step":
                 counts = code_sizes(cubin)
                 print(f"    machine code: {sum(counts.values())} instructions, {16 * sum(counts.values()) / 1024:.1f} KB")
                 for owner, n in counts.most_common():
                     print(f"    {n:6d} instructions {16 * n / 1024:6.1f} KB  {owner}")
-            if profile and name.endswith(".step"):
+            if profile and name == "step":
                 print(f"    {profile} by function (per step: {per_launch} steps a launch):")
                 print_profile(profile_by_function(cubin, profile, per_launch))
     finally:

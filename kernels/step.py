@@ -12,6 +12,8 @@ barrier per world between them (`common.post_step`, `await_step`), which pays th
 arguments' loads, the graph node) once for all of them.
 """
 
+import functools
+
 import warp as wp
 
 from .common import (
@@ -135,3 +137,15 @@ def step(
                 post_step(barrier, w, s, steps, NODES_DONE)
         elif s + 1 < steps:
             await_step(barrier, overflow, w, GRAINS_DONE, s + 1, 1)
+
+
+@functools.cache
+def bounded_step(block_dim: int, min_blocks: int) -> wp.Kernel:
+    """`step` compiled, as a module of its own, for min_blocks resident blocks of block_dim threads
+    an SM: ptxas keeps it within 64k / (block_dim x min_blocks) registers a thread (`step` takes
+    255, one block of 256 an SM) and spills the rest, so that an SM holds more warps to hide the
+    memory and float64 latency of a batch's launch of one step. The same code, so the same
+    arithmetic; not for a launch of several steps, whose blocks `Model.multi_step` counts at
+    `step`'s occupancy."""
+    return wp.kernel(step.func, name=f"step_bounded_{block_dim}_{min_blocks}", module="unique",
+                     launch_bounds=(block_dim, min_blocks), enable_cuda_smem_spilling=True, enable_backward=False)

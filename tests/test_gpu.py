@@ -10,7 +10,7 @@ import warp as wp
 
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
-from warpfiber.model import BATCH_BLOCK_DIM, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS
+from warpfiber.model import BATCH_BLOCK_DIM, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
@@ -35,6 +35,11 @@ def test_kernels_compile_for_cuda(tmp_path):
     assert all(op in ptx[step] for op in ("shfl.sync.bfly.b32", "bar.sync", "atom.acq_rel.gpu.global.add.u32",
                                           "st.release.gpu.global.u32", "ld.acquire.gpu.global.u32",
                                           "enable_smem_spilling"))
+    # a batch's step kernel with a register bound: the same entry under CUDA's launch bounds
+    out = tmp_path / "bounded"
+    wp.compile_aot_module(step.bounded_step(128, 4).module, arch=90, module_dir=str(out), use_ptx=True)
+    bounded = next(out.glob("*.sm90.ptx")).read_text(errors="replace")
+    assert ".maxntid 128" in bounded and ".minnctapersm 4" in bounded and "bar.sync" in bounded
 
 
 def test_the_profiling_script_switches_off_what_it_names():
@@ -98,15 +103,19 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
         registers.profile_by_function("x.cubin", str(page), 1)
 
 
-# the agreement cases: config overrides, the threads per grain on CUDA (None: the default), and
-# whether a CUDA launch holds the steps between two list checks (None: the default, which is yes here)
-CASES = {"drag": ([], None, None), "pressed": (["bed.top_pressure=20"], 4, None), "one_step": ([], None, False),
-         "substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, None),
-         "batch_substeps": (["time.fiber_substeps=4", "fiber.eta=3"], None, False)}
+# the agreement cases: config overrides, the threads per grain on CUDA (None: the default),
+# whether a CUDA launch holds the steps between two list checks (None: the default, which is yes
+# here), and the resident blocks an SM its step kernel is compiled for (`Model.min_blocks`; None:
+# the default)
+STIFF = ["time.fiber_substeps=4", "fiber.eta=3"]
+CASES = {"drag": ([], None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None),
+         "one_step": ([], None, False, None), "substeps": (STIFF, None, None, None),
+         "batch_substeps": (STIFF, None, False, None), "bounded3": ([], None, False, 3),
+         "bounded4_substeps": (STIFF, None, False, 4)}
 
 
 def dragged_bed(device, case="drag"):
-    overrides, slot_threads, multi_step = CASES[case]
+    overrides, slot_threads, multi_step, min_blocks = CASES[case]
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
     x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
@@ -117,7 +126,8 @@ def dragged_bed(device, case="drag"):
     keep = remove_overlapping(x, r, nodes, 0.24, box)  # leave grains pressed 0.01 d into the fiber
     sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes), physics_from_config(cfg, 2e-5), device=device,
                      chunk=100, slot_threads=slot_threads if device == "cuda" else None,
-                     multi_step=multi_step if device == "cuda" else None)
+                     multi_step=multi_step if device == "cuda" else None,
+                     min_blocks=min_blocks if device == "cuda" else None)
     sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
@@ -152,11 +162,14 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     step, with a batch's threads (one a grain, in blocks of 128); "substeps": a stiffer fiber's
     chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
     barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
-    the study's stiff runs step."""
+    the study's stiff runs step; "bounded3", "bounded4_substeps": those batches' launches with the
+    step kernel compiled for 3 and 4 resident blocks an SM (168 and 128 registers a thread, the
+    rest spilled: `kernels.step.bounded_step`)."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
     assert sim.m.slot_threads == (CASES[case][1] or (CUDA_SLOT_THREADS if sim.m.multi_step else BATCH_SLOT_THREADS))
+    assert sim.m.min_blocks == (CASES[case][3] or (0 if sim.m.multi_step else BATCH_MIN_BLOCKS))
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

@@ -736,17 +736,21 @@ CONFIGS = sorted(glob.glob(str(ROOT / "configs" / "*.toml")))
 SWEEPS = sorted(glob.glob(str(ROOT / "configs" / "sweeps" / "*.toml")))
 
 
-def test_the_study_runs_in_docs_are_runs_the_main_study_skips(tmp_path, monkeypatch):
+def test_the_study_runs_in_docs_are_runs_of_the_main_study_at_the_default_skin(tmp_path, monkeypatch):
     """docs/study/runs (the runs at η <= 0.1) and docs/study/substeps (the sub-stepped stiff
-    runs) hold compact copies of the main study's finished runs, from which the study goes on on
-    another machine (`DONE=DIR bash benchmarks/gpu_study.sh`): the sweep must skip each as
-    finished from its own config, and then has nothing left to run. A change of a default that
-    the runs' configs resolve (a physics change) makes them conflict instead: then the study is
-    run again."""
+    runs) hold compact copies of the main study's first realisation, made at the default skin of
+    the Verlet lists, which the study's file now sets thinner (the same forces summed in another
+    order, another realisation): with that one line taken out, the sweep must skip each as
+    finished from its own config, and then has nothing left to run (`DONE=DIR bash
+    benchmarks/gpu_study.sh` goes on from such copies on another machine). A change of a default
+    that the runs' configs resolve (a physics change) makes them conflict instead."""
     import shutil
 
     monkeypatch.chdir(tmp_path)
-    s = load_sweep(ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml")
+    text = (ROOT / "configs" / "sweeps" / "fig2_fig4_eta_length.toml").read_text()
+    assert text.count('"contact.skin" = 0.05\n') == 1
+    (tmp_path / "study.toml").write_text(text.replace('"contact.skin" = 0.05\n', ""))
+    s = load_sweep(tmp_path / "study.toml")
     study = ROOT / "docs" / "study"
     copies = sorted(p for d in ("runs", "substeps") for p in (study / d).glob("*.h5"))
     assert sorted(p.name for p in copies) == sorted(out.name for _, _, out in s.runs) and len(copies) == 32

@@ -133,7 +133,7 @@ def _bench(args) -> int:
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
                    block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
-                   from_run=args.from_run, lattice=args.lattice, skin=args.skin)
+                   from_run=args.from_run, lattice=args.lattice, skin=args.skin, min_blocks=args.min_blocks)
     if args.json:
         print(json.dumps(result))
     else:
@@ -224,7 +224,11 @@ def parser() -> argparse.ArgumentParser:
                    help="threads per grain of the contact slots: 1, 2, 4, 8 or 16 (default on CUDA 2 where one "
                         "launch holds several steps, else 1; 1 on the CPU)")
     b.add_argument("--block-dim", type=int, help="CUDA threads per block of every launch: a multiple of 32 up to 256 "
-                   "(default 256 where one launch holds several steps, else 64)")
+                   "(default 256 where one launch holds several steps, else 128)")
+    b.add_argument("--min-blocks", type=int, metavar="N",
+                   help="a batch's launches of one step: the step kernel compiled for N resident blocks an SM, "
+                        "so at most 64k / (N x block size) registers a thread (0: 255; default "
+                        "warpfiber.model.BATCH_MIN_BLOCKS)")
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")

@@ -26,6 +26,9 @@ BLOCK_DIM = 256
 BATCH_BLOCK_DIM = 128
 CUDA_SLOT_THREADS = 2
 BATCH_SLOT_THREADS = 1
+# resident blocks an SM that a batch's step kernel is compiled for (`kernels.step.bounded_step`; 0:
+# the kernel as it is, 255 registers a thread)
+BATCH_MIN_BLOCKS = 0
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
@@ -143,7 +146,8 @@ class Model:
     """Constants of the batch: sizes, per-world parameters, grain and node masses."""
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
-                 block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None):
+                 block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None,
+                 min_blocks: int | None = None):
         self.device = device
         self.nworld = len(scenes)
         # each world's own grain and node counts; the arrays hold the largest
@@ -181,6 +185,16 @@ class Model:
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
+        # the step kernel's register bound (`kernels.step.bounded_step`): for a CUDA batch's
+        # launches of one step only
+        if min_blocks is None:
+            min_blocks = BATCH_MIN_BLOCKS if cuda and not self.multi_step else 0
+        if min_blocks and (self.multi_step or not cuda):
+            raise ValueError(f"min_blocks = {min_blocks}: a bound for a CUDA batch's launches of one step only")
+        if min_blocks and not 0 < min_blocks <= 65536 // (64 * block_dim):
+            raise ValueError(f"min_blocks = {min_blocks}: from 0 to {65536 // (64 * block_dim)} for blocks of "
+                             f"{block_dim} threads (at least 64 registers a thread)")
+        self.min_blocks = int(min_blocks)
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)
         self.box_lengths = np.array([s.box_length for s in scenes])
