@@ -434,8 +434,8 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypat
 
 
 def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_output(tmp_path):
-    """physics_key: one key for configs that differ in [run] (name, seed, device) and [output],
-    another for another fiber stiffness or time step. A report of two realisations of one config
+    """physics_key: one key for configs that differ in [run] (name, seed, device), [output] and
+    the lists' skin, another for another fiber stiffness, time step or friction. A report of two realisations of one config
     and a run of another checks the runs' standard errors against the realisations' spread (one
     config, two runs, one degree of freedom) and draws the two (realisations.png)."""
     from warpfiber.config import load_config_text
@@ -445,7 +445,9 @@ def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_o
 
     one = key('[run]\nname = "a"\nseed = 0\n[fiber]\neta = 0.1\n')
     assert key('[run]\nname = "b"\nseed = 2\ndevice = "cuda:0"\n[output]\nsample_every = 0.1\n[fiber]\neta = 0.1\n') == one
+    assert key('[fiber]\neta = 0.1\n[contact]\nskin = 0.05\n') == one
     assert key('[fiber]\neta = 1.0\n') != one and key('[fiber]\neta = 0.1\n[time]\ndt = 1e-5\n') != one
+    assert key('[fiber]\neta = 0.1\n[contact]\nfriction = 0.2\n') != one
     d = tmp_path / "runs"
     d.mkdir()
     for name, eta, seed in (("a", 0.1, 1), ("b", 0.1, 2), ("other", 1.0, 3)):

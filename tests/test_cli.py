@@ -47,6 +47,9 @@ def test_bench_counts_the_grain_steps_of_every_world(capsys):
     assert "--worlds" in capsys.readouterr().err
     assert main(["bench", "--device", "cpu", "--view", "--view-repeats", "0"]) == 2
     assert "--view-repeats" in capsys.readouterr().err
+    # a register bound is for a CUDA batch's kernel: refused on the CPU in one line
+    assert main(["bench", "--device", "cpu", "--grains", "400", "--steps", "2", "--min-blocks", "3"]) == 2
+    assert "min_blocks = 3: a bound for a CUDA batch" in capsys.readouterr().err
 
 
 def test_bench_times_the_shipped_reference_state_by_default(capsys):

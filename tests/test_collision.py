@@ -76,9 +76,11 @@ def test_a_thinner_skin_steps_a_real_bed_the_same_to_rounding():
                                    err_msg=name)
 
 
-def test_lists_rebuilt_when_grains_move_half_skin():
-    """Grains falling under gravity trigger rebuilds; the lists stay complete throughout."""
-    box, skin = 12.0, 0.2
+@pytest.mark.parametrize("skin", [0.2, 0.05])
+def test_lists_rebuilt_when_grains_move_half_skin(skin):
+    """Grains falling under gravity trigger rebuilds; the lists stay complete throughout, at the
+    default skin and at the main study's thin one."""
+    box = 12.0
     x, r = random_bed(100, box, 10.0, seed=4)
     sim = make_sim(x, r, box_length=box, skin=skin, dt=1e-3)
     for _ in range(10):

@@ -110,7 +110,7 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 STIFF = ["time.fiber_substeps=4", "fiber.eta=3"]
 CASES = {"drag": ([], None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None),
          "one_step": ([], None, False, None), "substeps": (STIFF, None, None, None),
-         "batch_substeps": (STIFF, None, False, None), "bounded3": ([], None, False, 3),
+         "batch_substeps": (STIFF, None, False, None), "unbounded_batch": ([], None, False, 0),
          "bounded4_substeps": (STIFF, None, False, 4)}
 
 
@@ -162,14 +162,15 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     step, with a batch's threads (one a grain, in blocks of 128); "substeps": a stiffer fiber's
     chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
     barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
-    the study's stiff runs step; "bounded3", "bounded4_substeps": those batches' launches with the
-    step kernel compiled for 3 and 4 resident blocks an SM (168 and 128 registers a thread, the
-    rest spilled: `kernels.step.bounded_step`)."""
+    the study's stiff runs step; a batch's step kernel is compiled for 3 resident blocks an SM
+    (168 registers a thread, the rest spilled: `kernels.step.bounded_step`); "unbounded_batch" with
+    the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128)."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
     assert sim.m.slot_threads == (CASES[case][1] or (CUDA_SLOT_THREADS if sim.m.multi_step else BATCH_SLOT_THREADS))
-    assert sim.m.min_blocks == (CASES[case][3] or (0 if sim.m.multi_step else BATCH_MIN_BLOCKS))
+    bound = CASES[case][3]
+    assert sim.m.min_blocks == (bound if bound is not None else 0 if sim.m.multi_step else BATCH_MIN_BLOCKS)
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

@@ -346,8 +346,12 @@ def run_files(sources) -> list:
 
 def physics_key(cfg: dict) -> str:
     """What makes two runs realisations of one config: every section of the resolved config but
-    [run] (name, seed, device, file) and [output] (what is recorded), as canonical JSON."""
-    return json.dumps({sec: v for sec, v in cfg.items() if sec not in ("run", "output")}, sort_keys=True)
+    [run] (name, seed, device, file) and [output] (what is recorded), and but the Verlet lists'
+    contact.skin (which non-touching pairs the lists carry: the same forces, summed in another
+    order), as canonical JSON."""
+    kept = {sec: v for sec, v in cfg.items() if sec not in ("run", "output")}
+    kept["contact"] = {k: v for k, v in kept.get("contact", {}).items() if k != "skin"}
+    return json.dumps(kept, sort_keys=True)
 
 
 def collect_runs(sources, skipped: list | None = None):

@@ -27,8 +27,10 @@ BATCH_BLOCK_DIM = 128
 CUDA_SLOT_THREADS = 2
 BATCH_SLOT_THREADS = 1
 # resident blocks an SM that a batch's step kernel is compiled for (`kernels.step.bounded_step`; 0:
-# the kernel as it is, 255 registers a thread)
-BATCH_MIN_BLOCKS = 0
+# the kernel as it is, 255 registers a thread, 2 blocks of 128): 3 blocks of 128 (168 registers,
+# the rest spilled) step 32 reference worlds 8 % faster on an H100, 4 (128 registers) 8 % slower
+# (docs/performance.md, "A batch's step kernel with a register bound")
+BATCH_MIN_BLOCKS = 3
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
@@ -131,7 +133,8 @@ def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | Non
     grain (half the warps, each with its grain's whole list) in blocks of 128 (a block's warps wait
     at its barrier for its slowest one): on an H100 the main study's 32 runs step in 232 µs, against
     236 in blocks of 64 and 245 in blocks of 256, and 64 reference worlds in 394 µs (64: 404; 2
-    threads a grain in blocks of 256 on an H200: 529) (docs/performance.md)."""
+    threads a grain in blocks of 256 on an H200: 529) (docs/performance.md), with the step kernel
+    as it is; a batch's, compiled for 3 resident blocks an SM (`Model.min_blocks`), 8 % faster."""
     if multi_step is None:
         dim, threads = block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS
         multi_step = 256 // dim * sm_count >= nworld * whole_blocks(items, dim, threads) * threads // dim
