@@ -342,20 +342,22 @@ def test_the_batch_line_costs_a_world_step_by_the_runs_going_on(monkeypatch):
     steps/s, 2.5 ms a world-step), two of them ending there (at the event that updates the line);
     the batch then steps faster, 2000 steps in the next 10 s (two runs: still 2.5 ms a
     world-step), so over both 150 steps/s at 2.5 ms; a window later the first 10 s are out of it
-    (200 steps/s, 2.5 ms)."""
+    (200 steps/s, 2.5 ms). The steps counted are those of the event (done by the device), not
+    those the host has launched ahead of it."""
     from types import SimpleNamespace
 
     from warpfiber.experiment import BatchProgress
 
-    clock, sim = [0.0], SimpleNamespace(step_count=0)
+    clock, done, sim = [0.0], [0], SimpleNamespace(step_count=0)
     monkeypatch.setattr("warpfiber.experiment.time.perf_counter", lambda: clock[0])
     worlds = [SimpleNamespace(live=True, sim=sim) for _ in range(4)]
     bar = BatchProgress(worlds, progress=None)
 
     def after(seconds, steps):
         clock[0] += seconds
-        sim.step_count += steps
-        return bar.rates()
+        done[0] += steps
+        sim.step_count = done[0] + 700  # the host's count: the steps to the next event launched
+        return bar.rates(done[0])
 
     worlds[0].live = worlds[1].live = False
     assert after(10.0, 1000) == pytest.approx((100.0, 2.5e-3), rel=1e-12)

@@ -443,11 +443,12 @@ class BatchProgress:
             f"batch of {len(self.worlds)}: {len(relax)} fiber relaxation(s) going on (held rigid, t = "
             f"{max(w.relaxation.t for w in relax):.2f}; {following} more run(s) take their state), {dragging} dragging")
 
-    def rates(self) -> tuple[float, float]:
-        """(steps/s, seconds a world-step) over the latest WINDOW s (at least the last update's
-        interval), this update kept as the window's newest mark: the steps since each update
-        counted for the runs that went on at it. Called once an update."""
-        t, steps = time.perf_counter(), self.worlds[0].sim.step_count
+    def rates(self, steps: int) -> tuple[float, float]:
+        """(steps/s, seconds a world-step) at batch step `steps` (the event's, which the device has
+        done: not the steps launched ahead of it) over the latest WINDOW s (at least the last
+        update's interval), this update kept as the window's newest mark: the steps since each
+        update counted for the runs that went on at it. Called once an update."""
+        t = time.perf_counter()
         t1, steps1, ws1 = self.marks[-1]
         self.marks.append((t, steps, ws1 + (steps - steps1) * self.live))
         self.live = sum(w.live for w in self.worlds)
@@ -456,10 +457,10 @@ class BatchProgress:
         (t0, steps0, ws0), (_, _, ws) = self.marks[0], self.marks[-1]
         return (steps - steps0) / max(t - t0, 1e-9), (t - t0) / (ws - ws0) if ws > ws0 else math.nan
 
-    def update(self) -> None:
-        """After an output interval of some run."""
+    def update(self, steps: int) -> None:
+        """After an output interval of some run, read at batch step `steps`."""
         sim = self.worlds[0].sim
-        rate, world_step = self.rates()
+        rate, world_step = self.rates(steps)
         live = [w for w in self.worlds if w.live]
         left = max([(w.plan.n_samples - w.sample) * w.plan.steps_per_sample for w in live if w.phase == "drag"] or [0])
         left /= max(rate, 1e-9)
@@ -526,7 +527,7 @@ def _drive(sim: Simulation, worlds: list[WorldRun], progress: Progress, viewer=N
                 if viewer is not None and w.phase in ("drag", "done") and w.sample > 0:
                     viewer.append_series(w.plan.displacement(w.sample), w.drag_now, w.lift_now)
         if sampled:
-            bar.update()
+            bar.update(state.step)
         if checks:
             bar.relaxing()
         queue_checkpoints(sim, worlds, state)
