@@ -435,9 +435,10 @@ def test_report_of_a_study_put_together_from_several_sources(tmp_path, monkeypat
 
 def test_the_realisations_of_a_config_are_its_runs_that_differ_only_in_run_and_output(tmp_path):
     """physics_key: one key for configs that differ in [run] (name, seed, device), [output] and
-    the lists' skin, another for another fiber stiffness, time step or friction. A report of two realisations of one config
-    and a run of another checks the runs' standard errors against the realisations' spread (one
-    config, two runs, one degree of freedom) and draws the two (realisations.png)."""
+    the lists' skin, another for another fiber stiffness, time step or friction. A report of two
+    realisations of one config and a run of another checks the runs' standard errors against the
+    realisations' spread (one config, two runs, one degree of freedom) and draws the two
+    (realisations.png)."""
     from warpfiber.config import load_config_text
 
     def key(text):
