@@ -501,8 +501,8 @@ def markdown_sem_check(checks) -> str:
 @dataclass
 class RealisationCheck:
     """The runs' standard errors of one steady force against the spread between realisations of
-    one config (runs whose configs differ only in [run] and [output]: other seeds, or the same
-    seed stepped again on a GPU, whose sums come in another order): chi2 = sum over the configs
+    one config (runs of one `analysis.physics_key`: other seeds, another skin of the lists, or the
+    same seed stepped again on a GPU, whose sums come in another order): chi2 = sum over the configs
     run more than once of sum_i (F_i - F_w)^2 / s_i^2 about each config's weighted mean F_w, with
     dof = sum (n - 1); chi2 / dof is 1 (± sqrt(2 / dof)) where the errors hold, and its square
     root how many times they understate the spread between realisations. beds "same": only the
