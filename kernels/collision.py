@@ -152,6 +152,8 @@ def build_neighbours(
     params: wp.array(dtype=Params),
     grain_radius: wp.array2d(dtype=wp.float64),
     grain_count: wp.array(dtype=wp.int32),
+    grain_id: wp.array2d(dtype=wp.int32),
+    grain_slot: wp.array2d(dtype=wp.int32),
     nx: int,
     ny: int,
     # Data in:
@@ -168,16 +170,18 @@ def build_neighbours(
     nbr_count: wp.array2d(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """List the grains j within r_i + r_j + skin of grain i, sorted by j, keeping grain i's
-    history of each pair that was listed before."""
+    """List the grains j within r_i + r_j + skin of grain i (the device's slots), sorted by the
+    grains' own indices (`Model.grain_order`: grain_id of a slot, grain_slot of a grain), keeping
+    grain i's history of each pair that was listed before."""
     w, i = wp.tid()
     if due[w] == 0 or i >= grain_count[w]:
         return
     prm = params[w]
     xi = grain_x[w, i]
     ri = grain_radius[w, i]
+    id_i = grain_id[w, i]
     c = cell_of(xi, prm, nx, ny)
-    found = vec16i()
+    found = vec16i()  # the partners' own indices
     n = int(0)
     for oy in range(-1, 2):
         cy = c[1] + oy
@@ -186,10 +190,14 @@ def build_neighbours(
                 cx = (c[0] + ox + nx) % nx
                 for q in range(wp.min(cell_count[w, cy, cx], CELL_CAPACITY)):
                     j = cell_items[w, cy, cx, q]
+                    id_j = grain_id[w, j]
                     if j != i:
                         # canonical separation (lower index minus higher) so both sides agree bitwise
-                        a = wp.min(i, j)
-                        b = wp.max(i, j)
+                        a = i
+                        b = j
+                        if id_j < id_i:
+                            a = j
+                            b = i
                         dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
                         cut = ri + grain_radius[w, j] + prm.skin
                         if wp.dot(dx, dx) < cut * cut:
@@ -197,12 +205,12 @@ def build_neighbours(
                                 # insertion into the sorted list
                                 k = n
                                 while k > 0:
-                                    if found[k - 1] > j:
+                                    if found[k - 1] > id_j:
                                         found[k] = found[k - 1]
                                         k -= 1
                                     else:
                                         break
-                                found[k] = j
+                                found[k] = id_j
                                 n += 1
                             else:
                                 wp.atomic_or(overflow, w, OVERFLOW_NEIGHBOURS)
@@ -211,7 +219,7 @@ def build_neighbours(
         j = int(-1)
         h = ZERO
         if k < n:
-            j = found[k]
+            j = grain_slot[w, found[k]]
             for q in range(n_old):
                 if nbr_old[w, i, q] == j:
                     h = nbr_hist_old[w, i, q]

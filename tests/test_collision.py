@@ -199,7 +199,7 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
 
 
-def dragged_lattice(slot_threads, items_per_thread=None):
+def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None):
     """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it (CPU)."""
     from warpfiber.bench import lattice_bed
     from warpfiber.model import Physics, Scene
@@ -213,7 +213,7 @@ def dragged_lattice(slot_threads, items_per_thread=None):
     scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
                   **fiber)
     sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads,
-                     items_per_thread=items_per_thread)
+                     items_per_thread=items_per_thread, grain_order=grain_order)
     sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
     return sim
 
@@ -274,3 +274,82 @@ def test_threads_per_grain_do_not_change_the_result():
         dragged_lattice(3)  # a grain's threads must share a warp
     with pytest.raises(ValueError, match="chunk = 7: must be an even number"):
         Simulation(serial.m._scenes, serial.m.physics, device="cpu", chunk=7)
+
+
+def test_the_spatial_grain_order_is_a_layout_only():
+    """`grain_order="spatial"` (the default on CUDA) lays each world's grains out along a Z curve
+    of the bed, so that the 32 grains of a warp lie in a patch, not along a layer of the bed; the
+    host reads and writes every array in the scene's order, and each grain sums its list in the
+    order of its partners' own indices. So grains falling onto each other (no atomics on a
+    shared address) step bitwise as in the order given, through list rebuilds; a checkpoint of one
+    order continues bitwise in the other; and with a fiber dragged through the bed, whose node
+    forces are atomics added in the order of the grains' slots, the lists and contacts are the
+    same and the positions equal to round-off after 1,000 steps (1e-12 d; a contact lost would
+    move a grain ~1e-4 d). An unknown order is refused, and so is a copy between two worlds
+    whose grains are laid out differently (two beds)."""
+    import dataclasses
+
+    from warpfiber.model import Physics, spatial_order
+    from warpfiber.simulation import Simulation
+
+    box = 12.0
+    x, r = random_bed(100, box, 10.0, seed=4)
+
+    def falling(order):
+        return make_sim(x, r, box_length=box, skin=0.2, dt=1e-3) if order is None else Simulation(
+            make_sim(x, r, box_length=box, skin=0.2, dt=1e-3).m._scenes[0], Physics(dt=1e-3, young=1e5), device="cpu",
+            grain_order=order)
+
+    given, spatial = falling(None), falling("spatial")
+    at = spatial.m.grain_at[0]
+    assert given.m.grain_order == "given" and sorted(at) == list(range(100)) and (at != np.arange(100)).sum() > 90
+    for sim in (given, spatial):
+        sim.step(500)
+    halfway = spatial.state()
+    for sim in (given, spatial):
+        sim.step(500)
+    a, b = given.state(), spatial.state()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert np.abs(b["grain_x"][0, :, 1] - x[:, 1]).max() > 1.0  # fallen through rebuilds
+    assert not np.array_equal(spatial.d.grain_x.numpy(), b["grain_x"])  # the device's own layout
+    assert np.array_equal(given.grain_positions(), spatial.grain_positions())
+    assert np.array_equal(given.grain_radii(), spatial.grain_radii())
+    assert given.kinetic_energy() == spatial.kinetic_energy() > 0
+    snaps = [sim.snapshot()() for sim in (given, spatial)]
+    for k in snaps[0]:
+        assert np.array_equal(snaps[0][k], snaps[1][k]), k
+    resumed = falling(None)
+    resumed.load_state(halfway)
+    resumed.step(500)
+    back = falling("spatial")
+    back.load_state(a)
+    back.step(200)
+    given.step(200)
+    for k, v in resumed.state().items():
+        assert np.array_equal(v, b[k]), k
+    for k, v in back.state().items():
+        assert np.array_equal(v, given.state()[k]), k
+
+    plain, zcurve = dragged_lattice(None), dragged_lattice(None, grain_order="spatial")
+    for sim in (plain, zcurve):
+        sim.step(1000)
+    a, b = plain.state(), zcurve.state()
+    assert (a["fc_seg"] >= 0).sum() >= 4  # grains touch the fiber
+    for k in ("nbr", "nbr_count", "seg_cand", "seg_count", "fc_seg"):
+        assert np.array_equal(a[k], b[k]), k
+    for k in ("grain_x", "node_x"):
+        assert np.abs(a[k] - b[k]).max() < 1e-12, k
+
+    def patch(order):  # mean extent (d) of 32 consecutive grains of the lattice bed
+        xs = zcurve.m._scenes[0].grain_x[order]
+        return np.mean([np.ptp(xs[i:i + 32], axis=0).sum() for i in range(0, len(xs) - 31, 32)])
+
+    assert patch(spatial_order(zcurve.m._scenes[0].grain_x)) < 0.5 * patch(np.arange(zcurve.m.grain_counts[0]))
+    with pytest.raises(ValueError, match="grain_order = 'morton': must be one of given, spatial"):
+        dragged_lattice(None, grain_order="morton")
+    bed = given.m._scenes[0]
+    two = Simulation([bed, dataclasses.replace(bed, grain_x=x[::-1].copy())], Physics(dt=1e-3, young=1e5),
+                     device="cpu", grain_order="spatial")
+    with pytest.raises(ValueError, match="worlds 0 and 1 lay their grains out in other orders"):
+        two.copy_world(0, 1)

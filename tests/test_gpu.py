@@ -105,17 +105,18 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default),
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes
-# here), and the resident blocks an SM its step kernel is compiled for (`Model.min_blocks`; None:
-# the default)
+# here), the resident blocks an SM its step kernel is compiled for (`Model.min_blocks`; None:
+# the default), and the grains' layout on CUDA (`Model.grain_order`; None: the default, spatial)
 STIFF = ["time.fiber_substeps=4", "fiber.eta=3"]
-CASES = {"drag": ([], None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None),
-         "one_step": ([], None, False, None), "substeps": (STIFF, None, None, None),
-         "batch_substeps": (STIFF, None, False, None), "unbounded_batch": ([], None, False, 0),
-         "bounded4_substeps": (STIFF, None, False, 4)}
+CASES = {"drag": ([], None, None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None, None),
+         "one_step": ([], None, False, None, None), "substeps": (STIFF, None, None, None, None),
+         "batch_substeps": (STIFF, None, False, None, None), "unbounded_batch": ([], None, False, 0, None),
+         "bounded4_substeps": (STIFF, None, False, 4, None), "given_order": ([], None, False, None, "given"),
+         "given_order_one_launch": ([], None, None, None, "given")}
 
 
 def dragged_bed(device, case="drag"):
-    overrides, slot_threads, multi_step, min_blocks = CASES[case]
+    overrides, slot_threads, multi_step, min_blocks, grain_order = CASES[case]
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
     x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
@@ -127,7 +128,8 @@ def dragged_bed(device, case="drag"):
     sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes), physics_from_config(cfg, 2e-5), device=device,
                      chunk=100, slot_threads=slot_threads if device == "cuda" else None,
                      multi_step=multi_step if device == "cuda" else None,
-                     min_blocks=min_blocks if device == "cuda" else None)
+                     min_blocks=min_blocks if device == "cuda" else None,
+                     grain_order=grain_order if device == "cuda" else None)
     sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
@@ -135,10 +137,10 @@ def dragged_bed(device, case="drag"):
 def advance(sim):
     for _ in range(5):
         sim.step(400)  # on CUDA: 4 graph launches of 100 steps
+    state = sim.state()  # in the scene's order, whatever the device's layout
     return {"grain_x": sim.grain_positions(), "node_x": sim.node_positions(), "grain_f": sim.grain_forces(),
             "seg_acc": sim.take_segment_force_sum(), "step_count": np.array(sim.step_count),
-            "wall_y": sim.d.wall_y.numpy(),
-            **{k: getattr(sim.d, k).numpy() for k in ("nbr", "nbr_count", "seg_count", "fc_seg")}}
+            "wall_y": sim.d.wall_y.numpy(), **{k: state[k] for k in ("nbr", "nbr_count", "seg_count", "fc_seg")}}
 
 
 def cpu_results():
@@ -164,13 +166,16 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
     the study's stiff runs step; a batch's step kernel is compiled for 3 resident blocks an SM
     (168 registers a thread, the rest spilled: `kernels.step.bounded_step`); "unbounded_batch" with
-    the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128)."""
+    the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128). On CUDA the
+    grains are laid out along a Z curve of the bed (`Model.grain_order`), the CPU's in the
+    scene's order; "given_order" and "given_order_one_launch" keep that order on CUDA too."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
     assert sim.m.slot_threads == (CASES[case][1] or (CUDA_SLOT_THREADS if sim.m.multi_step else BATCH_SLOT_THREADS))
     bound = CASES[case][3]
     assert sim.m.min_blocks == (bound if bound is not None else 0 if sim.m.multi_step else BATCH_MIN_BLOCKS)
+    assert sim.m.grain_order == (CASES[case][4] or "spatial")
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

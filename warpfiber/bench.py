@@ -161,14 +161,14 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int | None = None,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
           multi_step: bool | None = None, from_run: str | list[str] | None = None, lattice: bool = False,
-          skin: float | None = None, min_blocks: int | None = None) -> dict:
+          skin: float | None = None, min_blocks: int | None = None, grain_order: str | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim, multi_step, min_blocks: see `Model` (None: the device's default). The bed: the
+    slot_threads, block_dim, multi_step, min_blocks, grain_order: see `Model` (None: the device's default). The bed: the
     latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
     its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
     of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
@@ -186,7 +186,8 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     lattice = lattice or n_grains is not None
     if lattice and from_run is not None:
         raise ValueError("--from-run times a run's state, --lattice and --grains the lattice: give one of them")
-    options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step, min_blocks=min_blocks)
+    options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step, min_blocks=min_blocks,
+                   grain_order=grain_order)
     if lattice:
         sim, cfg, dt = _lattice_sim(n_grains or 10000, fiber_length, worlds, device, options)
         bed = "lattice"
@@ -238,6 +239,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         "slot_threads": sim.m.slot_threads,
         "block_dim": sim.m.block_dim,
         "min_blocks": sim.m.min_blocks,
+        "grain_order": sim.m.grain_order,
         "items_per_thread": sim.m.items_per_thread,
         "steps_per_launch": sim.steps_per_launch,
     }

@@ -133,7 +133,8 @@ def _bench(args) -> int:
     result = bench(device=args.device, n_grains=args.grains, steps=args.steps, view=args.view, profile=args.profile,
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
                    block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
-                   from_run=args.from_run, lattice=args.lattice, skin=args.skin, min_blocks=args.min_blocks)
+                   from_run=args.from_run, lattice=args.lattice, skin=args.skin, min_blocks=args.min_blocks,
+                   grain_order=args.grain_order)
     if args.json:
         print(json.dumps(result))
     else:
@@ -229,6 +230,9 @@ def parser() -> argparse.ArgumentParser:
                    help="a batch's launches of one step: the step kernel compiled for N resident blocks an SM, "
                         "so at most 64k / (N x block size) registers a thread (0: 255; default "
                         "warpfiber.model.BATCH_MIN_BLOCKS)")
+    b.add_argument("--grain-order", choices=("given", "spatial"),  # model.GRAIN_ORDERS
+                   help="the grains' layout in the device's arrays: as the bed lists them, or along a Z curve of the "
+                        "bed (default on CUDA: spatial; on the CPU: given)")
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")

@@ -31,6 +31,9 @@ BATCH_SLOT_THREADS = 1
 # the rest spilled) step 32 reference worlds 8 % faster on an H100, 4 (128 registers) 8 % slower
 # (docs/performance.md, "A batch's step kernel with a register bound")
 BATCH_MIN_BLOCKS = 3
+# how a world's grains are laid out in the device's arrays (`Model.grain_order`): as the scene lists
+# them, or along a Z curve of the bed (`spatial_order`), the default on CUDA
+GRAIN_ORDERS = ("given", "spatial")
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 
@@ -103,6 +106,22 @@ def pad_stack(rows: list, n: int, fill: float) -> np.ndarray:
     return np.stack(out)
 
 
+def spatial_order(x: np.ndarray, cell: float = 1.0) -> np.ndarray:
+    """The grains at positions x (n, 2), in d, along a Z (Morton) curve over square cells of `cell`
+    d: the index of the grain at each place of the order. Grains near each other in the bed then
+    sit near each other in memory, so that the threads of one warp (consecutive grains) read
+    partners that share cache lines. Integer keys and a stable sort: the same order on every
+    machine."""
+    cells = np.floor(np.maximum(x, 0.0) / cell).astype(np.int64)
+    if cells.size and cells.max() >= 1 << 20:
+        raise ValueError(f"spatial_order: a bed of more than {1 << 20} cells of {cell} d a side")
+    key = np.zeros(len(x), np.int64)
+    for bit in range(20):  # x's bits at the even places of the key, y's at the odd ones
+        key |= ((cells[:, 0] >> bit) & 1) << (2 * bit)
+        key |= ((cells[:, 1] >> bit) & 1) << (2 * bit + 1)
+    return np.argsort(key, kind="stable")
+
+
 def sphere_inertia(mass: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Moment of inertia of a solid sphere, 2/5 m r^2."""
     return 0.4 * mass * radius**2
@@ -150,7 +169,7 @@ class Model:
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
                  block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None,
-                 min_blocks: int | None = None):
+                 min_blocks: int | None = None, grain_order: str | None = None):
         self.device = device
         self.nworld = len(scenes)
         # each world's own grain and node counts; the arrays hold the largest
@@ -198,6 +217,7 @@ class Model:
             raise ValueError(f"min_blocks = {min_blocks}: from 0 to {65536 // (64 * block_dim)} for blocks of "
                              f"{block_dim} threads (at least 64 registers a thread)")
         self.min_blocks = int(min_blocks)
+        self._set_grain_order(scenes, grain_order or ("spatial" if cuda else "given"))
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)
         self.box_lengths = np.array([s.box_length for s in scenes])
@@ -214,8 +234,8 @@ class Model:
         self.cell_width = width
         self.params = wp.array([self._params(s, p, w) for s, p, w in zip(scenes, physics, width)], dtype=Params, device=device)
         # padding grains and nodes get unit radius and mass (never used, but finite)
-        rad = pad_stack([s.grain_radius for s in scenes], self.n_grains, 1.0)
-        mass = pad_stack([s.grain_mass() for s in scenes], self.n_grains, 1.0)
+        rad = self.to_slots(pad_stack([s.grain_radius for s in scenes], self.n_grains, 1.0))
+        mass = self.to_slots(pad_stack([s.grain_mass() for s in scenes], self.n_grains, 1.0))
         self.grain_radius = wp.array(rad, dtype=wp.float64, device=device)
         self.grain_inv_mass = wp.array(1.0 / mass, dtype=wp.float64, device=device)
         self.grain_inv_inertia = wp.array(1.0 / sphere_inertia(mass, rad), dtype=wp.float64, device=device)
@@ -233,6 +253,34 @@ class Model:
         self.node_kinematic = wp.array(kin, dtype=wp.int32, device=device)
         self.node_inv_mass = wp.zeros((self.nworld, self.n_nodes), dtype=wp.float64, device=device)
         self.set_kinematic(kin)
+
+    def _set_grain_order(self, scenes: list[Scene], order: str) -> None:
+        """Where each world's grains sit in the device's arrays: `grain_at[w, s]` is the grain (the
+        scene's index) at slot s, `slot_of` its inverse; the padding slots keep their place. Only
+        the layout: a grain's sums run over its list in the order of the grains' own indices
+        (`grain_id`, which the collider sorts by), so a world's result does not depend on it but
+        for the order of the atomics on fiber nodes and the top wall (on CUDA arbitrary anyway).
+        Every array the host reads or writes is in the scenes' order (`to_grains`, `to_slots`)."""
+        if order not in GRAIN_ORDERS:
+            raise ValueError(f"grain_order = {order!r}: must be one of {', '.join(GRAIN_ORDERS)}")
+        self.grain_order = order
+        self.grain_at = np.tile(np.arange(self.n_grains, dtype=np.int32), (self.nworld, 1))
+        if order == "spatial":
+            for w, s in enumerate(scenes):
+                self.grain_at[w, :s.n_grains] = spatial_order(s.grain_x)
+        self.slot_of = np.argsort(self.grain_at, axis=1).astype(np.int32)
+        self.reordered = order != "given"
+        self.grain_id = wp.array(self.grain_at, dtype=wp.int32, device=self.device)
+        self.grain_slot = wp.array(self.slot_of, dtype=wp.int32, device=self.device)
+
+    def to_slots(self, a: np.ndarray) -> np.ndarray:
+        """A per-grain array of the batch, (nworld, n_grains, ...) in the scenes' order, laid out
+        as on the device."""
+        return a[np.arange(self.nworld)[:, None], self.grain_at] if self.reordered else a
+
+    def to_grains(self, a: np.ndarray) -> np.ndarray:
+        """The inverse of `to_slots`: a per-grain array as on the device, in the scenes' order."""
+        return a[np.arange(self.nworld)[:, None], self.slot_of] if self.reordered else a
 
     def _params(self, s: Scene, p: Physics, width: float) -> Params:
         q = Params()
@@ -316,10 +364,11 @@ class Data:
             return wp.zeros(shape, dtype=dtype, device=dev)
 
         def stack(attr, nodes, shape):
-            """The scenes' per-grain (or, with nodes, per-node) arrays `attr` (zeros where None), padded."""
+            """The scenes' per-grain (or, with nodes, per-node) arrays `attr` (zeros where None), padded
+            (the grains' laid out as on the device)."""
             rows = [getattr(s, attr) if getattr(s, attr) is not None else
                     np.zeros(((s.n_nodes if nodes else s.n_grains),) + shape) for s in scenes]
-            return pad_stack(rows, nn if nodes else ng, 0.0)
+            return pad_stack(rows, nn, 0.0) if nodes else m.to_slots(pad_stack(rows, ng, 0.0))
 
         # the grains' state, double-buffered: a step reads [parity] and writes [1 - parity]
         x0 = stack("grain_x", False, (2,))
@@ -408,19 +457,43 @@ class Data:
             return slice(w, w + 1), slice(0, nn - 1), slice(0, nn - 1)
         return (slice(w, w + 1),)
 
+    def _reorder(self, arrays: dict[str, np.ndarray], w: int, at: int, to_slots: bool) -> None:
+        """In place: world w's grains in `arrays` (STATE arrays, the world at index `at` of their
+        first axis, its first n grains along the second: all the batch's or its own) from the
+        device's slots to the scenes' order, or back with to_slots; the lists' entries as well."""
+        m = self.m
+        if not m.reordered:
+            return
+        n = arrays["grain_x"].shape[1]
+        rows, ids = (m.grain_at, m.slot_of) if to_slots else (m.slot_of, m.grain_at)
+        rows, ids = rows[w, :n], ids[w, :n]
+        for k in self.GRAIN_AXES:
+            arrays[k][at] = arrays[k][at][rows]
+        listed = arrays["nbr"][at]
+        arrays["nbr"][at] = np.where(listed >= 0, ids[np.maximum(listed, 0)], -1)
+
     def state(self) -> dict[str, np.ndarray]:
-        """Every array needed to continue the batch exactly (plain numpy, float64 / int32)."""
-        return {k: getattr(self, k).numpy().copy() for k in self.STATE}
+        """Every array needed to continue the batch exactly (plain numpy, float64 / int32), the
+        grains in the scenes' order."""
+        out = {k: getattr(self, k).numpy().copy() for k in self.STATE}
+        for w in range(self.m.nworld):
+            self._reorder(out, w, w, to_slots=False)
+        return out
 
     def states(self, worlds: list[int], full: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
         """Each world's part of `full` (the STATE arrays as read from the device, at least these
         worlds' parts of them: `Simulation.stage`) in the layout of a lone run (a world axis of 1,
-        no padding), which is what a run file's checkpoint holds."""
-        return [{k: full[k][self._world_index(k, w)].copy() for k in self.STATE} for w in worlds]
+        no padding, the grains in its scene's order), which is what a run file's checkpoint holds."""
+        out = []
+        for w in worlds:
+            s = {k: full[k][self._world_index(k, w)].copy() for k in self.STATE}
+            self._reorder(s, w, 0, to_slots=False)
+            out.append(s)
+        return out
 
     def copy_world(self, src: int, dst: int) -> None:
-        """World dst takes world src's whole state, copied on the device (two worlds of one size:
-        their padding copied as well)."""
+        """World dst takes world src's whole state, copied on the device (two worlds of one size
+        and grain order: their padding copied as well)."""
         for k in self.STATE:
             a = getattr(self, k)
             if k == "rebuild":  # [0]: some world's lists are due a rebuild
@@ -434,6 +507,10 @@ class Data:
 
     def load_state(self, arrays: dict[str, np.ndarray], world: int | None = None) -> None:
         """Load `state()`'s arrays: the whole batch's, or one world's (a lone run's layout)."""
+        if self.m.reordered:  # a copy, laid out as on the device
+            arrays = {k: np.array(arrays[k]) for k in self.STATE}
+            for w in range(self.m.nworld) if world is None else [world]:
+                self._reorder(arrays, w, w if world is None else 0, to_slots=True)
         for k in self.STATE:
             a = getattr(self, k)
             if world is None:

@@ -53,7 +53,7 @@ class Simulation:
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
                  chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None,
                  items_per_thread: int | None = None, multi_step: bool | None = None,
-                 min_blocks: int | None = None):
+                 min_blocks: int | None = None, grain_order: str | None = None):
         if chunk < 2 or chunk % 2:
             raise ValueError(f"chunk = {chunk}: must be an even number of steps, at least 2 (a chunk leaves the "
                              "grains' state in the buffer it found it in)")
@@ -62,7 +62,7 @@ class Simulation:
         self.device = resolve_device(device)
         with wp.ScopedDevice(self.device):
             self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread, multi_step,
-                           min_blocks)
+                           min_blocks, grain_order)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
         self.chunk = chunk
@@ -176,6 +176,8 @@ class Simulation:
             if event is not None:
                 wp.synchronize_event(event)
             staged = Staged(self, step_count, {n: self._staging[n].numpy().copy() for n in names})
+            for n in set(names) & set(Data.GRAIN_AXES):  # in the scenes' order
+                staged.a[n] = self.m.to_grains(staged.a[n])
             if states:
                 full = {k: self._staging["state/" + k].numpy() for k in Data.STATE}
                 kin = self._staging["node_kinematic"].numpy()
@@ -202,6 +204,9 @@ class Simulation:
         if self.world_step(src) != self.world_step(dst) or self.m.grain_counts[src] != self.m.grain_counts[dst] or \
                 self.m.node_counts[src] != self.m.node_counts[dst]:
             raise ValueError(f"worlds {src} and {dst} differ in size or step count: no copy of one into the other")
+        if not np.array_equal(self.m.grain_at[src], self.m.grain_at[dst]):
+            raise ValueError(f"worlds {src} and {dst} lay their grains out in other orders (`Model.grain_order`): "
+                             "not one bed, no copy of one into the other")
         with wp.ScopedDevice(self.device):
             self.d.copy_world(src, dst)
             self.m.set_kinematic(self.m.node_kinematic.numpy()[src, :self.m.node_counts[src]], world=dst)
@@ -235,7 +240,7 @@ class Simulation:
     # ---- read-back (numpy) ----------------------------------------------------------------
     # copies: on the CPU numpy() is a view of the memory the next step writes
     def _grains(self, a: wp.array, world: int) -> np.ndarray:
-        return a.numpy()[world, :self.m.grain_counts[world]].copy()
+        return a.numpy()[world][self.m.slot_of[world, :self.m.grain_counts[world]]]
 
     def _nodes(self, a: wp.array, world: int) -> np.ndarray:
         return a.numpy()[world, :self.m.node_counts[world]].copy()
@@ -280,8 +285,9 @@ class Simulation:
             if event is not None:
                 wp.synchronize_event(event)
             ng, nn = self.m.grain_counts[world], self.m.node_counts[world]
+            own = self.m.slot_of[world, :ng]
             out = {n: self._host[n].numpy()[world].copy() for n in names}
-            out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else a[:ng] for n, a in out.items()}
+            out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else a[own] for n, a in out.items()}
             out["grain_radius"] = radius[world, :ng].copy()
             return out
 
@@ -321,9 +327,10 @@ class Simulation:
         return self.stage(motion=True)().kinetic_energy(world)
 
     def constant(self, name: str) -> np.ndarray:
-        """A Model array that never changes (e.g. "grain_inv_mass"), read from the device once."""
+        """A Model array of the grains that never changes (e.g. "grain_inv_mass"), read from the
+        device once, in the scenes' order."""
         if name not in self._constants:
-            self._constants[name] = getattr(self.m, name).numpy().copy()
+            self._constants[name] = self.m.to_grains(getattr(self.m, name).numpy().copy())
         return self._constants[name]
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
