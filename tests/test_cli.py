@@ -50,6 +50,15 @@ def test_bench_counts_the_grain_steps_of_every_world(capsys):
     # a register bound is for a CUDA batch's kernel: refused on the CPU in one line
     assert main(["bench", "--device", "cpu", "--grains", "400", "--steps", "2", "--min-blocks", "3"]) == 2
     assert "min_blocks = 3: a bound for a CUDA batch" in capsys.readouterr().err
+    # the grains' layout: either order on the CPU too (the same result there), the order in the JSON
+    assert main(["bench", "--device", "cpu", "--grains", "400", "--steps", "2", "--grain-order", "spatial",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["grain_order"] == "spatial"
+    from warpfiber.cli import parser
+    from warpfiber.model import GRAIN_ORDERS
+
+    bench_cmd = parser()._subparsers._group_actions[0].choices["bench"]
+    assert next(a for a in bench_cmd._actions if a.dest == "grain_order").choices == GRAIN_ORDERS
 
 
 def test_bench_times_the_shipped_reference_state_by_default(capsys):

@@ -277,8 +277,8 @@ def test_threads_per_grain_do_not_change_the_result():
 
 
 def test_the_spatial_grain_order_is_a_layout_only():
-    """`grain_order="spatial"` (the default on CUDA) lays each world's grains out along a Z curve
-    of the bed, so that the 32 grains of a warp lie in a patch, not along a layer of the bed; the
+    """`grain_order="spatial"` (the default of a CUDA batch) lays each world's grains out along a
+    Z curve of the bed, so that the 32 grains of a warp lie in a patch, not along a layer of it; the
     host reads and writes every array in the scene's order, and each grain sums its list in the
     order of its partners' own indices. So grains falling onto each other (no atomics on a
     shared address) step bitwise as in the order given, through list rebuilds; a checkpoint of one

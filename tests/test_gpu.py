@@ -106,13 +106,14 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 # the agreement cases: config overrides, the threads per grain on CUDA (None: the default),
 # whether a CUDA launch holds the steps between two list checks (None: the default, which is yes
 # here), the resident blocks an SM its step kernel is compiled for (`Model.min_blocks`; None:
-# the default), and the grains' layout on CUDA (`Model.grain_order`; None: the default, spatial)
+# the default), and the grains' layout on CUDA (`Model.grain_order`; None: the default, spatial in a
+# batch's launches of one step)
 STIFF = ["time.fiber_substeps=4", "fiber.eta=3"]
 CASES = {"drag": ([], None, None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None, None),
          "one_step": ([], None, False, None, None), "substeps": (STIFF, None, None, None, None),
          "batch_substeps": (STIFF, None, False, None, None), "unbounded_batch": ([], None, False, 0, None),
          "bounded4_substeps": (STIFF, None, False, 4, None), "given_order": ([], None, False, None, "given"),
-         "given_order_one_launch": ([], None, None, None, "given")}
+         "spatial_multi_step": ([], None, None, None, "spatial")}
 
 
 def dragged_bed(device, case="drag"):
@@ -166,16 +167,17 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
     the study's stiff runs step; a batch's step kernel is compiled for 3 resident blocks an SM
     (168 registers a thread, the rest spilled: `kernels.step.bounded_step`); "unbounded_batch" with
-    the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128). On CUDA the
-    grains are laid out along a Z curve of the bed (`Model.grain_order`), the CPU's in the
-    scene's order; "given_order" and "given_order_one_launch" keep that order on CUDA too."""
+    the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128). A batch's
+    grains are laid out along a Z curve of the bed (`Model.grain_order`), a launch of several
+    steps keeps the scene's order, as the CPU does; "given_order" (a batch) and
+    "spatial_multi_step" take the other order."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
     assert sim.m.slot_threads == (CASES[case][1] or (CUDA_SLOT_THREADS if sim.m.multi_step else BATCH_SLOT_THREADS))
     bound = CASES[case][3]
     assert sim.m.min_blocks == (bound if bound is not None else 0 if sim.m.multi_step else BATCH_MIN_BLOCKS)
-    assert sim.m.grain_order == (CASES[case][4] or "spatial")
+    assert sim.m.grain_order == (CASES[case][4] or ("given" if sim.m.multi_step else "spatial"))
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

@@ -232,7 +232,7 @@ def parser() -> argparse.ArgumentParser:
                         "warpfiber.model.BATCH_MIN_BLOCKS)")
     b.add_argument("--grain-order", choices=("given", "spatial"),  # model.GRAIN_ORDERS
                    help="the grains' layout in the device's arrays: as the bed lists them, or along a Z curve of the "
-                        "bed (default on CUDA: spatial; on the CPU: given)")
+                        "bed (default: spatial in a CUDA batch's launches of one step, else given)")
     b.add_argument("--one-step-launches", dest="multi_step", action="store_const", const=False,
                    help="one launch of the step kernel a step (default on CUDA: the steps between two list checks in "
                         "one launch when the launch fits on the GPU at once)")

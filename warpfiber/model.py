@@ -32,7 +32,10 @@ BATCH_SLOT_THREADS = 1
 # (docs/performance.md, "A batch's step kernel with a register bound")
 BATCH_MIN_BLOCKS = 3
 # how a world's grains are laid out in the device's arrays (`Model.grain_order`): as the scene lists
-# them, or along a Z curve of the bed (`spatial_order`), the default on CUDA
+# them, or along a Z curve of the bed (`spatial_order`), the default of a CUDA batch's launches of one
+# step: 64 reference worlds 9 % faster on an H200, 32 worlds 9 %, 16 worlds 5 %, 4 worlds 1 % slower;
+# one world's launch of several steps 14 % slower (its few grains at the fiber, the step's longest
+# work, then share warps and run their branches in turn) (docs/performance.md, "The grains' order")
 GRAIN_ORDERS = ("given", "spatial")
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
@@ -217,7 +220,7 @@ class Model:
             raise ValueError(f"min_blocks = {min_blocks}: from 0 to {65536 // (64 * block_dim)} for blocks of "
                              f"{block_dim} threads (at least 64 registers a thread)")
         self.min_blocks = int(min_blocks)
-        self._set_grain_order(scenes, grain_order or ("spatial" if cuda else "given"))
+        self._set_grain_order(scenes, grain_order or ("spatial" if cuda and not self.multi_step else "given"))
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)
         self.box_lengths = np.array([s.box_length for s in scenes])
