@@ -311,6 +311,9 @@ def test_the_spatial_grain_order_is_a_layout_only():
     a, b = given.state(), spatial.state()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+    lone = spatial.state(0)  # one world's, as a run file's checkpoint holds it (`Data.states`)
+    for k, v in given.state(0).items():
+        assert np.array_equal(v, lone[k]), k
     assert np.abs(b["grain_x"][0, :, 1] - x[:, 1]).max() > 1.0  # fallen through rebuilds
     assert not np.array_equal(spatial.d.grain_x.numpy(), b["grain_x"])  # the device's own layout
     assert np.array_equal(given.grain_positions(), spatial.grain_positions())
@@ -323,13 +326,13 @@ def test_the_spatial_grain_order_is_a_layout_only():
     resumed.load_state(halfway)
     resumed.step(500)
     back = falling("spatial")
-    back.load_state(a)
+    back.load_state(lone, world=0)
     back.step(200)
     given.step(200)
     for k, v in resumed.state().items():
         assert np.array_equal(v, b[k]), k
-    for k, v in back.state().items():
-        assert np.array_equal(v, given.state()[k]), k
+    for k, v in back.state(0).items():  # its own step count: the checkpoint's and 200 more
+        assert np.array_equal(v, given.state(0)[k]), k
 
     plain, zcurve = dragged_lattice(None), dragged_lattice(None, grain_order="spatial")
     for sim in (plain, zcurve):
