@@ -12,7 +12,7 @@
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
 # those worlds; once per machine),
-# with AB=DIR the same state benched with the wheel in DIR and with this one, alternated (AB_WORLDS),
+# with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated (AB_WORLDS),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
 # the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
@@ -94,13 +94,13 @@ if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers fir
   [ "$QUICK" = 1 ] && QUICK="1 64"
   for n in $QUICK; do bench "$STATE" $n || break; done && touch .quick_done  # not marked done if time ran out first
 fi
-if [ -n "${AB:-}" ]; then  # AB=DIR: the wheel in DIR (an engine variant) against this one, alternated
+for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
-  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$AB"/warpfiber-*.whl
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$ab"/warpfiber-*.whl
   for n in ${AB_WORLDS:-1 64}; do
-    for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$AB"; done
+    for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$ab"; done
   done
-fi
+done
 # DIMS="64 128 256": the shipped state at those CUDA block sizes; OPTS="A|B": with the bench options A,
 # then B (e.g. "--block-dim 64|--slot-threads 1"); AB_WORLDS worlds, alternated twice
 [ -n "${DIMS:-}" ] && OPTS=$(for dim in $DIMS; do printf -- '--block-dim %s|' $dim; done)
