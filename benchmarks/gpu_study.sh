@@ -12,7 +12,8 @@
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
 # those worlds; once per machine),
-# with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated (AB_WORLDS),
+# with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated (AB_WORLDS;
+# AB_OPTS: bench options for both, e.g. "--grain-order spatial"),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
 # the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
@@ -98,7 +99,10 @@ for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant)
   rm -rf /tmp/wfB
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$ab"/warpfiber-*.whl
   for n in ${AB_WORLDS:-1 64}; do
-    for rep in 1 2; do bench "$STATE" $n; PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE" $n "$ab"; done
+    for rep in 1 2; do
+      bench "$STATE ${AB_OPTS:-}" $n "main ${AB_OPTS:-}"
+      PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE ${AB_OPTS:-}" $n "$ab ${AB_OPTS:-}"
+    done
   done
 done
 # DIMS="64 128 256": the shipped state at those CUDA block sizes; OPTS="A|B": with the bench options A,
