@@ -34,8 +34,8 @@ BATCH_MIN_BLOCKS = 3
 # how a world's grains are laid out in the device's arrays (`Model.grain_order`): as the scene lists
 # them, or along a Z curve of the bed (`spatial_order`), the default of a CUDA batch's launches of one
 # step: 64 reference worlds 9 % faster on an H200, 32 worlds 9 %, 16 worlds 5 %, 4 worlds 1 % slower;
-# one world's launch of several steps 14 % slower (its few grains at the fiber, the step's longest
-# work, then share warps and run their branches in turn) (docs/performance.md, "The grains' order")
+# one world's launch of several steps 14 % slower (likely: its few grains at the fiber, the step's
+# longest work, then share warps and run their branches in turn) (docs/performance.md, "The grains' order")
 GRAIN_ORDERS = ("given", "spatial")
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
