@@ -327,10 +327,11 @@ class Simulation:
         return self.stage(motion=True)().kinetic_energy(world)
 
     def constant(self, name: str) -> np.ndarray:
-        """A Model array of the grains that never changes (e.g. "grain_inv_mass"), read from the
-        device once, in the scenes' order."""
+        """A Model array that never changes (e.g. "grain_inv_mass"), read from the device once (the
+        grains' in the scenes' order)."""
         if name not in self._constants:
-            self._constants[name] = self.m.to_grains(getattr(self.m, name).numpy().copy())
+            a = getattr(self.m, name).numpy().copy()
+            self._constants[name] = self.m.to_grains(a) if name.startswith("grain_") else a
         return self._constants[name]
 
     def state(self, world: int | None = None) -> dict[str, np.ndarray]:
