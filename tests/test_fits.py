@@ -370,6 +370,37 @@ def test_paper_table_matches_the_laws_drawn_in_analysis():
         assert fits.lift_to_drag(0.3, L, **coefs) == pytest.approx(an.lift_to_drag_law(0.3, L))
 
 
+def test_fig_a2s_tip_and_sides_line_recovers_a_tip_force_and_a_side_friction():
+    """`fits.fit_tip_and_sides`: runs drawn from F_d = 200 + 9 L_f (m g; Fig. A2's frictional
+    fibers, with noise) give back both within 3 sigma of its errors, which match the weighted
+    least squares of numpy's polyfit to 1e-9, with chi2 near its dof; the frictionless runs and
+    the fibers at an angle stay out; below 3 lengths there is no line; and Fig. A2 draws it."""
+    rng = np.random.default_rng(7)
+    lengths = (1.5, 2.5, 3.5, 5.5, 7.5, 10.5, 15.5, 20.5, 30.5, 40.5)
+    recs = [base(f"along{L:g}", **{"fiber.rigid": True, "fiber.angle": 0.0}, L_f=L,
+                 drag_mean=f, drag_sem=s) for L in lengths for f, s in [force(rng, 200.0 + 9.0 * L)]]
+    odd = [base("frictionless", **{"fiber.rigid": True, "fiber.angle": 0.0, "fiber.friction": 0.0}, L_f=40.5,
+                drag_mean=180.0, drag_sem=10.0),
+           base("tilted", **{"fiber.rigid": True, "fiber.angle": 30.0}, L_f=40.5, drag_mean=9e3, drag_sem=10.0)]
+    line = fits.fit_tip_and_sides(recs + odd)
+    assert line.dof == len(lengths) - 2 and len(line.runs) == len(lengths)
+    assert abs(line.F_tip - 200.0) < 3 * line.F_tip_err < 0.1 * 200.0
+    assert abs(line.f_side - 9.0) < 3 * line.f_side_err < 0.1 * 9.0
+    assert 0.2 < line.chi2 / line.dof < 3.0
+    L = np.array(lengths)
+    F, S = np.array([r["drag_mean"] for r in recs]), np.array([r["drag_sem"] for r in recs])
+    (slope, tip), cov = np.polyfit(L, F, 1, w=1 / S, cov="unscaled")
+    assert line.F_tip == pytest.approx(tip, rel=1e-9) and line.f_side == pytest.approx(slope, rel=1e-9)
+    scale = max(1.0, math.sqrt(line.chi2 / line.dof))
+    assert line.f_side_err == pytest.approx(scale * math.sqrt(cov[0, 0]), rel=1e-9)
+    assert line.F_tip_err == pytest.approx(scale * math.sqrt(cov[1, 1]), rel=1e-9)
+    assert fits.fit_tip_and_sides(recs[:2] + odd) is None
+    fig, *_ = plots._figA2(plots._Runs(recs + odd))
+    labels = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+    plots.plt.close(fig)
+    assert any(t.startswith("tip + sides: ") and "$L_f$" in t for t in labels), labels
+
+
 # ----------------------------------------------------------------------------- report
 @pytest.fixture(scope="module")
 def study_runs(study):

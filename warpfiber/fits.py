@@ -364,15 +364,54 @@ def fit_disk_factor(records, drag: LawFit | None = None) -> LawFit:
                   out.method + f"; alpha0, lam_tilde, C_inf the fibers' {source}")
 
 
+def rigid_along(records) -> list:
+    """The rigid frictional fibers aligned with the drag (theta = 0): Fig. A2's runs."""
+    return [r for r in records if is_rigid(r) and _reference_friction(r)
+            and abs(float(r.get("fiber.angle", 90.0))) < 1e-9]
+
+
 def fit_rigid_length(records) -> LawFit:
     """Fig. A2b on the rigid frictional fibers aligned with the drag (theta = 0):
     F_d / (rho g h L_f d) against L_f, Eq. 3 with L_f for lambda; error drag_sem /
     (rho g h L_f). Coefficients C_inf, alpha0, lam_tilde [d]."""
-    along = [r for r in records if is_rigid(r) and _reference_friction(r)
-             and abs(float(r.get("fiber.angle", 90.0))) < 1e-9]
+    along = rigid_along(records)
     return _fit("rigid_length", _cd, along, lambda r: r["L_f"],
                 lambda r: r["drag_mean"] / (pressure(r) * r["L_f"]),
                 lambda r: r["drag_sem"] / (pressure(r) * r["L_f"]))
+
+
+@dataclass(frozen=True)
+class TipAndSides:
+    """Fig. A2's drag as a tip force and a friction along the sides, F_d = F_tip + f_side L_f
+    (not one of the paper's laws): weighted least squares, errors scaled by sqrt(chi2/dof) where
+    that is above 1, as the paper's laws' are."""
+    F_tip: float  # [m g]
+    F_tip_err: float
+    f_side: float  # [m g / d]
+    f_side_err: float
+    chi2: float
+    dof: int
+    runs: tuple[str, ...]
+
+
+def fit_tip_and_sides(records) -> TipAndSides | None:
+    """The line F_d = F_tip + f_side L_f through Fig. A2's frictional runs (`rigid_along`), weighted
+    by 1 / drag_sem^2, from exactly rounded sums; None with fewer than 3 runs at 3 lengths. On
+    a straight fiber along the drag a grain on a side pushes across it only, but for friction:
+    the tip takes the rest."""
+    recs, L, F, sem = _points(rigid_along(records), lambda r: r["L_f"], lambda r: r["drag_mean"],
+                              lambda r: r["drag_sem"])
+    if len(np.unique(L)) < 3:
+        return None
+    w = 1.0 / (sem * sem)
+    S, Sx, Sy, Sxx, Sxy = (math.fsum(v) for v in (w, w * L, w * F, w * L * L, w * L * F))
+    det = S * Sxx - Sx * Sx
+    tip, side = (Sxx * Sy - Sx * Sxy) / det, (S * Sxy - Sx * Sy) / det
+    r = F - tip - side * L
+    chi2, dof = math.fsum(w * r * r), len(L) - 2
+    scale = max(1.0, math.sqrt(chi2 / dof)) if dof > 0 else 1.0
+    return TipAndSides(tip, scale * math.sqrt(Sxx / det), side, scale * math.sqrt(S / det), chi2, dof,
+                       tuple(_name(x) for x in recs))
 
 
 def fit_rigid_angle(records, force="drag") -> LawFit:

@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import analysis as an  # noqa: E402
+from . import exact  # noqa: E402
 from . import fits  # noqa: E402
 from .runfile import open_run  # noqa: E402
 
@@ -401,10 +402,20 @@ def _figA2(runs):
         ax.set_xlabel("$L_f$ [d]")
         ax.legend(fontsize=7)
     LL = np.linspace(0.5, max(_arr(along, lambda r: r["L_f"])) * 1.1, 200)
+    line = fits.fit_tip_and_sides(runs.all)
+    if line is not None:  # the frictional runs as a tip force plus side friction
+        label = (f"tip + sides: {line.F_tip:.0f}±{line.F_tip_err:.0f} + {line.f_side:.3g}±{line.f_side_err:.2g} "
+                 f"$L_f$ ($\chi^2$ {line.chi2:.1f}/{line.dof})")
+        a1.plot(LL, line.F_tip + line.f_side * LL, "g-", lw=1, label=label)
+        p = exact.fmean([fits.pressure(r) for r in fits.rigid_along(runs.all)])
+        short = LL[LL >= min(_arr(along, lambda r: r["L_f"]))]  # 1 / L_f: from the shortest run on
+        a2.plot(short, (line.F_tip + line.f_side * short) / (p * short), "g-", lw=1, label="tip + sides")
+        a1.legend(fontsize=7)
     _overlay(a2, LL, runs.fit["rigid_length"], an.cd_law, "Eq. (3)")
     return fig, "figA2_rigid_drag_vs_length.png", (
         "Fig. A2: drag on rigid fibers aligned with the drag (theta = 0) against their length, "
-        "frictionless ones as triangles"), len(along)
+        "frictionless ones as triangles; green: the frictional runs' tip force plus side friction "
+        "(F_d = F_tip + f_side L_f)"), len(along)
 
 
 REFERENCE_CASE = (20.5, 0.209)  # L_f [d] and chi of the paper's Figs. 1a and 7
