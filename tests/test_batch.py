@@ -210,6 +210,35 @@ def test_runs_that_relax_alike_relax_once(lone, tmp_path, monkeypatch):
     assert all(isinstance(r, SimulationError) and "not relaxed" in str(r) for r in results)
 
 
+def test_a_batch_on_the_z_curve_relaxes_alike_runs_once(lone, tmp_path, monkeypatch):
+    """With the grains laid out along a Z curve (`Model.grain_order = "spatial"`, a CUDA batch's
+    default), the runs that relax alike still share one relaxation: the follower's world takes the
+    leader's by a device copy, both laid out alike (one bed); the run's bed as prepared is the
+    lone run's bitwise and its drag the same within 1 % (its series are not bitwise: the fiber's
+    node and segment forces, atomics, add in the order of the grains' slots)."""
+    import functools
+
+    from warpfiber import experiment
+    from warpfiber.prepare import Relaxation
+    from warpfiber.simulation import Simulation
+
+    monkeypatch.setattr(experiment, "Simulation", functools.partial(Simulation, grain_order="spatial"))
+    checked, copied = [], []
+    check, copy = Relaxation.check, Simulation.copy_world
+    monkeypatch.setattr(Relaxation, "check", lambda self, staged=None: checked.append(self.world) or check(self, staged))
+    monkeypatch.setattr(Simulation, "copy_world", lambda self, src, dst: copied.append(self.m.grain_order) or
+                        copy(self, src, dst))
+    stiff = TINY + ["fiber.eta=10.0"]
+    paths = [tmp_path / "a.h5", tmp_path / "stiff.h5"]
+    results = run_batch([load_config(None, TINY), load_config(None, stiff)], [str(p) for p in paths], progress=False)
+    assert all(isinstance(r, dict) for r in results), results
+    assert set(checked) == {0} and copied == ["spatial"]
+    alone, zcurve = contents(lone / "a.h5"), contents(paths[0])
+    assert alone["bed/radii"].tobytes() == zcurve["bed/radii"].tobytes()
+    assert alone["bed/positions"][0].tobytes() == zcurve["bed/positions"][0].tobytes()  # the bed as prepared
+    assert results[0]["drag_mean"] == pytest.approx(alone["summary"]["drag_mean"], rel=0.01)
+
+
 def test_the_drive_steps_on_while_it_records(tmp_path, monkeypatch):
     """An output interval's end is staged (a checkpoint's state with it), the steps to the next
     event are launched, and only then is the staged state read (on a GPU the host records the
