@@ -405,7 +405,7 @@ def _figA2(runs):
     line = fits.fit_tip_and_sides(runs.all)
     if line is not None:  # the frictional runs as a tip force plus side friction
         label = (f"tip + sides: {line.F_tip:.0f}±{line.F_tip_err:.0f} + {line.f_side:.3g}±{line.f_side_err:.2g} "
-                 f"$L_f$ ($\chi^2$ {line.chi2:.1f}/{line.dof})")
+                 f"$L_f$ ($\\chi^2$ {line.chi2:.1f}/{line.dof})")
         a1.plot(LL, line.F_tip + line.f_side * LL, "g-", lw=1, label=label)
         p = exact.fmean([fits.pressure(r) for r in fits.rigid_along(runs.all)])
         short = LL[LL >= min(_arr(along, lambda r: r["L_f"]))]  # 1 / L_f: from the shortest run on
