@@ -176,8 +176,6 @@ class Simulation:
             if event is not None:
                 wp.synchronize_event(event)
             staged = Staged(self, step_count, {n: self._staging[n].numpy().copy() for n in names})
-            for n in set(names) & set(Data.GRAIN_AXES):  # in the scenes' order
-                staged.a[n] = self.m.to_grains(staged.a[n])
             if states:
                 full = {k: self._staging["state/" + k].numpy() for k in Data.STATE}
                 kin = self._staging["node_kinematic"].numpy()
@@ -365,7 +363,9 @@ class Simulation:
 
 class Staged:
     """What an event read from a batch at batch step `step` (`Simulation.stage`): `a`, the staged
-    arrays of the whole batch by name (numpy; the accessors below give copies of one world's part)."""
+    arrays of the whole batch by name (numpy, as on the device: a world's grains in its slots,
+    `Model.grain_order`; the accessors below give copies of one world's part, its grains in the
+    scene's order)."""
 
     def __init__(self, sim: Simulation, step: int, arrays: dict[str, np.ndarray]):
         self.sim, self.step, self.a = sim, step, arrays
@@ -392,8 +392,13 @@ class Staged:
                           "the contacts too soft")
         return out
 
+    def _own(self, name: str, world: int) -> np.ndarray:
+        """Staged per-grain array `name` of one world's own grains, in its scene's order."""
+        m = self.sim.m
+        return self.a[name][world][m.slot_of[world, :m.grain_counts[world]]]
+
     def grain_positions(self, world: int) -> np.ndarray:
-        return self.a["grain_x"][world, :self.sim.m.grain_counts[world]].copy()
+        return self._own("grain_x", world)
 
     def node_positions(self, world: int) -> np.ndarray:
         return self.a["node_x"][world, :self.sim.m.node_counts[world]].copy()
@@ -411,5 +416,5 @@ class Staged:
         ng = self.sim.m.grain_counts[world]
         m = 1.0 / self.sim.constant("grain_inv_mass")[world, :ng]
         inertia = 1.0 / self.sim.constant("grain_inv_inertia")[world, :ng]
-        v, spin = self.a["grain_v"][world, :ng], self.a["grain_w"][world, :ng]
+        v, spin = self._own("grain_v", world), self._own("grain_w", world)
         return 0.5 * fsum(np.concatenate([m * v[:, 0] * v[:, 0], m * v[:, 1] * v[:, 1], inertia * spin * spin]))
