@@ -272,9 +272,18 @@ class Model:
             for w, s in enumerate(scenes):
                 self.grain_at[w, :s.n_grains] = spatial_order(s.grain_x)
         self.slot_of = np.argsort(self.grain_at, axis=1).astype(np.int32)
-        self.reordered = order != "given"
         self.grain_id = wp.array(self.grain_at, dtype=wp.int32, device=self.device)
         self.grain_slot = wp.array(self.slot_of, dtype=wp.int32, device=self.device)
+
+    @property
+    def reordered(self) -> bool:
+        """Whether the device's slots hold the grains in another order than the scenes'."""
+        return self.grain_order != "given"
+
+    def own_grains(self, a: np.ndarray, world: int) -> np.ndarray:
+        """World `world`'s own grains of its per-grain array a (n_grains, ...) as on the device, in
+        its scene's order (a copy)."""
+        return a[self.slot_of[world, :self.grain_counts[world]]]
 
     def to_slots(self, a: np.ndarray) -> np.ndarray:
         """A per-grain array of the batch, (nworld, n_grains, ...) in the scenes' order, laid out

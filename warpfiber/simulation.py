@@ -238,7 +238,7 @@ class Simulation:
     # ---- read-back (numpy) ----------------------------------------------------------------
     # copies: on the CPU numpy() is a view of the memory the next step writes
     def _grains(self, a: wp.array, world: int) -> np.ndarray:
-        return a.numpy()[world][self.m.slot_of[world, :self.m.grain_counts[world]]]
+        return self.m.own_grains(a.numpy()[world], world)
 
     def _nodes(self, a: wp.array, world: int) -> np.ndarray:
         return a.numpy()[world, :self.m.node_counts[world]].copy()
@@ -283,9 +283,9 @@ class Simulation:
             if event is not None:
                 wp.synchronize_event(event)
             ng, nn = self.m.grain_counts[world], self.m.node_counts[world]
-            own = self.m.slot_of[world, :ng]
             out = {n: self._host[n].numpy()[world].copy() for n in names}
-            out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else a[own] for n, a in out.items()}
+            out = {n: a[:nn] if n == "node_x" else a if n == "wall_y" else self.m.own_grains(a, world)
+                   for n, a in out.items()}
             out["grain_radius"] = radius[world, :ng].copy()
             return out
 
@@ -394,8 +394,7 @@ class Staged:
 
     def _own(self, name: str, world: int) -> np.ndarray:
         """Staged per-grain array `name` of one world's own grains, in its scene's order."""
-        m = self.sim.m
-        return self.a[name][world][m.slot_of[world, :m.grain_counts[world]]]
+        return self.sim.m.own_grains(self.a[name][world], world)
 
     def grain_positions(self, world: int) -> np.ndarray:
         return self._own("grain_x", world)
