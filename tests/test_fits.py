@@ -27,6 +27,7 @@ TRUE = {  # the synthetic world's coefficients, each away from the paper's
     "lambda_chi": {"alpha_lambda": 0.75, "chi_lambda": 0.25},
     "rg_chi": {"chi_Rg": 0.09},
     "disk_factor": {"k_disk": 1.8},
+    "disk_cd": {"Cinf": 3.3 / 1.8, "alpha0": 3.2, "lam_tilde": 2.5},  # the disks of disk_study
     "rigid_length": {"Cinf": 0.6, "alpha0": 4.0, "lam_tilde": 5.5},
     "rigid_drag_angle": {"theta_max": 64.0},
     "rigid_lift_angle": {"theta_max": 34.0},
@@ -124,7 +125,7 @@ def study():
 
 
 N_RUNS = {"drag_cd": 30, "lift_cl": 30, "lambda_chi": 30, "rg_chi": 30, "disk_factor": 8,
-          "rigid_length": 10, "rigid_drag_angle": 5, "rigid_lift_angle": 5}
+          "disk_cd": 8, "rigid_length": 10, "rigid_drag_angle": 5, "rigid_lift_angle": 5}
 
 
 @pytest.mark.parametrize("law", list(fits.PAPER))
@@ -343,7 +344,7 @@ def test_too_few_runs_are_reported_as_skipped():
     assert res["drag_cd"].skipped and "needs 4" in res["drag_cd"].skipped
     assert res["drag_cd"].coefficients == () and res["drag_cd"].n_runs == 3
     assert res["lift_cl"].skipped is None  # one coefficient: 3 runs are enough
-    for law in ("disk_factor", "rigid_length", "rigid_drag_angle", "rigid_lift_angle"):
+    for law in ("disk_factor", "disk_cd", "rigid_length", "rigid_drag_angle", "rigid_lift_angle"):
         assert res[law].skipped and res[law].n_runs == 0, res[law]
     # disks without the fibers' Eq. 3 use the paper's alpha0, lam_tilde and C_inf
     disk = fits.fit_disk_factor(disk_study(rng), res["drag_cd"])

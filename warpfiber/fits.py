@@ -43,6 +43,9 @@ PAPER = {
     "lambda_chi": {"alpha_lambda": 0.85, "chi_lambda": 0.17},        # Eq. 6, Fig. 4a
     "rg_chi": {"chi_Rg": 0.13},                                      # Eq. 7, Fig. 4b
     "disk_factor": {"k_disk": 2.1},                                  # Fig. 2b: C_inf / C_inf,disk
+    # Fig. 2b's disks as the paper draws them: on Eq. 3 once rescaled by k_disk, so C_inf / 2.1
+    # with the fibers' alpha0 and lam_tilde
+    "disk_cd": {"Cinf": 3.8 / 2.1, "alpha0": 2.6, "lam_tilde": 2.0},
     "rigid_length": {"Cinf": 0.5, "alpha0": 4.9, "lam_tilde": 4.9},  # Fig. A2b, Eq. 3 in L_f
     "rigid_drag_angle": {"theta_max": 70.0},                         # Fig. A1 text: "around 70"
     "rigid_lift_angle": {"theta_max": 30.0},                         # Fig. A1 text: "approx. 30"
@@ -54,6 +57,7 @@ TITLES = {
     "lambda_chi": "Eq. 6: 2 lambda / L_f = 1 - alpha_lambda exp(-chi / chi_lambda)",
     "rg_chi": "Eq. 7: sqrt(12) R_g / L_f = 1 - 0.5 exp(-chi / chi_Rg)",
     "disk_factor": "Fig. 2b: disks follow Eq. 3 with C_inf / k_disk",
+    "disk_cd": "Fig. 2b: Eq. 3 fitted to the disks alone (lambda = D, all three coefficients free)",
     "rigid_length": "Fig. A2b: F_d / (rho g h L_f) = Eq. 3 in L_f (rigid, theta = 0, frictional)",
     "rigid_drag_angle": "Fig. A1: angle of maximum drag (rigid, L_f = 20.5)",
     "rigid_lift_angle": "Fig. A1: angle of maximum lift (rigid, L_f = 20.5)",
@@ -353,15 +357,28 @@ def fit_disk_factor(records, drag: LawFit | None = None) -> LawFit:
         k = c_inf / p[0]
         return [k], [k * math.hypot(s_inf / c_inf, math.sqrt(cov[0, 0]) / p[0])]
 
-    disks = [r for r in records if is_disk(r) and _reference_friction(r)]
-    out = _fit("disk_factor", lambda D, c: _cd(D, c, fib["alpha0"], fib["lam_tilde"]), disks,
-               lambda r: r["lambda"], lambda r: r["Cd"],
-               lambda r: r["drag_sem"] / (pressure(r) * r["lambda"]),
+    out = _fit("disk_factor", lambda D, c: _cd(D, c, fib["alpha0"], fib["lam_tilde"]), _disks(records),
+               lambda r: r["lambda"], lambda r: r["Cd"], _disk_cd_sem,
                p0=[c_inf / PAPER["disk_factor"]["k_disk"]], derived=derived)
     if out.skipped:
         return out
     return LawFit(out.law, out.coefficients, out.runs, out.chi2_dof,
                   out.method + f"; alpha0, lam_tilde, C_inf the fibers' {source}")
+
+
+def _disks(records):
+    return [r for r in records if is_disk(r) and _reference_friction(r)]
+
+
+def _disk_cd_sem(r):
+    return r["drag_sem"] / (pressure(r) * r["lambda"])
+
+
+def fit_disk_cd(records) -> LawFit:
+    """Eq. 3 fitted to the disks alone, C_d(D) = F_d / (rho g h D d) with its three coefficients
+    free (error drag_sem / (rho g h D)): whether a disk's finite-size effect has the fibers'
+    range and strength, which the disk factor (`fit_disk_factor`) takes for granted."""
+    return _fit("disk_cd", _cd, _disks(records), lambda r: r["lambda"], lambda r: r["Cd"], _disk_cd_sem)
 
 
 def rigid_along(records) -> list:
@@ -457,7 +474,7 @@ def fit_all(records) -> list[LawFit]:
     """Every law of the paper refitted to the records (analysis.collect_runs), in PAPER order."""
     drag = fit_drag_cd(records)
     return [drag, fit_lift_cl(records), fit_lambda_chi(records), fit_rg_chi(records),
-            fit_disk_factor(records, drag), fit_rigid_length(records),
+            fit_disk_factor(records, drag), fit_disk_cd(records), fit_rigid_length(records),
             fit_rigid_angle(records, "drag"), fit_rigid_angle(records, "lift")]
 
 
