@@ -87,8 +87,8 @@ def save_build_state(
     grain_x_build[w, i] = grain_x[w, i]
     nbr_count_old[w, i] = nbr_count[w, i]
     for k in range(MAX_NEIGHBOURS):
-        nbr_old[w, i, k] = nbr[w, i, k]
-        nbr_hist_old[w, i, k] = nbr_hist[w, i, k]
+        nbr_old[w, k, i] = nbr[w, k, i]
+        nbr_hist_old[w, k, i] = nbr_hist[w, k, i]
 
 
 @wp.kernel
@@ -221,10 +221,10 @@ def build_neighbours(
         if k < n:
             j = grain_slot[w, found[k]]
             for q in range(n_old):
-                if nbr_old[w, i, q] == j:
-                    h = nbr_hist_old[w, i, q]
-        nbr[w, i, k] = j
-        nbr_hist[w, i, k] = h
+                if nbr_old[w, q, i] == j:
+                    h = nbr_hist_old[w, q, i]
+        nbr[w, k, i] = j
+        nbr_hist[w, k, i] = h
     nbr_count[w, i] = n
 
 

@@ -101,8 +101,7 @@ def load_grain(
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
-    grain_radius: wp.array2d(dtype=wp.float64),
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_inv_inertia: wp.array2d(dtype=wp.float64),
     grain_x_build: wp.array2d(dtype=wp.vec2d),
     seg_count: wp.array2d(dtype=wp.int32),
@@ -115,8 +114,9 @@ def load_grain(
     g.x = grain_x[w, i]
     g.v = grain_v[w, i]
     g.w = grain_w[w, i]
-    g.r = grain_radius[w, i]
-    g.m_inv = grain_inv_mass[w, i]
+    rm = grain_rm[w, i]
+    g.r = rm[0]
+    g.m_inv = rm[1]
     g.i_inv = grain_inv_inertia[w, i]
     g.x_build = grain_x_build[w, i]
     g.n_seg = seg_count[w, i]

@@ -61,8 +61,7 @@ class Partner:
 
 @wp.func
 def load_partner(
-    grain_radius: wp.array2d(dtype=wp.float64),
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
@@ -77,9 +76,10 @@ def load_partner(
     p.x = grain_x[w, j]
     p.v = grain_v[w, j]
     p.w = grain_w[w, j]
-    p.r = grain_radius[w, j]
-    p.m_inv = grain_inv_mass[w, j]
-    p.hist = nbr_hist[w, i, k]
+    rm = grain_rm[w, j]  # radius and inverse mass in one load
+    p.r = rm[0]
+    p.m_inv = rm[1]
+    p.hist = nbr_hist[w, k, i]
     return p
 
 
@@ -113,7 +113,7 @@ def grain_pair(prm: Params, p: Partner, xi: wp.vec2d, vi: wp.vec2d, wi: wp.float
 @wp.func
 def slot_force(nbr_hist: wp.array3d(dtype=wp.float64), w: int, i: int, k: int, f: wp.vec4d):
     """Store list slot k's new tangential history; return its force and torque on grain i."""
-    nbr_hist[w, i, k] = f[3]
+    nbr_hist[w, k, i] = f[3]
     return wp.vec3d(f[0], f[1], f[2])
 
 
@@ -245,60 +245,67 @@ def fiber_contacts(
             old_h[q] = fc_hist[w, i, q]
         claimed = int(0)
         n_new = int(0)
-        for k in range(nc):
-            if ((active >> k) & 1) == 1:
-                s = seg_cand[w, i, k]
-                slot = int(-1)
+        left = active
+        # the contacts in candidate order, one a pass: the grains of a warp evaluate their first
+        # contacts in one pass of the law, their second ones in the next (not one pass for each
+        # candidate index that some grain of the warp touches)
+        while left != 0:
+            k = int(0)
+            while ((left >> k) & 1) == 0:
+                k += 1
+            left = left & (left - 1)
+            s = seg_cand[w, i, k]
+            slot = int(-1)
+            for q in range(MAX_FIBER_CONTACTS):
+                if old_seg[q] == s:
+                    slot = q
+            if slot < 0:
                 for q in range(MAX_FIBER_CONTACTS):
-                    if old_seg[q] == s:
-                        slot = q
-                if slot < 0:
-                    for q in range(MAX_FIBER_CONTACTS):
-                        so = old_seg[q]
-                        if slot < 0 and so >= 0 and (so == s - 1 or so == s + 1) and ((claimed >> q) & 1) == 0:
-                            still = int(0)
-                            for kk in range(nc):
-                                if seg_cand[w, i, kk] == so and ((active >> kk) & 1) == 1:
-                                    still = 1
-                            if still == 0:
-                                slot = q
-                hist = ZERO
-                for q in range(MAX_FIBER_CONTACTS):  # old_h[slot] with a constant index: kept in registers
-                    if q == slot:
-                        hist = old_h[q]
-                        claimed = claimed | (1 << q)
-                x0 = node_x[w, s]
-                x1 = node_x[w, s + 1]
-                v0 = node_v[w, s]
-                v1 = node_v[w, s + 1]
-                gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from `fiber_touching`
-                tp = gap[0]
-                delta = gap[1]
-                d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
-                n = d / wp.length(d)
-                t = perp(n)
-                li = ri - HALF * delta
-                lf = prm.fiber_radius - HALF * delta
-                vrel = vi - (v0 * (ONE - tp) + v1 * tp)
-                vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
-                kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
-                m_eff = ONE / (gr.m_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
-                law = contact_law(
-                    delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
-                    hist, prm.dt,
-                )
-                fg = n * law[0] + t * law[1]
-                f += fg
-                tau -= li * law[1]
-                # reaction -fg at the fiber surface: force split on the nodes, tangential moment as a couple
-                scatter_to_segment(node_f, w, s, tp, -fg, -lf * law[1], x0, x1)
-                wp.atomic_add(seg_acc, w, s, -fg)
-                if n_new < MAX_FIBER_CONTACTS:
-                    fc_seg[w, i, n_new] = s
-                    fc_hist[w, i, n_new] = law[2]
-                    n_new += 1
-                else:
-                    wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
+                    so = old_seg[q]
+                    if slot < 0 and so >= 0 and (so == s - 1 or so == s + 1) and ((claimed >> q) & 1) == 0:
+                        still = int(0)
+                        for kk in range(nc):
+                            if seg_cand[w, i, kk] == so and ((active >> kk) & 1) == 1:
+                                still = 1
+                        if still == 0:
+                            slot = q
+            hist = ZERO
+            for q in range(MAX_FIBER_CONTACTS):  # old_h[slot] with a constant index: kept in registers
+                if q == slot:
+                    hist = old_h[q]
+                    claimed = claimed | (1 << q)
+            x0 = node_x[w, s]
+            x1 = node_x[w, s + 1]
+            v0 = node_v[w, s]
+            v1 = node_v[w, s + 1]
+            gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from `fiber_touching`
+            tp = gap[0]
+            delta = gap[1]
+            d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
+            n = d / wp.length(d)
+            t = perp(n)
+            li = ri - HALF * delta
+            lf = prm.fiber_radius - HALF * delta
+            vrel = vi - (v0 * (ONE - tp) + v1 * tp)
+            vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
+            kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
+            m_eff = ONE / (gr.m_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
+            law = contact_law(
+                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
+                hist, prm.dt,
+            )
+            fg = n * law[0] + t * law[1]
+            f += fg
+            tau -= li * law[1]
+            # reaction -fg at the fiber surface: force split on the nodes, tangential moment as a couple
+            scatter_to_segment(node_f, w, s, tp, -fg, -lf * law[1], x0, x1)
+            wp.atomic_add(seg_acc, w, s, -fg)
+            if n_new < MAX_FIBER_CONTACTS:
+                fc_seg[w, i, n_new] = s
+                fc_hist[w, i, n_new] = law[2]
+                n_new += 1
+            else:
+                wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
         for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
             if q >= n_new:
                 fc_seg[w, i, q] = -1
@@ -313,8 +320,7 @@ def fiber_contacts(
 @wp.func
 def grain_contacts(
     prm: Params,
-    grain_radius: wp.array2d(dtype=wp.float64),
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     n_nodes: int,
     slot_threads: int,
@@ -361,7 +367,7 @@ def grain_contacts(
     if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
         for k in range(count):
             pair = slot_force(nbr_hist, w, i, k, grain_pair(prm, load_partner(
-                grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, i, k]),
+                grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, k, i]),
                 xi, vi, wi, ri, mi_inv))
             if k % 2 == 0:
                 f0 += pair
@@ -371,14 +377,14 @@ def grain_contacts(
         k = g
         ahead = Partner()
         if k < count:
-            ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
-                                 nbr[w, i, k])
+            ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
+                                 nbr[w, k, i])
         while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
             p = ahead
             k_next = k + slot_threads
             if k_next < count:
-                ahead = load_partner(grain_radius, grain_inv_mass, grain_x, grain_v, grain_w, nbr_hist, w, i,
-                                     k_next, nbr[w, i, k_next])
+                ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i,
+                                     k_next, nbr[w, k_next, i])
             f0 += slot_force(nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
             k = k_next
     if g == 0:

@@ -32,8 +32,7 @@ wp.set_module_options({"enable_backward": False})  # no autodiff: less than half
 def step(
     # Model:
     params: wp.array(dtype=Params),
-    grain_radius: wp.array2d(dtype=wp.float64),
-    grain_inv_mass: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_inv_inertia: wp.array2d(dtype=wp.float64),
     node_inv_mass: wp.array2d(dtype=wp.float64),
     node_kinematic: wp.array2d(dtype=wp.int32),
@@ -114,9 +113,9 @@ def step(
             if i >= grain_count[w]:
                 continue
             count = nbr_count[w, i]
-            gr = load_grain(x, v, spin, grain_radius, grain_inv_mass, grain_inv_inertia, grain_x_build, seg_count,
+            gr = load_grain(x, v, spin, grain_rm, grain_inv_inertia, grain_x_build, seg_count,
                             fc_seg, w, i)
-            part = grain_contacts(params[w], grain_radius, grain_inv_mass, node_inv_mass, node_count[w], slot_threads,
+            part = grain_contacts(params[w], grain_rm, node_inv_mass, node_count[w], slot_threads,
                                   x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, nbr_hist,
                                   wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier,
                                   lane_bits, s, w, i, gr, g)

@@ -32,7 +32,7 @@ def test_neighbour_list_equals_brute_force_periodic():
     sim = make_sim(x, r, fiber=fiber, box_length=box, skin=skin, gravity=(0.0, 0.0))
     sim.step(1)  # first step builds the lists
     assert sim.d.overflow.numpy()[0] == 0
-    nbr, cnt = sim.d.nbr.numpy()[0], sim.d.nbr_count.numpy()[0]
+    nbr, cnt = sim.state()["nbr"][0], sim.d.nbr_count.numpy()[0]
     listed = {(i, int(j)) for i in range(len(r)) for j in nbr[i, : cnt[i]]}
     expected, _ = brute_pairs(x, r, box, skin)
     seam = {(i, j) for i, j in expected if abs(x[i, 0] - x[j, 0]) > box / 2}
@@ -86,7 +86,7 @@ def test_lists_rebuilt_when_grains_move_half_skin(skin):
     for _ in range(10):
         sim.step(100)
         xs = sim.grain_positions()
-        nbr, cnt = sim.d.nbr.numpy()[0], sim.d.nbr_count.numpy()[0]
+        nbr, cnt = sim.state()["nbr"][0], sim.d.nbr_count.numpy()[0]
         listed = {(i, int(j)) for i in range(len(r)) for j in nbr[i, : cnt[i]]}
         touching, _ = brute_pairs(xs, r, box, 0.0)
         assert touching <= listed

@@ -51,7 +51,7 @@ class Pipeline:
         kernel = step.bounded_step(m.block_dim, m.min_blocks) if m.min_blocks else step.step
         self.step_launch = rec(
             kernel, (nw, m.n_blocks, m.slot_threads),
-            [m.params, m.grain_radius, m.grain_inv_mass, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
+            [m.params, m.grain_rm, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
              m.grain_count, m.node_count, m.active, ng, m.n_fiber_items, m.n_blocks, m.slot_threads,
              m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr, d.nbr_count,
              d.seg_cand, d.seg_count, d.grain_x_buf, d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f,

@@ -242,6 +242,8 @@ class Model:
         self.grain_radius = wp.array(rad, dtype=wp.float64, device=device)
         self.grain_inv_mass = wp.array(1.0 / mass, dtype=wp.float64, device=device)
         self.grain_inv_inertia = wp.array(1.0 / sphere_inertia(mass, rad), dtype=wp.float64, device=device)
+        # (radius, inverse mass) of each grain, the step's reads of them in one load
+        self.grain_rm = wp.array(np.stack([rad, 1.0 / mass], axis=-1), dtype=wp.vec2d, device=device)
         self.grain_count = wp.array(self.grain_counts, dtype=wp.int32, device=device)
         self.node_count = wp.array(self.node_counts, dtype=wp.int32, device=device)
         self.active = wp.ones(self.nworld, dtype=wp.int32, device=device)  # 0: the world is held still
@@ -397,11 +399,13 @@ class Data:
         self.wall_v = zeros(nw, wp.float64)
         self.wall_f = zeros(nw, wp.float64)
         self.drive_v = arr([s.drive_v for s in scenes], wp.vec2d)
-        self.nbr = arr(np.full((nw, ng, MAX_NEIGHBOURS), -1, np.int32), wp.int32)
-        self.nbr_hist = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        # the lists slot by slot: [w, k, i] is grain i's slot k, so that a warp's grains read one
+        # slot of theirs from consecutive addresses (the host's copies: [w, i, k], `LISTS`)
+        self.nbr = arr(np.full((nw, MAX_NEIGHBOURS, ng), -1, np.int32), wp.int32)
+        self.nbr_hist = zeros((nw, MAX_NEIGHBOURS, ng), wp.float64)
         self.nbr_count = zeros((nw, ng), wp.int32)
-        self.nbr_old = zeros((nw, ng, MAX_NEIGHBOURS), wp.int32)
-        self.nbr_hist_old = zeros((nw, ng, MAX_NEIGHBOURS), wp.float64)
+        self.nbr_old = zeros((nw, MAX_NEIGHBOURS, ng), wp.int32)
+        self.nbr_hist_old = zeros((nw, MAX_NEIGHBOURS, ng), wp.float64)
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
@@ -484,10 +488,17 @@ class Data:
         listed = arrays["nbr"][at]
         arrays["nbr"][at] = np.where(listed >= 0, ids[np.maximum(listed, 0)], -1)
 
+    # the STATE arrays whose device layout is [w, slot, grain] and host layout [w, grain, slot]
+    LISTS = ("nbr", "nbr_hist")
+
+    def _host(self, key: str, a: np.ndarray) -> np.ndarray:
+        """STATE array `key` as read from the device, in the host's layout (a view)."""
+        return np.swapaxes(a, 1, 2) if key in self.LISTS else a
+
     def state(self) -> dict[str, np.ndarray]:
         """Every array needed to continue the batch exactly (plain numpy, float64 / int32), the
         grains in the scenes' order."""
-        out = {k: getattr(self, k).numpy().copy() for k in self.STATE}
+        out = {k: self._host(k, getattr(self, k).numpy()).copy() for k in self.STATE}
         for w in range(self.m.nworld):
             self._reorder(out, w, w, to_slots=False)
         return out
@@ -498,7 +509,7 @@ class Data:
         no padding, the grains in its scene's order), which is what a run file's checkpoint holds."""
         out = []
         for w in worlds:
-            s = {k: full[k][self._world_index(k, w)].copy() for k in self.STATE}
+            s = {k: self._host(k, full[k])[self._world_index(k, w)].copy() for k in self.STATE}
             self._reorder(s, w, 0, to_slots=False)
             out.append(s)
         return out
@@ -526,10 +537,10 @@ class Data:
         for k in self.STATE:
             a = getattr(self, k)
             if world is None:
-                a.assign(arrays[k])
+                a.assign(np.ascontiguousarray(self._host(k, np.asarray(arrays[k]))))
                 continue
             full = a.numpy().copy()
-            full[self._world_index(k, world)] = arrays[k]
+            self._host(k, full)[self._world_index(k, world)] = arrays[k]
             if k == "rebuild":
                 full[0] = full[0] | full[1 + world]
             a.assign(full)
