@@ -33,14 +33,16 @@
 # YADE comparison's bed (bench.jsonl). At most 8 files come back: log.txt (everything printed),
 # sweep.csv, bench.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
 # reference_state.h5, report.tgz, runs.tgz.* .
-# Here, before: `bash ../shared/device-kit/stage.sh`, `rm -f .whl/warpfiber-*.whl && pip wheel
+# Here, before: `bash benchmarks/device_kit.sh stage` (Warp in three parts: the shared kit's two
+# halves leave too little room beside this checkout), `rm -f .whl/warpfiber-*.whl && pip wheel
 # --no-deps . -w .whl && python tests/test_gpu.py .whl/cpu_reference.npz` (the kit has no CPU
-# compiler); then device call 1 `bash .kit1/recv1.sh` (carry .kit1), call 2 at once `bash
-# .kit2/recv2.sh > /tmp/recv2.log 2>&1; export PYTHONPATH=/root/kit/site && GPU_TESTS="agree or driver"
-# RESERVE=20 bash benchmarks/gpu_study.sh $OUT 585` (carry .kit2 and .whl: the CPU/CUDA agreement
-# and driver tests, then the main study, one batch of 32); later calls on the warm machine
-# `export PYTHONPATH=/root/kit/site && SKIP_TESTS=1 RESERVE=20 bash benchmarks/gpu_study.sh $OUT 590`
-# (carry .whl; the call that finishes the runs with the default RESERVE). A warm machine goes back 30 s after a call: issue the next at once (the
+# compiler); then device calls `bash benchmarks/device_kit.sh recv` (carry .kit/1), the same
+# (carry .kit/2), and at once `bash benchmarks/device_kit.sh recv > /tmp/kit.log 2>&1; export
+# PYTHONPATH=/root/kit/site && GPU_TESTS="agree or driver" RESERVE=20 bash benchmarks/gpu_study.sh
+# $OUT 585` (carry .kit/3 and .whl: the CPU/CUDA agreement and driver tests, then the main study,
+# one batch of 32); later calls on the warm machine `export PYTHONPATH=/root/kit/site && SKIP_TESTS=1
+# RESERVE=20 bash benchmarks/gpu_study.sh $OUT 590` (carry .whl; the call that finishes the runs
+# with the default RESERVE). A warm machine goes back 30 s after a call: issue the next at once (the
 # run files stay only on it).
 set -u
 OUT=$1; END=$(( $(date +%s) + ${2:-540} )); SWEEP=${3:-configs/sweeps/fig2_fig4_eta_length.toml}
