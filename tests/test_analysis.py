@@ -337,6 +337,10 @@ def test_report_writes_figures(tmp_path):
     assert short[2:4] == ["7.5", "0.1"] and short[5].startswith("120 ± ") and short[6].startswith("30 ± ")
     tilts = {row.split(" | ")[0][3:-1]: row.split(" | ")[-1] for row in table if row.startswith("| `rigid")}
     assert tilts == {"rigid0": "90.0 |", "rigid45": "45.0 |", "rigid90": "0.0 |"}  # nodes at 0, 45, 90 from +x
+    for row in table[:2]:  # a disk has no bending number, shape, lift coefficient or tilt to show
+        cells = row.split(" | ")
+        assert [cells[i] for i in (3, 4, 8, 10)] == ["–"] * 4 and cells[11] == "– |", row
+        assert cells[2] == cells[7]  # D, and lambda = D
 
 
 def test_the_steady_shapes_are_those_of_the_commonest_length_one_panel_per_eta(tmp_path):

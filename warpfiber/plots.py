@@ -498,23 +498,26 @@ def _left_out_lines(sources, skipped: list) -> list:
 
 def _runs_table(recs) -> str:
     """Every run of the report, one row each (by its name), by kind, L_f and chi: its parameters
-    and steady values (forces in m g with their standard errors, lengths in d, the fiber's tilt
-    from the vertical in degrees, `analysis.tilt`)."""
+    and steady values (forces in m g with their standard errors, lengths in d (a disk's
+    diameter for L_f), the fiber's tilt from the vertical in degrees, `analysis.tilt`)."""
     def kind(r):
         return "disk" if fits.is_disk(r) else "rigid" if fits.is_rigid(r) else "fiber"
 
     def num(v, fmt="{:.4g}"):
         return fmt.format(v) if isinstance(v, (int, float)) and math.isfinite(v) else "–"
 
-    rows = ["| run | kind | L_f | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
+    def fiber(r, key):  # a fiber's bending number, shape, lift coefficient and tilt: none for a disk
+        return None if fits.is_disk(r) else r.get(key)
+
+    rows = ["| run | kind | L_f (D) | η | χ | F_d | F_l | λ | R_g | C_d | C_l | tilt [°] |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(recs, key=lambda r: (kind(r), r["L_f"], r.get("chi", math.inf), r["path"])):
-        rows.append(f"| `{r['name']}` | {kind(r)} | {r['L_f']:g} | {num(r.get('fiber.eta'), '{:g}')} "
-                    f"| {num(r.get('chi'), '{:.3g}')} "
+        rows.append(f"| `{r['name']}` | {kind(r)} | {r['L_f']:g} | {num(fiber(r, 'fiber.eta'), '{:g}')} "
+                    f"| {num(fiber(r, 'chi'), '{:.3g}')} "
                     f"| {num(r.get('drag_mean'))} ± {num(r.get('drag_sem'), '{:.2g}')} "
                     f"| {num(r.get('lift_mean'))} ± {num(r.get('lift_sem'), '{:.2g}')} "
-                    f"| {num(r.get('lambda'))} | {num(r.get('Rg'))} | {num(r.get('Cd'), '{:.3g}')} "
-                    f"| {num(r.get('Cl'), '{:.3g}')} | {num(r.get('tilt'), '{:.1f}')} |")
+                    f"| {num(r.get('lambda'))} | {num(fiber(r, 'Rg'))} | {num(r.get('Cd'), '{:.3g}')} "
+                    f"| {num(fiber(r, 'Cl'), '{:.3g}')} | {num(fiber(r, 'tilt'), '{:.1f}')} |")
     return f"## Runs ({len(recs)})\n\n" + "\n".join(rows) + "\n"
 
 
