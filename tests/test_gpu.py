@@ -154,6 +154,54 @@ def cpu_results():
     return {case: advance(dragged_bed("cpu", case)) for case in CASES}
 
 
+def test_the_device_kit_travels_in_three_parts_and_rejoins(tmp_path):
+    """benchmarks/device_kit.sh: `stage` splits a kit's Warp into three parts, each smaller than
+    the kit's first half; `recv` in three calls, each with one part in its working tree, parks
+    them, and the third joins them to the kit's warp.so byte for byte and imports the package;
+    a damaged part stops the join (sha256)."""
+    import lzma
+    import shutil
+    import subprocess
+    import tarfile
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "device_kit.sh"
+    kit, repo = tmp_path / "kit", tmp_path / "repo"
+    (kit / "py" / "warp" / "bin").mkdir(parents=True)
+    (kit / "py" / "warp" / "__init__.py").write_text(
+        "__version__ = 'kit'\ndef init():\n    pass\ndef is_cuda_available():\n    return False\n")
+    with tarfile.open(kit / "warp_py.tar.xz", "w:xz") as t:
+        t.add(kit / "py" / "warp", arcname="warp")
+    so = np.random.default_rng(0).bytes(300_000)
+    packed = lzma.compress(so)
+    half = len(packed) // 2 + 1
+    (kit / "warpso.part.aa").write_bytes(packed[:half])
+    (kit / "warpso.part.ab").write_bytes(packed[half:])
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    env = {**os.environ, "KIT_SRC": str(kit), "KIT_DIR": str(tmp_path / "parked")}
+    subprocess.run(["bash", str(script), "stage"], cwd=repo, env=env, check=True, capture_output=True)
+    assert "/.kit/" in (repo / ".git" / "info" / "exclude").read_text().split()
+    sizes = [sum(f.stat().st_size for f in (repo / ".kit" / str(n)).iterdir()) for n in (1, 2, 3)]
+    assert max(sizes) < half
+    outs = []
+    for n in (1, 2, 3):  # one call each, its tree holding its part only
+        call = tmp_path / f"call{n}"
+        shutil.copytree(repo / ".kit" / str(n), call / ".kit" / str(n))
+        done = subprocess.run(["bash", str(script), "recv"], cwd=call, env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        outs.append(done.stdout)
+    assert "parts still to come: 2 3" in outs[0] and "parts still to come: 3" in outs[1]
+    assert "warp kit cuda False" in outs[2]
+    assert (tmp_path / "parked" / "site" / "warp" / "bin" / "warp.so").read_bytes() == so
+    # a part damaged on its way (one call carrying all three here): the join stops before unpacking
+    env["KIT_DIR"] = str(tmp_path / "parked2")
+    part = next((repo / ".kit" / "2").glob("warpso.xz.*"))
+    part.write_bytes(b"x" + part.read_bytes()[1:])
+    done = subprocess.run(["bash", str(script), "recv"], cwd=repo, env=env, capture_output=True, text=True)
+    assert done.returncode == 4 and "arrived damaged" in done.stderr
+    assert not (tmp_path / "parked2" / "site").exists()
+
+
 @needs_cuda
 @pytest.mark.parametrize("case", CASES)
 def test_cpu_and_cuda_agree_on_a_short_run(case):
