@@ -86,6 +86,32 @@ def test_export_holds_warpfiber_state_and_constants_exactly(tmp_path):
     assert v[mid].tolist() == [cfg.drag.velocity, 0.0] and not np.delete(v, mid, axis=0).any()
 
 
+DISK = ["fiber.kind=disk", "fiber.disk_diameter=2", "fiber.friction=0.3"]  # mu_fiber below mu_grain: YADE's min
+
+
+def test_disk_export_is_a_kinematic_sphere_of_radius_D_over_2(tmp_path):
+    """A disk (D = 2) exports as its kind and D, radius D/2, lambda = D as fiber_length, two
+    coincident nodes at its centre, both kinematic, of half its sphere's mass rho 4/3 pi (D/2)^3
+    each; the simulation warpfiber's side builds from the file moves both nodes at v along +x
+    and counts them infinitely heavy (inverse mass 0: a grain-disk contact's m_eff is the grain's)."""
+    cfg = load_config(None, TINY + DISK)
+    export.check_supported(cfg)  # a disk is supported
+    x, r = geometric_deposit(cfg, cfg.bed.height)
+    keep = x[:, 1] + r <= cfg.bed.height - 3.0  # clear of the disk at depth 2 (centre y = 6, R = 1)
+    nodes = fiber_nodes(cfg, (4.0, cfg.bed.height - 2.0))
+    sim = Simulation(make_scene(cfg, x[keep], r[keep], nodes, kinematic=np.ones(2, np.int32)),
+                     physics_from_config(cfg, 1e-4), device="cpu")
+    path = tmp_path / "bed.json"
+    export.write(path, export.bed_data(cfg, sim, phi=0.8))
+    _, data = export.load(path)
+    assert (data["kind"], data["disk_diameter"], data["fiber_radius"], data["fiber_length"]) == ("disk", 2.0, 1.0, 2.0)
+    assert data["node_x"].tolist() == [[4.0, 6.0], [4.0, 6.0]] and data["node_kinematic"].tolist() == [1, 1]
+    assert data["node_mass"].tolist() == pytest.approx([0.5 * cfg.bed.density * 4.0 / 3.0 * math.pi] * 2, rel=1e-15)
+    again = export.warpfiber_simulation(cfg, data)
+    assert again.node_velocities().tolist() == [[cfg.drag.velocity, 0.0]] * 2
+    assert not again.m.node_inv_mass.numpy().any()
+
+
 def test_export_refuses_what_the_yade_model_lacks():
     """gamma (an absolute c_n), a top wall and a rigid fiber have no counterpart in yade_run.py."""
     for override, key in [("contact.gamma=0.3", "contact.gamma"), ("bed.top_pressure=10", "bed.top_pressure"),
@@ -142,6 +168,37 @@ def test_yade_scene_has_the_paper_constants(relaxed_bed, tmp_path):
     assert bond["kr"] == pytest.approx(data["k_bend"], rel=1e-9)
     assert bond["ks"] == pytest.approx(12 * data["E_f"] * math.pi * d_f**4 / 64 / l_f**3, rel=1e-9)
     np.testing.assert_allclose(z["node_mass"], data["node_mass"], rtol=1e-12)
+
+
+@needs_yade
+def test_yade_disk_contact_has_warpfibers_constants(tmp_path):
+    """The tiny bed with a disk (D = 2, fiber.friction 0.3 under the grains' 0.6) prepared by
+    warpfiber, exported, one YADE step: the grain-disk contact (a sphere-sphere one of YADE's
+    FrictViscoPhys law) has warpfiber's grain-fiber constants, k_n = 2 E_c r_i R / (r_i + R) with
+    R = D/2, k_t = (2/7) k_n, mu = mu_fiber (YADE takes the smaller friction angle: a disk of the
+    grains' material would give 0.6), c_n = 2 zeta sqrt(k_n m_i) with m_i the grain's mass
+    rho 4/3 pi r_i^3 (the disk, every DOF blocked, is not dynamic in YADE; a dynamic disk of its own
+    mass 8 m would give m_eff = 8 m_i / (m_i + 8), c_n 4-7% lower for these grains); YADE's disk is
+    a sphere of the disk's mass; `drag damped` (warpfiber's dashpot added to grain-fiber contacts)
+    is refused for it. Tolerance 1e-12: the same formulas in double precision."""
+    path = tmp_path / "bed.json"
+    export.write(path, export.export_prepared(load_config(None, TINY + DISK)))
+    data = json.loads(path.read_text())
+    z = yade(path, tmp_path / "inspect.npz", "inspect")
+    c = json.loads(str(z["report"]))["Sphere-Disk"]
+    (r, R), (m, m_disk) = c["radii"], c["masses"]
+    E, zeta = data["young"], data["damping_ratio"]
+    kn = 2 * E * r * R / (r + R)
+    assert c["law"] == "Law2_ScGeom_FrictViscoPhys_CundallStrackVisco" and R == data["fiber_radius"] == 1.0
+    assert c["kn"] == pytest.approx(kn, rel=1e-12)
+    assert c["ks"] == pytest.approx(data["kt_ratio"] * kn, rel=1e-12)
+    assert c["mu"] == pytest.approx(data["mu_fiber"], rel=1e-12) and data["mu_fiber"] < data["mu_grain"]
+    assert math.isinf(m_disk) and m == pytest.approx(data["grain_density"] * 4 / 3 * math.pi * r**3, rel=1e-12)
+    assert c["cn"] == pytest.approx(2 * zeta * math.sqrt(kn * m), rel=1e-12)
+    np.testing.assert_allclose(z["node_mass"], sum(data["node_mass"]), rtol=1e-12)
+    r = subprocess.run(["yade", "-n", "-x", str(HARNESS / "yade_run.py"), str(path), str(tmp_path / "z.npz"), "drag",
+                        "damped"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "damped already" in r.stdout + r.stderr  # its contacts have the dashpot
 
 
 @needs_yade
@@ -218,6 +275,21 @@ def test_compare_codes_option_and_realisation_means():
     yd = [{k: 1.1 * v for k, v in s.items()} for s in wf]
     two = compare.realisations_table([(f"r{k}", a, b) for k, (a, b) in enumerate(zip(wf, yd))], ["warpfiber", "yade"])
     assert "| F_l | 54 ± 2.3 | 59.4 ± 2.5 | +10.0 | +1.6 |\n" in two  # 5.4 / hypot(2.31, 2.54)
+
+
+def test_compare_tables_a_disk_by_its_forces_and_drag_coefficient():
+    """A disk's summaries (kind "disk") are tabulated by F_d, F_l and C_d (its lambda is D, and
+    R_g, C_l measure nothing): F_d of 60 and 70 for warpfiber, YADE 5% above: 65 ± 5 against
+    68.25 ± 5.25, +5.0%, +0.4 combined s.e.; a fiber's table keeps λ, R_g and C_l."""
+    compare = _module("compare")
+    keys = ("drag_mean", "lift_mean", "lambda", "Rg", "Cd", "Cl")
+    wf = [dict(dict.fromkeys(keys, x), kind="disk") for x in (60.0, 70.0)]
+    yd = [{k: 1.05 * v if k != "kind" else v for k, v in s.items()} for s in wf]
+    t = compare.realisations_table([(f"r{k}", a, b) for k, (a, b) in enumerate(zip(wf, yd))], ["warpfiber", "yade"])
+    assert t.startswith("| realisation | F_d wf | F_d YADE | F_l wf | F_l YADE | C_d wf | C_d YADE |\n")
+    assert "| F_d | 65 ± 5 | 68.25 ± 5.2 | +5.0 | +0.4 |\n" in t and "R_g" not in t and "C_l" not in t
+    fiber = compare.realisations_table([("r0", {k: v for k, v in wf[0].items() if k != "kind"})], ["warpfiber"])
+    assert "λ wf" in fiber and "C_l wf" in fiber
 
 
 def test_over_beds_tabulates_both_codes_and_names_the_beds_without_yade(tmp_path, capsys):

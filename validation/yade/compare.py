@@ -1,4 +1,5 @@
-"""Run warpfiber and YADE on the same exported bed, same dt and drag, on the CPU; compare them.
+"""Run warpfiber and YADE on the same exported bed, same dt and drag, on the CPU; compare them
+(a flexible fiber, or a disk: --set fiber.kind=disk --set fiber.disk_diameter=D).
 
     python validation/yade/compare.py validation/yade/bed.toml --out OUT [--set key=value ...]
         [--reuse] [--time-steps 2000] [--threads 1 2] [--codes warpfiber yade]
@@ -7,7 +8,8 @@ Writes into OUT: bed.json (the exported bed, `export.py`), warpfiber-0.h5 and ya
 warpfiber's run-file layout, SPEC §4, summarised by warpfiber's own `analyze_file`, floor_slip
 included; with --realisations N also bed-rK.json, warpfiber-K.h5, yade-K.h5 for K < N on copies
 of the bed whose grains moved by up to 1e-9 d), table.md (steady means ± standard errors of blocks of 1 d, the deviation in % and in
-combined standard errors, the wall time per step of both codes on the same state), compare.png
+combined standard errors, the wall time per step of both codes on the same state; a disk's: F_d,
+F_l and C_d = F_d / (rho g h D), its lambda being D and R_g, C_l meaningless), compare.png
 (F_d and F_l against displacement, the fiber shapes at the end) and summary.json.
 --reuse keeps runs whose files are already there (only the table and the plot are redone).
 --codes warpfiber (or yade) runs that code alone: its realisations, table and plot, no timing
@@ -33,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import export  # noqa: E402  (this folder's exporter)
 
-from warpfiber.analysis import analyze_file, block_mean, fiber_extents, gyration_radius  # noqa: E402
+from warpfiber.analysis import analyze_file, block_mean, fiber_extents, gyration_radius, read_config  # noqa: E402
 from warpfiber.config import load_config  # noqa: E402
 from warpfiber.experiment import SCALARS, drag, run_attrs  # noqa: E402
 from warpfiber.plan import plan_run  # noqa: E402
@@ -148,13 +150,19 @@ def timings(cfg, data: dict, bed_json: Path, out: Path, steps: int, threads: lis
 
 # ----------------------------------------------------------------------------- comparison
 def steady(path: Path) -> dict:
-    """warpfiber's summary of a run file, plus block standard errors (1 d) of the shape measures
-    (lambda from the per-sample S_x S_y / L_f, R_g per sample) and of C_l by propagation."""
+    """warpfiber's summary of a run file, plus its intruder's kind ("fiber" or "disk"), block
+    standard errors (1 d) of the shape measures (lambda from the per-sample S_x S_y / L_f, R_g per
+    sample) and of C_l, C_d by propagation. A disk has no shape: lambda = D, and R_g (0), C_l
+    measure nothing; its C_d = F_d / (rho g h D) has the drag's relative error."""
     s = analyze_file(path, write=True)
     with open_run(path) as f:
+        s["kind"] = read_config(f)["fiber"]["kind"]
         x = f["series/displacement"][()]
         nodes = f["fiber/nodes"][()]
         d_f, L_f = float(f.attrs["fiber_diameter"]), float(f.attrs["fiber_length"])
+    if s["kind"] == "disk":
+        s["Cd_sem"] = abs(s["Cd"]) * s["drag_sem"] / s["drag_mean"]
+        return s
     win = (x >= s["steady_from"] - 1e-9) & (x <= s["steady_to"] + 1e-9)
     sx, sy = fiber_extents(nodes[win], d_f)
     s["lambda_sem"] = block_mean(sx * sy / L_f, x[win])[2]
@@ -168,13 +176,24 @@ def steady(path: Path) -> dict:
 ROWS = [("F_d [m g]", "drag_mean", "drag_sem"), ("F_l [m g]", "lift_mean", "lift_sem"),
         ("λ [d]", "lambda", "lambda_sem"), ("R_g [d]", "Rg", "Rg_sem"), ("C_d", "Cd", "Cd_sem"),
         ("C_l", "Cl", "Cl_sem")]
+DISK_KEYS = ("drag_mean", "lift_mean", "Cd")  # what a disk's table shows: no shape (see steady)
+TABLE_ROWS = {"fiber": ROWS, "disk": [r for r in ROWS if r[1] in DISK_KEYS]}
+# per realisation: (label, summary key)
+REALISATION_KEYS = {"fiber": [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("λ", "lambda"), ("R_g", "Rg"),
+                              ("C_l", "Cl")],
+                    "disk": [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("C_d", "Cd")]}
+
+
+def kind_of(s: dict) -> str:
+    """The intruder a run's summary is of (summaries written before disks were supported: a fiber)."""
+    return s.get("kind", "fiber")
 
 
 def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
     lines = [f"Steady window {wf['steady_from']:g}–{wf['steady_to']:g} d ({wf['n_samples']} samples, blocks of "
              "1 d); ± is the standard error of the block means; Δ = YADE − warpfiber.", "",
              "| quantity | warpfiber | YADE | Δ [%] | Δ / combined s.e. |", "|---|---|---|---|---|"]
-    for name, k, e in ROWS:
+    for name, k, e in TABLE_ROWS[kind_of(wf)]:
         a, b = wf[k], yd[k]
         se = math.hypot(wf[e], yd[e])
         lines.append(f"| {name} | {a:.4g} ± {wf[e]:.2g} | {b:.4g} ± {yd[e]:.2g} | {100 * (b - a) / a:+.1f} | "
@@ -194,9 +213,12 @@ def table(wf: dict, yd: dict, timing: dict, data: dict) -> str:
 
 
 def bed_line(s: dict, data: dict) -> str:
-    """The bed's size, time steps and the fiber's chi (s: a run's summary)."""
-    return (f"Bed: {len(data['grain_r'])} grains, {len(data['node_x'])} fiber nodes, dt = {data['dt']:.4g} "
-            f"(critical {data['critical_dt']:.4g}), χ = {s['chi']:.3f}.")
+    """The bed's size, time steps and the fiber's chi or the disk's D (s: a run's summary)."""
+    disk = kind_of(s) == "disk"
+    intruder = f"a disk of D = {data['disk_diameter']:g} d" if disk else f"{len(data['node_x'])} fiber nodes"
+    chi = "" if disk else f", χ = {s['chi']:.3f}"
+    return (f"Bed: {len(data['grain_r'])} grains, {intruder}, dt = {data['dt']:.4g} "
+            f"(critical {data['critical_dt']:.4g}){chi}.")
 
 
 def plot(paths: dict, out: Path, window: tuple) -> None:
@@ -233,11 +255,11 @@ def plot(paths: dict, out: Path, window: tuple) -> None:
 
 
 def realisations_table(runs: list[tuple], codes: list[str]) -> str:
-    """Per realisation F_d, F_l, lambda, R_g, C_l of each code (a run: its tag, then one summary
-    per code of codes); then, with several, their means over the realisations with the standard
-    error from the spread between them, and with two codes the deviation of the second from the
-    first in % and in combined standard errors."""
-    keys = [("F_d", "drag_mean"), ("F_l", "lift_mean"), ("λ", "lambda"), ("R_g", "Rg"), ("C_l", "Cl")]
+    """Per realisation F_d, F_l, lambda, R_g, C_l of each code (a disk's: F_d, F_l, C_d; a run:
+    its tag, then one summary per code of codes); then, with several, their means over the
+    realisations with the standard error from the spread between them, and with two codes the
+    deviation of the second from the first in % and in combined standard errors."""
+    keys = REALISATION_KEYS[kind_of(runs[0][1])]
     lines = ["| realisation | " + " | ".join(f"{n} {CODES[c][1]}" for n, _ in keys for c in codes) + " |",
              "|" + "---|" * (1 + len(codes) * len(keys))]
     for tag, *s in runs:

@@ -1,14 +1,17 @@
-"""Export a bed prepared by warpfiber (grains, the inserted fiber, the floor, dt and every model
-constant) into a JSON file that `yade_run.py` builds its YADE scene from, and that `compare.py`
-builds warpfiber's simulation from, so that both codes start from exactly the same state.
+"""Export a bed prepared by warpfiber (grains, the inserted fiber or disk, the floor, dt and every
+model constant) into a JSON file that `yade_run.py` builds its YADE scene from, and that
+`compare.py` builds warpfiber's simulation from, so that both codes start from exactly the same
+state.
 
     python validation/yade/export.py validation/yade/bed.toml --out bed.json [--set key=value ...]
 
 The state exported is the end of warpfiber's preparation (`warpfiber.prepare.prepare_run`, as a
-run's start does): grain positions and radii, fiber node positions. Velocities and the tangential
-contact histories are not exported: both codes start from rest with no tangential history, since
-YADE rebuilds its contacts from the positions (its shear forces cannot be seeded from warpfiber's
-scalar histories without an extra mapping). Units are warpfiber's (SPEC §1: d, m, g = 1).
+run's start does): grain positions and radii, fiber node positions (a disk, `fiber.kind = "disk"`:
+its two coincident nodes at the centre; the file's `kind` and `disk_diameter` D [d] say so).
+Velocities and the tangential contact histories are not exported: both codes start from rest
+with no tangential history, since YADE rebuilds its contacts from the positions (its shear forces
+cannot be seeded from warpfiber's scalar histories without an extra mapping).
+Units are warpfiber's (SPEC §1: d, m, g = 1).
 """
 
 from __future__ import annotations
@@ -31,8 +34,8 @@ FORMAT = "warpfiber-yade-bed/1"
 
 def check_supported(cfg: Config) -> None:
     """Raise ValueError naming the key for what the YADE model of `yade_run.py` does not cover."""
-    if cfg.fiber.kind != "fiber" or cfg.fiber.rigid:
-        raise ValueError("fiber.kind / fiber.rigid: the YADE harness models the flexible fiber only")
+    if cfg.fiber.kind == "fiber" and cfg.fiber.rigid:
+        raise ValueError("fiber.rigid: the YADE harness models the flexible fiber and the disk, not a rigid fiber")
     if cfg.contact.gamma is not None:
         raise ValueError("contact.gamma: YADE's FrictViscoMat damps with a ratio of critical "
                          "(betan); use contact.damping_ratio")
@@ -48,6 +51,7 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
     fc = plan.fiber
     grain_x, node_x = sim.grain_positions(), sim.node_positions()
     c, f = cfg.contact, cfg.fiber
+    disk = f.kind == "disk"
     return {
         "format": FORMAT,
         "config": cfg.to_toml(),
@@ -60,8 +64,10 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
         "node_mass": fc.node_mass.tolist(),
         "driven_node": plan.driven_node,
         "node_kinematic": drag_kinematics(cfg, len(node_x)).tolist(),
+        "kind": f.kind,  # "fiber" (flexible) or "disk" (rigid, kinematic, radius D/2)
+        "disk_diameter": f.disk_diameter if disk else None,
         "fiber_radius": fc.radius,
-        "fiber_length": f.length,
+        "fiber_length": f.disk_diameter if disk else f.length,  # a disk's lambda is D (as in run files)
         "rest_length": fc.rest_length,
         "E_f": fc.E_f,
         "k_axial": fc.k_axial,
@@ -104,14 +110,16 @@ def load(path: str | Path) -> tuple[Config, dict]:
         raise ValueError(f"{path}: not a {FORMAT} file")
     for k in ("grain_x", "grain_r", "node_x", "node_mass"):
         data[k] = np.asarray(data[k], np.float64)
+    data.setdefault("kind", "fiber")  # files exported before disks were supported
     data["node_kinematic"] = np.asarray(data["node_kinematic"], np.int32)
     return load_config_text(data["config"], source=f"{path}:config"), data
 
 
 def warpfiber_simulation(cfg: Config, data: dict, device: str = "cpu") -> Simulation:
     """warpfiber's Simulation in the exported state, as YADE gets it: grains and nodes at the
-    exported positions, at rest, no contact history, the drive on (the kinematic node moves at v
-    along +x), the force accumulators cleared; dt is the exported one."""
+    exported positions, at rest, no contact history, the drive on (the kinematic nodes, the fiber's
+    middle one or both of a disk's, move at v along +x), the force accumulators cleared; dt is the
+    exported one."""
     scene = make_scene(cfg, data["grain_x"], data["grain_r"], data["node_x"], kinematic=data["node_kinematic"])
     sim = Simulation(scene, plan_run(cfg).drag_physics(), device=device)
     sim.set_fiber_mode(data["node_kinematic"], drive_v=(data["velocity"], 0.0))

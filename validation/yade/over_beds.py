@@ -6,7 +6,7 @@ Each OUT is one `compare.py` call (its own bed: another `run.seed`). Prints, and
 --out, the per-bed table and the means over the beds on which both codes finished (± the standard
 error from the spread between beds; the realisations table of compare.py), warpfiber's means over
 all its beds, and the beds a code has no result for, with the reason its log gives (a YADE drag that
-blew up says so, `yade_run.py`).
+blew up says so, `yade_run.py`). Directories of disks give a disk's columns (F_d, F_l, C_d).
 """
 
 from __future__ import annotations

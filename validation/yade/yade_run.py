@@ -4,15 +4,17 @@
     yade -n -x validation/yade/yade_run.py CASES.json OUT.npz beam
 
 MODE drag: the drag experiment; OUT.npz holds per output interval the displacement, the drag
-  F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes, averaged over
-  the interval's steps exactly as warpfiber does (SPEC §3), the node positions at its end, and the
-  grain positions every snapshot interval (for floor_slip). `drag damped` adds warpfiber's normal
-  dashpot to the grain-fiber contacts (FiberDashpot), which YADE's own law leaves undamped;
-  `drag every-step` runs the collider every step.
+  F_d = -sum_x and lift F_l = +sum_y of the force from grains on the fiber's nodes (or the disk),
+  averaged over the interval's steps exactly as warpfiber does (SPEC §3), the node positions at
+  its end, and the grain positions every snapshot interval (for floor_slip). `drag damped` adds
+  warpfiber's normal dashpot to the grain-fiber contacts (FiberDashpot), which YADE's own law
+  leaves undamped (a disk's contacts have it already: refused); `drag every-step` runs the
+  collider every step.
 MODE static N: the fiber held rigid, N steps; OUT.npz holds the mean floor force, the mean upward
   force of the grains on the fiber and the grains' weight (a check that the bed is the relaxed one).
-MODE inspect: one step; OUT.npz holds, per kind of contact, the law YADE dispatched and its
-  constants, and the node masses (the model mapping, checked by tests/test_yade_export.py).
+MODE inspect: one step; OUT.npz holds, per kind of contact (a disk's shape is named "Disk"), the
+  law YADE dispatched and its constants, and the node masses (the model mapping, checked by
+  tests/test_yade_export.py).
 MODE beam: quasi-static fibers without grains (CASES.json, written by `bending.py`: {"cases": [...]},
   each case a bed dict with no grains and gravity 0, plus per node `hold` ("clamp": position and
   rotation blocked, "pin": position blocked and rotation about z free, "free") and a constant
@@ -39,6 +41,11 @@ Model (docs/yade.md has the table against warpfiber's parameters):
   young = E_f: gridConnection sets k_n = E_f A_f / l_f, k_r = E_f I_f / l_f (bending between node
   rotations), k_s = 12 E_f I_f / l_f^3; the bond never breaks (cohesion 1e300); grain-connection
   contacts by Law2_ScGridCoGeom_FrictPhys_CundallStrack (YADE has no damped law for them);
+- or the disk (bed kind "disk"): one sphere of radius D/2 of the fiber-surface FrictViscoMat,
+  every DOF blocked, so grain-disk contacts are sphere-sphere ones of the grains' law:
+  k_n = 2 E_c r_i R / (r_i + R), k_s = (2/7) k_n, mu = min(mu_grain, mu_fiber),
+  c_n = 2 zeta sqrt(k_n m_i) (a body with every DOF blocked is not dynamic, m_eff = m_i), lever
+  arms r - delta/2 on both; it moves at v along +x and never turns (warpfiber's kinematic disk);
 - the middle node moves at v along +x (y fixed, rotation about z free); gravity -g along y;
   NewtonIntegrator without numerical damping, O.dt = the exported dt;
 - the collider with YADE's usual Verlet distance (half the smallest radius; a GridConnection's
@@ -93,9 +100,6 @@ class Scene:
                                                  frictionAngle=math.atan(bed["mu_grain"]), label="floor"))
         skin = O.materials.append(FrictViscoMat(young=E, poisson=kt, frictionAngle=math.atan(bed["mu_fiber"]),
                                                 density=rho, betan=zeta, label="fiber-surface"))
-        core = O.materials.append(CohFrictMat(young=bed["E_f"], poisson=kt, density=rho, frictionAngle=0.0,
-                                              normalCohesion=NEVER, shearCohesion=NEVER, momentRotationLaw=True,
-                                              label="fiber-core"))
         O.engines = [
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb(), Bo1_GridConnection_Aabb()],
@@ -120,7 +124,21 @@ class Scene:
             b = sphere((x, y + Y0, Z0), r, material=grain)
             b.state.blockedDOFs = "zXY"
             self.grains.append(O.bodies.append(b))
-        rf = bed["fiber_radius"]
+        self.disk = bed.get("kind", "fiber") == "disk"
+        if self.disk:
+            self._add_disk(skin)
+        else:
+            self._add_fiber(skin)
+        self.bodies = list(dict.fromkeys(self.nodes))  # the fiber's bodies, each once
+        self.weight = sum(O.bodies[i].state.mass for i in self.grains) * bed["gravity"]
+
+    def _add_fiber(self, skin) -> None:
+        """The flexible fiber: a GridNode per exported node (core material: E_f, unbreakable bonds),
+        a GridConnection of the surface material between consecutive ones."""
+        bed, rf = self.bed, self.bed["fiber_radius"]
+        core = O.materials.append(CohFrictMat(young=bed["E_f"], poisson=bed["kt_ratio"], density=bed["grain_density"],
+                                              frictionAngle=0.0, normalCohesion=NEVER, shearCohesion=NEVER,
+                                              momentRotationLaw=True, label="fiber-core"))
         self.nodes = []
         for x, y in bed["node_x"]:
             b = gridNode((x, y + Y0, Z0), rf, material=core)
@@ -128,14 +146,26 @@ class Scene:
             self.nodes.append(O.bodies.append(b))
         self.connections = [O.bodies.append(gridConnection(a, b, rf, material=skin))
                             for a, b in zip(self.nodes[:-1], self.nodes[1:])]
-        self.weight = sum(O.bodies[i].state.mass for i in self.grains) * bed["gravity"]
+
+    def _add_disk(self, skin) -> None:
+        """The rigid disk: one sphere of radius R = D/2 of the surface material at the exported
+        centre, every DOF blocked (YADE's Body.isDynamic is then false, so a grain-disk contact's
+        damping uses the grain's mass alone, m_eff = m_i, as warpfiber's kinematic nodes do);
+        both exported nodes are this body."""
+        (x, y), _ = self.bed["node_x"]
+        b = sphere((x, y + Y0, Z0), self.bed["fiber_radius"], material=skin)
+        b.state.blockedDOFs = "xyzXYZ"
+        self.nodes = [O.bodies.append(b)] * len(self.bed["node_x"])
+        self.connections = []
 
     def drive(self) -> None:
-        """The drag: the exported kinematic nodes (the middle one) move at v along +x, y fixed,
-        rotation about z free; the others are free in x, y and the rotation about z."""
+        """The drag: the exported kinematic nodes (the fiber's middle one) move at v along +x, y
+        fixed, rotation about z free (a disk's: blocked, it never turns); the others are free in
+        x, y and the rotation about z."""
+        driven = "xyzXYZ" if self.disk else "xyzXY"
         for i, kin in zip(self.nodes, self.bed["node_kinematic"]):
             s = O.bodies[i].state
-            s.blockedDOFs = "xyzXY" if kin else "zXY"
+            s.blockedDOFs = driven if kin else "zXY"
             s.vel = Vector3(self.bed["velocity"] if kin else 0.0, 0.0, 0.0)
 
     def hold(self) -> None:
@@ -146,10 +176,10 @@ class Scene:
             O.bodies[i].state.angVel = Vector3(0, 0, 0)
 
     def fiber_force(self) -> tuple:
-        """(F_x, F_y) on the fiber's nodes from grains: the sum over nodes of their resultant (the
-        node-node bonds cancel in it; gravity is not in O.forces)."""
+        """(F_x, F_y) [m g] on the fiber's nodes (or the disk) from grains: the sum over its bodies
+        of their resultant (the node-node bonds cancel in it; gravity is not in O.forces)."""
         fx = fy = 0.0
-        for i in self.nodes:
+        for i in self.bodies:
             f = O.forces.f(i)
             fx += f[0]
             fy += f[1]
@@ -283,20 +313,24 @@ def timing(bed: dict, steps: int, warm: int = 500) -> dict:
 
 
 def inspect(scene: Scene) -> dict:
-    """One step, then for the first contact of each kind (the two shapes' names): the law functor
-    YADE dispatched and its constants, the two radii (inf for the floor) and masses (inf where
-    the body is not dynamic); and the fiber's node masses."""
+    """One step, then for the first contact of each kind (the two shapes' names, the disk's
+    "Disk"): the law functor YADE dispatched and its constants (k_n, k_s [m g / d], c_n, k_r, the
+    friction coefficient mu = tan of the contact's friction angle), the two radii (inf for the
+    floor) and masses (inf where the body is not dynamic); and the fiber's node masses (a disk's
+    two nodes: its sphere's mass)."""
     scene.drive()
     O.run(1, True)
     loop = O.engines[2]
+    disk = scene.bodies if scene.disk else []
     seen = {}
     for i in O.interactions:
         b = [O.bodies[i.id1], O.bodies[i.id2]]
-        kind = "-".join(type(x.shape).__name__ for x in b)
+        kind = "-".join("Disk" if x.id in disk else type(x.shape).__name__ for x in b)
         if kind in seen:
             continue
         seen[kind] = dict(law=type(loop.lawDispatcher.dispFunctor(i.geom, i.phys)).__name__,
                           kn=i.phys.kn, ks=i.phys.ks, cn=getattr(i.phys, "cn", 0.0), kr=getattr(i.phys, "kr", 0.0),
+                          mu=i.phys.tangensOfFrictionAngle,
                           radii=[x.shape.radius if hasattr(x.shape, "radius") else math.inf for x in b],
                           masses=[x.state.mass if x.dynamic else math.inf for x in b])
     return dict(report=json.dumps(seen), node_mass=np.array([O.bodies[i].state.mass for i in scene.nodes]))
@@ -330,6 +364,8 @@ def main(argv) -> None:
         res = timing(bed, int(rest[0]))
     elif mode == "drag":
         scene = Scene(bed, verlet="every-step" not in rest)
+        if "damped" in rest and scene.disk:
+            raise SystemExit("yade_run.py: drag damped: a disk's contacts are FrictViscoPhys ones, damped already")
         if "damped" in rest:  # before NewtonIntegrator, which applies the forces
             sys.modules["__main__"].yade_harness_dashpot = FiberDashpot(scene)
             O.engines = O.engines[:-1] + [PyRunner(command="yade_harness_dashpot()", iterPeriod=1, initRun=True),
