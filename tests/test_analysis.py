@@ -322,7 +322,7 @@ def test_report_writes_figures(tmp_path):
     paths = plots.report(tmp_path / "runs", tmp_path / "out")
     names = {p.rsplit("/", 1)[-1] for p in paths}
     assert names == {"fig1a7_reference_run.png", "fig1b_steady_shapes.png", "fig2a_drag_vs_lambda.png",
-                     "fig2b_cd_vs_lambda.png",
+                     "fig2b_cd_vs_lambda.png", "fig2b_disks_cd_vs_d.png",
                      "fig3_lift_vs_lambda2_rg.png", "fig4a_lambda_vs_chi.png",
                      "fig4b_rg_vs_chi.png", "fig6_lift_to_drag_vs_chi.png",
                      "figA1_rigid_vs_angle.png", "figA2_rigid_drag_vs_length.png", "fits.csv",
@@ -474,8 +474,8 @@ def test_report_only_disks(tmp_path):
     write_run(d / "disk.h5", kind="disk", d_f=2.0, L_f=2.0, nodes=np.zeros((2, 2)),
               drag=lambda x: 100 + 0 * x, lift=np.zeros_like)
     paths = plots.report(d, tmp_path / "out")
-    assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "fits.csv",
-                                                         "report.md"]
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "fig2b_disks_cd_vs_d.png",
+                                                         "fits.csv", "report.md"]
 
 
 def test_plot_run(tmp_path):

@@ -357,8 +357,8 @@ def fit_disk_factor(records, drag: LawFit | None = None) -> LawFit:
         k = c_inf / p[0]
         return [k], [k * math.hypot(s_inf / c_inf, math.sqrt(cov[0, 0]) / p[0])]
 
-    out = _fit("disk_factor", lambda D, c: _cd(D, c, fib["alpha0"], fib["lam_tilde"]), _disks(records),
-               lambda r: r["lambda"], lambda r: r["Cd"], _disk_cd_sem,
+    out = _fit("disk_factor", lambda D, c: _cd(D, c, fib["alpha0"], fib["lam_tilde"]), reference_disks(records),
+               lambda r: r["lambda"], lambda r: r["Cd"], disk_cd_sem,
                p0=[c_inf / PAPER["disk_factor"]["k_disk"]], derived=derived)
     if out.skipped:
         return out
@@ -366,11 +366,13 @@ def fit_disk_factor(records, drag: LawFit | None = None) -> LawFit:
                   out.method + f"; alpha0, lam_tilde, C_inf the fibers' {source}")
 
 
-def _disks(records):
+def reference_disks(records):
+    """The disks at the paper's friction: Fig. 2b's, which its disk laws are fitted to."""
     return [r for r in records if is_disk(r) and _reference_friction(r)]
 
 
-def _disk_cd_sem(r):
+def disk_cd_sem(r):
+    """A disk's C_d error from its drag's: drag_sem / (rho g h D)."""
     return r["drag_sem"] / (pressure(r) * r["lambda"])
 
 
@@ -378,7 +380,7 @@ def fit_disk_cd(records) -> LawFit:
     """Eq. 3 fitted to the disks alone, C_d(D) = F_d / (rho g h D d) with its three coefficients
     free (error drag_sem / (rho g h D)): whether a disk's finite-size effect has the fibers'
     range and strength, which the disk factor (`fit_disk_factor`) takes for granted."""
-    return _fit("disk_cd", _cd, _disks(records), lambda r: r["lambda"], lambda r: r["Cd"], _disk_cd_sem)
+    return _fit("disk_cd", _cd, reference_disks(records), lambda r: r["lambda"], lambda r: r["Cd"], disk_cd_sem)
 
 
 def rigid_along(records) -> list:

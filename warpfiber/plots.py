@@ -281,6 +281,20 @@ def _fig2b(runs):
         len(flex) + len(disks)
 
 
+def _fig2b_disks(runs):
+    disks = fits.reference_disks(runs.all)
+    if not disks:
+        return None
+    D = _arr(disks, lambda r: r["lambda"])
+    fig, ax = _new(r"$D$ [d]", r"$C_d = F_d/(\rho g h D d)$")
+    ax.errorbar(D, _arr(disks, lambda r: r["Cd"]), yerr=_arr(disks, fits.disk_cd_sem), fmt="D", color="k", ms=5,
+                capsize=2, label="disks")
+    _overlay(ax, np.linspace(0.5 * D.min(), D.max() * 1.1, 200), runs.fit["disk_cd"], an.cd_law, "Eq. (3)")
+    return fig, "fig2b_disks_cd_vs_d.png", ("Fig. 2b's disks alone: C_d against D with Eq. (3) fitted to "
+                                            "them (disk_cd), and the paper's disks (the fibers' law over "
+                                            "k_disk = 2.1)"), len(disks)
+
+
 def _fig3(runs):
     flex = runs.flex
     if not flex:
@@ -471,7 +485,7 @@ def _realisations(runs):
         sum(len(g) for g in groups)
 
 
-LAW_FIGURES = (_fig2a, _fig2b, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # each with the paper's law and ours
+LAW_FIGURES = (_fig2a, _fig2b, _fig2b_disks, _fig3, _fig4a, _fig4b, _fig6, _figA1, _figA2)  # each with the paper's law and ours
 FIGURES = (_fig1a7, _fig1b, *LAW_FIGURES, _realisations)
 
 
