@@ -476,6 +476,14 @@ def test_report_only_disks(tmp_path):
     paths = plots.report(d, tmp_path / "out")
     assert [p.rsplit("/", 1)[-1] for p in paths] == ["fig2b_cd_vs_lambda.png", "fig2b_disks_cd_vs_d.png",
                                                          "fits.csv", "report.md"]
+    assert "by surface friction" not in (tmp_path / "out" / "report.md").read_text()
+    # a frictionless disk beside it: its own row of the disks' fits (too few runs to fit), drawn
+    write_run(d / "smooth.h5", kind="disk", d_f=2.0, L_f=2.0, nodes=np.zeros((2, 2)), friction=0.0,
+              drag=lambda x: 80 + 0 * x, lift=np.zeros_like)
+    plots.report(d, tmp_path / "out2")
+    md = (tmp_path / "out2" / "report.md").read_text()
+    assert "| 0 | 1 | not fitted: " in md.split("## The disks' Eq. 3 by surface friction")[1]
+    assert (tmp_path / "out2" / "fig2b_disks_cd_vs_d.png").stat().st_size > 10_000
 
 
 def test_plot_run(tmp_path):

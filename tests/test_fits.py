@@ -351,6 +351,31 @@ def test_too_few_runs_are_reported_as_skipped():
     assert disk.skipped is None and "paper's" in disk.method
 
 
+def test_disks_fitted_by_surface_friction():
+    """Disks at two grain-disk frictions (the paper's 0.6 and 0, the grains' own at 0.6): each
+    group's Eq. 3 recovers its own law, the table gives each its disk factor, and disks whose
+    grains' friction is not the paper's are left out."""
+    rng = np.random.default_rng(5)
+    smooth = {"Cinf": 1.4, "alpha0": 2.0, "lam_tilde": 3.0}
+    recs = disk_study(rng)
+    for r in disk_study(rng):  # the same diameters, frictionless, a lower plateau and longer range
+        D = r["lambda"]
+        fd, sd = force(rng, an.cd_law(D, **smooth) * P * D)
+        recs.append({**r, "path": r["path"].replace("disk", "smooth"), "fiber.friction": 0.0,
+                     "drag_mean": fd, "drag_sem": sd, "Cd": fd / (P * D)})
+    recs.append({**recs[0], "path": "/runs/grains02.h5", "contact.friction": 0.2})
+    groups = fits.fit_disk_cd_by_friction(recs)
+    assert [(mu, len(disks)) for mu, disks, _ in groups] == [(0.0, 8), (0.6, 8)]
+    for (mu, _, res), true in zip(groups, (smooth, TRUE["disk_cd"])):
+        assert res.skipped is None
+        for c in res.coefficients:
+            assert abs(c.value - true[c.name]) < 3 * c.stderr, (mu, c, true)
+    md = fits.markdown_disks_by_friction(groups)
+    k0 = 3.8 / groups[0][2]["Cinf"].value
+    assert "## The disks' Eq. 3 by surface friction" in md and f"| {k0:.3g} ± " in next(l for l in md.splitlines() if l.startswith("| 0 | 8 |"))
+    assert fits.markdown_disks_by_friction(groups[1:]) == ""  # the paper's friction alone: the main table says it
+
+
 def test_runs_without_a_standard_error_are_not_weighted():
     recs = flexible_study(np.random.default_rng(2))
     for r in recs[:27]:

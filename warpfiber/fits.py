@@ -376,11 +376,28 @@ def disk_cd_sem(r):
     return r["drag_sem"] / (pressure(r) * r["lambda"])
 
 
+def _fit_disks(disks) -> LawFit:
+    return _fit("disk_cd", _cd, disks, lambda r: r["lambda"], lambda r: r["Cd"], disk_cd_sem)
+
+
 def fit_disk_cd(records) -> LawFit:
     """Eq. 3 fitted to the disks alone, C_d(D) = F_d / (rho g h D d) with its three coefficients
     free (error drag_sem / (rho g h D)): whether a disk's finite-size effect has the fibers'
     range and strength, which the disk factor (`fit_disk_factor`) takes for granted."""
-    return _fit("disk_cd", _cd, reference_disks(records), lambda r: r["lambda"], lambda r: r["Cd"], disk_cd_sem)
+    return _fit_disks(reference_disks(records))
+
+
+def fit_disk_cd_by_friction(records) -> list[tuple[float, list, LawFit]]:
+    """`fit_disk_cd` on the disks of each grain-disk friction (fiber.friction) apart, the grains'
+    own friction at the paper's, in order of the friction, with each group's records: how much
+    of a disk's drag plateau C_inf,disk its surface friction makes (the paper does not say how
+    rough its disk was)."""
+    ref = Config()
+    groups: dict[float, list] = {}
+    for r in records:
+        if is_disk(r) and float(r.get("contact.friction", ref.contact.friction)) == ref.contact.friction:
+            groups.setdefault(float(r.get("fiber.friction", ref.fiber.friction)), []).append(r)
+    return [(mu, recs, _fit_disks(recs)) for mu, recs in sorted(groups.items())]
 
 
 def rigid_along(records) -> list:
@@ -682,6 +699,29 @@ def markdown_by_eta(groups) -> str:
         c = res["Cl"]
         rows.append(f"| {eta:g} | {res.n_runs} | {c.value:.3g} | {c.stderr:.2g} | {c.deviation_sigma:+.1f} "
                     f"| {res.chi2_dof:.3g} |")
+    return "\n".join(rows) + "\n\n"
+
+
+def markdown_disks_by_friction(groups) -> str:
+    """`fit_disk_cd_by_friction`'s fits as a markdown table, with the disk factor each implies
+    against the paper's fibers' C_inf (empty unless some disks are at another friction than
+    the paper's)."""
+    if all(mu == Config().fiber.friction for mu, _, _ in groups):
+        return ""
+    c_inf, k = PAPER["drag_cd"]["Cinf"], PAPER["disk_factor"]["k_disk"]
+    rows = ["## The disks' Eq. 3 by surface friction\n",
+            "Eq. 3 fitted to the disks of each grain–disk friction μ_f apart (the grains' own at the paper's; "
+            f"weighted as above); k = {c_inf:g} / C_inf,disk against the paper's {k:g}.\n",
+            "| μ_f | runs | C_inf,disk | α0 | λ̃ | χ²/dof | k |", "|---|---|---|---|---|---|---|"]
+    for mu, disks, res in groups:
+        if res.skipped:
+            rows.append(f"| {mu:g} | {len(disks)} | not fitted: {res.skipped} | | | | |")
+            continue
+        c = res["Cinf"]
+        k_mu = c_inf / c.value
+        rows.append(f"| {mu:g} | {res.n_runs} | {c.value:.3g} ± {c.stderr:.2g} | {res['alpha0'].value:.3g} ± "
+                    f"{res['alpha0'].stderr:.2g} | {res['lam_tilde'].value:.3g} ± {res['lam_tilde'].stderr:.2g} "
+                    f"| {res.chi2_dof:.3g} | {k_mu:.3g} ± {k_mu * c.stderr / c.value:.2g} |")
     return "\n".join(rows) + "\n\n"
 
 

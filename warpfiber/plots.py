@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import analysis as an  # noqa: E402
+from .config import Config  # noqa: E402
 from . import exact  # noqa: E402
 from . import fits  # noqa: E402
 from .runfile import open_run  # noqa: E402
@@ -282,17 +283,24 @@ def _fig2b(runs):
 
 
 def _fig2b_disks(runs):
-    disks = fits.reference_disks(runs.all)
-    if not disks:
+    groups = fits.fit_disk_cd_by_friction(runs.all)  # [(mu_f, disks, fit)], the paper's mu_f among them if run
+    if not groups:
         return None
-    D = _arr(disks, lambda r: r["lambda"])
+    D = _arr([r for _, disks, _ in groups for r in disks], lambda r: r["lambda"])
+    x = np.linspace(0.5 * D.min(), D.max() * 1.1, 200)
     fig, ax = _new(r"$D$ [d]", r"$C_d = F_d/(\rho g h D d)$")
-    ax.errorbar(D, _arr(disks, lambda r: r["Cd"]), yerr=_arr(disks, fits.disk_cd_sem), fmt="D", color="k", ms=5,
-                capsize=2, label="disks")
-    _overlay(ax, np.linspace(0.5 * D.min(), D.max() * 1.1, 200), runs.fit["disk_cd"], an.cd_law, "Eq. (3)")
+    for n, (mu, disks, res) in enumerate(groups):
+        paper = mu == Config().fiber.friction
+        ax.errorbar(_arr(disks, lambda r: r["lambda"]), _arr(disks, lambda r: r["Cd"]),
+                    yerr=_arr(disks, fits.disk_cd_sem), fmt="D", color="k" if paper else f"C{n}",
+                    mfc=None if paper else "none", ms=5, capsize=2, label=rf"disks, $\mu_f$ = {mu:g}")
+        if not paper and not res.skipped:
+            ax.plot(x, an.cd_law(x, **res.values()), ":", color=f"C{n}",
+                    label=rf"refit Eq. (3), $\mu_f$ = {mu:g}: {_coef_text(res.values())}")
+    _overlay(ax, x, runs.fit["disk_cd"], an.cd_law, "Eq. (3)")
     return fig, "fig2b_disks_cd_vs_d.png", ("Fig. 2b's disks alone: C_d against D with Eq. (3) fitted to "
-                                            "them (disk_cd), and the paper's disks (the fibers' law over "
-                                            "k_disk = 2.1)"), len(disks)
+                                            "them (disk_cd; each grain-disk friction apart), and the paper's "
+                                            "disks (the fibers' law over k_disk = 2.1)"), len(D)
 
 
 def _fig3(runs):
@@ -598,6 +606,7 @@ def report(sources, out_dir=None):
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
                   + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
+                  + fits.markdown_disks_by_friction(fits.fit_disk_cd_by_friction(recs))
                   + fits.markdown_sem_check(fits.sem_check(recs))
                   + fits.markdown_realisation_check(fits.realisation_check(recs)) + "## Figures\n\n"
                   + "\n".join(sections) + "\n" + _runs_table(recs))
