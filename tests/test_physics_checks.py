@@ -181,7 +181,7 @@ def test_top_wall_transmits_its_pressure_to_the_floor():
     floor = sim.take_floor_force_sum()[0] / n
     x, r = sim.grain_positions(), bed.r
     wall_y = float(sim.d.wall_y.numpy()[0])
-    weight = float((1.0 / sim.m.grain_inv_mass.numpy()[0]).sum())  # g = 1
+    weight = float(sim.grain_masses().sum())  # g = 1
     load = p_top * cfg.bed.length
     tol = cfg.prep.weight_tolerance
     assert floor == pytest.approx(weight + load, rel=tol)

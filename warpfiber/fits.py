@@ -149,12 +149,13 @@ def is_flexible(r) -> bool:
     return not is_disk(r) and not is_rigid(r)
 
 
-def _reference_friction(r) -> bool:
-    """Grain and fiber friction at the paper's 0.6: C_d depends on them (Fig. 2b inset), so the
-    friction study stays out of the fits; the other side studies collapse on the laws."""
+def _reference_friction(r, sections=("contact", "fiber")) -> bool:
+    """Grain and fiber friction (those of `sections`) at the paper's 0.6: C_d depends on them
+    (Fig. 2b inset), so the friction study stays out of the fits; the other side studies
+    collapse on the laws."""
     ref = Config()  # the key table's defaults
     return all(float(r.get(f"{sec}.friction", getattr(ref, sec).friction)) == getattr(ref, sec).friction
-               for sec in ("contact", "fiber"))
+               for sec in sections)
 
 
 def _flexible(records):
@@ -392,11 +393,10 @@ def fit_disk_cd_by_friction(records) -> list[tuple[float, list, LawFit]]:
     own friction at the paper's, in order of the friction, with each group's records: how much
     of a disk's drag plateau C_inf,disk its surface friction makes (the paper does not say how
     rough its disk was)."""
-    ref = Config()
     groups: dict[float, list] = {}
     for r in records:
-        if is_disk(r) and float(r.get("contact.friction", ref.contact.friction)) == ref.contact.friction:
-            groups.setdefault(float(r.get("fiber.friction", ref.fiber.friction)), []).append(r)
+        if is_disk(r) and _reference_friction(r, ("contact",)):
+            groups.setdefault(float(r.get("fiber.friction", Config().fiber.friction)), []).append(r)
     return [(mu, recs, _fit_disks(recs)) for mu, recs in sorted(groups.items())]
 
 

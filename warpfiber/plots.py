@@ -211,6 +211,7 @@ class _Runs:
         self.rigid = [r for r in records if fits.is_rigid(r)]
         self.fits = fits.fit_all(records)
         self.fit = {f.law: f for f in self.fits}
+        self.disks_by_friction = fits.fit_disk_cd_by_friction(records)  # [(mu_f, disks, fit)]
 
 
 def _fig1b(runs):
@@ -283,7 +284,7 @@ def _fig2b(runs):
 
 
 def _fig2b_disks(runs):
-    groups = fits.fit_disk_cd_by_friction(runs.all)  # [(mu_f, disks, fit)], the paper's mu_f among them if run
+    groups = runs.disks_by_friction  # the paper's mu_f among them if run
     if not groups:
         return None
     D = _arr([r for _, disks, _ in groups for r in disks], lambda r: r["lambda"])
@@ -606,7 +607,7 @@ def report(sources, out_dir=None):
                   f"({len(runs.flex)} flexible fibers, {len(runs.rigid)} rigid fibers, "
                   f"{len(runs.disks)} disks).\n\n" + _left_out(sources, skipped) + fits.markdown(runs.fits)
                   + "\n" + fits.markdown_by_eta(fits.fit_lift_cl_by_eta(recs))
-                  + fits.markdown_disks_by_friction(fits.fit_disk_cd_by_friction(recs))
+                  + fits.markdown_disks_by_friction(runs.disks_by_friction)
                   + fits.markdown_sem_check(fits.sem_check(recs))
                   + fits.markdown_realisation_check(fits.realisation_check(recs)) + "## Figures\n\n"
                   + "\n".join(sections) + "\n" + _runs_table(recs))

@@ -59,8 +59,7 @@ class Relaxation:
         self.sim, self.cfg, self.label, self.steps, self.world, self.fiber = sim, cfg, label, steps, world, fiber
         self.progress = progress
         self.dt = sim.m.physics[world].dt
-        mass = 1.0 / sim.constant("grain_inv_mass")[world, :sim.m.grain_counts[world]]
-        self.weight = fsum(mass) * cfg.gravity.g + cfg.bed.top_pressure * cfg.bed.length
+        self.weight = fsum(sim.grain_masses(world)) * cfg.gravity.g + cfg.bed.top_pressure * cfg.bed.length
         self.t = 0.0
         sim.clear_force_sums([world])
 

@@ -260,6 +260,11 @@ class Simulation:
     def grain_radii(self, world: int = 0) -> np.ndarray:
         return self._grains(self.m.grain_radius, world)
 
+    def grain_masses(self, world: int = 0) -> np.ndarray:
+        """Grain masses [m], the world's own grains in its scene's order (the inverse of the
+        step's inverse masses, `Model.grain_rm`)."""
+        return 1.0 / self.constant("grain_rm")[world, :self.m.grain_counts[world], 1]
+
     def node_positions(self, world: int = 0) -> np.ndarray:
         return self._nodes(self.d.node_x, world)
 
@@ -325,7 +330,7 @@ class Simulation:
         return self.stage(motion=True)().kinetic_energy(world)
 
     def constant(self, name: str) -> np.ndarray:
-        """A Model array that never changes (e.g. "grain_inv_mass"), read from the device once (the
+        """A Model array that never changes (e.g. "grain_inv_inertia"), read from the device once (the
         grains' in the scenes' order)."""
         if name not in self._constants:
             a = getattr(self.m, name).numpy().copy()
@@ -413,7 +418,7 @@ class Staged:
     def kinetic_energy(self, world: int) -> float:
         """`Simulation.kinetic_energy` of the staged state (staged with `motion`)."""
         ng = self.sim.m.grain_counts[world]
-        m = 1.0 / self.sim.constant("grain_inv_mass")[world, :ng]
+        m = self.sim.grain_masses(world)
         inertia = 1.0 / self.sim.constant("grain_inv_inertia")[world, :ng]
         v, spin = self._own("grain_v", world), self._own("grain_w", world)
         return 0.5 * fsum(np.concatenate([m * v[:, 0] * v[:, 0], m * v[:, 1] * v[:, 1], inertia * spin * spin]))
