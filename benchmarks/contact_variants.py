@@ -1,16 +1,16 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
 kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
-passive forces, the walls, the grain pairs, or all of them; the grains' update, the last block's
-nodes and wall, the fiber contacts' wait for those nodes, or the arrival count that finds that
-block (then with one launch a step); or every
-item, leaving the launch and its barriers alone), imported as its own Warp module; on the
+passive forces, the walls, the grain pairs, or all of them; the grains' update, the fiber block's
+nodes, the grains' wait for the fiber block's forces, or the arrival count that finds the block
+that advances the wall (then with one launch a step); or every item, leaving the launch and its
+barriers alone), imported as its own Warp module; on the
 bench's bed (the shipped reference run's state, `bench.REFERENCE_STATE`, or the latest checkpoint
 of a run file, RUN.h5, only read), stepped a little with the shipped kernels, each variant's
 launch is timed alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench
 --profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into
 the installed package, so run it on an installed copy, not the source tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5|-] [NAME,... [WORLDS]]
-(NAME,...: only those variants, e.g. base,no_node_wait; `-`: the bench's bed; WORLDS: that many
+(NAME,...: only those variants, e.g. base,no_fiber_wait; `-`: the bench's bed; WORLDS: that many
 copies of it in one batch).
 (`bash benchmarks/gpu_session.sh OUT variants [RUN.h5]`). Prints one JSON line per variant."""
 import importlib
@@ -30,22 +30,24 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
     return line, old, new
 
 
-ARRIVAL = "last = last_to_arrive(barrier, w, n_blocks * slot_threads)"
-# the fiber contacts: their candidates' test (and its wait for the nodes), then the contact law
-FIBER = [part("if gr.n_seg > 0:  # the same for all", "gr.n_seg > 0", "gr.n_seg < 0"),
-         part("if g == slot_threads - 1:\n        f1 += fiber_contacts(")]
-PASSIVE = part("if g == 0:\n                    if s > 0:")  # the fiber's items: their wait for the nodes, then the forces
+ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)"
+# the fiber contacts: the fiber block's (candidates' test, contact law), and the grains' wait for them
+FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contacts(",
+              "    if n_fiber_grains < 0:\n        fiber_grain_contacts("),
+         part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "gr.n_seg < 0")]
+PASSIVE = part("while j < n_fiber_items:", "j < n_fiber_items", "j < 0 * n_fiber_items")  # the fiber's own forces
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
-PAIRS = part("count = nbr_count[w, i]", "nbr_count[w, i]", "0 * nbr_count[w, i]")
+PAIRS = part("v, spin, wall_y, wall_v, nbr, nbr_count[w, i],", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
-NODES = part("drive_v, node_count[w],", "node_count[w]", "0 * node_count[w]")  # the last block's nodes (the barriers kept)
-# the fiber contacts' wait for the nodes the last block of the step before advanced (timing only:
-# without it they may read the nodes of the step before)
-NODE_WAIT = part("if step > 0:  # the nodes of this step of a launch", "step > 0", "step < 0")
+NODES = part("node_f_ext, drive_v, n_nodes, node_x,", "n_nodes", "0 * n_nodes")  # the fiber block's node update
+# the grains' wait for the fiber block's forces (timing only: without it they may read the forces
+# of the step before)
+FIBER_WAIT = part("await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)", "step + 1", "0 * step")
 # the arrival count too (block barriers, fences, atomic): only with one launch a step, whose end is
 # then the only barrier (a launch of several steps needs the count between them)
 BARRIER = part(ARRIVAL, ARRIVAL, "last = 0 * n_blocks")
-ITEMS = part("for i in range(block * items_per_thread,", "range(block", "range(n_grains + n_fiber_items + 0 * block")
+ITEMS = part("for i in range(first, ", "range(first", "range(n_grains + 0 * first")
+FIBER_BLOCK = part("if t < fiber_threads:", "t < fiber_threads", "t < 0 * fiber_threads")  # the fiber block's work
 # the kernel compiled for 2 or 4 resident blocks of 256 threads an SM instead of 1: ptxas then caps
 # it at 128 or 64 registers a thread, spilling the rest (benchmarks/registers.py says how much);
 # more warps an SM to hide the latency, where a batch has more blocks than the SMs hold at once
@@ -63,11 +65,11 @@ VARIANTS = {
     "empty": [*FIBER, PASSIVE, WALLS, PAIRS],
     "no_advance": [ADVANCE],
     "no_nodes": [NODES],
-    "no_node_wait": [NODE_WAIT],
+    "no_fiber_wait": [FIBER_WAIT],
     "no_barrier": [BARRIER],
     "bare": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
     "bare_barrier": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
-    "null": [ITEMS, BARRIER],  # threads that do nothing: the launch alone
+    "null": [ITEMS, BARRIER, FIBER_BLOCK],  # threads that do nothing: the launch alone
     "blocks2": [BLOCKS2],
     "blocks4": [BLOCKS4],
 }
@@ -76,7 +78,7 @@ VARIANTS = {
 def variant_sources() -> dict:
     """NAME -> the source of that variant's module (contact.py and step.py with its parts off)."""
     src = pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
-        "from .contact import grain_contacts\n", "")
+        "from .contact import fiber_grain_contacts, grain_contacts\n", "")
     out = {}
     for name, parts in VARIANTS.items():
         text = src

@@ -113,11 +113,15 @@ def clear_cells(
     due: wp.array(dtype=wp.int32),
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
+    fiber_grain_count: wp.array(dtype=wp.int32),
 ):
+    """Empty the binning grid and the list of grains at the fiber of the worlds rebuilt now."""
     w, cy, cx = wp.tid()
     if due[w] == 0:
         return
     cell_count[w, cy, cx] = 0
+    if cy == 0 and cx == 0:
+        fiber_grain_count[w] = 0
 
 
 @wp.kernel
@@ -242,9 +246,13 @@ def build_segment_candidates(
     # Data out:
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
+    fiber_grains: wp.array2d(dtype=wp.int32),
+    fiber_grain_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    """List the fiber segments whose axis lies within r_i + r_f + skin of grain i."""
+    """List the fiber segments whose axis lies within r_i + r_f + skin of grain i, and grain i among
+    the grains at the fiber (fiber_grains[w, :fiber_grain_count[w]], whose contacts the fiber's
+    block evaluates: in the grains' order on the CPU, in any order on CUDA) if there is one."""
     w, i = wp.tid()
     if due[w] == 0 or i >= grain_count[w]:
         return
@@ -261,6 +269,8 @@ def build_segment_candidates(
             else:
                 wp.atomic_or(overflow, w, OVERFLOW_SEGMENTS)
     seg_count[w, i] = n
+    if n > 0:
+        fiber_grains[w, wp.atomic_add(fiber_grain_count, w, 1)] = i
 
 
 @wp.kernel

@@ -354,26 +354,26 @@ def last_to_arrive(barrier: wp.array2d(dtype=wp.int32), w: int, threads: int) ->
 # a thread waits this many clock cycles (~10 s) for another block before it gives up (OVERFLOW_BARRIER)
 BARRIER_PATIENCE = 1 << 34
 GRAINS_DONE = wp.constant(1)  # barrier[w, GRAINS_DONE]: steps of the launch whose grains and wall are written
-NODES_DONE = wp.constant(2)  # barrier[w, NODES_DONE]: steps of the launch whose nodes are written
+FIBER_DONE = wp.constant(2)  # barrier[w, FIBER_DONE]: steps of the launch whose grain-fiber forces are written
 
 POST_STEP = """
 #if defined(__CUDA_ARCH__)
 int* flag = wp::address(barrier, w, slot);
 __syncthreads();  // every thread of the block done with what the flag posts
-if (threadIdx.x == 0) {
-    int next = s + 1 < steps ? s + 1 : 0;
-    asm volatile("st.release.gpu.global.u32 [%0], %1;" :: "l"(flag), "r"(next) : "memory");
-}
+if (threadIdx.x == 0)
+    asm volatile("st.release.gpu.global.u32 [%0], %1;" :: "l"(flag), "r"(value) : "memory");
 #endif
 return 0;
 """
 
 
 @wp.func_native(POST_STEP)
-def post_step(barrier: wp.array2d(dtype=wp.int32), w: int, s: int, steps: int, slot: int) -> int:
-    """Called by the block that arrived last at the end of step s of `steps` in one CUDA launch
-    (`last_to_arrive`): posts that step's part `slot` (GRAINS_DONE, NODES_DONE) done in
-    barrier[w, slot], left at 0 after the last step. Nothing on the CPU, whose launches hold one step."""
+def post_step(barrier: wp.array2d(dtype=wp.int32), w: int, slot: int, value: int) -> int:
+    """Posts barrier[w, slot] = value (`await_step`) once every thread of the calling block is done
+    with what it posts: the steps of one CUDA launch done so far of its part `slot` (GRAINS_DONE,
+    by the block that arrived last, `last_to_arrive`; FIBER_DONE, by the fiber's block), or 0, the
+    flag's value between launches. Every thread of the block calls it. Nothing on the CPU, whose
+    launches hold one step and run the fiber's work before the grains'."""
     ...
 
 

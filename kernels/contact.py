@@ -15,13 +15,14 @@ import warp as wp
 from .common import (
     HALF,
     MAX_FIBER_CONTACTS,
-    NODES_DONE,
+    FIBER_DONE,
     OVERFLOW_FIBER_CONTACTS,
     ONE,
     TWO,
     ZERO,
     Grain,
     Params,
+    load_grain,
     await_step,
     contact_law,
     group_or,
@@ -175,36 +176,29 @@ def fiber_touching(
     n_seg: int,
     node_x: wp.array2d(dtype=wp.vec2d),
     seg_cand: wp.array3d(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-    barrier: wp.array2d(dtype=wp.int32),
-    step: int,
     w: int,
     i: int,
     gr: Grain,
     g: int,
-    slot_threads: int,
+    threads: int,
 ):
-    """Thread g's share of grain i's (state gr) segment candidates, k = g, g + slot_threads, ...:
-    bit k set where the grain overlaps segment k and owns that contact (a contact at a junction
-    counted once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`)."""
-    # the candidates are the list build's, not the step's: the first is loaded before the wait for
-    # the nodes, each next one during the test of the one before
+    """Thread g's share of grain i's (state gr) segment candidates, k = g, g + threads, ...: bit k
+    set where the grain overlaps segment k and owns that contact (a contact at a junction counted
+    once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`)."""
     k = g
     s_next = int(0)
     if k < gr.n_seg:
         s_next = seg_cand[w, i, k]
-    if step > 0:  # the nodes of this step of a launch, advanced by the last block of the step before
-        await_step(barrier, overflow, w, NODES_DONE, step, 0)
     bits = int(0)
     while k < gr.n_seg:  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
         s = s_next
-        if k + slot_threads < gr.n_seg:
-            s_next = seg_cand[w, i, k + slot_threads]
+        if k + threads < gr.n_seg:  # the next candidate loaded during this one's test
+            s_next = seg_cand[w, i, k + threads]
         gap = segment_gap(prm, gr.x, gr.r, node_x[w, s], node_x[w, s + 1])
         if gap[1] > ZERO:
             if fiber_owns(node_x, w, s, n_seg, gap[0], gr.x, prm.box_length):
                 bits = bits | (1 << k)
-        k += slot_threads
+        k += threads
     return bits
 
 
@@ -226,10 +220,11 @@ def fiber_contacts(
     gr: Grain,
     active: int,
 ):
-    """(F_x, F_y, torque) on grain i (its state gr) from the fiber: the contacts of its candidate
-    segments k with bit k of active set (`fiber_touching`), each with the tangential history found
-    by segment id or handed over by a neighbouring segment it slid from; the reaction goes to the
-    segment's nodes (force split, tangential moment as a couple) and to its drag/lift accumulator."""
+    """(F_x, F_y, torque) on grain i (its state gr, with segment candidates) from the fiber: the
+    contacts of its candidate segments k with bit k of active set (`fiber_touching`), each with the
+    tangential history found by segment id or handed over by a neighbouring segment it slid from;
+    the reaction goes to the segment's nodes (force split, tangential moment as a couple) and to
+    its drag/lift accumulator."""
     xi = gr.x
     vi = gr.v
     wi = gr.w
@@ -237,114 +232,158 @@ def fiber_contacts(
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
     nc = gr.n_seg
-    if nc > 0:
-        old_seg = vec4i()
-        old_h = vec4d()
+    old_seg = vec4i()
+    old_h = vec4d()
+    for q in range(MAX_FIBER_CONTACTS):
+        old_seg[q] = fc_seg[w, i, q]
+        old_h[q] = fc_hist[w, i, q]
+    claimed = int(0)
+    n_new = int(0)
+    left = active
+    # the contacts in candidate order, one a pass: the grains of a warp evaluate their first
+    # contacts in one pass of the law, their second ones in the next (not one pass for each
+    # candidate index that some grain of the warp touches)
+    while left != 0:
+        k = int(0)
+        while ((left >> k) & 1) == 0:
+            k += 1
+        left = left & (left - 1)
+        s = seg_cand[w, i, k]
+        slot = int(-1)
         for q in range(MAX_FIBER_CONTACTS):
-            old_seg[q] = fc_seg[w, i, q]
-            old_h[q] = fc_hist[w, i, q]
-        claimed = int(0)
-        n_new = int(0)
-        left = active
-        # the contacts in candidate order, one a pass: the grains of a warp evaluate their first
-        # contacts in one pass of the law, their second ones in the next (not one pass for each
-        # candidate index that some grain of the warp touches)
-        while left != 0:
-            k = int(0)
-            while ((left >> k) & 1) == 0:
-                k += 1
-            left = left & (left - 1)
-            s = seg_cand[w, i, k]
-            slot = int(-1)
+            if old_seg[q] == s:
+                slot = q
+        if slot < 0:
             for q in range(MAX_FIBER_CONTACTS):
-                if old_seg[q] == s:
-                    slot = q
-            if slot < 0:
-                for q in range(MAX_FIBER_CONTACTS):
-                    so = old_seg[q]
-                    if slot < 0 and so >= 0 and (so == s - 1 or so == s + 1) and ((claimed >> q) & 1) == 0:
-                        still = int(0)
-                        for kk in range(nc):
-                            if seg_cand[w, i, kk] == so and ((active >> kk) & 1) == 1:
-                                still = 1
-                        if still == 0:
-                            slot = q
-            hist = ZERO
-            for q in range(MAX_FIBER_CONTACTS):  # old_h[slot] with a constant index: kept in registers
-                if q == slot:
-                    hist = old_h[q]
-                    claimed = claimed | (1 << q)
-            x0 = node_x[w, s]
-            x1 = node_x[w, s + 1]
-            v0 = node_v[w, s]
-            v1 = node_v[w, s + 1]
-            gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from `fiber_touching`
-            tp = gap[0]
-            delta = gap[1]
-            d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
-            n = d / wp.length(d)
-            t = perp(n)
-            li = ri - HALF * delta
-            lf = prm.fiber_radius - HALF * delta
-            vrel = vi - (v0 * (ONE - tp) + v1 * tp)
-            vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
-            kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
-            m_eff = ONE / (gr.m_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
-            law = contact_law(
-                delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
-                hist, prm.dt,
-            )
-            fg = n * law[0] + t * law[1]
-            f += fg
-            tau -= li * law[1]
-            # reaction -fg at the fiber surface: force split on the nodes, tangential moment as a couple
-            scatter_to_segment(node_f, w, s, tp, -fg, -lf * law[1], x0, x1)
-            wp.atomic_add(seg_acc, w, s, -fg)
-            if n_new < MAX_FIBER_CONTACTS:
-                fc_seg[w, i, n_new] = s
-                fc_hist[w, i, n_new] = law[2]
-                n_new += 1
-            else:
-                wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
-        for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
-            if q >= n_new:
-                fc_seg[w, i, q] = -1
-                fc_hist[w, i, q] = ZERO
-    elif gr.fc0 >= 0:  # no candidate left: forget the contacts (packed from slot 0)
-        for q in range(MAX_FIBER_CONTACTS):
+                so = old_seg[q]
+                if slot < 0 and so >= 0 and (so == s - 1 or so == s + 1) and ((claimed >> q) & 1) == 0:
+                    still = int(0)
+                    for kk in range(nc):
+                        if seg_cand[w, i, kk] == so and ((active >> kk) & 1) == 1:
+                            still = 1
+                    if still == 0:
+                        slot = q
+        hist = ZERO
+        for q in range(MAX_FIBER_CONTACTS):  # old_h[slot] with a constant index: kept in registers
+            if q == slot:
+                hist = old_h[q]
+                claimed = claimed | (1 << q)
+        x0 = node_x[w, s]
+        x1 = node_x[w, s + 1]
+        v0 = node_v[w, s]
+        v1 = node_v[w, s + 1]
+        gap = segment_gap(prm, xi, ri, x0, x1)  # again: cheaper than keeping it from `fiber_touching`
+        tp = gap[0]
+        delta = gap[1]
+        d = min_image(xi - (x0 + (x1 - x0) * tp), prm.box_length)
+        n = d / wp.length(d)
+        t = perp(n)
+        li = ri - HALF * delta
+        lf = prm.fiber_radius - HALF * delta
+        vrel = vi - (v0 * (ONE - tp) + v1 * tp)
+        vt = wp.dot(vrel, t) - (wi * li + segment_spin(x0, x1, v0, v1) * lf)
+        kn = TWO * prm.young * ri * prm.fiber_radius / (ri + prm.fiber_radius)
+        m_eff = ONE / (gr.m_inv + node_inv_mass_at(node_inv_mass, w, s, tp))
+        law = contact_law(
+            delta, wp.dot(vrel, n), vt, kn, normal_damping(prm, kn, m_eff), prm.kt_ratio * kn, prm.mu_fiber,
+            hist, prm.dt,
+        )
+        fg = n * law[0] + t * law[1]
+        f += fg
+        tau -= li * law[1]
+        # reaction -fg at the fiber surface: force split on the nodes, tangential moment as a couple
+        scatter_to_segment(node_f, w, s, tp, -fg, -lf * law[1], x0, x1)
+        wp.atomic_add(seg_acc, w, s, -fg)
+        if n_new < MAX_FIBER_CONTACTS:
+            fc_seg[w, i, n_new] = s
+            fc_hist[w, i, n_new] = law[2]
+            n_new += 1
+        else:
+            wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
+    for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
+        if q >= n_new:
             fc_seg[w, i, q] = -1
             fc_hist[w, i, q] = ZERO
     return wp.vec3d(f[0], f[1], tau)
 
 
 @wp.func
+def forget_fiber_contacts(fc_seg: wp.array3d(dtype=wp.int32), fc_hist: wp.array3d(dtype=wp.float64), w: int, i: int):
+    """Grain i has no segment candidate left: its fiber contacts' slots are emptied."""
+    for q in range(MAX_FIBER_CONTACTS):
+        fc_seg[w, i, q] = -1
+        fc_hist[w, i, q] = ZERO
+
+
+@wp.func
+def fiber_grain_contacts(
+    prm: Params,
+    grain_rm: wp.array2d(dtype=wp.vec2d),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    n_nodes: int,
+    fiber_lanes: int,
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    fiber_grains: wp.array2d(dtype=wp.int32),
+    n_fiber_grains: int,
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    fc_seg: wp.array3d(dtype=wp.int32),
+    fc_hist: wp.array3d(dtype=wp.float64),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    seg_acc: wp.array2d(dtype=wp.vec2d),
+    overflow: wp.array(dtype=wp.int32),
+    lane_bits: wp.array3d(dtype=wp.int32),
+    grain_fib: wp.array2d(dtype=wp.vec3d),
+    w: int,
+    lane: wp.vec2i,
+):
+    """The grain-fiber contacts of world w, by the threads of the fiber's block (lane: this
+    thread's index in it, its size): the grains with segment candidates (fiber_grains[w, q], q <
+    n_fiber_grains) in groups of fiber_lanes consecutive threads, group c taking q = c, c +
+    lane[1] / fiber_lanes, ...; a group tests its grain's candidates together (`fiber_touching`)
+    and its last thread runs their contact law (`fiber_contacts`), the force and torque on the
+    grain left in grain_fib[w, i] for the grain's own thread to add."""
+    g = lane[0] % fiber_lanes
+    q = lane[0] // fiber_lanes
+    while q < n_fiber_grains:  # the same q for the threads of a group: they meet at `group_or`
+        i = fiber_grains[w, q]
+        gr = load_grain(grain_x, grain_v, grain_w, grain_rm, grain_inv_inertia, grain_x_build, seg_count, fc_seg,
+                        w, i)
+        touching = group_or(fiber_touching(prm, n_nodes - 1, node_x, seg_cand, w, i, gr, g, fiber_lanes),
+                            lane_bits, w, i, g, fiber_lanes)
+        if g == fiber_lanes - 1:
+            grain_fib[w, i] = fiber_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, fc_seg,
+                                             fc_hist, node_f, seg_acc, overflow, w, i, gr, touching)
+        q += lane[1] // fiber_lanes
+
+
+@wp.func
 def grain_contacts(
     prm: Params,
     grain_rm: wp.array2d(dtype=wp.vec2d),
-    node_inv_mass: wp.array2d(dtype=wp.float64),
-    n_nodes: int,
     slot_threads: int,
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
-    node_x: wp.array2d(dtype=wp.vec2d),
-    node_v: wp.array2d(dtype=wp.vec2d),
     wall_y: wp.array(dtype=wp.float64),
     wall_v: wp.array(dtype=wp.float64),
     nbr: wp.array3d(dtype=wp.int32),
     count: int,
-    seg_cand: wp.array3d(dtype=wp.int32),
     nbr_hist: wp.array3d(dtype=wp.float64),
     wall_hist: wp.array3d(dtype=wp.float64),
     fc_seg: wp.array3d(dtype=wp.int32),
     fc_hist: wp.array3d(dtype=wp.float64),
-    node_f: wp.array2d(dtype=wp.vec2d),
+    grain_fib: wp.array2d(dtype=wp.vec3d),
     wall_f: wp.array(dtype=wp.float64),
     floor_acc: wp.array2d(dtype=wp.float64),
-    seg_acc: wp.array2d(dtype=wp.vec2d),
     overflow: wp.array(dtype=wp.int32),
     barrier: wp.array2d(dtype=wp.int32),
-    lane_bits: wp.array3d(dtype=wp.int32),
     step: int,
     w: int,
     i: int,
@@ -354,9 +393,10 @@ def grain_contacts(
     """Thread g's part of the contact force and torque (F_x, F_y, torque) on grain i (its state gr),
     to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g,
     g + slot_threads, ... in slot order, on thread 0 then the walls, on the last thread the fiber
-    contacts added to them (the candidate segments tested by all the threads, each its share). One thread (the CPU) sums
-    the even and the odd slots apart, so that it adds in the order of two threads: (even slots +
-    walls) + (odd slots + fiber), bitwise the GPU's result."""
+    contacts' force added to them, once the fiber's block has left it in grain_fib (FIBER_DONE:
+    `fiber_grain_contacts`, run before the grains on the CPU). One thread (the CPU) sums the even and the
+    odd slots apart, so that it adds in the order of two threads: (even slots + walls) + (odd slots
+    + fiber), bitwise the GPU's result."""
     xi = gr.x
     vi = gr.v
     wi = gr.w
@@ -389,11 +429,12 @@ def grain_contacts(
             k = k_next
     if g == 0:
         f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)
-    touching = int(0)
-    if gr.n_seg > 0:  # the same for all the grain's threads: they test its candidates together
-        touching = group_or(fiber_touching(prm, n_nodes - 1, node_x, seg_cand, overflow, barrier, step, w, i, gr, g,
-                                           slot_threads), lane_bits, w, i, g, slot_threads)
     if g == slot_threads - 1:
-        f1 += fiber_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, fc_seg, fc_hist, node_f,
-                             seg_acc, overflow, w, i, gr, touching)
+        fib = wp.vec3d(ZERO, ZERO, ZERO)
+        if gr.n_seg > 0:
+            await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)
+            fib = grain_fib[w, i]
+        elif gr.fc0 >= 0:  # no candidate left: forget the contacts (packed from slot 0)
+            forget_fiber_contacts(fc_seg, fc_hist, w, i)
+        f1 += fib
     return f0 + f1

@@ -1,15 +1,19 @@
 """One time step after the collider, in one launch: contact geometry and contact law, then the
 integrator (YADE's engine list from the contacts on).
 
-Each grain's threads evaluate its contacts (`contact.grain_contacts`) from the state at the start
-of the step, which is double-buffered; their parts are summed across them (`common.group_sum`)
-and the last of them writes the grain's new state into the other buffer
-(`integrate.advance_grain`), so no thread writes what another reads. The fiber's passive forces
-run on extra threads. The forces on fiber nodes and on the top wall are sums of many threads'
-atomics: the block that finishes a world's part of the step last advances them
-(`integrate.advance_nodes`, `advance_wall`). On CUDA one launch can hold several steps, a grid
-barrier per world between them (`common.post_step`, `await_step`), which pays the launch's start (its
-arguments' loads, the graph node) once for all of them.
+Each grain's threads evaluate its contacts with grains and walls (`contact.grain_contacts`) from
+the state at the start of the step, which is double-buffered; their parts are summed across them
+(`common.group_sum`) and the last of them writes the grain's new state into the other buffer
+(`integrate.advance_grain`), so no thread writes what another reads. The fiber has a block of its
+own in each world (the first): it evaluates the grain-fiber contacts of the grains at the fiber
+(`contact.fiber_grain_contacts`) and posts their forces, which those grains' threads wait for and
+add to their own (FIBER_DONE), then the fiber's passive forces (`fiber.fiber_passive`) and the
+nodes' update (`integrate.advance_nodes`), met at block barriers, while the grains go on; the
+block that finishes the grains' part of the step last advances the top wall (`advance_wall`), the
+sum of many threads' atomics. On CUDA one launch can hold several steps, a grid barrier per world
+between them (`common.post_step`, `await_step`), which pays the launch's start (its arguments'
+loads, the graph node) once for all of them; on the CPU, which runs a launch's threads in turn,
+the fiber's block runs first.
 """
 
 import functools
@@ -17,14 +21,71 @@ import functools
 import warp as wp
 
 from .common import (
-    GRAINS_DONE, MAX_BLOCK_DIM, NODES_DONE, Params, await_step, block_thread, fresh, group_sum, last_to_arrive,
-    load_grain, post_step,
+    FIBER_DONE, GRAINS_DONE, MAX_BLOCK_DIM, Params, await_step, block_sync, block_thread, fresh, group_sum,
+    last_to_arrive, load_grain, post_step,
 )
-from .contact import grain_contacts
+from .contact import fiber_grain_contacts, grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_nodes, advance_wall
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
+
+@wp.func
+def fiber_step(
+    prm: Params,
+    grain_rm: wp.array2d(dtype=wp.vec2d),
+    grain_inv_inertia: wp.array2d(dtype=wp.float64),
+    node_inv_mass: wp.array2d(dtype=wp.float64),
+    node_kinematic: wp.array2d(dtype=wp.int32),
+    n_nodes: int,
+    n_fiber_items: int,
+    fiber_lanes: int,
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
+    grain_x_build: wp.array2d(dtype=wp.vec2d),
+    node_x_build: wp.array2d(dtype=wp.vec2d),
+    node_f_ext: wp.array2d(dtype=wp.vec2d),
+    drive_v: wp.array(dtype=wp.vec2d),
+    fiber_grains: wp.array2d(dtype=wp.int32),
+    n_fiber_grains: int,
+    seg_cand: wp.array3d(dtype=wp.int32),
+    seg_count: wp.array2d(dtype=wp.int32),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    node_v: wp.array2d(dtype=wp.vec2d),
+    node_f: wp.array2d(dtype=wp.vec2d),
+    fc_seg: wp.array3d(dtype=wp.int32),
+    fc_hist: wp.array3d(dtype=wp.float64),
+    self_hist: wp.array3d(dtype=wp.float64),
+    seg_acc: wp.array2d(dtype=wp.vec2d),
+    barrier: wp.array2d(dtype=wp.int32),
+    lane_bits: wp.array3d(dtype=wp.int32),
+    grain_fib: wp.array2d(dtype=wp.vec3d),
+    rebuild: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    s: int,
+    w: int,
+    lane: wp.vec2i,
+):
+    """Step s of the launch for world w's fiber, by the threads of its block (lane: this thread's
+    index, the block's size): the grain-fiber contacts, their forces posted to the grains
+    (FIBER_DONE; only where some grain waits for them), then the fiber's own forces, items j =
+    lane[0] + k lane[1] of `fiber.fiber_passive`, and the nodes one step on. Its reactions on the
+    nodes are summed before the passive forces, in the grains' order on the CPU."""
+    fiber_grain_contacts(prm, grain_rm, grain_inv_inertia, node_inv_mass, n_nodes, fiber_lanes, grain_x, grain_v,
+                         grain_w, grain_x_build, node_x, node_v, fiber_grains, n_fiber_grains, seg_cand, seg_count,
+                         fc_seg, fc_hist, node_f, seg_acc, overflow, lane_bits, grain_fib, w, lane)
+    if n_fiber_grains > 0:
+        post_step(barrier, w, FIBER_DONE, s + 1)
+    j = lane[0]
+    while j < n_fiber_items:
+        fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, j)
+        j += lane[1]
+    block_sync()  # every force on the nodes summed
+    advance_nodes(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, n_nodes, node_x, node_v,
+                  node_f, rebuild, overflow, w, lane)
+    block_sync()  # the nodes written before the next step's contacts read them
 
 
 # the registers' spills go to shared memory, not local memory (CUDA 13; needs the launch bound)
@@ -42,6 +103,9 @@ def step(
     n_grains: int,
     n_fiber_items: int,
     n_blocks: int,
+    fiber_groups: int,
+    fiber_threads: int,
+    fiber_lanes: int,
     slot_threads: int,
     items_per_thread: int,
     steps: int,
@@ -55,8 +119,10 @@ def step(
     nbr_count: wp.array2d(dtype=wp.int32),
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
+    fiber_grains: wp.array2d(dtype=wp.int32),
+    fiber_grain_count: wp.array(dtype=wp.int32),
     # Data in/out (the grains' state in two buffers, a step reading [parity] and writing [1 - parity];
-    # fiber, wall, tangential histories, force sums, the count of the blocks done with a step):
+    # fiber, wall, tangential histories, force sums, the launch's flags and arrival count):
     grain_x: wp.array3d(dtype=wp.vec2d),
     grain_v: wp.array3d(dtype=wp.vec2d),
     grain_w: wp.array3d(dtype=wp.float64),
@@ -74,22 +140,25 @@ def step(
     floor_acc: wp.array2d(dtype=wp.float64),
     seg_acc: wp.array2d(dtype=wp.vec2d),
     barrier: wp.array2d(dtype=wp.int32),
-    # Data out (the grains' contact forces, the CPU's scratch for `group_sum` and `group_or`):
+    # Data out (the grains' contact forces, their fiber contacts' part, the CPU's scratch for
+    # `group_sum` and `group_or`):
     grain_f: wp.array2d(dtype=wp.vec2d),
+    grain_fib: wp.array2d(dtype=wp.vec3d),
     lane_f: wp.array3d(dtype=wp.vec3d),
     lane_bits: wp.array3d(dtype=wp.int32),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
     """`steps` steps (1 on the CPU) from buffer `parity`, launched with dim (nworld, n_blocks,
-    slot_threads): thread (w, b, g) takes items
-    b * items_per_thread ... (b + 1) * items_per_thread - 1 of world w; item i < n_grains is grain
-    i (slot_threads threads, consecutive), the next n_fiber_items items are `fiber.fiber_passive`'s
-    (thread g = 0). One item per thread on a GPU, where the step is bound by the latency of the
-    longest thread; on the CPU items_per_thread consecutive grains (see `Model.items_per_thread`).
-    n_grains and n_fiber_items are the batch's largest world's; a world's own grain_count[w] and
-    node_count[w] bound its items (the others are padding, skipped). A world with active[w] = 0
-    is held still: none of its threads does anything."""
+    slot_threads): the first fiber_groups groups of world w are its fiber's block (`fiber_step`,
+    its first fiber_threads threads: one CUDA block, one thread on the CPU); in the others thread
+    (w, b, g) takes grains (b - fiber_groups) * items_per_thread ... (b - fiber_groups + 1) *
+    items_per_thread - 1 of world w, slot_threads consecutive threads a grain. One grain per
+    thread group on a GPU, where the step is bound by the latency of the longest thread; on the CPU
+    items_per_thread consecutive grains (see `Model.items_per_thread`). n_grains and n_fiber_items
+    are the batch's largest world's; a world's own grain_count[w] and node_count[w] bound its items
+    (the others are padding, skipped). A world with active[w] = 0 is held still: none of its
+    threads does anything."""
     w0, block0, g0 = wp.tid()
     if active[w0] == 0:
         return
@@ -101,39 +170,38 @@ def step(
         x = grain_x[now]
         v = grain_v[now]
         spin = grain_w[now]
+        if block < fiber_groups:
+            t = block * slot_threads + g
+            if t < fiber_threads:
+                n_fiber_grains = fiber_grain_count[w]
+                # the grains of step s written; without grains at the fiber the fiber needs none of them
+                if s > 0 and n_fiber_grains > 0:
+                    await_step(barrier, overflow, w, GRAINS_DONE, s, 1)
+                fiber_step(params[w], grain_rm, grain_inv_inertia, node_inv_mass, node_kinematic, node_count[w],
+                           n_fiber_items, fiber_lanes, x, v, spin, grain_x_build, node_x_build, node_f_ext, drive_v,
+                           fiber_grains, n_fiber_grains, seg_cand, seg_count, node_x, node_v, node_f, fc_seg, fc_hist,
+                           self_hist, seg_acc, barrier, lane_bits, grain_fib, rebuild, overflow, s, w,
+                           wp.vec2i(t, fiber_threads))
+            continue
         # params[w] at each call, not one copy held through the launch: on CUDA its fields spilled
-        for i in range(block * items_per_thread, wp.min((block + 1) * items_per_thread, n_grains + n_fiber_items)):
-            if i >= n_grains:
-                if g == 0:
-                    if s > 0:  # the nodes of this step, advanced by the last block of the step before
-                        await_step(barrier, overflow, w, NODES_DONE, s, 0)
-                    fiber_passive(params[w], node_inv_mass, node_count[w], node_x, node_v, self_hist, node_f, w,
-                                  i - n_grains)
-                continue
-            if i >= grain_count[w]:
-                continue
-            count = nbr_count[w, i]
-            gr = load_grain(x, v, spin, grain_rm, grain_inv_inertia, grain_x_build, seg_count,
-                            fc_seg, w, i)
-            part = grain_contacts(params[w], grain_rm, node_inv_mass, node_count[w], slot_threads,
-                                  x, v, spin, node_x, node_v, wall_y, wall_v, nbr, count, seg_cand, nbr_hist,
-                                  wall_hist, fc_seg, fc_hist, node_f, wall_f, floor_acc, seg_acc, overflow, barrier,
-                                  lane_bits, s, w, i, gr, g)
+        first = (block - fiber_groups) * items_per_thread
+        for i in range(first, wp.min(first + items_per_thread, grain_count[w])):
+            gr = load_grain(x, v, spin, grain_rm, grain_inv_inertia, grain_x_build, seg_count, fc_seg, w, i)
+            part = grain_contacts(params[w], grain_rm, slot_threads, x, v, spin, wall_y, wall_v, nbr, nbr_count[w, i],
+                                  nbr_hist, wall_hist, fc_seg, fc_hist, grain_fib, wall_f, floor_acc, overflow,
+                                  barrier, s, w, i, gr, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)
             if g == slot_threads - 1:
                 advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild,
                               overflow, w, i)
-        last = last_to_arrive(barrier, w, n_blocks * slot_threads)
-        if last == 1:  # the wall, which every grain's next step reads, then the grains go on; then the nodes
-            lane = block_thread()
-            if lane[0] == 0:
+        last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)
+        if last == 1:  # the wall, which every grain's next step reads, then the grains go on
+            if block_thread()[0] == 0:
                 advance_wall(params[w], wall_y, wall_v, wall_f, w)
+                if s + 1 == steps:  # every grain at the fiber done with the launch's last post
+                    barrier[w, FIBER_DONE] = 0
             if steps > 1:
-                post_step(barrier, w, s, steps, GRAINS_DONE)
-            advance_nodes(params[w], node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, node_count[w],
-                          node_x, node_v, node_f, rebuild, overflow, w, lane)
-            if steps > 1:
-                post_step(barrier, w, s, steps, NODES_DONE)
+                post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)
         elif s + 1 < steps:
             await_step(barrier, overflow, w, GRAINS_DONE, s + 1, 1)
 

@@ -1,5 +1,6 @@
 """Verlet lists equal brute force (periodic in x); the run continues bitwise from a saved state."""
 
+import dataclasses
 import re
 
 import numpy as np
@@ -52,6 +53,38 @@ def test_neighbour_list_equals_brute_force_periodic():
             if np.linalg.norm(dd - t * seg) < r[i] + 0.25 + skin:
                 want.add(s)
         assert set(cand[i, : ccount[i]].tolist()) == want
+
+
+def test_the_fiber_block_lists_exactly_the_grains_with_segment_candidates():
+    """The fiber's block evaluates the fiber contacts of the grains in fiber_grains, and those
+    grains add the forces it leaves them: after a list build, a state loaded and a world copied,
+    the list holds each grain with segment candidates once and no other (on the CPU in slot order)."""
+    from warpfiber.simulation import Simulation
+
+    box = 12.0
+    x, r = random_bed(150, box, 10.0, seed=3)
+    fiber = straight_fiber((11.5, 2.0), (0.3, 1.0), 12, kinematic=np.ones(13))
+
+    def listed(sim, w=0):
+        return sim.d.fiber_grains.numpy()[w, :sim.d.fiber_grain_count.numpy()[w]].tolist()
+
+    def with_candidates(sim, w=0):
+        return np.flatnonzero(sim.d.seg_count.numpy()[w] > 0).tolist()
+
+    sim = make_sim(x, r, fiber=fiber, box_length=box, gravity=(0.0, 0.0))
+    sim.step(1)
+    assert len(with_candidates(sim)) > 10 and listed(sim) == with_candidates(sim)
+    other = make_sim(x, r, fiber=fiber, box_length=box, gravity=(0.0, 0.0))
+    assert listed(other) == []
+    other.load_state(sim.state())
+    assert listed(other) == with_candidates(sim)
+    parked = dict(fiber, node_x=fiber["node_x"] + [0.0, 100.0])  # no grain near it
+    pair = Simulation([sim.m._scenes[0], dataclasses.replace(sim.m._scenes[0], **parked)], sim.m.physics * 2,
+                      device="cpu")
+    pair.step(1)
+    assert listed(pair, 1) == [] and listed(pair, 0) == with_candidates(sim)
+    pair.copy_world(0, 1)
+    assert listed(pair, 1) == listed(pair, 0)
 
 
 def test_a_thinner_skin_steps_a_real_bed_the_same_to_rounding():

@@ -39,6 +39,7 @@ BATCH_MIN_BLOCKS = 3
 GRAIN_ORDERS = ("given", "spatial")
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
+FIBER_LANES = 4  # CUDA threads testing one grain's fiber-segment candidates (`contact.fiber_grain_contacts`)
 
 # Bumped whenever the layout of the state arrays changes (checkpoints of another layout are refused).
 STATE_VERSION = 3
@@ -142,7 +143,7 @@ def whole_blocks(items: int, block_dim: int | None, slot_threads: int) -> int:
 def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | None = None,
                   slot_threads: int | None = None, block_dim: int | None = None) -> tuple[bool, int, int]:
     """(multi_step, slot_threads, block_dim) of a CUDA step launch of nworld worlds of `items`
-    items on a GPU of sm_count SMs, the ones given kept. multi_step, one launch holding all the
+    grain items (and a fiber's block each) on a GPU of sm_count SMs, the ones given kept. multi_step, one launch holding all the
     steps between two list checks (`common.post_step`, `await_step`): where every block of the
     launch is resident at once (the step kernel takes at most 255 registers a thread, so an SM's
     64k registers hold 256 of its threads). slot_threads, the threads per grain, each taking
@@ -157,9 +158,9 @@ def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | Non
     236 in blocks of 64 and 245 in blocks of 256, and 64 reference worlds in 394 µs (64: 404; 2
     threads a grain in blocks of 256 on an H200: 529) (docs/performance.md), with the step kernel
     as it is; a batch's, compiled for 3 resident blocks an SM (`Model.min_blocks`), 8 % faster."""
-    if multi_step is None:
+    if multi_step is None:  # a world's blocks: its grains', its fiber's
         dim, threads = block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS
-        multi_step = 256 // dim * sm_count >= nworld * whole_blocks(items, dim, threads) * threads // dim
+        multi_step = 256 // dim * sm_count >= nworld * (whole_blocks(items, dim, threads) * threads // dim + 1)
     if slot_threads is None:
         slot_threads = CUDA_SLOT_THREADS if multi_step else BATCH_SLOT_THREADS
     if block_dim is None:
@@ -195,10 +196,11 @@ class Model:
             raise ValueError(f"slot_threads = {slot_threads}: must be one of {', '.join(map(str, SLOT_THREADS))}")
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
-        # the step launch's items: the grains, then the fiber's (axial, bending, self-contact), in
-        # n_blocks groups of items_per_thread x slot_threads threads, whole CUDA blocks per world
+        # the step launch of a world: its fiber's block (the grains' fiber contacts, the fiber's
+        # n_fiber_items items of axial, bending and self-contact forces, the nodes), then its grains,
+        # in groups of items_per_thread x slot_threads threads, whole CUDA blocks
         self.n_fiber_items = max(self.n_nodes, fiber_items(self.n_seg))
-        items = -(-(self.n_grains + self.n_fiber_items) // items_per_thread)
+        items = -(-self.n_grains // items_per_thread)
         if cuda:
             multi_step, slot_threads, block_dim = launch_layout(
                 self.nworld, items, wp.get_device(device).sm_count, multi_step, slot_threads, block_dim)
@@ -206,7 +208,12 @@ class Model:
             slot_threads = 1
         self.slot_threads = slot_threads
         self.block_dim = block_dim
-        self.n_blocks = whole_blocks(items, block_dim, slot_threads)
+        # the fiber's block: one CUDA block, one thread on the CPU; FIBER_LANES threads test a grain's
+        # segment candidates together on CUDA
+        self.fiber_threads = block_dim if cuda else 1
+        self.fiber_groups = -(-self.fiber_threads // slot_threads)
+        self.fiber_lanes = FIBER_LANES if cuda else 1
+        self.n_blocks = self.fiber_groups + whole_blocks(items, block_dim, slot_threads)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
@@ -408,6 +415,11 @@ class Data:
         self.nbr_count_old = zeros((nw, ng), wp.int32)
         self.seg_cand = zeros((nw, ng, MAX_SEGMENTS), wp.int32)
         self.seg_count = zeros((nw, ng), wp.int32)
+        # the grains with segment candidates, whose fiber contacts the fiber's block evaluates (derived
+        # from seg_count: `DERIVED`), and their force and torque from the fiber in a step
+        self.fiber_grains = zeros((nw, ng), wp.int32)
+        self.fiber_grain_count = zeros(nw, wp.int32)
+        self.grain_fib = zeros((nw, ng), wp.vec3d)
         # the CPU's scratch of `common.group_sum` and `group_or`: thread g's part of grain i's contact
         # force and torque, of its fiber candidates' bits, at [w, g, i] (CUDA sums by warp shuffles:
         # one unused element there)
@@ -426,8 +438,8 @@ class Data:
         self.rebuild = arr(np.ones(nw + 1, np.int32), wp.int32)
         self.rebuild_any = self.rebuild[0:1]  # the condition of the collider's conditional launch
         self.due = zeros(nw, wp.int32)  # per world: 1 if the collider rebuilds its lists now (`collision.mark_due`)
-        # per world: threads (blocks on CUDA) done with the step; steps of the launch whose grains and wall,
-        # whose nodes are written (`common.last_to_arrive`, `post_step`)
+        # per world: threads (blocks on CUDA) done with the grains' part of the step; steps of the launch
+        # whose grains and wall, whose grain-fiber forces are written (`common.last_to_arrive`, `post_step`)
         self.barrier = zeros((nw, 3), wp.int32)
         self.overflow = zeros(nw, wp.int32)  # per world: the OVERFLOW_* bits of what went wrong
         self.floor_acc = zeros((nw, ng), wp.float64)  # per grain, summed on the host when read
@@ -513,10 +525,26 @@ class Data:
             out.append(s)
         return out
 
+    # arrays derived from STATE ones: the grains at the fiber, from seg_count (`list_fiber_grains`)
+    DERIVED = ("fiber_grains", "fiber_grain_count")
+
+    def list_fiber_grains(self) -> None:
+        """The grains at the fiber (those with segment candidates) of every world, in slot order, as
+        the collider lists them on the CPU: after seg_count was loaded from the host."""
+        counts = self.seg_count.numpy()
+        grains = np.zeros(counts.shape, np.int32)
+        n = np.zeros(len(counts), np.int32)
+        for w, row in enumerate(counts):
+            at = np.flatnonzero(row > 0)
+            grains[w, :len(at)] = at
+            n[w] = len(at)
+        self.fiber_grains.assign(grains)
+        self.fiber_grain_count.assign(n)
+
     def copy_world(self, src: int, dst: int) -> None:
         """World dst takes world src's whole state, copied on the device (two worlds of one size
         and grain order: their padding copied as well)."""
-        for k in self.STATE:
+        for k in self.STATE + self.DERIVED:
             a = getattr(self, k)
             if k == "rebuild":  # [0]: some world's lists are due a rebuild
                 flags = a.numpy().copy()
@@ -543,3 +571,4 @@ class Data:
             if k == "rebuild":
                 full[0] = full[0] | full[1 + world]
             a.assign(full)
+        self.list_fiber_grains()
