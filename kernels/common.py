@@ -384,13 +384,14 @@ if (!block || threadIdx.x == 0) {
     volatile int* flags = wp::address(overflow, w);
     long long start = clock64();
     int done;
-    do {
-        asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
+    do {  // relaxed reads while waiting: an acquire read drops the SM's L1, under the other blocks' loads too
+        asm volatile("ld.relaxed.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
         if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another thread did
             atomicOr(wp::address(overflow, w), %d);
             break;
         }
     } while (done < target);
+    asm volatile("fence.acq_rel.gpu;" ::: "memory");  // with the read that saw the post: an acquire
 }
 if (block) __syncthreads();
 #endif

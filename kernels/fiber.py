@@ -1,6 +1,6 @@
 """Passive forces of the fiber: axial springs and bending springs of the node chain, and the
-fiber's contacts with itself. Functions only: extra threads of `step.step` evaluate
-them, so the fiber costs no launch of its own.
+fiber's contacts with itself. Functions only: the threads of the fiber's block of `step.step`
+evaluate them, so the fiber costs no launch of its own.
 
 Axial: F_a = k_a (l - l_f) along each segment, k_a = E_f A_f / l_f.
 Bending: at each interior node j the relative rotation theta_j between segments j-1 and j
