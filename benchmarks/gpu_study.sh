@@ -12,7 +12,7 @@
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
 # those worlds; once per machine),
-# with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated (AB_WORLDS;
+# with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated AB_REPS times (default 2; AB_WORLDS;
 # AB_OPTS: bench options for both, e.g. "--grain-order spatial"),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
@@ -101,7 +101,7 @@ for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant)
   rm -rf /tmp/wfB
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$ab"/warpfiber-*.whl
   for n in ${AB_WORLDS:-1 64}; do
-    for rep in 1 2; do
+    for rep in $(seq ${AB_REPS:-2}); do
       bench "$STATE ${AB_OPTS:-}" $n "main ${AB_OPTS:-}"
       PYTHONPATH=/tmp/wfB:$PYTHONPATH bench "$STATE ${AB_OPTS:-}" $n "$ab ${AB_OPTS:-}"
     done

@@ -5,7 +5,8 @@ grid wraps with the box). Each grain lists the grains within r_i + r_j + skin (s
 so the list does not depend on the binning order) and the fiber segments within r_i + r_f +
 skin. The lists are rebuilt once some grain or node has moved more than 0.4 skin since the last
 build (flag set on the device by the integrator, checked every few steps; skin / 2 could miss a
-contact). Each grain keeps its own copy of the tangential history of each of its pairs, carried
+contact); the fiber's segment pairs whose midpoints may come within reach of a contact
+before the next build are listed as well. Each grain keeps its own copy of the tangential history of each of its pairs, carried
 across a rebuild by partner id.
 
 Each world of a batch is rebuilt only when it is flagged itself and checks its lists now, at
@@ -29,6 +30,7 @@ from .common import (
     min_image,
     vec16i,
 )
+from .fiber import self_pair, self_pair_near
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
 
@@ -114,14 +116,17 @@ def clear_cells(
     # Data out:
     cell_count: wp.array3d(dtype=wp.int32),
     fiber_grain_count: wp.array(dtype=wp.int32),
+    self_count: wp.array(dtype=wp.int32),
 ):
-    """Empty the binning grid and the list of grains at the fiber of the worlds rebuilt now."""
+    """Empty the binning grid, the list of grains at the fiber and the fiber's self-contact
+    candidates of the worlds rebuilt now."""
     w, cy, cx = wp.tid()
     if due[w] == 0:
         return
     cell_count[w, cy, cx] = 0
     if cy == 0 and cx == 0:
         fiber_grain_count[w] = 0
+        self_count[w] = 0
 
 
 @wp.kernel
@@ -271,6 +276,33 @@ def build_segment_candidates(
     seg_count[w, i] = n
     if n > 0:
         fiber_grains[w, wp.atomic_add(fiber_grain_count, w, 1)] = i
+
+
+@wp.kernel
+def build_self_candidates(
+    # Model:
+    params: wp.array(dtype=Params),
+    node_count: wp.array(dtype=wp.int32),
+    # Data in:
+    due: wp.array(dtype=wp.int32),
+    node_x: wp.array2d(dtype=wp.vec2d),
+    # Data out:
+    self_cand: wp.array2d(dtype=wp.int32),
+    self_count: wp.array(dtype=wp.int32),
+):
+    """List the fiber items j >= n_seg (the self-contact pairs (a, b), a >= 1, of `fiber.self_pair`)
+    whose segments may touch before the next build (`fiber.self_pair_near` with the skin), in
+    self_cand[w, :self_count[w]]: in the items' order on the CPU, in any order on CUDA. The step
+    evaluates those and items j < n_seg (the springs and the pairs (0, b)) each step; a pair left out
+    adds no force and keeps a zero history."""
+    w, j = wp.tid()
+    n_seg = node_count[w] - 1
+    if due[w] == 0 or j < n_seg:
+        return
+    pair = self_pair(n_seg, j)
+    if pair[0] >= 0:
+        if self_pair_near(params[w], node_x, w, pair[0], pair[1], params[w].skin):
+            self_cand[w, wp.atomic_add(self_count, w, 1)] = j
 
 
 @wp.kernel

@@ -1,6 +1,7 @@
 """Passive forces of the fiber: axial springs and bending springs of the node chain, and the
 fiber's contacts with itself. Functions only: the threads of the fiber's block of `step.step`
-evaluate them, so the fiber costs no launch of its own.
+evaluate them, so the fiber costs no launch of its own, and the collider lists the segment pairs
+near enough to touch (`self_pair_near`).
 
 Axial: F_a = k_a (l - l_f) along each segment, k_a = E_f A_f / l_f.
 Bending: at each interior node j the relative rotation theta_j between segments j-1 and j
@@ -55,6 +56,23 @@ def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, 
 
 
 @wp.func
+def midpoint_offset(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
+    """The offset (d) from segment b's midpoint to segment a's, wrapped in x."""
+    return min_image((a0 + a1) * HALF - (b0 + b1) * HALF, box_length)
+
+
+@wp.func
+def self_pair_near(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), w: int, a: int, b: int, margin: wp.float64):
+    """Whether segments a and b pass `self_contact`'s first test with the margin (d) to spare:
+    their midpoints closer than sqrt(2) (l_f + 2 r_f) + margin. A pair further apart can touch only
+    once the offset has changed by the margin (the collider lists the pairs within skin, the
+    most it changes between two builds: each node moves less than skin / 2)."""
+    reach = (prm.rest_length + TWO * prm.fiber_radius) * wp.sqrt(TWO) + margin
+    mid = midpoint_offset(node_x[w, a], node_x[w, a + 1], node_x[w, b], node_x[w, b + 1], prm.box_length)
+    return wp.dot(mid, mid) < reach * reach
+
+
+@wp.func
 def self_contact(
     prm: Params,
     node_inv_mass: wp.array2d(dtype=wp.float64),
@@ -80,7 +98,7 @@ def self_contact(
     b0 = node_x[w, b]
     b1 = node_x[w, b + 1]
     h = ZERO
-    mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
+    mid = midpoint_offset(a0, a1, b0, b1, prm.box_length)
     if wp.dot(mid, mid) < reach * reach * TWO:
         tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
         pa = a0 + (a1 - a0) * tt[0]
@@ -199,7 +217,9 @@ def fiber_passive(
     """Fiber work item j of world w, for j < `fiber_items(n_seg)`: the self-contact of the
     segment pair `self_pair(n_seg, j)`; for j < n_nodes also the axial spring of segment j
     (nodes j, j+1) and the bending spring at node j. Short items, many threads: the fiber is
-    small, so serial loops are what would cost."""
+    small, so serial loops are what would cost. The step evaluates items j < n_seg and the
+    collider's self-contact candidates (`collision.build_self_candidates`): a pair not listed
+    can not pass `self_contact`'s first test, so it adds no force and its history stays zero."""
     n_seg = n_nodes - 1
     pair = self_pair(n_seg, j)
     if pair[0] >= 0:

@@ -39,7 +39,6 @@ def fiber_steps(
     node_inv_mass: wp.array2d(dtype=wp.float64),
     node_kinematic: wp.array2d(dtype=wp.int32),
     n_nodes: int,
-    n_fiber_items: int,
     fiber_lanes: int,
     steps: int,
     parity: int,
@@ -54,6 +53,8 @@ def fiber_steps(
     n_fiber_grains: int,
     seg_cand: wp.array3d(dtype=wp.int32),
     seg_count: wp.array2d(dtype=wp.int32),
+    self_cand: wp.array2d(dtype=wp.int32),
+    n_self: int,
     node_x: wp.array2d(dtype=wp.vec2d),
     node_v: wp.array2d(dtype=wp.vec2d),
     node_f: wp.array2d(dtype=wp.vec2d),
@@ -72,8 +73,9 @@ def fiber_steps(
     """The launch's steps of world w's fiber, by the threads of its block (lane: this thread's
     index, the block's size), each: once the grains of the step are written (GRAINS_DONE; only
     where some grain is at the fiber, the others need nothing of them), the grain-fiber contacts
-    and their forces posted to those grains (FIBER_DONE), then the fiber's own forces, items j =
-    lane[0] + k lane[1] of `fiber.fiber_passive`, and the nodes one step on. The reactions on the
+    and their forces posted to those grains (FIBER_DONE), then the fiber's own forces, items t =
+    lane[0] + k lane[1] of its items j < n_seg and its n_self self-contact candidates
+    self_cand[w, :n_self] (`fiber.fiber_passive`), and the nodes one step on. The reactions on the
     nodes are summed before the passive forces, in the grains' order on the CPU."""
     first = fiber_firsts(fiber_grains, n_fiber_grains, seg_cand, seg_count, fiber_lanes, w, lane)
     for s in range(steps):
@@ -86,10 +88,13 @@ def fiber_steps(
                              lane, first)
         if n_fiber_grains > 0:
             post_step(barrier, w, FIBER_DONE, s + 1)
-        j = lane[0]
-        while j < n_fiber_items:
+        t = lane[0]
+        while t < n_nodes - 1 + n_self:
+            j = t
+            if t >= n_nodes - 1:
+                j = self_cand[w, t - n_nodes + 1]
             fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, j)
-            j += lane[1]
+            t += lane[1]
         block_sync()  # every force on the nodes summed
         advance_nodes(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, n_nodes, node_x, node_v,
                       node_f, rebuild, overflow, w, lane)
@@ -109,7 +114,6 @@ def step(
     node_count: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
     n_grains: int,
-    n_fiber_items: int,
     n_blocks: int,
     fiber_groups: int,
     fiber_threads: int,
@@ -129,6 +133,8 @@ def step(
     seg_count: wp.array2d(dtype=wp.int32),
     fiber_grains: wp.array2d(dtype=wp.int32),
     fiber_grain_count: wp.array(dtype=wp.int32),
+    self_cand: wp.array2d(dtype=wp.int32),
+    self_count: wp.array(dtype=wp.int32),
     # Data in/out (the grains' state in two buffers, a step reading [parity] and writing [1 - parity];
     # fiber, wall, tangential histories, force sums, the launch's flags and arrival count):
     grain_x: wp.array3d(dtype=wp.vec2d),
@@ -163,9 +169,9 @@ def step(
     (w, b, g) takes grains (b - fiber_groups) * items_per_thread ... (b - fiber_groups + 1) *
     items_per_thread - 1 of world w, slot_threads consecutive threads a grain. One grain per
     thread group on a GPU, where the step is bound by the latency of the longest thread; on the CPU
-    items_per_thread consecutive grains (see `Model.items_per_thread`). n_grains and n_fiber_items
-    are the batch's largest world's; a world's own grain_count[w] and node_count[w] bound its items
-    (the others are padding, skipped). A world with active[w] = 0 is held still: none of its
+    items_per_thread consecutive grains (see `Model.items_per_thread`). n_grains is the batch's
+    largest world's; a world's own grain_count[w] and node_count[w] bound its items (the others
+    are padding, skipped). A world with active[w] = 0 is held still: none of its
     threads does anything."""
     w0, block0, g0 = wp.tid()
     if active[w0] == 0:
@@ -174,10 +180,10 @@ def step(
         t = block0 * slot_threads + g0
         if t < fiber_threads:
             fiber_steps(params[w0], grain_rm, grain_inv_inertia, node_inv_mass, node_kinematic, node_count[w0],
-                        n_fiber_items, fiber_lanes, steps, parity, grain_x, grain_v, grain_w, grain_x_build,
-                        node_x_build, node_f_ext, drive_v, fiber_grains, fiber_grain_count[w0], seg_cand, seg_count,
-                        node_x, node_v, node_f, fc_seg, fc_hist, self_hist, seg_acc, barrier, lane_bits, grain_fib,
-                        rebuild, overflow, w0, wp.vec2i(t, fiber_threads))
+                        fiber_lanes, steps, parity, grain_x, grain_v, grain_w, grain_x_build, node_x_build,
+                        node_f_ext, drive_v, fiber_grains, fiber_grain_count[w0], seg_cand, seg_count, self_cand,
+                        self_count[w0], node_x, node_v, node_f, fc_seg, fc_hist, self_hist, seg_acc, barrier,
+                        lane_bits, grain_fib, rebuild, overflow, w0, wp.vec2i(t, fiber_threads))
         return
     pressed = params[w0].top_pressure > ZERO  # a top wall to advance after each step
     for s in range(steps):

@@ -389,3 +389,37 @@ def test_the_spatial_grain_order_is_a_layout_only():
                      device="cpu", grain_order="spatial")
     with pytest.raises(ValueError, match="worlds 0 and 1 lay their grains out in other orders"):
         two.copy_world(0, 1)
+
+
+def test_the_self_contact_candidates_are_the_pairs_that_may_touch():
+    """The collider lists the self-contact pairs (a, b), a >= 1, b >= a + 2, whose segments'
+    midpoints lie within sqrt(2) (l_f + 2 r_f) + skin (periodic in x), each once, in item order on
+    the CPU; a loaded state lists every pair until its next build."""
+    from warpfiber.kernels.fiber import fiber_items
+
+    box, skin, rf, l_f = 12.0, 0.2, 0.25, 0.5005
+    t = np.linspace(0.0, 5.0 * np.pi, 41)  # a spiral across the seam: pairs near and far
+    nodes = np.stack([(11.0 + (0.4 + 0.12 * t) * np.cos(t)) % box, 6.0 + (0.4 + 0.12 * t) * np.sin(t)], 1)
+    fiber = straight_fiber(nodes[0], (1, 0), 40)
+    fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
+    sim = make_sim([[3.0, 0.5]], [0.5], fiber=fiber, box_length=box, skin=skin, gravity=(0.0, 0.0))
+    sim.step(1)
+    mid = 0.5 * (nodes[:-1] + nodes[1:])
+    n_seg, want, j = 40, [], 40
+    for a in range(1, n_seg - 2):
+        for b in range(a + 2, n_seg):
+            d = mid[a] - mid[b]
+            d[0] -= box * np.round(d[0] / box)
+            if np.hypot(*d) < np.sqrt(2) * (l_f + 2 * rf) + skin:
+                want.append(j)
+            j += 1
+    assert j == fiber_items(n_seg)
+
+    def listed(s, w=0):
+        return s.d.self_cand.numpy()[w, :s.d.self_count.numpy()[w]].tolist()
+
+    assert 40 < len(want) < 400 and listed(sim) == want
+    every = list(range(n_seg, fiber_items(n_seg)))
+    other = make_sim([[3.0, 0.5]], [0.5], fiber=fiber, box_length=box, skin=skin, gravity=(0.0, 0.0))
+    other.load_state(sim.state())
+    assert listed(other) == every

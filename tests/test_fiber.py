@@ -376,3 +376,49 @@ def test_a_grain_hitting_a_substepped_chain_keeps_the_momentum():
     sim.step(5000)
     assert abs(sim.grain_velocities()[0][1]) < 0.25 * abs(v0[1])  # the collision happened
     assert np.abs(momentum() - p0).max() < 1e-12 * np.abs(p0).max()
+
+
+def test_the_self_contact_candidates_change_no_force():
+    """The step evaluates only the collider's self-contact candidates (`build_self_candidates`):
+    two legs of a hairpin (no springs, so each leg's nodes move as one, gravity off) 2.2 d apart,
+    beyond the candidates' reach sqrt(2) (l_f + 2 r_f) + skin = 1.6, closing at 10 sqrt(g d) with
+    a shear of 1, enter the list at the builds on the way, touch, shear and bounce back. Stepped
+    with the list and with every pair evaluated each step, the runs agree bitwise (a pair left out
+    would add no force and keep a zero history), while the list held fewer pairs than all."""
+    legs, turn, gap, l_f = 10, 5, 2.2, 0.5005
+    leg = 5.0 + l_f * np.arange(legs + 1)
+    arc = np.linspace(-0.5 * np.pi, 0.5 * np.pi, turn + 1)[1:-1]
+    nodes = np.concatenate([np.stack([leg, np.full(legs + 1, 5.0)], 1),
+                            np.stack([leg[-1] + 0.5 * gap * np.cos(arc), 5.0 + 0.5 * gap * (1 + np.sin(arc))], 1),
+                            np.stack([leg[::-1], np.full(legs + 1, 5.0 + gap)], 1)])
+    n_seg = len(nodes) - 1
+    v = np.zeros_like(nodes)
+    v[:legs + 1] = (0.0, 5.0)
+    v[-legs - 1:] = (1.0, -5.0)
+    fiber = straight_fiber(nodes[0], (1, 0), n_seg)
+    fiber.update(node_x=nodes, k_axial=0.0, k_bend=0.0)
+
+    def hairpin():
+        sim = make_sim([[18.0, 0.5]], [0.5], fiber=fiber, gravity=(0.0, 0.0), dt=1e-4)
+        sim.d.node_v.assign(v[None])
+        return sim
+
+    listed, every = hairpin(), hairpin()
+    launch = every.pipeline.launch_steps
+
+    def every_pair(n):
+        every.d.list_every_self_pair()
+        launch(n)
+
+    every.pipeline.launch_steps = every_pair
+    lists, touched = set(), False
+    for _ in range(100):
+        listed.step(20)
+        every.step(20)
+        d = listed.d
+        lists.add(tuple(d.self_cand.numpy()[0, :d.self_count.numpy()[0]]))
+        touched |= bool(np.abs(d.self_hist.numpy()[0, :legs, -legs:]).max() > 0)
+    assert touched and listed.node_velocities()[0, 1] < 0  # the legs touched, sheared and bounced
+    assert len(lists) > 3 and max(map(len, lists)) < fiber_items(n_seg) - n_seg
+    a, b = listed.state(), every.state()
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a)

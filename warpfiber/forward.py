@@ -34,7 +34,7 @@ class Pipeline:
                     [m.grain_count, d.due, gx, d.nbr, d.nbr_hist, d.nbr_count, d.grain_x_build, d.nbr_old,
                      d.nbr_hist_old, d.nbr_count_old]),
                 rec(collision.save_node_build_state, (nw, nn), [m.node_count, d.due, d.node_x, d.node_x_build]),
-                rec(collision.clear_cells, (nw, m.ny, m.nx), [d.due, d.cell_count, d.fiber_grain_count]),
+                rec(collision.clear_cells, (nw, m.ny, m.nx), [d.due, d.cell_count, d.fiber_grain_count, d.self_count]),
                 rec(collision.bin_grains, (nw, ng),
                     [m.params, m.grain_count, m.nx, m.ny, d.due, gx, d.cell_count, d.cell_items, d.overflow]),
                 rec(collision.build_neighbours, (nw, ng),
@@ -44,6 +44,8 @@ class Pipeline:
                 rec(collision.build_segment_candidates, (nw, ng),
                     [m.params, m.grain_radius, m.grain_count, m.node_count, d.due, gx, d.node_x, d.seg_cand,
                      d.seg_count, d.fiber_grains, d.fiber_grain_count, d.overflow]),
+                rec(collision.build_self_candidates, (nw, m.n_fiber_items),
+                    [m.params, m.node_count, d.due, d.node_x, d.self_cand, d.self_count]),
                 rec(collision.clear_flags, 1, [nw, d.due, d.rebuild]),
             ]
 
@@ -52,9 +54,10 @@ class Pipeline:
         self.step_launch = rec(
             kernel, (nw, m.n_blocks, m.slot_threads),
             [m.params, m.grain_rm, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
-             m.grain_count, m.node_count, m.active, ng, m.n_fiber_items, m.n_blocks, m.fiber_groups, m.fiber_threads,
-             m.fiber_lanes, m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext,
-             d.drive_v, d.nbr, d.nbr_count, d.seg_cand, d.seg_count, d.fiber_grains, d.fiber_grain_count, d.grain_x_buf,
+             m.grain_count, m.node_count, m.active, ng, m.n_blocks, m.fiber_groups, m.fiber_threads, m.fiber_lanes,
+             m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr,
+             d.nbr_count, d.seg_cand, d.seg_count, d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count,
+             d.grain_x_buf,
              d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist,
              d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.grain_fib,
              d.lane_f, d.lane_bits, d.rebuild, d.overflow])

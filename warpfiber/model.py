@@ -197,7 +197,7 @@ class Model:
         if block_dim is not None and not (block_dim % 32 == 0 and 32 <= block_dim <= MAX_BLOCK_DIM):
             raise ValueError(f"block_dim = {block_dim}: must be a multiple of 32 from 32 to {MAX_BLOCK_DIM}")
         # the step launch of a world: its fiber's block (the grains' fiber contacts, the fiber's
-        # n_fiber_items items of axial, bending and self-contact forces, the nodes), then its grains,
+        # springs and its self-contact candidates, of n_fiber_items items at most, the nodes), then its grains,
         # in groups of items_per_thread x slot_threads threads, whole CUDA blocks
         self.n_fiber_items = max(self.n_nodes, fiber_items(self.n_seg))
         items = -(-self.n_grains // items_per_thread)
@@ -430,6 +430,10 @@ class Data:
         self.fc_hist = zeros((nw, ng, MAX_FIBER_CONTACTS), wp.float64)
         self.wall_hist = zeros((nw, ng, 2), wp.float64)
         self.self_hist = zeros((nw, ns, ns), wp.float64)
+        # the fiber items of the self-contact pairs that may touch before the next build (derived:
+        # every pair after a load, `DERIVED`), which the fiber's block evaluates with items < n_seg
+        self.self_cand = zeros((nw, m.n_fiber_items), wp.int32)
+        self.self_count = zeros(nw, wp.int32)
         self.cell_count = zeros((nw, m.ny, m.nx), wp.int32)
         self.cell_items = zeros((nw, m.ny, m.nx, CELL_CAPACITY), wp.int32)
         self.grain_x_build = zeros((nw, ng), wp.vec2d)
@@ -525,8 +529,9 @@ class Data:
             out.append(s)
         return out
 
-    # arrays derived from STATE ones: the grains at the fiber, from seg_count (`list_fiber_grains`)
-    DERIVED = ("fiber_grains", "fiber_grain_count")
+    # arrays derived from STATE ones: the grains at the fiber, from seg_count (`list_fiber_grains`);
+    # the self-contact candidates, until the next build every pair (`list_every_self_pair`)
+    DERIVED = ("fiber_grains", "fiber_grain_count", "self_cand", "self_count")
 
     def list_fiber_grains(self) -> None:
         """The grains at the fiber (those with segment candidates) of every world, in slot order, as
@@ -540,6 +545,20 @@ class Data:
             n[w] = len(at)
         self.fiber_grains.assign(grains)
         self.fiber_grain_count.assign(n)
+
+    def list_every_self_pair(self) -> None:
+        """Every self-contact pair of each world as a candidate (the fiber items n_seg ..
+        fiber_items(n_seg) - 1), in item order: after a load, which holds no list of them; the
+        step then evaluates them all, as if each may touch, until the collider lists them."""
+        cand = np.zeros(self.self_cand.shape, np.int32)
+        n = np.zeros(self.m.nworld, np.int32)
+        for w, nodes in enumerate(self.m.node_counts):
+            n_seg = max(int(nodes) - 1, 0)
+            items = np.arange(n_seg, fiber_items(n_seg), dtype=np.int32)
+            cand[w, :len(items)] = items
+            n[w] = len(items)
+        self.self_cand.assign(cand)
+        self.self_count.assign(n)
 
     def copy_world(self, src: int, dst: int) -> None:
         """World dst takes world src's whole state, copied on the device (two worlds of one size
@@ -572,3 +591,4 @@ class Data:
                 full[0] = full[0] | full[1 + world]
             a.assign(full)
         self.list_fiber_grains()
+        self.list_every_self_pair()
