@@ -32,8 +32,8 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
 
 ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)"
 # the fiber contacts: the fiber block's (candidates' test, contact law), and the grains' wait for them
-FIBER = [part("        fiber_grain_contacts(prm, grain_rm,", "        fiber_grain_contacts(",
-              "        if n_fiber_grains < 0:\n            fiber_grain_contacts("),
+FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contacts(",
+              "    if n_fiber_grains < 0:\n        fiber_grain_contacts("),
          part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "gr.n_seg < 0")]
 PASSIVE = part("while t < n_nodes - 1 + n_self:", "t < n_nodes - 1 + n_self", "t < 0 * (n_nodes - 1 + n_self)")  # the fiber's own forces
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")

@@ -181,15 +181,13 @@ def fiber_touching(
     gr: Grain,
     g: int,
     threads: int,
-    s_first: int,
 ):
     """Thread g's share of grain i's (state gr) segment candidates, k = g, g + threads, ...: bit k
     set where the grain overlaps segment k and owns that contact (a contact at a junction counted
-    once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`). s_first:
-    candidate g's segment where the caller has it (else -1)."""
+    once, `fiber_owns`); the shares are or-ed over the grain's threads (`group_or`)."""
     k = g
-    s_next = s_first
-    if s_next < 0 and k < gr.n_seg:
+    s_next = int(0)
+    if k < gr.n_seg:
         s_next = seg_cand[w, i, k]
     bits = int(0)
     while k < gr.n_seg:  # not unrolled to MAX_SEGMENTS: on CUDA that hoisted 12 slots' loads and spilled
@@ -221,13 +219,10 @@ def fiber_contacts(
     i: int,
     gr: Grain,
     active: int,
-    old_seg: vec4i,
-    old_h: vec4d,
 ):
     """(F_x, F_y, torque) on grain i (its state gr, with segment candidates) from the fiber: the
     contacts of its candidate segments k with bit k of active set (`fiber_touching`), each with the
-    tangential history (old_seg, old_h: its contacts of the step before, `fiber_histories`) found
-    by segment id or handed over by a neighbouring segment it slid from;
+    tangential history found by segment id or handed over by a neighbouring segment it slid from;
     the reaction goes to the segment's nodes (force split, tangential moment as a couple) and to
     its drag/lift accumulator."""
     xi = gr.x
@@ -237,6 +232,11 @@ def fiber_contacts(
     f = wp.vec2d(ZERO, ZERO)
     tau = ZERO
     nc = gr.n_seg
+    old_seg = vec4i()
+    old_h = vec4d()
+    for q in range(MAX_FIBER_CONTACTS):
+        old_seg[q] = fc_seg[w, i, q]
+        old_h[q] = fc_hist[w, i, q]
     claimed = int(0)
     n_new = int(0)
     left = active
@@ -308,17 +308,6 @@ def fiber_contacts(
 
 
 @wp.func
-def fiber_histories(fc_seg: wp.array3d(dtype=wp.int32), fc_hist: wp.array3d(dtype=wp.float64), w: int, i: int):
-    """Grain i's fiber contacts of the step before: their segments (-1: none) and tangential histories."""
-    old_seg = vec4i()
-    old_h = vec4d()
-    for q in range(MAX_FIBER_CONTACTS):
-        old_seg[q] = fc_seg[w, i, q]
-        old_h[q] = fc_hist[w, i, q]
-    return old_seg, old_h
-
-
-@wp.func
 def forget_fiber_contacts(fc_seg: wp.array3d(dtype=wp.int32), fc_hist: wp.array3d(dtype=wp.float64), w: int, i: int):
     """Grain i has no segment candidate left: its fiber contacts' slots are emptied."""
     for q in range(MAX_FIBER_CONTACTS):
@@ -353,56 +342,25 @@ def fiber_grain_contacts(
     grain_fib: wp.array2d(dtype=wp.vec3d),
     w: int,
     lane: wp.vec2i,
-    first: wp.vec2i,
 ):
     """The grain-fiber contacts of world w, by the threads of the fiber's block (lane: this
     thread's index in it, its size): the grains with segment candidates (fiber_grains[w, q], q <
     n_fiber_grains) in groups of fiber_lanes consecutive threads, group c taking q = c, c +
-    lane[1] // fiber_lanes, ...; a group tests its grain's candidates together (`fiber_touching`)
+    lane[1] / fiber_lanes, ...; a group tests its grain's candidates together (`fiber_touching`)
     and its last thread runs their contact law (`fiber_contacts`), the force and torque on the
-    grain left in grain_fib[w, i] for the grain's own thread to add. first: this thread's first
-    grain and its first candidate segment (`fiber_firsts`), which a launch's steps share."""
+    grain left in grain_fib[w, i] for the grain's own thread to add."""
     g = lane[0] % fiber_lanes
     q = lane[0] // fiber_lanes
-    i = first[0]
-    s_first = first[1]
     while q < n_fiber_grains:  # the same q for the threads of a group: they meet at `group_or`
+        i = fiber_grains[w, q]
         gr = load_grain(grain_x, grain_v, grain_w, grain_rm, grain_inv_inertia, grain_x_build, seg_count, fc_seg,
                         w, i)
-        old_seg, old_h = fiber_histories(fc_seg, fc_hist, w, i)  # before the test: no wait for them after it
-        touching = group_or(fiber_touching(prm, n_nodes - 1, node_x, seg_cand, w, i, gr, g, fiber_lanes, s_first),
+        touching = group_or(fiber_touching(prm, n_nodes - 1, node_x, seg_cand, w, i, gr, g, fiber_lanes),
                             lane_bits, w, i, g, fiber_lanes)
         if g == fiber_lanes - 1:
             grain_fib[w, i] = fiber_contacts(prm, node_inv_mass, n_nodes - 1, node_x, node_v, seg_cand, fc_seg,
-                                             fc_hist, node_f, seg_acc, overflow, w, i, gr, touching, old_seg, old_h)
+                                             fc_hist, node_f, seg_acc, overflow, w, i, gr, touching)
         q += lane[1] // fiber_lanes
-        if q < n_fiber_grains:
-            i = fiber_grains[w, q]
-            s_first = -1
-
-
-@wp.func
-def fiber_firsts(
-    fiber_grains: wp.array2d(dtype=wp.int32),
-    n_fiber_grains: int,
-    seg_cand: wp.array3d(dtype=wp.int32),
-    seg_count: wp.array2d(dtype=wp.int32),
-    fiber_lanes: int,
-    w: int,
-    lane: wp.vec2i,
-):
-    """The first grain of the fiber block's thread lane[0] in `fiber_grain_contacts` and that
-    grain's candidate segment it tests first (-1: none): the lists do not change within a launch,
-    so a launch's steps load them once."""
-    q = lane[0] // fiber_lanes
-    k = lane[0] % fiber_lanes
-    out = wp.vec2i(-1, -1)
-    if q < n_fiber_grains:
-        i = fiber_grains[w, q]
-        out = wp.vec2i(i, -1)
-        if k < seg_count[w, i]:
-            out = wp.vec2i(i, seg_cand[w, i, k])
-    return out
 
 
 @wp.func

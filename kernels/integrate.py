@@ -160,10 +160,11 @@ def advance_nodes(
 def advance_wall(prm: Params, wall_y: wp.array(dtype=wp.float64), wall_v: wp.array(dtype=wp.float64),
                  wall_f: wp.array(dtype=wp.float64), w: int):
     """The top wall one step on under the grains' force summed in wall_f (then cleared) and the
-    pressure load P_top L_x; only under a top pressure (the caller tests it: without one no grain
-    touches the wall, which stays where it is)."""
-    fw = wall_f[w] - prm.top_pressure * prm.box_length
+    pressure load P_top L_x (only under a top pressure)."""
+    fw = wall_f[w] - prm.top_pressure * prm.box_length  # loaded before the test, as in node_velocity
     vw = wall_v[w] + damped(fw, wall_v[w], prm.local_damping) * (prm.dt / prm.wall_mass)
-    wall_v[w] = vw
-    wall_y[w] = wall_y[w] + vw * prm.dt
+    y = wall_y[w] + vw * prm.dt
+    if prm.top_pressure > ZERO:
+        wall_v[w] = vw
+        wall_y[w] = y
     wall_f[w] = ZERO

@@ -21,10 +21,10 @@ import functools
 import warp as wp
 
 from .common import (
-    FIBER_DONE, GRAINS_DONE, MAX_BLOCK_DIM, ZERO, Params, await_step, block_sync, block_thread, fresh, group_sum,
+    FIBER_DONE, GRAINS_DONE, MAX_BLOCK_DIM, Params, await_step, block_sync, block_thread, fresh, group_sum,
     last_to_arrive, load_grain, post_step,
 )
-from .contact import fiber_firsts, fiber_grain_contacts, grain_contacts
+from .contact import fiber_grain_contacts, grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_nodes, advance_wall
 
@@ -32,7 +32,7 @@ wp.set_module_options({"enable_backward": False})  # no autodiff: less than half
 
 
 @wp.func
-def fiber_steps(
+def fiber_step(
     prm: Params,
     grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_inv_inertia: wp.array2d(dtype=wp.float64),
@@ -40,11 +40,9 @@ def fiber_steps(
     node_kinematic: wp.array2d(dtype=wp.int32),
     n_nodes: int,
     fiber_lanes: int,
-    steps: int,
-    parity: int,
-    grain_x: wp.array3d(dtype=wp.vec2d),
-    grain_v: wp.array3d(dtype=wp.vec2d),
-    grain_w: wp.array3d(dtype=wp.float64),
+    grain_x: wp.array2d(dtype=wp.vec2d),
+    grain_v: wp.array2d(dtype=wp.vec2d),
+    grain_w: wp.array2d(dtype=wp.float64),
     grain_x_build: wp.array2d(dtype=wp.vec2d),
     node_x_build: wp.array2d(dtype=wp.vec2d),
     node_f_ext: wp.array2d(dtype=wp.vec2d),
@@ -67,38 +65,32 @@ def fiber_steps(
     grain_fib: wp.array2d(dtype=wp.vec3d),
     rebuild: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
+    s: int,
     w: int,
     lane: wp.vec2i,
 ):
-    """The launch's steps of world w's fiber, by the threads of its block (lane: this thread's
-    index, the block's size), each: once the grains of the step are written (GRAINS_DONE; only
-    where some grain is at the fiber, the others need nothing of them), the grain-fiber contacts
-    and their forces posted to those grains (FIBER_DONE), then the fiber's own forces, items t =
+    """Step s of the launch for world w's fiber, by the threads of its block (lane: this thread's
+    index, the block's size): the grain-fiber contacts, their forces posted to the grains
+    (FIBER_DONE; only where some grain waits for them), then the fiber's own forces, items t =
     lane[0] + k lane[1] of its items j < n_seg and its n_self self-contact candidates
-    self_cand[w, :n_self] (`fiber.fiber_passive`), and the nodes one step on. The reactions on the
+    self_cand[w, :n_self] (`fiber.fiber_passive`), and the nodes one step on. Its reactions on the
     nodes are summed before the passive forces, in the grains' order on the CPU."""
-    first = fiber_firsts(fiber_grains, n_fiber_grains, seg_cand, seg_count, fiber_lanes, w, lane)
-    for s in range(steps):
-        now = (parity + s) % 2
-        if s > 0 and n_fiber_grains > 0:
-            await_step(barrier, overflow, w, GRAINS_DONE, s, 1)
-        fiber_grain_contacts(prm, grain_rm, grain_inv_inertia, node_inv_mass, n_nodes, fiber_lanes, grain_x[now],
-                             grain_v[now], grain_w[now], grain_x_build, node_x, node_v, fiber_grains, n_fiber_grains,
-                             seg_cand, seg_count, fc_seg, fc_hist, node_f, seg_acc, overflow, lane_bits, grain_fib, w,
-                             lane, first)
-        if n_fiber_grains > 0:
-            post_step(barrier, w, FIBER_DONE, s + 1)
-        t = lane[0]
-        while t < n_nodes - 1 + n_self:
-            j = t
-            if t >= n_nodes - 1:
-                j = self_cand[w, t - n_nodes + 1]
-            fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, j)
-            t += lane[1]
-        block_sync()  # every force on the nodes summed
-        advance_nodes(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, n_nodes, node_x, node_v,
-                      node_f, rebuild, overflow, w, lane)
-        block_sync()  # the nodes written before the next step's contacts read them
+    fiber_grain_contacts(prm, grain_rm, grain_inv_inertia, node_inv_mass, n_nodes, fiber_lanes, grain_x, grain_v,
+                         grain_w, grain_x_build, node_x, node_v, fiber_grains, n_fiber_grains, seg_cand, seg_count,
+                         fc_seg, fc_hist, node_f, seg_acc, overflow, lane_bits, grain_fib, w, lane)
+    if n_fiber_grains > 0:
+        post_step(barrier, w, FIBER_DONE, s + 1)
+    t = lane[0]
+    while t < n_nodes - 1 + n_self:
+        j = t
+        if t >= n_nodes - 1:
+            j = self_cand[w, t - n_nodes + 1]
+        fiber_passive(prm, node_inv_mass, n_nodes, node_x, node_v, self_hist, node_f, w, j)
+        t += lane[1]
+    block_sync()  # every force on the nodes summed
+    advance_nodes(prm, node_inv_mass, node_kinematic, node_x_build, node_f_ext, drive_v, n_nodes, node_x, node_v,
+                  node_f, rebuild, overflow, w, lane)
+    block_sync()  # the nodes written before the next step's contacts read them
 
 
 # the registers' spills go to shared memory, not local memory (CUDA 13; needs the launch bound)
@@ -176,16 +168,6 @@ def step(
     w0, block0, g0 = wp.tid()
     if active[w0] == 0:
         return
-    if block0 < fiber_groups:  # the fiber's block: its own loop over the steps
-        t = block0 * slot_threads + g0
-        if t < fiber_threads:
-            fiber_steps(params[w0], grain_rm, grain_inv_inertia, node_inv_mass, node_kinematic, node_count[w0],
-                        fiber_lanes, steps, parity, grain_x, grain_v, grain_w, grain_x_build, node_x_build,
-                        node_f_ext, drive_v, fiber_grains, fiber_grain_count[w0], seg_cand, seg_count, self_cand,
-                        self_count[w0], node_x, node_v, node_f, fc_seg, fc_hist, self_hist, seg_acc, barrier,
-                        lane_bits, grain_fib, rebuild, overflow, w0, wp.vec2i(t, fiber_threads))
-        return
-    pressed = params[w0].top_pressure > ZERO  # a top wall to advance after each step
     for s in range(steps):
         w = fresh(w0)
         block = fresh(block0)
@@ -194,6 +176,19 @@ def step(
         x = grain_x[now]
         v = grain_v[now]
         spin = grain_w[now]
+        if block < fiber_groups:
+            t = block * slot_threads + g
+            if t < fiber_threads:
+                n_fiber_grains = fiber_grain_count[w]
+                # the grains of step s written; without grains at the fiber the fiber needs none of them
+                if s > 0 and n_fiber_grains > 0:
+                    await_step(barrier, overflow, w, GRAINS_DONE, s, 1)
+                fiber_step(params[w], grain_rm, grain_inv_inertia, node_inv_mass, node_kinematic, node_count[w],
+                           fiber_lanes, x, v, spin, grain_x_build, node_x_build, node_f_ext, drive_v, fiber_grains,
+                           n_fiber_grains, seg_cand, seg_count, self_cand, self_count[w], node_x, node_v, node_f,
+                           fc_seg, fc_hist, self_hist, seg_acc, barrier, lane_bits, grain_fib, rebuild, overflow, s,
+                           w, wp.vec2i(t, fiber_threads))
+            continue
         # params[w] at each call, not one copy held through the launch: on CUDA its fields spilled
         first = (block - fiber_groups) * items_per_thread
         for i in range(first, wp.min(first + items_per_thread, grain_count[w])):
@@ -208,8 +203,7 @@ def step(
         last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)
         if last == 1:  # the wall, which every grain's next step reads, then the grains go on
             if block_thread()[0] == 0:
-                if pressed:
-                    advance_wall(params[w], wall_y, wall_v, wall_f, w)
+                advance_wall(params[w], wall_y, wall_v, wall_f, w)
                 if s + 1 == steps:  # every grain at the fiber done with the launch's last post
                     barrier[w, FIBER_DONE] = 0
             if steps > 1:
