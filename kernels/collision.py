@@ -300,8 +300,10 @@ def build_self_candidates(
     if due[w] == 0 or j < n_seg:
         return
     pair = self_pair(n_seg, j)
-    if pair[0] >= 0:
-        if self_pair_near(params[w], node_x, w, pair[0], pair[1], params[w].skin):
+    a = pair[0]
+    b = pair[1]
+    if a >= 0:
+        if self_pair_near(params[w], node_x[w, a], node_x[w, a + 1], node_x[w, b], node_x[w, b + 1], params[w].skin):
             self_cand[w, wp.atomic_add(self_count, w, 1)] = j
 
 

@@ -300,19 +300,18 @@ def fiber_contacts(
             n_new += 1
         else:
             wp.atomic_or(overflow, w, OVERFLOW_FIBER_CONTACTS)
-    for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
-        if q >= n_new:
-            fc_seg[w, i, q] = -1
-            fc_hist[w, i, q] = ZERO
+    forget_fiber_contacts(fc_seg, fc_hist, w, i, n_new)
     return wp.vec3d(f[0], f[1], tau)
 
 
 @wp.func
-def forget_fiber_contacts(fc_seg: wp.array3d(dtype=wp.int32), fc_hist: wp.array3d(dtype=wp.float64), w: int, i: int):
-    """Grain i has no segment candidate left: its fiber contacts' slots are emptied."""
-    for q in range(MAX_FIBER_CONTACTS):
-        fc_seg[w, i, q] = -1
-        fc_hist[w, i, q] = ZERO
+def forget_fiber_contacts(fc_seg: wp.array3d(dtype=wp.int32), fc_hist: wp.array3d(dtype=wp.float64), w: int, i: int,
+                          first: int):
+    """Grain i's fiber-contact slots from `first` on emptied (the contacts are packed from slot 0)."""
+    for q in range(MAX_FIBER_CONTACTS):  # a constant range, unrolled: not a loop of address arithmetic
+        if q >= first:
+            fc_seg[w, i, q] = -1
+            fc_hist[w, i, q] = ZERO
 
 
 @wp.func
@@ -435,6 +434,6 @@ def grain_contacts(
             await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)
             fib = grain_fib[w, i]
         elif gr.fc0 >= 0:  # no candidate left: forget the contacts (packed from slot 0)
-            forget_fiber_contacts(fc_seg, fc_hist, w, i)
+            forget_fiber_contacts(fc_seg, fc_hist, w, i, 0)
         f1 += fib
     return f0 + f1

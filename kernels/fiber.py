@@ -56,20 +56,14 @@ def closest_on_segments(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, 
 
 
 @wp.func
-def midpoint_offset(a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, box_length: wp.float64):
-    """The offset (d) from segment b's midpoint to segment a's, wrapped in x."""
-    return min_image((a0 + a1) * HALF - (b0 + b1) * HALF, box_length)
-
-
-@wp.func
-def self_pair_near(prm: Params, node_x: wp.array2d(dtype=wp.vec2d), w: int, a: int, b: int, margin: wp.float64):
-    """Whether segments a and b pass `self_contact`'s first test with the margin (d) to spare:
-    their midpoints closer than sqrt(2) (l_f + 2 r_f) + margin. A pair further apart can touch only
-    once the offset has changed by the margin (the collider lists the pairs within skin, the
-    most it changes between two builds: each node moves less than skin / 2)."""
-    reach = (prm.rest_length + TWO * prm.fiber_radius) * wp.sqrt(TWO) + margin
-    mid = midpoint_offset(node_x[w, a], node_x[w, a + 1], node_x[w, b], node_x[w, b + 1], prm.box_length)
-    return wp.dot(mid, mid) < reach * reach
+def self_pair_near(prm: Params, a0: wp.vec2d, a1: wp.vec2d, b0: wp.vec2d, b1: wp.vec2d, margin: wp.float64):
+    """Whether segments a0-a1 and b0-b1 may touch, with the margin (d) to spare: their midpoints
+    (wrapped in x) closer than sqrt(2) (l_f + 2 r_f) + margin. `self_contact`'s first test (margin
+    0); with the skin, the collider's list of the pairs that may pass it before the next build
+    (the offset changes by less than skin between two builds: each node moves less than skin / 2)."""
+    reach = prm.rest_length + TWO * prm.fiber_radius + margin / wp.sqrt(TWO)
+    mid = min_image((a0 + a1) * HALF - (b0 + b1) * HALF, prm.box_length)
+    return wp.dot(mid, mid) < reach * reach * TWO
 
 
 @wp.func
@@ -94,12 +88,10 @@ def self_contact(
     rf = prm.fiber_radius
     a0 = node_x[w, a]
     a1 = node_x[w, a + 1]
-    reach = prm.rest_length + TWO * prm.fiber_radius
     b0 = node_x[w, b]
     b1 = node_x[w, b + 1]
     h = ZERO
-    mid = midpoint_offset(a0, a1, b0, b1, prm.box_length)
-    if wp.dot(mid, mid) < reach * reach * TWO:
+    if self_pair_near(prm, a0, a1, b0, b1, ZERO):
         tt = closest_on_segments(a0, a1, b0, b1, prm.box_length)
         pa = a0 + (a1 - a0) * tt[0]
         pb = b0 + (b1 - b0) * tt[1]

@@ -57,10 +57,9 @@ class Pipeline:
              m.grain_count, m.node_count, m.active, ng, m.n_blocks, m.fiber_groups, m.fiber_threads, m.fiber_lanes,
              m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr,
              d.nbr_count, d.seg_cand, d.seg_count, d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count,
-             d.grain_x_buf,
-             d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist,
-             d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.grain_fib,
-             d.lane_f, d.lane_bits, d.rebuild, d.overflow])
+             d.grain_x_buf, d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f,
+             d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f,
+             d.grain_fib, d.lane_f, d.lane_bits, d.rebuild, d.overflow])
 
     def collide(self, step: int) -> None:
         """Collider before step `step` of the batch (modulo the checks' common period): rebuild the
