@@ -367,6 +367,7 @@ def grain_contacts(
     prm: Params,
     grain_rm: wp.array2d(dtype=wp.vec2d),
     slot_threads: int,
+    load_ahead: int,
     grain_x: wp.array2d(dtype=wp.vec2d),
     grain_v: wp.array2d(dtype=wp.vec2d),
     grain_w: wp.array2d(dtype=wp.float64),
@@ -393,9 +394,10 @@ def grain_contacts(
     to be summed over its slot_threads threads (`common.group_sum`): the list slots k = g,
     g + slot_threads, ... in slot order, on thread 0 then the walls, on the last thread the fiber
     contacts' force added to them, once the fiber's block has left it in grain_fib (FIBER_DONE:
-    `fiber_grain_contacts`, run before the grains on the CPU). One thread (the CPU) sums the even and the
-    odd slots apart, so that it adds in the order of two threads: (even slots + walls) + (odd slots
-    + fiber), bitwise the GPU's result."""
+    `fiber_grain_contacts`, run before the grains on the CPU). One thread a grain (the CPU, a GPU's
+    batch) sums the even and the odd slots apart, so that it adds in the order of two threads:
+    (even slots + walls) + (odd slots + fiber), bitwise two threads' result. With load_ahead = 1
+    (a GPU) each slot's partner is loaded during the law of the slot before; the same arithmetic."""
     xi = gr.x
     vi = gr.v
     wi = gr.w
@@ -403,7 +405,7 @@ def grain_contacts(
     mi_inv = gr.m_inv
     f0 = wp.vec3d(ZERO, ZERO, ZERO)  # this thread's slots (one thread: the even ones), then the walls
     f1 = wp.vec3d(ZERO, ZERO, ZERO)  # one thread: the odd slots; the last thread: the fiber
-    if slot_threads == 1:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 20%)
+    if load_ahead == 0:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 5-20 %)
         for k in range(count):
             pair = slot_force(nbr_hist, w, i, k, grain_pair(prm, load_partner(
                 grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, k, i]),
@@ -416,15 +418,18 @@ def grain_contacts(
         k = g
         ahead = Partner()
         if k < count:
-            ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k,
-                                 nbr[w, k, i])
+            ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, k, i])
         while k < count:  # slots k = g, g + slot_threads, ..., the next slot's partner loaded first
             p = ahead
             k_next = k + slot_threads
             if k_next < count:
-                ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i,
-                                     k_next, nbr[w, k_next, i])
-            f0 += slot_force(nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
+                ahead = load_partner(grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k_next,
+                                     nbr[w, k_next, i])
+            pair = slot_force(nbr_hist, w, i, k, grain_pair(prm, p, xi, vi, wi, ri, mi_inv))
+            if slot_threads == 1 and k % 2 == 1:
+                f1 += pair
+            else:
+                f0 += pair
             k = k_next
     if g == 0:
         f0 += wall_contacts(prm, mi_inv, wall_y, wall_v, wall_hist, wall_f, floor_acc, w, i, xi, vi, wi, ri)

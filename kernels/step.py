@@ -111,6 +111,7 @@ def step(
     fiber_threads: int,
     fiber_lanes: int,
     slot_threads: int,
+    load_ahead: int,
     items_per_thread: int,
     steps: int,
     parity: int,
@@ -193,7 +194,7 @@ def step(
         first = (block - fiber_groups) * items_per_thread
         for i in range(first, wp.min(first + items_per_thread, grain_count[w])):
             gr = load_grain(x, v, spin, grain_rm, grain_inv_inertia, grain_x_build, seg_count, fc_seg, w, i)
-            part = grain_contacts(params[w], grain_rm, slot_threads, x, v, spin, wall_y, wall_v, nbr, nbr_count[w, i],
+            part = grain_contacts(params[w], grain_rm, slot_threads, load_ahead, x, v, spin, wall_y, wall_v, nbr, nbr_count[w, i],
                                   nbr_hist, wall_hist, fc_seg, fc_hist, grain_fib, wall_f, floor_acc, overflow,
                                   barrier, s, w, i, gr, g)
             f = group_sum(part, lane_f, w, i, g, slot_threads)

@@ -55,7 +55,7 @@ class Pipeline:
             kernel, (nw, m.n_blocks, m.slot_threads),
             [m.params, m.grain_rm, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
              m.grain_count, m.node_count, m.active, ng, m.n_blocks, m.fiber_groups, m.fiber_threads, m.fiber_lanes,
-             m.slot_threads, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr,
+             m.slot_threads, m.load_ahead, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr,
              d.nbr_count, d.seg_cand, d.seg_count, d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count,
              d.grain_x_buf, d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f,
              d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f,

@@ -207,6 +207,9 @@ class Model:
         elif slot_threads is None:
             slot_threads = 1
         self.slot_threads = slot_threads
+        # a thread loads its next list slot's partner before the law of the one before on a GPU, to
+        # overlap the load's latency; a CPU core overlaps them itself, and loads ahead cost it 20 %
+        self.load_ahead = int(cuda)
         self.block_dim = block_dim
         # the fiber's block: one CUDA block, one thread on the CPU; FIBER_LANES threads test a grain's
         # segment candidates together on CUDA
