@@ -7,7 +7,8 @@ barriers alone), imported as its own Warp module; on the
 bench's bed (the shipped reference run's state, `bench.REFERENCE_STATE`, or the latest checkpoint
 of a run file, RUN.h5, only read), stepped a little with the shipped kernels, each variant's
 launch is timed alone by `bench.kernel_times` (on CUDA a graph of 200 launches, as `bench
---profile`), also at other block sizes ("base:64") and thread counts. It writes the variants into
+--profile`), also at other block sizes ("base:64") and thread counts, and a batch's kernel at
+another register bound ("base:128:4": blocks of 128, compiled for 4 an SM). It writes the variants into
 the installed package, so run it on an installed copy, not the source tree:
     PYTHONPATH=/tmp/wf python3 -P benchmarks/contact_variants.py [cuda|cpu] [STEPS] [RUN.h5|-] [NAME,... [WORLDS]]
 (NAME,...: only those variants, e.g. base,no_fiber_wait; `-`: the bench's bed; WORLDS: that many
@@ -71,6 +72,10 @@ VARIANTS = {
     "bare_barrier": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
     "null": [ITEMS, BARRIER, FIBER_BLOCK],
     "no_fiber_block": [FIBER_BLOCK, FIBER[1]],  # the fiber block idle and no grain waiting for it  # threads that do nothing: the launch alone
+    # the fiber block's code and the grains' wait for it left out of the kernel: what its registers
+    # and spills cost the grains (a fiber moved by nothing; its contacts missing)
+    "no_fiber_code": [part("if t < fiber_threads:", "t < fiber_threads", "wp.static(False)"),
+                      part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "wp.static(False)")],
     "blocks2": [BLOCKS2],
     "blocks4": [BLOCKS4],
 }
@@ -97,20 +102,23 @@ def write_variants() -> None:
 
 
 def time_variants(sim, labels) -> None:
-    """Time each variant ("NAME" or "NAME:BLOCK_DIM") on the state of sim (moves it a little)."""
+    """Time each variant ("NAME", "NAME:BLOCK_DIM" or "NAME:BLOCK_DIM:MIN_BLOCKS") on the state of sim (moves it a little)."""
     with wp.ScopedDevice(sim.device):
         for label in labels:
-            name, _, block_dim = label.partition(":")
+            name, _, shape = label.partition(":")
+            block_dim, _, min_blocks = shape.partition(":")
             forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")
-            shipped = sim.m.block_dim, sim.m.multi_step
+            shipped = sim.m.block_dim, sim.m.multi_step, sim.m.min_blocks
             sim.m.block_dim = int(block_dim) if block_dim else shipped[0]
             sim.m.multi_step = shipped[1] and BARRIER not in VARIANTS[name]
+            sim.m.min_blocks = int(min_blocks) if min_blocks else shipped[2]
             shipped_pipeline, sim.pipeline = sim.pipeline, forward.Pipeline(sim.m, sim.d)
             forward.step = base
             times = bench.kernel_times(sim)
             print(json.dumps({"variant": label, "worlds": sim.m.nworld, "slot_threads": sim.m.slot_threads,
-                              "multi_step": sim.m.multi_step, "step_us": times["step"]}), flush=True)
-            sim.m.block_dim, sim.m.multi_step = shipped
+                              "multi_step": sim.m.multi_step, "min_blocks": sim.m.min_blocks,
+                              "step_us": next(iter(times.values()))}), flush=True)
+            sim.m.block_dim, sim.m.multi_step, sim.m.min_blocks = shipped
             sim.pipeline = shipped_pipeline
 
 
