@@ -39,7 +39,7 @@ FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contac
 PASSIVE = part("while t < n_nodes - 1 + n_self:", "t < n_nodes - 1 + n_self", "t < 0 * (n_nodes - 1 + n_self)")  # the fiber's own forces
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
 PAIRS = part("v, spin, wall_y, wall_v, nbr, nbr_count[w, i],", "nbr_count[w, i]", "0 * nbr_count[w, i]")
-ADVANCE = part("if g == slot_threads - 1:\n                advance_grain(")  # the grains' sum and update
+ADVANCE = part("if g == slot_threads - 1:\n                    advance_grain(")  # the grains' sum and update
 NODES = part("node_f_ext, drive_v, n_nodes, node_x,", "n_nodes", "0 * n_nodes")  # the fiber block's node update
 # the grains' wait for the fiber block's forces (timing only: without it they may read the forces
 # of the step before)
@@ -72,10 +72,6 @@ VARIANTS = {
     "bare_barrier": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
     "null": [ITEMS, BARRIER, FIBER_BLOCK],
     "no_fiber_block": [FIBER_BLOCK, FIBER[1]],  # the fiber block idle and no grain waiting for it  # threads that do nothing: the launch alone
-    # the fiber block's code and the grains' wait for it left out of the kernel: what its registers
-    # and spills cost the grains (a fiber moved by nothing; its contacts missing)
-    "no_fiber_code": [part("if t < fiber_threads:", "t < fiber_threads", "wp.static(False)"),
-                      part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "wp.static(False)")],
     "blocks2": [BLOCKS2],
     "blocks4": [BLOCKS4],
 }

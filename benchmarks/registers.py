@@ -39,11 +39,14 @@ BOUNDS = (3, 4)  # a batch's step kernel compiled for that many resident blocks 
 
 def modules():
     """(name, module) of the Warp modules with kernels: collision, step, and the batches' step
-    kernels with a register bound (`kernels.step.bounded_step`)."""
+    kernels with a register bound (`kernels.step.step_kernel`), also as the two launches of
+    fiber_launch "own", the fiber's and the grains'."""
     from warpfiber.kernels import collision, step
 
     return [("collision", collision), ("step", step),
-            *((f"step_bounded_128_{k}", step.bounded_step(128, k).module) for k in BOUNDS)]
+            *((f"step_bounded_128_{k}", step.step_kernel(128, k).module) for k in BOUNDS),
+            ("step_fiber", step.step_kernel(grains=False).module),  # a batch's two launches (Model.fiber_launch)
+            *((f"step_grains_128_{k}", step.step_kernel(128, k, fiber=False).module) for k in BOUNDS)]
 
 
 def find_tool(name: str) -> str:

@@ -232,7 +232,7 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
 
 
-def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None):
+def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None, fiber_launch=None):
     """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it (CPU)."""
     from warpfiber.bench import lattice_bed
     from warpfiber.model import Physics, Scene
@@ -246,7 +246,7 @@ def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None):
     scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
                   **fiber)
     sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads,
-                     items_per_thread=items_per_thread, grain_order=grain_order)
+                     items_per_thread=items_per_thread, grain_order=grain_order, fiber_launch=fiber_launch)
     sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
     return sim
 
@@ -307,6 +307,29 @@ def test_threads_per_grain_do_not_change_the_result():
         dragged_lattice(3)  # a grain's threads must share a warp
     with pytest.raises(ValueError, match="chunk = 7: must be an even number"):
         Simulation(serial.m._scenes, serial.m.physics, device="cpu", chunk=7)
+
+
+def test_the_fibers_own_launch_is_a_schedule_only():
+    """fiber_launch="own" runs each world's fiber block (its grains' fiber contacts, the fiber's
+    springs, the nodes) as a launch of its own before the grains' launch, whose kernel is compiled
+    without the fiber's code (`kernels.step.step_kernel`): the same arithmetic in the same order,
+    so a fiber dragged through a lattice bed, its contacts handed over between segments through
+    list rebuilds, steps bitwise as with the block in the grains' launch. An unknown value is
+    refused."""
+    shared, own = dragged_lattice(None), dragged_lattice(None, fiber_launch="own")
+    assert (shared.m.fiber_launch, len(shared.pipeline.step_launches), len(own.pipeline.step_launches)) == ("shared", 1, 2)
+    touching = 0
+    for _ in range(4):
+        for sim in (shared, own):
+            sim.step(500)
+        touching += (shared.state()["fc_seg"] >= 0).sum()
+    assert touching >= 8
+    a, b = shared.state(), own.state()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert np.array_equal(shared.take_segment_force_sum(), own.take_segment_force_sum())
+    with pytest.raises(ValueError, match="fiber_launch = 'both': must be one of shared, own"):
+        dragged_lattice(None, fiber_launch="both")
 
 
 def test_the_spatial_grain_order_is_a_layout_only():

@@ -37,7 +37,7 @@ def test_kernels_compile_for_cuda(tmp_path):
                                           "enable_smem_spilling"))
     # a batch's step kernel with a register bound: the same entry under CUDA's launch bounds
     out = tmp_path / "bounded"
-    wp.compile_aot_module(step.bounded_step(128, 4).module, arch=90, module_dir=str(out), use_ptx=True)
+    wp.compile_aot_module(step.step_kernel(128, 4).module, arch=90, module_dir=str(out), use_ptx=True)
     bounded = next(out.glob("*.sm90.ptx")).read_text(errors="replace")
     assert ".maxntid 128" in bounded and ".minnctapersm 4" in bounded and "bar.sync" in bounded
 
@@ -214,7 +214,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     chain stepped 4 times a step (`integrate.advance_nodes`, the nodes' threads meeting at block
     barriers); "batch_substeps": the same chain in a batch's launch (one a step, blocks of 128), as
     the study's stiff runs step; a batch's step kernel is compiled for 3 resident blocks an SM
-    (168 registers a thread, the rest spilled: `kernels.step.bounded_step`); "unbounded_batch" with
+    (168 registers a thread, the rest spilled: `kernels.step.step_kernel`); "unbounded_batch" with
     the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128). A batch's
     grains are laid out along a Z curve of the bed (`Model.grain_order`), a launch of several
     steps keeps the scene's order, as the CPU does; "given_order" (a batch) and

@@ -102,10 +102,12 @@ def viewed_blocks(sim: Simulation, steps: int, block: int, cfg, view_client: str
 
 
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
-    """Mean time (µs) a step of the step kernel takes, launched alone `repeats` times in a row as
-    in a step (a launch holding `check_every` steps where `Model.multi_step`): on CUDA replayed as
-    one CUDA graph (the kernel's device time plus a graph node's cost, what it costs inside a
-    step), on the CPU the wall time. Repeating a step's kernel alone changes the state: call it last."""
+    """Mean time (µs) a step of the step kernel takes (of its two, the fiber's and the grains',
+    where `Model.fiber_launch` is "own"; keyed by their names), launched alone `repeats` times in a
+    row as in a step (a launch holding `check_every` steps where `Model.multi_step`): on CUDA
+    replayed as one CUDA graph (the kernel's device time plus a graph node's cost, what it costs
+    inside a step), on the CPU the wall time. Repeating a step's kernel alone changes the state:
+    call it last."""
     steps = sim.steps_per_launch
     pipe = sim.pipeline
     with wp.ScopedDevice(sim.device):
@@ -124,7 +126,8 @@ def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
                 for _ in range(repeats):
                     pipe.launch_steps(steps)
             sim.synchronize()
-    return {pipe.step_launch.kernel.key: 1e6 * (time.perf_counter() - t0) / (repeats * steps)}
+    name = "+".join(launch.kernel.key for launch in pipe.step_launches)
+    return {name: 1e6 * (time.perf_counter() - t0) / (repeats * steps)}
 
 
 def _run_file_bed(paths: list, device, options):
@@ -161,14 +164,15 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
           view: bool = False, profile: bool = False, view_client: str = "browser", worlds: int | None = None,
           slot_threads: int | None = None, block_dim: int | None = None, view_repeats: int = 3,
           multi_step: bool | None = None, from_run: str | list[str] | None = None, lattice: bool = False,
-          skin: float | None = None, min_blocks: int | None = None, grain_order: str | None = None) -> dict:
+          skin: float | None = None, min_blocks: int | None = None, grain_order: str | None = None,
+          fiber_launch: str | None = None) -> dict:
     """Time `steps` steps (default: 20000 on CUDA, 2000 on the CPU) after a warm-up, of `worlds`
     copies of the bed stepped together in one batch (grain-steps count every world); with view,
     also time them with a live viewer taking frames at its own rate for a connected client
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim, multi_step, min_blocks, grain_order: see `Model` (None: the device's default). The bed: the
+    slot_threads, block_dim, multi_step, min_blocks, grain_order, fiber_launch: see `Model` (None: the device's default). The bed: the
     latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
     its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
     of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
@@ -187,7 +191,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     if lattice and from_run is not None:
         raise ValueError("--from-run times a run's state, --lattice and --grains the lattice: give one of them")
     options = dict(slot_threads=slot_threads, block_dim=block_dim, multi_step=multi_step, min_blocks=min_blocks,
-                   grain_order=grain_order)
+                   grain_order=grain_order, fiber_launch=fiber_launch)
     if lattice:
         sim, cfg, dt = _lattice_sim(n_grains or 10000, fiber_length, worlds, device, options)
         bed = "lattice"
@@ -240,6 +244,7 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
         "block_dim": sim.m.block_dim,
         "min_blocks": sim.m.min_blocks,
         "grain_order": sim.m.grain_order,
+        "fiber_launch": sim.m.fiber_launch,
         "items_per_thread": sim.m.items_per_thread,
         "steps_per_launch": sim.steps_per_launch,
     }

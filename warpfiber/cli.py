@@ -134,7 +134,7 @@ def _bench(args) -> int:
                    view_client=args.view_client, worlds=args.worlds, slot_threads=args.slot_threads,
                    block_dim=args.block_dim, view_repeats=args.view_repeats, multi_step=args.multi_step,
                    from_run=args.from_run, lattice=args.lattice, skin=args.skin, min_blocks=args.min_blocks,
-                   grain_order=args.grain_order)
+                   grain_order=args.grain_order, fiber_launch=args.fiber_launch)
     if args.json:
         print(json.dumps(result))
     else:
@@ -230,6 +230,10 @@ def parser() -> argparse.ArgumentParser:
                    help="a batch's launches of one step: the step kernel compiled for N resident blocks an SM, "
                         "so at most 64k / (N x block size) registers a thread (0: 255; default "
                         "warpfiber.model.BATCH_MIN_BLOCKS)")
+    b.add_argument("--fiber-launch", choices=("shared", "own"),  # model.FIBER_LAUNCHES
+                   help="a batch's launches of one step: each world's fiber block in the grains' launch, or in a "
+                        "launch of its own before it, the grains' kernel then without the fiber's code (default "
+                        "warpfiber.model.BATCH_FIBER_LAUNCH)")
     b.add_argument("--grain-order", choices=("given", "spatial"),  # model.GRAIN_ORDERS
                    help="the grains' layout in the device's arrays: as the bed lists them, or along a Z curve of the "
                         "bed (default: spatial in a CUDA batch's launches of one step, else given)")

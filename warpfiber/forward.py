@@ -50,16 +50,25 @@ class Pipeline:
             ]
 
         self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
-        kernel = step.bounded_step(m.block_dim, m.min_blocks) if m.min_blocks else step.step
-        self.step_launch = rec(
-            kernel, (nw, m.n_blocks, m.slot_threads),
-            [m.params, m.grain_rm, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
-             m.grain_count, m.node_count, m.active, ng, m.n_blocks, m.fiber_groups, m.fiber_threads, m.fiber_lanes,
-             m.slot_threads, m.load_ahead, m.items_per_thread, 1, 0, d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr,
-             d.nbr_count, d.seg_cand, d.seg_count, d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count,
-             d.grain_x_buf, d.grain_v_buf, d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f,
-             d.nbr_hist, d.wall_hist, d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f,
-             d.grain_fib, d.lane_f, d.lane_bits, d.rebuild, d.overflow])
+        def step_launch(kernel, first_block, n_blocks):
+            """A launch of `kernel` over blocks first_block ... n_blocks - 1 of each world's step."""
+            return rec(
+                kernel, (nw, n_blocks - first_block, m.slot_threads),
+                [m.params, m.grain_rm, m.grain_inv_inertia, m.node_inv_mass, m.node_kinematic,
+                 m.grain_count, m.node_count, m.active, ng, n_blocks - first_block, m.fiber_groups - first_block,
+                 m.fiber_threads, m.fiber_lanes, m.slot_threads, m.load_ahead, m.items_per_thread, 1, 0,
+                 d.grain_x_build, d.node_x_build, d.node_f_ext, d.drive_v, d.nbr, d.nbr_count, d.seg_cand, d.seg_count,
+                 d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count, d.grain_x_buf, d.grain_v_buf,
+                 d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist, d.wall_hist,
+                 d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.grain_fib, d.lane_f,
+                 d.lane_bits, d.rebuild, d.overflow])
+
+        if m.fiber_launch == "own":  # the fiber's blocks, then the grains' without the fiber's code
+            self.step_launches = [
+                step_launch(step.step_kernel(grains=False), 0, m.fiber_groups),
+                step_launch(step.step_kernel(m.block_dim, m.min_blocks, fiber=False), m.fiber_groups, m.n_blocks)]
+        else:
+            self.step_launches = [step_launch(step.step_kernel(m.block_dim, m.min_blocks), 0, m.n_blocks)]
 
     def collide(self, step: int) -> None:
         """Collider before step `step` of the batch (modulo the checks' common period): rebuild the
@@ -73,9 +82,10 @@ class Pipeline:
 
     def launch_steps(self, n: int) -> None:
         """One launch of the step kernel advancing every world by n time steps (n = 1 on the CPU)."""
-        self.step_launch.set_param_by_name("steps", n)
-        self.step_launch.set_param_by_name("parity", self.d.parity)
-        self.step_launch.launch()
+        for launch in self.step_launches:
+            launch.set_param_by_name("steps", n)
+            launch.set_param_by_name("parity", self.d.parity)
+            launch.launch()
         self.d.swap(n)
 
     def advance(self, n: int, step: int | None = None) -> None:

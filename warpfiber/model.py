@@ -26,7 +26,7 @@ BLOCK_DIM = 256
 BATCH_BLOCK_DIM = 128
 CUDA_SLOT_THREADS = 2
 BATCH_SLOT_THREADS = 1
-# resident blocks an SM that a batch's step kernel is compiled for (`kernels.step.bounded_step`; 0:
+# resident blocks an SM that a batch's step kernel is compiled for (`kernels.step.step_kernel`; 0:
 # the kernel as it is, 255 registers a thread, 2 blocks of 128): 3 blocks of 128 (168 registers,
 # the rest spilled) step 32 reference worlds 8 % faster on an H100, 4 (128 registers) 8 % slower
 # (docs/performance.md, "A batch's step kernel with a register bound")
@@ -37,6 +37,11 @@ BATCH_MIN_BLOCKS = 3
 # one world's launch of several steps 14 % slower (likely: its few grains at the fiber, the step's
 # longest work, then share warps and run their branches in turn) (docs/performance.md, "The grains' order")
 GRAIN_ORDERS = ("given", "spatial")
+# where a batch's launch of one step runs a world's fiber block (`Model.fiber_launch`): in the
+# grains' launch (its first block), or in a launch of its own before it, the grains' kernel then
+# compiled without the fiber's code (fewer registers and spills, `kernels.step.step_kernel`)
+FIBER_LAUNCHES = ("shared", "own")
+BATCH_FIBER_LAUNCH = "shared"
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 FIBER_LANES = 4  # CUDA threads testing one grain's fiber-segment candidates (`contact.fiber_grain_contacts`)
@@ -173,7 +178,7 @@ class Model:
 
     def __init__(self, scenes: list[Scene], physics: list[Physics], device, slot_threads: int | None = None,
                  block_dim: int | None = None, items_per_thread: int | None = None, multi_step: bool | None = None,
-                 min_blocks: int | None = None, grain_order: str | None = None):
+                 min_blocks: int | None = None, grain_order: str | None = None, fiber_launch: str | None = None):
         self.device = device
         self.nworld = len(scenes)
         # each world's own grain and node counts; the arrays hold the largest
@@ -220,7 +225,7 @@ class Model:
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
-        # the step kernel's register bound (`kernels.step.bounded_step`): for a CUDA batch's
+        # the step kernel's register bound (`kernels.step.step_kernel`): for a CUDA batch's
         # launches of one step only
         if min_blocks is None:
             min_blocks = BATCH_MIN_BLOCKS if cuda and not self.multi_step else 0
@@ -230,6 +235,12 @@ class Model:
             raise ValueError(f"min_blocks = {min_blocks}: from 0 to {65536 // (64 * block_dim)} for blocks of "
                              f"{block_dim} threads (at least 64 registers a thread)")
         self.min_blocks = int(min_blocks)
+        if fiber_launch is not None and fiber_launch not in FIBER_LAUNCHES:
+            raise ValueError(f"fiber_launch = {fiber_launch!r}: must be one of {', '.join(FIBER_LAUNCHES)}")
+        if fiber_launch == "own" and self.multi_step:
+            raise ValueError("fiber_launch = 'own': for launches of one step only (a launch of several steps holds "
+                             "the fiber's block beside the grains')")
+        self.fiber_launch = fiber_launch or (BATCH_FIBER_LAUNCH if cuda and not self.multi_step else "shared")
         self._set_grain_order(scenes, grain_order or ("spatial" if cuda and not self.multi_step else "given"))
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)

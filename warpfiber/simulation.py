@@ -53,7 +53,7 @@ class Simulation:
     def __init__(self, scenes: Scene | list[Scene], physics: Physics | list[Physics], device: str | None = "auto",
                  chunk: int = 200, slot_threads: int | None = None, block_dim: int | None = None,
                  items_per_thread: int | None = None, multi_step: bool | None = None,
-                 min_blocks: int | None = None, grain_order: str | None = None):
+                 min_blocks: int | None = None, grain_order: str | None = None, fiber_launch: str | None = None):
         if chunk < 2 or chunk % 2:
             raise ValueError(f"chunk = {chunk}: must be an even number of steps, at least 2 (a chunk leaves the "
                              "grains' state in the buffer it found it in)")
@@ -62,7 +62,7 @@ class Simulation:
         self.device = resolve_device(device)
         with wp.ScopedDevice(self.device):
             self.m = Model(scenes, physics, self.device, slot_threads, block_dim, items_per_thread, multi_step,
-                           min_blocks, grain_order)
+                           min_blocks, grain_order, fiber_launch)
             self.d = Data(self.m, scenes)
             self.pipeline = Pipeline(self.m, self.d)
         self.chunk = chunk
@@ -80,7 +80,8 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self, start: int) -> None:
         with wp.ScopedDevice(self.device):
-            for module in (collision, self.pipeline.step_launch.kernel.module):  # at the launches' block size only
+            # at the launches' block size only
+            for module in (collision, *(launch.kernel.module for launch in self.pipeline.step_launches)):
                 wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
             with wp.ScopedCapture(force_module_load=False) as cap:
                 self._advance(start, self.chunk)
