@@ -10,7 +10,9 @@ import warp as wp
 
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
-from warpfiber.model import BATCH_BLOCK_DIM, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS
+from warpfiber.model import (
+    BATCH_BLOCK_DIM, BATCH_FIBER_LAUNCH, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS,
+)
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
@@ -109,15 +111,17 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
 # the default), and the grains' layout on CUDA (`Model.grain_order`; None: the default, spatial in a
 # batch's launches of one step)
 STIFF = ["time.fiber_substeps=4", "fiber.eta=3"]
-CASES = {"drag": ([], None, None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None, None),
-         "one_step": ([], None, False, None, None), "substeps": (STIFF, None, None, None, None),
-         "batch_substeps": (STIFF, None, False, None, None), "unbounded_batch": ([], None, False, 0, None),
-         "bounded4_substeps": (STIFF, None, False, 4, None), "given_order": ([], None, False, None, "given"),
-         "spatial_multi_step": ([], None, None, None, "spatial")}
+CASES = {"drag": ([], None, None, None, None, None), "pressed": (["bed.top_pressure=20"], 4, None, None, None, None),
+         "one_step": ([], None, False, None, None, None), "substeps": (STIFF, None, None, None, None, None),
+         "batch_substeps": (STIFF, None, False, None, None, None), "unbounded_batch": ([], None, False, 0, None, None),
+         "bounded4_substeps": (STIFF, None, False, 4, None, None),
+         "given_order": ([], None, False, None, "given", None), "spatial_multi_step": ([], None, None, None, "spatial", None),
+         "own_fiber_launch": (["bed.top_pressure=20"], None, False, None, None, "own"),
+         "shared_fiber_launch": ([], None, False, None, None, "shared")}
 
 
 def dragged_bed(device, case="drag"):
-    overrides, slot_threads, multi_step, min_blocks, grain_order = CASES[case]
+    overrides, slot_threads, multi_step, min_blocks, grain_order, fiber_launch = CASES[case]
     x, r, box, height = lattice_bed(3000, seed=1)
     rng = np.random.default_rng(2)
     x[:, 0] += rng.uniform(-1e-4, 1e-4, len(x))  # break the lattice symmetry: varied overlaps ~1e-4
@@ -130,7 +134,8 @@ def dragged_bed(device, case="drag"):
                      chunk=100, slot_threads=slot_threads if device == "cuda" else None,
                      multi_step=multi_step if device == "cuda" else None,
                      min_blocks=min_blocks if device == "cuda" else None,
-                     grain_order=grain_order if device == "cuda" else None)
+                     grain_order=grain_order if device == "cuda" else None,
+                     fiber_launch=fiber_launch if device == "cuda" else None)
     sim.set_fiber_mode(drag_kinematics(cfg, len(nodes)), drive_v=(5.0, 0.0))  # 0.2 d in 2000 steps
     return sim
 
@@ -218,7 +223,9 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     the kernel as it is (255 registers), "bounded4_substeps" compiled for 4 (128). A batch's
     grains are laid out along a Z curve of the bed (`Model.grain_order`), a launch of several
     steps keeps the scene's order, as the CPU does; "given_order" (a batch) and
-    "spatial_multi_step" take the other order."""
+    "spatial_multi_step" take the other order. A batch's fiber block runs in the grains' launch
+    or in a launch of its own before it (`Model.fiber_launch`, default BATCH_FIBER_LAUNCH):
+    "own_fiber_launch" (under a top wall) and "shared_fiber_launch" take each."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
@@ -226,6 +233,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     bound = CASES[case][3]
     assert sim.m.min_blocks == (bound if bound is not None else 0 if sim.m.multi_step else BATCH_MIN_BLOCKS)
     assert sim.m.grain_order == (CASES[case][4] or ("given" if sim.m.multi_step else "spatial"))
+    assert sim.m.fiber_launch == (CASES[case][5] or (BATCH_FIBER_LAUNCH if not sim.m.multi_step else "shared"))
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name
