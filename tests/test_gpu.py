@@ -11,7 +11,7 @@ import warp as wp
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
 from warpfiber.model import (
-    BATCH_BLOCK_DIM, BATCH_FIBER_LAUNCH, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS,
+    BATCH_BLOCK_DIM, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS,
 )
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
@@ -224,7 +224,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     grains are laid out along a Z curve of the bed (`Model.grain_order`), a launch of several
     steps keeps the scene's order, as the CPU does; "given_order" (a batch) and
     "spatial_multi_step" take the other order. A batch's fiber block runs in the grains' launch
-    or in a launch of its own before it (`Model.fiber_launch`, default BATCH_FIBER_LAUNCH):
+    or in a launch of its own before it (`Model.fiber_launch`: by default from 16 worlds on):
     "own_fiber_launch" (under a top wall) and "shared_fiber_launch" take each."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
@@ -233,7 +233,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     bound = CASES[case][3]
     assert sim.m.min_blocks == (bound if bound is not None else 0 if sim.m.multi_step else BATCH_MIN_BLOCKS)
     assert sim.m.grain_order == (CASES[case][4] or ("given" if sim.m.multi_step else "spatial"))
-    assert sim.m.fiber_launch == (CASES[case][5] or (BATCH_FIBER_LAUNCH if not sim.m.multi_step else "shared"))
+    assert sim.m.fiber_launch == (CASES[case][5] or "shared")
     cpu, gpu = cpu_results()[case], advance(sim)
     for name in ("nbr", "nbr_count", "seg_count", "fc_seg"):
         assert np.array_equal(cpu[name], gpu[name]), name

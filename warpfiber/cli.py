@@ -232,8 +232,8 @@ def parser() -> argparse.ArgumentParser:
                         "warpfiber.model.BATCH_MIN_BLOCKS)")
     b.add_argument("--fiber-launch", choices=("shared", "own"),  # model.FIBER_LAUNCHES
                    help="a batch's launches of one step: each world's fiber block in the grains' launch, or in a "
-                        "launch of its own before it, the grains' kernel then without the fiber's code (default "
-                        "warpfiber.model.BATCH_FIBER_LAUNCH)")
+                        "launch of its own before it, the grains' kernel then without the fiber's code (default: "
+                        "own from warpfiber.model.OWN_FIBER_LAUNCH_WORLDS worlds on)")
     b.add_argument("--grain-order", choices=("given", "spatial"),  # model.GRAIN_ORDERS
                    help="the grains' layout in the device's arrays: as the bed lists them, or along a Z curve of the "
                         "bed (default: spatial in a CUDA batch's launches of one step, else given)")

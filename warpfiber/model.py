@@ -39,9 +39,12 @@ BATCH_MIN_BLOCKS = 3
 GRAIN_ORDERS = ("given", "spatial")
 # where a batch's launch of one step runs a world's fiber block (`Model.fiber_launch`): in the
 # grains' launch (its first block), or in a launch of its own before it, the grains' kernel then
-# compiled without the fiber's code (fewer registers and spills, `kernels.step.step_kernel`)
+# compiled without the fiber's code (168 registers with 180 B of spills instead of 792 B,
+# `kernels.step.step_kernel`), the default from OWN_FIBER_LAUNCH_WORLDS worlds on: 64 reference
+# worlds 17 % faster on an H200, 16 worlds 3 %; 4 worlds 25 % slower (the fiber's launch, ~7 us,
+# then runs alone before the grains') (docs/performance.md, "The fiber's own launch")
 FIBER_LAUNCHES = ("shared", "own")
-BATCH_FIBER_LAUNCH = "shared"
+OWN_FIBER_LAUNCH_WORLDS = 16
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 FIBER_LANES = 4  # CUDA threads testing one grain's fiber-segment candidates (`contact.fiber_grain_contacts`)
@@ -240,7 +243,10 @@ class Model:
         if fiber_launch == "own" and self.multi_step:
             raise ValueError("fiber_launch = 'own': for launches of one step only (a launch of several steps holds "
                              "the fiber's block beside the grains')")
-        self.fiber_launch = fiber_launch or (BATCH_FIBER_LAUNCH if cuda and not self.multi_step else "shared")
+        if fiber_launch is None:
+            own = cuda and not self.multi_step and self.nworld >= OWN_FIBER_LAUNCH_WORLDS
+            fiber_launch = "own" if own else "shared"
+        self.fiber_launch = fiber_launch
         self._set_grain_order(scenes, grain_order or ("spatial" if cuda and not self.multi_step else "given"))
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)
