@@ -13,7 +13,8 @@ block that finishes the grains' part of the step last advances the top wall (`ad
 sum of many threads' atomics. On CUDA one launch can hold several steps, a grid barrier per world
 between them (`common.post_step`, `await_step`), which pays the launch's start (its arguments'
 loads, the graph node) once for all of them; on the CPU, which runs a launch's threads in turn,
-the fiber's block runs first.
+the fiber's block runs first. A batch's launch of one step may also be two (`step_kernel`): the
+fiber's blocks alone, then the grains' compiled without the fiber's code, with fiber_groups = 0.
 """
 
 import functools
