@@ -232,22 +232,31 @@ def test_two_worlds_in_one_batch_equal_two_separate_runs():
         assert np.array_equal(batch.node_positions(w), single[w].node_positions())
 
 
-def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None, fiber_launch=None):
-    """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it (CPU)."""
+def lattice_scene(n_grains=400, segments=8):
+    """A resting lattice bed of ~n_grains grains with a fiber of `segments` segments in it."""
     from warpfiber.bench import lattice_bed
-    from warpfiber.model import Physics, Scene
-    from warpfiber.simulation import Simulation
+    from warpfiber.model import Scene
 
-    x, r, box, _ = lattice_bed(400)
-    fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), 8)
+    x, r, box, _ = lattice_bed(n_grains)
+    fiber = straight_fiber((10.0, 2.5), (0.4, 1.0), segments)
     keep = np.ones(len(r), bool)
     for p in fiber["node_x"]:
         keep &= np.hypot(*(x - p).T) > r + 0.3
-    scene = Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
-                  **fiber)
-    sim = Simulation(scene, Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads,
+    return Scene(box_length=box, grain_x=x[keep], grain_radius=r[keep], grain_density=6 / np.pi, bed_top=20.0,
+                 **fiber)
+
+
+def dragged_lattice(slot_threads, items_per_thread=None, grain_order=None, fiber_launch=None, scenes=None):
+    """A resting lattice bed of ~400 grains with an 8-segment fiber dragged through it by its
+    middle node (CPU); or the beds of `scenes` as the worlds of one batch."""
+    from warpfiber.model import Physics
+    from warpfiber.simulation import Simulation
+
+    sim = Simulation(scenes or lattice_scene(), Physics(dt=2e-4, young=1e5), device="cpu", slot_threads=slot_threads,
                      items_per_thread=items_per_thread, grain_order=grain_order, fiber_launch=fiber_launch)
-    sim.set_fiber_mode(np.eye(9, dtype=np.int32)[4], drive_v=(5.0, 0.0))
+    for w in range(sim.m.nworld):
+        sim.set_fiber_mode(np.eye(sim.m.node_counts[w], dtype=np.int32)[sim.m.node_counts[w] // 2],
+                           drive_v=(5.0, 0.0), world=w)
     return sim
 
 
@@ -314,16 +323,19 @@ def test_the_fibers_own_launch_is_a_schedule_only():
     springs, the nodes) as a launch of its own before the grains' launch, whose kernel is compiled
     without the fiber's code (`kernels.step.step_kernel`): the same arithmetic in the same order,
     so a fiber dragged through a lattice bed, its contacts handed over between segments through
-    list rebuilds, steps bitwise as with the block in the grains' launch. An unknown value is
+    list rebuilds, steps bitwise as with the block in the grains' launch; so does a batch of two
+    different beds (grains and nodes past a world's own counts are padding). An unknown value is
     refused."""
-    shared, own = dragged_lattice(None), dragged_lattice(None, fiber_launch="own")
+    batch = [lattice_scene(), lattice_scene(300, 6)]
+    shared, own = dragged_lattice(None, scenes=batch), dragged_lattice(None, fiber_launch="own", scenes=batch)
     assert (shared.m.fiber_launch, len(shared.pipeline.step_launches), len(own.pipeline.step_launches)) == ("shared", 1, 2)
+    assert list(shared.m.node_counts) == [9, 7] and shared.m.grain_counts[0] > shared.m.grain_counts[1]
     touching = 0
     for _ in range(4):
         for sim in (shared, own):
             sim.step(500)
-        touching += (shared.state()["fc_seg"] >= 0).sum()
-    assert touching >= 8
+        touching += (shared.state()["fc_seg"] >= 0).sum(axis=(1, 2))
+    assert (touching >= 8).all()
     a, b = shared.state(), own.state()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
