@@ -159,7 +159,7 @@ def bin_grains(
 def build_neighbours(
     # Model:
     params: wp.array(dtype=Params),
-    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_count: wp.array(dtype=wp.int32),
     grain_id: wp.array2d(dtype=wp.int32),
     grain_slot: wp.array2d(dtype=wp.int32),
@@ -187,7 +187,7 @@ def build_neighbours(
         return
     prm = params[w]
     xi = grain_x[w, i]
-    ri = grain_radius[w, i]
+    ri = grain_rm[w, i][0]
     id_i = grain_id[w, i]
     c = cell_of(xi, prm, nx, ny)
     found = vec16i()  # the partners' own indices
@@ -208,7 +208,7 @@ def build_neighbours(
                             a = j
                             b = i
                         dx = min_image(grain_x[w, a] - grain_x[w, b], prm.box_length)
-                        cut = ri + grain_radius[w, j] + prm.skin
+                        cut = ri + grain_rm[w, j][0] + prm.skin
                         if wp.dot(dx, dx) < cut * cut:
                             if n < MAX_NEIGHBOURS:
                                 # insertion into the sorted list
@@ -241,7 +241,7 @@ def build_neighbours(
 def build_segment_candidates(
     # Model:
     params: wp.array(dtype=Params),
-    grain_radius: wp.array2d(dtype=wp.float64),
+    grain_rm: wp.array2d(dtype=wp.vec2d),
     grain_count: wp.array(dtype=wp.int32),
     node_count: wp.array(dtype=wp.int32),
     # Data in:
@@ -264,7 +264,7 @@ def build_segment_candidates(
     n_seg = node_count[w] - 1
     prm = params[w]
     xi = grain_x[w, i]
-    cut = grain_radius[w, i] + prm.fiber_radius + prm.skin
+    cut = grain_rm[w, i][0] + prm.fiber_radius + prm.skin
     n = int(0)
     for s in range(n_seg):
         if closest_on_segment(xi, node_x[w, s], node_x[w, s + 1], prm.box_length)[1] < cut * cut:

@@ -174,7 +174,7 @@ def test_resting_bed_floor_carries_weight():
 
 def potential_energy(sim, young, g):
     """Gravity + elastic energy 1/2 k_n delta^2 of every grain-grain and floor contact (brute force)."""
-    x, r = sim.grain_positions(), sim.m.grain_radius.numpy()[0]
+    x, r = sim.grain_positions(), sim.grain_radii()
     m = sphere_mass(r)
     e = float((m * g * x[:, 1]).sum())
     box = sim.m.box_lengths[0]

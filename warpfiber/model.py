@@ -266,7 +266,6 @@ class Model:
         # padding grains and nodes get unit radius and mass (never used, but finite)
         rad = self.to_slots(pad_stack([s.grain_radius for s in scenes], self.n_grains, 1.0))
         mass = self.to_slots(pad_stack([s.grain_mass() for s in scenes], self.n_grains, 1.0))
-        self.grain_radius = wp.array(rad, dtype=wp.float64, device=device)
         self.grain_inv_inertia = wp.array(1.0 / sphere_inertia(mass, rad), dtype=wp.float64, device=device)
         # (radius, inverse mass) of each grain, the step's reads of them in one load
         self.grain_rm = wp.array(np.stack([rad, 1.0 / mass], axis=-1), dtype=wp.vec2d, device=device)

@@ -259,7 +259,8 @@ class Simulation:
         return self._grains(self.d.grain_f, world)
 
     def grain_radii(self, world: int = 0) -> np.ndarray:
-        return self._grains(self.m.grain_radius, world)
+        """Grain radii (d), the world's own grains in its scene's order (`Model.grain_rm`)."""
+        return self.constant("grain_rm")[world, :self.m.grain_counts[world], 0].copy()
 
     def grain_masses(self, world: int = 0) -> np.ndarray:
         """Grain masses [m], the world's own grains in its scene's order (the inverse of the
@@ -279,7 +280,7 @@ class Simulation:
         the arrays as a dict of numpy copies. Steps launched in between keep the device busy, so a
         viewer frame costs the run no stall. Finish one snapshot before starting the next."""
         names = ("grain_x", "grain_v", "grain_f", "node_x", "wall_y")
-        radius = self.constant("grain_radius")
+        radius = self.constant("grain_rm")[..., 0]
         with wp.ScopedDevice(self.device):
             for n in names:
                 wp.copy(self._pinned(self._host, n, getattr(self.d, n)), getattr(self.d, n))
