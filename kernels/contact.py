@@ -405,7 +405,7 @@ def grain_contacts(
     mi_inv = gr.m_inv
     f0 = wp.vec3d(ZERO, ZERO, ZERO)  # this thread's slots (one thread: the even ones), then the walls
     f1 = wp.vec3d(ZERO, ZERO, ZERO)  # one thread: the odd slots; the last thread: the fiber
-    if load_ahead == 0:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 5-20 %)
+    if load_ahead == 0:  # a CPU core overlaps the slots' loads by itself: no loads ahead (they cost it 5 %)
         for k in range(g, count, slot_threads):
             pair = slot_force(nbr_hist, w, i, k, grain_pair(prm, load_partner(
                 grain_rm, grain_x, grain_v, grain_w, nbr_hist, w, i, k, nbr[w, k, i]),

@@ -97,8 +97,8 @@ def fiber_step(
 def step_function(fiber: bool = True, grains: bool = True):
     """The step kernel's Python function, with the fiber's block's code (fiber) and the grains'
     (grains) or without it (`wp.static`: compiled out). Both: one launch takes a world's fiber and
-    its grains (`step`); a CUDA batch may launch them as two kernels (`fiber_kernel`,
-    `grain_kernel`), the grains' then without the fiber's registers and spills."""
+    its grains (`step`); a CUDA batch may launch them as two kernels (`step_kernel(grains=False)`,
+    then `step_kernel(fiber=False)`), the grains' then without the fiber's registers and spills."""
 
     def step(
         # Model:

@@ -42,7 +42,7 @@ GRAIN_ORDERS = ("given", "spatial")
 # compiled without the fiber's code (168 registers with 180 B of spills instead of 792 B,
 # `kernels.step.step_kernel`), the default from OWN_FIBER_LAUNCH_WORLDS worlds on: 64 reference
 # worlds 17 % faster on an H200, 16 worlds 3 %; 4 worlds 25 % slower (the fiber's launch, ~7 us,
-# then runs alone before the grains') (docs/performance.md, "The fiber's own launch")
+# then runs alone before the grains') (docs/performance.md, "A batch's loads ahead and the fiber's own launch")
 FIBER_LAUNCHES = ("shared", "own")
 OWN_FIBER_LAUNCH_WORLDS = 16
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
@@ -216,7 +216,7 @@ class Model:
             slot_threads = 1
         self.slot_threads = slot_threads
         # a thread loads its next list slot's partner before the law of the one before on a GPU, to
-        # overlap the load's latency; a CPU core overlaps them itself, and loads ahead cost it 20 %
+        # overlap the load's latency; a CPU core overlaps them itself, and loads ahead cost it 5 %
         self.load_ahead = int(cuda)
         self.block_dim = block_dim
         # the fiber's block: one CUDA block, one thread on the CPU; FIBER_LANES threads test a grain's
