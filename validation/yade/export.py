@@ -59,7 +59,7 @@ def bed_data(cfg: Config, sim: Simulation, phi: float) -> dict:
         "bed_height": cfg.bed.height,
         "grain_density": cfg.bed.density,
         "grain_x": np.asarray(grain_x, np.float64).tolist(),
-        "grain_r": sim.m.grain_radius.numpy()[0].tolist(),
+        "grain_r": sim.grain_radii().tolist(),
         "node_x": np.asarray(node_x, np.float64).tolist(),
         "node_mass": fc.node_mass.tolist(),
         "driven_node": plan.driven_node,
