@@ -16,7 +16,8 @@
 # AB_OPTS: bench options for both, e.g. "--grain-order spatial"),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
-# the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
+# the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with VARIANTS="base,no_fiber,..."
+# benchmarks/contact_variants.py on it (VARIANT_WORLDS worlds, default 1; variants.jsonl), with MIX="WORLDS STIFF N" benchmarks/batch_mix.py, with NCU_WORLDS=N an
 # ncu profile of one step launch of N worlds of it (ncu.txt, ncu_source.csv.gz),
 # 2. the sweep until RESERVE s before the end (default 75, with BENCH 225; a call that will finish no
 # run needs ~20) (`--time-limit`: it starts no batch that would end
@@ -30,8 +31,8 @@
 # finished runs (`runfile.compact_copy`: what `warpfiber report` reads) in runs.tgz.aa, .ab, ...
 # (15 MiB parts; the beds in compact/beds), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
-# YADE comparison's bed (bench.jsonl). At most 8 files come back: log.txt (everything printed),
-# sweep.csv, bench.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
+# YADE comparison's bed (bench.jsonl). What comes back: log.txt (everything printed),
+# sweep.csv, bench.jsonl, variants.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
 # reference_state.h5, report.tgz, runs.tgz.* .
 # Here, before: `bash benchmarks/device_kit.sh stage` (Warp in three parts: the shared kit's two
 # halves leave too little room beside this checkout), `rm -f .whl/warpfiber-*.whl && pip wheel
@@ -134,6 +135,11 @@ fi
 if [ -s min_blocks ]; then
   sed -i "s/^BATCH_MIN_BLOCKS = .*/BATCH_MIN_BLOCKS = $(cat min_blocks)/" /tmp/wf/warpfiber/model.py
   say "installed copy: $(grep '^BATCH_MIN_BLOCKS' /tmp/wf/warpfiber/model.py)"
+fi
+if [ -n "${VARIANTS:-}" ] && [ "$(left)" -gt 90 ]; then  # VARIANTS="base,no_fiber,...": benchmarks/contact_variants.py
+  say "contact_variants $VARIANTS, ${VARIANT_WORLDS:-1} world(s)"
+  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/contact_variants.py" cuda 2000 - "$VARIANTS" "${VARIANT_WORLDS:-1}" \
+    >> "$OUT/variants.jsonl" 2>> "$LOG"
 fi
 if [ -n "${MIX:-}" ] && [ "$(left)" -gt 90 ]; then  # MIX="WORLDS STIFF N": benchmarks/batch_mix.py (sub-stepped worlds in a batch)
   say "batch_mix $MIX"
