@@ -36,9 +36,10 @@ ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_th
 FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contacts(",
               "    if n_fiber_grains < 0:\n        fiber_grain_contacts("),
          part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "gr.n_seg < 0")]
-PASSIVE = part("while t < n_nodes - 1 + n_self:", "t < n_nodes - 1 + n_self", "t < 0 * (n_nodes - 1 + n_self)")  # the fiber's own forces
+# the fiber's own forces
+PASSIVE = part("while t < n_nodes - 1 + n_self:", "t < n_nodes - 1 + n_self", "t < 0 * (n_nodes - 1 + n_self)")
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
-PAIRS = part("v, spin, wall_y, wall_v, nbr, nbr_count[w, i],", "nbr_count[w, i]", "0 * nbr_count[w, i]")
+PAIRS = part("nbr_count[w, i], nbr_hist, wall_hist,", "nbr_count[w, i]", "0 * nbr_count[w, i]")
 ADVANCE = part("if g == slot_threads - 1:\n                    advance_grain(")  # the grains' sum and update
 NODES = part("node_f_ext, drive_v, n_nodes, node_x,", "n_nodes", "0 * n_nodes")  # the fiber block's node update
 # the grains' wait for the fiber block's forces (timing only: without it they may read the forces
@@ -70,8 +71,8 @@ VARIANTS = {
     "no_barrier": [BARRIER],
     "bare": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE, BARRIER],  # threads that load their grain and nothing else
     "bare_barrier": [*FIBER, PASSIVE, WALLS, PAIRS, ADVANCE],  # and the last block's nodes and wall
-    "null": [ITEMS, BARRIER, FIBER_BLOCK],
-    "no_fiber_block": [FIBER_BLOCK, FIBER[1]],  # the fiber block idle and no grain waiting for it  # threads that do nothing: the launch alone
+    "null": [ITEMS, BARRIER, FIBER_BLOCK],  # threads that do nothing: the launch alone
+    "no_fiber_block": [FIBER_BLOCK, FIBER[1]],  # the fiber block idle and no grain waiting for it
     "blocks2": [BLOCKS2],
     "blocks4": [BLOCKS4],
 }
@@ -98,7 +99,8 @@ def write_variants() -> None:
 
 
 def time_variants(sim, labels) -> None:
-    """Time each variant ("NAME", "NAME:BLOCK_DIM" or "NAME:BLOCK_DIM:MIN_BLOCKS") on the state of sim (moves it a little)."""
+    """Time each variant ("NAME", "NAME:BLOCK_DIM" or "NAME:BLOCK_DIM:MIN_BLOCKS") on the state of
+    sim (moves it a little)."""
     with wp.ScopedDevice(sim.device):
         for label in labels:
             name, _, shape = label.partition(":")

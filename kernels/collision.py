@@ -5,9 +5,9 @@ grid wraps with the box). Each grain lists the grains within r_i + r_j + skin (s
 so the list does not depend on the binning order) and the fiber segments within r_i + r_f +
 skin. The lists are rebuilt once some grain or node has moved more than 0.4 skin since the last
 build (flag set on the device by the integrator, checked every few steps; skin / 2 could miss a
-contact); the fiber's segment pairs whose midpoints may come within reach of a contact
-before the next build are listed as well. Each grain keeps its own copy of the tangential history of each of its pairs, carried
-across a rebuild by partner id.
+contact); the fiber's segment pairs whose midpoints may come within reach of a contact before
+the next build are listed as well. Each grain keeps its own copy of the tangential history of
+each of its pairs, carried across a rebuild by partner id.
 
 Each world of a batch is rebuilt only when it is flagged itself and checks its lists now, at
 its own check interval counted in its own steps (`mark_due`), so a world's lists never depend on
@@ -302,9 +302,9 @@ def build_self_candidates(
     pair = self_pair(n_seg, j)
     a = pair[0]
     b = pair[1]
-    if a >= 0:
-        if self_pair_near(params[w], node_x[w, a], node_x[w, a + 1], node_x[w, b], node_x[w, b + 1], params[w].skin):
-            self_cand[w, wp.atomic_add(self_count, w, 1)] = j
+    prm = params[w]
+    if a >= 0 and self_pair_near(prm, node_x[w, a], node_x[w, a + 1], node_x[w, b], node_x[w, b + 1], prm.skin):
+        self_cand[w, wp.atomic_add(self_count, w, 1)] = j
 
 
 @wp.kernel

@@ -203,13 +203,13 @@ def step_function(fiber: bool = True, grains: bool = True):
             first = (block - fiber_groups) * items_per_thread
             for i in range(first, wp.min(first + items_per_thread, grain_count[w])):
                 gr = load_grain(x, v, spin, grain_rm, grain_inv_inertia, grain_x_build, seg_count, fc_seg, w, i)
-                part = grain_contacts(params[w], grain_rm, slot_threads, load_ahead, x, v, spin, wall_y, wall_v, nbr, nbr_count[w, i],
-                                      nbr_hist, wall_hist, fc_seg, fc_hist, grain_fib, wall_f, floor_acc, overflow,
-                                      barrier, s, w, i, gr, g)
+                part = grain_contacts(params[w], grain_rm, slot_threads, load_ahead, x, v, spin, wall_y, wall_v, nbr,
+                                      nbr_count[w, i], nbr_hist, wall_hist, fc_seg, fc_hist, grain_fib, wall_f,
+                                      floor_acc, overflow, barrier, s, w, i, gr, g)
                 f = group_sum(part, lane_f, w, i, g, slot_threads)
                 if g == slot_threads - 1:
-                    advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f, rebuild,
-                                  overflow, w, i)
+                    advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f,
+                                  rebuild, overflow, w, i)
             last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)
             if last == 1:  # the wall, which every grain's next step reads, then the grains go on
                 if block_thread()[0] == 0:

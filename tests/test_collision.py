@@ -328,7 +328,8 @@ def test_the_fibers_own_launch_is_a_schedule_only():
     refused."""
     batch = [lattice_scene(), lattice_scene(300, 6)]
     shared, own = dragged_lattice(None, scenes=batch), dragged_lattice(None, fiber_launch="own", scenes=batch)
-    assert (shared.m.fiber_launch, len(shared.pipeline.step_launches), len(own.pipeline.step_launches)) == ("shared", 1, 2)
+    assert shared.m.fiber_launch == "shared"
+    assert (len(shared.pipeline.step_launches), len(own.pipeline.step_launches)) == (1, 2)
     assert list(shared.m.node_counts) == [9, 7] and shared.m.grain_counts[0] > shared.m.grain_counts[1]
     touching = 0
     for _ in range(4):

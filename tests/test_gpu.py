@@ -10,9 +10,7 @@ import warp as wp
 
 from warpfiber.bench import lattice_bed
 from warpfiber.config import load_config
-from warpfiber.model import (
-    BATCH_BLOCK_DIM, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS,
-)
+from warpfiber.model import BATCH_BLOCK_DIM, BATCH_MIN_BLOCKS, BATCH_SLOT_THREADS, BLOCK_DIM, CUDA_SLOT_THREADS
 from warpfiber.prepare import drag_kinematics
 from warpfiber.scene import fiber_nodes, make_scene, physics_from_config, remove_overlapping
 from warpfiber.simulation import Simulation
@@ -115,9 +113,9 @@ CASES = {"drag": ([], None, None, None, None, None), "pressed": (["bed.top_press
          "one_step": ([], None, False, None, None, None), "substeps": (STIFF, None, None, None, None, None),
          "batch_substeps": (STIFF, None, False, None, None, None), "unbounded_batch": ([], None, False, 0, None, None),
          "bounded4_substeps": (STIFF, None, False, 4, None, None),
-         "given_order": ([], None, False, None, "given", None), "spatial_multi_step": ([], None, None, None, "spatial", None),
-         "own_fiber_launch": (["bed.top_pressure=20"], None, False, None, None, "own"),
-         "shared_fiber_launch": ([], None, False, None, None, "shared")}
+         "given_order": ([], None, False, None, "given", None),
+         "spatial_multi_step": ([], None, None, None, "spatial", None),
+         "own_fiber_launch": (["bed.top_pressure=20"], None, False, None, None, "own")}
 
 
 def dragged_bed(device, case="drag"):
@@ -224,8 +222,8 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     grains are laid out along a Z curve of the bed (`Model.grain_order`), a launch of several
     steps keeps the scene's order, as the CPU does; "given_order" (a batch) and
     "spatial_multi_step" take the other order. A batch's fiber block runs in the grains' launch
-    or in a launch of its own before it (`Model.fiber_launch`: by default from 16 worlds on):
-    "own_fiber_launch" (under a top wall) and "shared_fiber_launch" take each."""
+    (the default of these one-world batches) or in a launch of its own before it
+    (`Model.fiber_launch`: by default from 16 worlds on): "own_fiber_launch", under a top wall."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)

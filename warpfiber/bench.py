@@ -103,7 +103,7 @@ def viewed_blocks(sim: Simulation, steps: int, block: int, cfg, view_client: str
 
 def kernel_times(sim: Simulation, repeats: int = 200) -> dict[str, float]:
     """Mean time (µs) a step of the step kernel takes (of its two, the fiber's and the grains',
-    where `Model.fiber_launch` is "own"; keyed by their names), launched alone `repeats` times in a
+    where `Model.fiber_launch` is "own"; keyed by its name, theirs joined by "+"), launched alone `repeats` times in a
     row as in a step (a launch holding `check_every` steps where `Model.multi_step`): on CUDA
     replayed as one CUDA graph (the kernel's device time plus a graph node's cost, what it costs
     inside a step), on the CPU the wall time. Repeating a step's kernel alone changes the state:
@@ -172,8 +172,8 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     (view_client "browser": headless Chromium; "socket": a websocket client draining the messages),
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
-    slot_threads, block_dim, multi_step, min_blocks, grain_order, fiber_launch: see `Model` (None: the device's default). The bed: the
-    latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
+    slot_threads, block_dim, multi_step, min_blocks, grain_order, fiber_launch: see `Model` (None:
+    the device's default). The bed: the latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
     its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
     of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
     turn to `worlds` worlds when given); with lattice (or n_grains given) the lattice of n_grains
