@@ -153,8 +153,8 @@ def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | Non
     """(multi_step, slot_threads, block_dim) of a CUDA step launch of nworld worlds of `items`
     grain items (and a fiber's block each) on a GPU of sm_count SMs, the ones given kept.
     multi_step, one launch holding all the steps between two list checks (`common.post_step`,
-    `await_step`): where every block of the launch is resident at once (the step kernel takes at most 255 registers a thread, so an SM's
-    64k registers hold 256 of its threads). slot_threads, the threads per grain, each taking
+    `await_step`): where every block of the launch is resident at once (the step kernel takes at
+    most 255 registers a thread, so an SM's 64k registers hold 256 of its threads). slot_threads, the threads per grain, each taking
     every slot_threads-th list slot, the last one advancing the grain (a power of two, so that a
     grain's threads share a warp; 1 and 2 give bitwise the same result, `contact.grain_contacts`,
     more threads the same up to round-off), and block_dim, the CUDA threads per block of every
