@@ -1,5 +1,5 @@
 """Which part of the step launch sets its time: each variant is a copy of kernels/contact.py and
-kernels/step.py in one module with one part switched off (the fiber contacts, the fiber's
+kernels/step.py in one module with one part switched off (the fiber contacts or only their law, the fiber's
 passive forces, the walls, the grain pairs, or all of them; the grains' update, the fiber block's
 nodes, the grains' wait for the fiber block's forces, or the arrival count that finds the block
 that advances the wall (then with one launch a step); or every item, leaving the launch and its
@@ -36,6 +36,9 @@ ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_th
 FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contacts(",
               "    if n_fiber_grains < 0:\n        fiber_grain_contacts("),
          part("if gr.n_seg > 0:\n            await_step(", "gr.n_seg > 0", "gr.n_seg < 0")]
+# the fiber block's contact law (its candidates still tested; the grains then read no fiber force)
+FIBER_LAW = part("if g == fiber_lanes - 1:\n            grain_fib[w, i] = fiber_contacts(", "g == fiber_lanes - 1",
+                 "g == -100 + 0 * fiber_lanes")
 # the fiber's own forces
 PASSIVE = part("while t < n_nodes - 1 + n_self:", "t < n_nodes - 1 + n_self", "t < 0 * (n_nodes - 1 + n_self)")
 WALLS = part("if g == 0:\n        f0 += wall_contacts(")
@@ -59,6 +62,7 @@ BLOCKS4 = part(BOUND, "MAX_BLOCK_DIM)", "(MAX_BLOCK_DIM, 4))")
 VARIANTS = {
     "base": [],
     "no_fiber": FIBER,
+    "no_fiber_law": [FIBER_LAW],
     "no_passive": [PASSIVE],
     "no_wall": [WALLS],
     "no_pairs": [PAIRS],
@@ -100,9 +104,16 @@ def write_variants() -> None:
 
 def time_variants(sim, labels) -> None:
     """Time each variant ("NAME", "NAME:BLOCK_DIM" or "NAME:BLOCK_DIM:MIN_BLOCKS") on the state of
-    sim (moves it a little)."""
+    sim, each from the same one: `bench.kernel_times` steps it thousands of times without a list
+    check, and a variant without some force would leave the next one a different bed (grains in
+    the fiber, more candidates), so every device array of sim is put back before each."""
+    saved = {k: wp.clone(a) for k, a in vars(sim.d).items() if isinstance(a, wp.array)}
+    parity = sim.d.parity
     with wp.ScopedDevice(sim.device):
         for label in labels:
+            for k, a in saved.items():
+                wp.copy(getattr(sim.d, k), a)
+            sim.d.parity = parity
             name, _, shape = label.partition(":")
             block_dim, _, min_blocks = shape.partition(":")
             forward.step = importlib.import_module(f"warpfiber.kernels.step_v_{name}")

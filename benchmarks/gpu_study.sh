@@ -13,7 +13,7 @@
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
 # those worlds; once per machine),
 # with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated AB_REPS times (default 2; AB_WORLDS;
-# AB_OPTS: bench options for both, e.g. "--grain-order spatial"),
+# AB_OPTS: bench options for both, e.g. "--grain-order spatial"; AB_TESTS=EXPR: the agreement tests pytest -k selects run with each first),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
 # (AB_WORLDS worlds, alternated; with PICK=W and options "--min-blocks N|..." the fastest N at W worlds
 # the bound of the batch step kernel for the sweep, MIN_BLOCKS=N to set it), with VARIANTS="base,no_fiber,..."
@@ -101,6 +101,11 @@ fi
 for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$ab"/warpfiber-*.whl
+  if [ -n "${AB_TESTS:-}" ] && [ "$(left)" -gt 120 ]; then  # AB_TESTS=EXPR: those CPU/CUDA agreement tests with it first
+    say "$ab: tests -k $AB_TESTS"
+    PYTHONPATH=/tmp/wfB:$PYTHONPATH WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) - 60 )) \
+      python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py -k "$AB_TESTS" 2>&1 | tail -3 >> "$LOG"
+  fi
   for n in ${AB_WORLDS:-1 64}; do
     for rep in $(seq ${AB_REPS:-2}); do
       bench "$STATE ${AB_OPTS:-}" $n "main ${AB_OPTS:-}"

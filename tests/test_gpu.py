@@ -18,6 +18,18 @@ from warpfiber.simulation import Simulation
 needs_cuda = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
 
 
+def benchmark_script(name: str):
+    """benchmarks/NAME.py imported as a module (the scripts are not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_kernels_compile_for_cuda(tmp_path):
     """Every kernel module builds for sm_90 (H100/H200), so CUDA-only compile errors show up on a
     CPU-only machine before any GPU time is spent; the step's thread cooperation compiles to its
@@ -47,18 +59,41 @@ def test_the_profiling_script_switches_off_what_it_names():
     source text (on a GPU, where each variant costs device time): every edit still finds its line,
     once, in today's kernels, each variant is valid Python, and no two variants are the same code."""
     import ast
-    import importlib.util
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "contact_variants.py"
-    spec = importlib.util.spec_from_file_location("contact_variants", path)
-    variants = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(variants)
+    variants = benchmark_script("contact_variants")
     sources = variants.variant_sources()
     assert sources.keys() == variants.VARIANTS.keys()
     for text in sources.values():
         ast.parse(text)
     assert len(set(sources.values())) == len(sources)
+
+
+def test_the_profiling_script_times_every_variant_from_the_same_state(monkeypatch):
+    """contact_variants.time_variants steps the bed thousands of times per variant (`bench.kernel_times`,
+    no list checks), and a variant without some force leaves a different bed: each variant starts
+    from the state the first one started from (every device array, the buffers' parity). Here on
+    the CPU with the shipped kernels standing in for the variants, each timed by a few steps."""
+    from test_collision import dragged_lattice
+    from warpfiber import bench
+
+    variants = benchmark_script("contact_variants")
+    sim = dragged_lattice(None)
+    sim.step(3)
+    seen = []
+
+    def timed(s):
+        seen.append((s.d.parity, {k: a.numpy().copy() for k, a in vars(s.d).items() if isinstance(a, wp.array)}))
+        s.pipeline.launch_steps(1)  # the timing's steps: a step of the state on
+        return {"step": 1.0}
+
+    monkeypatch.setattr(bench, "kernel_times", timed)
+    monkeypatch.setattr(variants.importlib, "import_module", lambda name: variants.base)
+    variants.time_variants(sim, ["base", "no_fiber", "base"])
+    assert sim.d.parity != seen[0][0] or sim.d.grain_x_buf.numpy().tobytes() != seen[0][1]["grain_x_buf"].tobytes()
+    for parity, arrays in seen[1:]:
+        assert parity == seen[0][0]
+        for k, a in arrays.items():
+            assert np.array_equal(a, seen[0][1][k]), k
 
 
 def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkeypatch):
@@ -67,13 +102,7 @@ def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkey
     opcodes checked), per step of the profiled launch; a page of another kernel (another length,
     or other opcodes) is refused with a one-line reason. The cubin's line info is faked here
     (nvdisasm needs the CUDA toolkit)."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "registers.py"
-    spec = importlib.util.spec_from_file_location("registers", path)
-    registers = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(registers)
+    registers = benchmark_script("registers")
     assert registers.opcode("        /*0a10*/  @!P0 DFMA.RM R2, R4, R6, R8 ;") == "DFMA"
     assert registers.opcode("      LDG.E.64 R2, desc[UR4][R6.64]") == "LDG"
     sass = [(("contact.py:100",), "/*0000*/ DFMA R2, R4, R6, R8 ;"),
@@ -223,7 +252,7 @@ def test_cpu_and_cuda_agree_on_a_short_run(case):
     steps keeps the scene's order, as the CPU does; "given_order" (a batch) and
     "spatial_multi_step" take the other order. A batch's fiber block runs in the grains' launch
     (the default of these one-world batches) or in a launch of its own before it
-    (`Model.fiber_launch`: by default from 16 worlds on): "own_fiber_launch", under a top wall."""
+    (`Model.fiber_launch`: by default from 8 worlds on): "own_fiber_launch", under a top wall."""
     sim = dragged_bed("cuda", case)
     assert sim.m.multi_step == (CASES[case][2] is None)
     assert sim.m.block_dim == (BLOCK_DIM if sim.m.multi_step else BATCH_BLOCK_DIM)
