@@ -173,14 +173,14 @@ def bench(device: str = "auto", n_grains: int | None = None, steps: int | None =
     in blocks of one chunk of steps as in the drag loop, view_repeats times alternated with the same
     steps without it, every run from one saved state; the overhead is the median of the pairs'.
     slot_threads, block_dim, multi_step, min_blocks, grain_order, fiber_launch: see `Model` (None:
-    the device's default). The bed: the latest checkpoint of the run file from_run (its bed, fiber and contacts as the run left them,
-    its dt; the file is only read; `worlds` copies of it, default 1), by default `REFERENCE_STATE`'s;
-    of several run files each its own world (a batch of other runs, as a sweep steps them; dealt in
-    turn to `worlds` worlds when given); with lattice (or n_grains given) the lattice of n_grains
-    (default 10000) grains. skin: the Verlet lists' skin (d) instead of the bed's, at most the bed's
-    (its binning cells are sized for that one); the lists are rebuilt with it before the timing, and
-    checked at its interval: fewer list entries a grain against more checks and rebuilds (the
-    forces are the same, their sums in another order)."""
+    the device's default). The bed: the latest checkpoint of the run file from_run (its bed, fiber
+    and contacts as the run left them, its dt; the file is only read; `worlds` copies of it, default
+    1), by default `REFERENCE_STATE`'s; of several run files each its own world (a batch of other
+    runs, as a sweep steps them; dealt in turn to `worlds` worlds when given); with lattice (or
+    n_grains given) the lattice of n_grains (default 10000) grains. skin: the Verlet lists' skin (d)
+    instead of the bed's, at most the bed's (its binning cells are sized for that one); the lists
+    are rebuilt with it before the timing, and checked at its interval: fewer list entries a grain
+    against more checks and rebuilds (the forces are the same, their sums in another order)."""
     paths = [from_run] if isinstance(from_run, (str, Path)) else list(from_run or [REFERENCE_STATE])
     worlds = worlds if worlds is not None else len(paths) if from_run is not None else 1
     if worlds < 1:

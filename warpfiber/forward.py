@@ -24,8 +24,8 @@ class Pipeline:
         dev = m.device
         nw, ng, nn = m.nworld, m.n_grains, m.n_nodes
 
-        def rec(kernel, dim, inputs):
-            return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=m.block_dim)
+        def rec(kernel, dim, inputs, block_dim=m.block_dim):
+            return wp.launch(kernel, dim=dim, inputs=inputs, device=dev, record_cmd=True, block_dim=block_dim)
 
         def collide_launches(gx):
             return [
@@ -50,7 +50,7 @@ class Pipeline:
             ]
 
         self.collide_sets = [collide_launches(d.grain_x_buf[p]) for p in (0, 1)]
-        def step_launch(kernel, first_block, n_blocks):
+        def step_launch(kernel, first_block, n_blocks, block_dim=m.block_dim):
             """A launch of `kernel` over blocks first_block ... n_blocks - 1 of each world's step."""
             return rec(
                 kernel, (nw, n_blocks - first_block, m.slot_threads),
@@ -61,11 +61,11 @@ class Pipeline:
                  d.fiber_grains, d.fiber_grain_count, d.self_cand, d.self_count, d.grain_x_buf, d.grain_v_buf,
                  d.grain_w_buf, d.node_x, d.node_v, d.node_f, d.wall_y, d.wall_v, d.wall_f, d.nbr_hist, d.wall_hist,
                  d.fc_seg, d.fc_hist, d.self_hist, d.floor_acc, d.seg_acc, d.barrier, d.grain_f, d.grain_fib, d.lane_f,
-                 d.lane_bits, d.rebuild, d.overflow])
+                 d.lane_bits, d.rebuild, d.overflow], block_dim)
 
         if m.fiber_launch == "own":  # the fiber's blocks, then the grains' without the fiber's code
             self.step_launches = [
-                step_launch(step.step_kernel(grains=False), 0, m.fiber_groups),
+                step_launch(step.step_kernel(grains=False), 0, m.fiber_groups, m.fiber_threads),
                 step_launch(step.step_kernel(m.block_dim, m.min_blocks, fiber=False), m.fiber_groups, m.n_blocks)]
         else:
             self.step_launches = [step_launch(step.step_kernel(m.block_dim, m.min_blocks), 0, m.n_blocks)]

@@ -40,11 +40,12 @@ GRAIN_ORDERS = ("given", "spatial")
 # where a batch's launch of one step runs a world's fiber block (`Model.fiber_launch`): in the
 # grains' launch (its first block), or in a launch of its own before it, the grains' kernel then
 # compiled without the fiber's code (168 registers with 180 B of spills instead of 792 B,
-# `kernels.step.step_kernel`), the default from OWN_FIBER_LAUNCH_WORLDS worlds on: 64 reference
-# worlds 17 % faster on an H200, 16 worlds 3 %; 4 worlds 25 % slower (the fiber's launch, ~7 us,
-# then runs alone before the grains') (docs/performance.md, "A batch's loads ahead and the fiber's own launch")
+# `kernels.step.step_kernel`), its blocks of MAX_BLOCK_DIM threads, the default from
+# OWN_FIBER_LAUNCH_WORLDS worlds on: on an H200, 16 reference worlds 11 % faster, 8 worlds 6 %; 4
+# worlds 7 % slower (the fiber's launch then runs alone before the grains') (docs/performance.md,
+# "A batch's loads ahead and the fiber's own launch", "The own fiber launch in blocks of 256")
 FIBER_LAUNCHES = ("shared", "own")
-OWN_FIBER_LAUNCH_WORLDS = 16
+OWN_FIBER_LAUNCH_WORLDS = 8
 SLOT_THREADS = tuple(2**p for p in range(5) if 2**p <= MAX_NEIGHBOURS)  # allowed threads per grain
 CPU_ITEMS_PER_THREAD = 16  # consecutive grains per CPU thread of the contact kernels (see Model)
 FIBER_LANES = 4  # CUDA threads testing one grain's fiber-segment candidates (`contact.fiber_grain_contacts`)
@@ -150,22 +151,23 @@ def whole_blocks(items: int, block_dim: int | None, slot_threads: int) -> int:
 
 def launch_layout(nworld: int, items: int, sm_count: int, multi_step: bool | None = None,
                   slot_threads: int | None = None, block_dim: int | None = None) -> tuple[bool, int, int]:
-    """(multi_step, slot_threads, block_dim) of a CUDA step launch of nworld worlds of `items`
-    grain items (and a fiber's block each) on a GPU of sm_count SMs, the ones given kept.
-    multi_step, one launch holding all the steps between two list checks (`common.post_step`,
-    `await_step`): where every block of the launch is resident at once (the step kernel takes at
-    most 255 registers a thread, so an SM's 64k registers hold 256 of its threads). slot_threads, the threads per grain, each taking
-    every slot_threads-th list slot, the last one advancing the grain (a power of two, so that a
-    grain's threads share a warp; 1 and 2 give bitwise the same result, `contact.grain_contacts`,
-    more threads the same up to round-off), and block_dim, the CUDA threads per block of every
-    launch: a launch of several steps (one world) lasts as long as the chain of its slowest grain,
-    so 2 threads a grain in blocks of 256 (faster than 1 and 4, and than 128 and 64); a batch's
-    launch of one step is bound by how much work its resident warps keep in flight, so 1 thread a
-    grain (half the warps, each with its grain's whole list) in blocks of 128 (a block's warps wait
-    at its barrier for its slowest one): on an H100 the main study's 32 runs step in 232 µs, against
-    236 in blocks of 64 and 245 in blocks of 256, and 64 reference worlds in 394 µs (64: 404; 2
-    threads a grain in blocks of 256 on an H200: 529) (docs/performance.md), with the step kernel
-    as it is; a batch's, compiled for 3 resident blocks an SM (`Model.min_blocks`), 8 % faster."""
+    """(multi_step, slot_threads, block_dim) of a CUDA step launch of nworld worlds of `items` grain
+    items (and a fiber's block each) on a GPU of sm_count SMs, the ones given kept. multi_step, one
+    launch holding all the steps between two list checks (`common.post_step`, `await_step`): where
+    every block of the launch is resident at once (the step kernel takes at most 255 registers a
+    thread, so an SM's 64k registers hold 256 of its threads). slot_threads, the threads per grain,
+    each taking every slot_threads-th list slot, the last one advancing the grain (a power of two,
+    so that a grain's threads share a warp; 1 and 2 give bitwise the same result,
+    `contact.grain_contacts`, more threads the same up to round-off), and block_dim, the CUDA
+    threads per block of every launch: a launch of several steps (one world) lasts as long as the
+    chain of its slowest grain, so 2 threads a grain in blocks of 256 (faster than 1 and 4, and than
+    128 and 64); a batch's launch of one step is bound by how much work its resident warps keep in
+    flight, so 1 thread a grain (half the warps, each with its grain's whole list) in blocks of 128
+    (a block's warps wait at its barrier for its slowest one): on an H100 the main study's 32 runs
+    step in 232 µs, against 236 in blocks of 64 and 245 in blocks of 256, and 64 reference worlds in
+    394 µs (64: 404; 2 threads a grain in blocks of 256 on an H200: 529) (docs/performance.md), with
+    the step kernel as it is; a batch's, compiled for 3 resident blocks an SM (`Model.min_blocks`),
+    8 % faster."""
     if multi_step is None:  # a world's blocks: its grains', its fiber's
         dim, threads = block_dim or BLOCK_DIM, slot_threads or CUDA_SLOT_THREADS
         multi_step = 256 // dim * sm_count >= nworld * (whole_blocks(items, dim, threads) * threads // dim + 1)
@@ -219,12 +221,6 @@ class Model:
         # overlap the load's latency; a CPU core overlaps them itself, and loads ahead cost it 5 %
         self.load_ahead = int(cuda)
         self.block_dim = block_dim
-        # the fiber's block: one CUDA block, one thread on the CPU; FIBER_LANES threads test a grain's
-        # segment candidates together on CUDA
-        self.fiber_threads = block_dim if cuda else 1
-        self.fiber_groups = -(-self.fiber_threads // slot_threads)
-        self.fiber_lanes = FIBER_LANES if cuda else 1
-        self.n_blocks = self.fiber_groups + whole_blocks(items, block_dim, slot_threads)
         if multi_step and not cuda:
             raise ValueError("multi_step: several steps per launch need CUDA (a CPU launch runs its threads in turn)")
         self.multi_step = bool(multi_step)
@@ -247,6 +243,13 @@ class Model:
             own = cuda and not self.multi_step and self.nworld >= OWN_FIBER_LAUNCH_WORLDS
             fiber_launch = "own" if own else "shared"
         self.fiber_launch = fiber_launch
+        # the fiber's block: one CUDA block (of the grains' size; in a launch of its own MAX_BLOCK_DIM
+        # threads, so that its grains' candidates take one pass), one thread on the CPU;
+        # FIBER_LANES threads test a grain's segment candidates together on CUDA
+        self.fiber_threads = (MAX_BLOCK_DIM if fiber_launch == "own" else block_dim) if cuda else 1
+        self.fiber_groups = -(-self.fiber_threads // slot_threads)
+        self.fiber_lanes = FIBER_LANES if cuda else 1
+        self.n_blocks = self.fiber_groups + whole_blocks(items, block_dim, slot_threads)
         self._set_grain_order(scenes, grain_order or ("spatial" if cuda and not self.multi_step else "given"))
         r_max = max(float(s.grain_radius.max()) for s in scenes)
         skin = max(p.skin for p in physics)

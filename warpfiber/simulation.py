@@ -80,9 +80,10 @@ class Simulation:
     # ---- stepping -------------------------------------------------------------------------
     def _capture(self, start: int) -> None:
         with wp.ScopedDevice(self.device):
-            # at the launches' block size only
-            for module in (collision, *(launch.kernel.module for launch in self.pipeline.step_launches)):
-                wp.load_module(module, device=self.device, block_dim=self.m.block_dim)
+            # at the launches' block sizes only
+            wp.load_module(collision, device=self.device, block_dim=self.m.block_dim)
+            for launch in self.pipeline.step_launches:
+                wp.load_module(launch.kernel.module, device=self.device, block_dim=launch.block_dim)
             with wp.ScopedCapture(force_module_load=False) as cap:
                 self._advance(start, self.chunk)
             self._graphs[self.d.parity, start] = cap.graph
