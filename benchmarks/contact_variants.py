@@ -82,18 +82,25 @@ VARIANTS = {
 }
 
 
+def engine_source() -> str:
+    """kernels/contact.py and kernels/step.py as the text of one module (the step kernel and the
+    contact functions it calls), for a variant to edit."""
+    return pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
+        "from .contact import fiber_grain_contacts, grain_contacts\n", "")
+
+
+def edit(text: str, parts) -> str:
+    """text with each part's line found once and `old` in it replaced by `new`."""
+    for line, old, new in parts:
+        assert text.count(line) == 1 and old in line, f"contact.py or step.py changed: {line!r} not found once"
+        text = text.replace(line, line.replace(old, new))
+    return text
+
+
 def variant_sources() -> dict:
     """NAME -> the source of that variant's module (contact.py and step.py with its parts off)."""
-    src = pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
-        "from .contact import fiber_grain_contacts, grain_contacts\n", "")
-    out = {}
-    for name, parts in VARIANTS.items():
-        text = src
-        for line, old, new in parts:
-            assert text.count(line) == 1 and old in line, f"contact.py or step.py changed: {line!r} not found once"
-            text = text.replace(line, line.replace(old, new))
-        out[name] = text
-    return out
+    src = engine_source()
+    return {name: edit(src, parts) for name, parts in VARIANTS.items()}
 
 
 def write_variants() -> None:

@@ -11,7 +11,7 @@
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine; GPU_TESTS=EXPR:
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
-# those worlds; once per machine),
+# those worlds; once per machine), with TIMELINE=1 benchmarks/step_timeline.py on one world of it (timeline.jsonl),
 # with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated AB_REPS times (default 2; AB_WORLDS;
 # AB_OPTS: bench options for both, e.g. "--grain-order spatial"; AB_TESTS=EXPR: the agreement tests pytest -k selects run with each first),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
@@ -32,7 +32,7 @@
 # (15 MiB parts; the beds in compact/beds), the reference run's state (reference_state.h5: what `bench --from-run` reads),
 # 4. with BENCH=1 `warpfiber bench` of 1/4/16/64 worlds of that state and of the lattice, and the
 # YADE comparison's bed (bench.jsonl). What comes back: log.txt (everything printed),
-# sweep.csv, bench.jsonl, variants.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
+# sweep.csv, bench.jsonl, variants.jsonl, timeline.jsonl, gpu_util.csv (nvidia-smi's utilization each second of the sweep),
 # reference_state.h5, report.tgz, runs.tgz.* .
 # Here, before: `bash benchmarks/device_kit.sh stage` (Warp in three parts: the shared kit's two
 # halves leave too little room beside this checkout), `rm -f .whl/warpfiber-*.whl && pip wheel
@@ -97,6 +97,10 @@ STATE="--from-run=$(python -c 'from warpfiber.bench import REFERENCE_STATE; prin
 if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers first: 1 and 64 worlds of the shipped state
   [ "$QUICK" = 1 ] && QUICK="1 64"
   for n in $QUICK; do bench "$STATE" $n || break; done && touch .quick_done  # not marked done if time ran out first
+fi
+if [ -n "${TIMELINE:-}" ] && [ "$(left)" -gt 90 ]; then  # TIMELINE=1: benchmarks/step_timeline.py, one world of the shipped state
+  say "step timeline"
+  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 >> "$OUT/timeline.jsonl" 2>> "$LOG"
 fi
 for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB

@@ -96,6 +96,60 @@ def test_the_profiling_script_times_every_variant_from_the_same_state(monkeypatc
             assert np.array_equal(a, seen[0][1][k]), k
 
 
+def test_the_timeline_kernel_steps_as_the_shipped_one_and_compiles_its_stamps(tmp_path):
+    """benchmarks/step_timeline.py's kernel is the step kernel with clock stamps: on the CPU (no
+    stamps there) a dragged bed stepped with it is bitwise the bed stepped with the shipped kernels,
+    its stamps left at 0 (and refused by the breakdown); for sm_90 it compiles to the same barriers
+    with the global timer and the cycle counter read."""
+    from test_collision import dragged_lattice
+
+    timeline = benchmark_script("step_timeline")
+    sim, ref = dragged_lattice(None), dragged_lattice(None)
+    sim.step(3)
+    ref.step(3)
+    stamps = timeline.stamped_steps(sim, 4)
+    ref.step(4)
+    assert sim.step_count == ref.step_count == 7
+    for k, a in vars(sim.d).items():
+        if isinstance(a, wp.array):
+            assert np.array_equal(a.numpy(), getattr(ref.d, k).numpy()), k
+    assert len(stamps) == 4 and not any(st.any() for st in stamps)
+    with pytest.raises(ValueError, match="CUDA only"):
+        timeline.breakdown(stamps, timeline.cuda_blocks(sim.m))
+    wp.compile_aot_module(timeline.timeline_module(50), arch=90, module_dir=str(tmp_path), use_ptx=True)
+    ptx = next(tmp_path.glob("*.sm90.ptx")).read_text(errors="replace")
+    assert "%globaltimer" in ptx and "%clock64" in ptx and "st.release.gpu.global.u32" in ptx
+
+
+def test_the_timeline_reads_a_step_off_its_stamps():
+    """step_timeline.breakdown on stamps of a known step: every span from the wall's post of the
+    step before by the global timer (two SMs' cycle counters apart by an offset, which spans
+    between blocks must not use), within one thread by the cycles at the clock rate (2 GHz)."""
+    timeline = benchmark_script("step_timeline")
+    n_blocks, n_grains, steps = 3, 2, 4  # the fiber's block and two grains' blocks; grain 1 at the fiber
+    grain0 = timeline.BLOCK0 + n_blocks
+    st = np.zeros((steps, grain0 + 3 * n_grains, 2), dtype=np.int64)
+    fiber = {timeline.FIBER_WAITS: 100, timeline.FIBER_RESUMES: 500, timeline.FIBER_POSTS: 3000,
+             timeline.FIBER_ENDS: 5000}
+    grains = {timeline.BLOCK0 + 1: 4500, timeline.BLOCK0 + 2: 6000, grain0 + 3: 2000, grain0 + 4: 3500,
+              grain0 + 5: 4000}
+    for s in range(steps):
+        t0 = 10_000 * s  # the wall's post of the step before
+        for slots, sm in ((fiber, 7), (grains, 1_000_003)):
+            for slot, dt in slots.items():
+                st[s, slot] = t0 + dt, 2 * (t0 + dt) + sm
+        st[s, timeline.WALL_POSTS] = t0 + 10_000, 2 * (t0 + 10_000) + 1_000_003
+    out = timeline.breakdown([st], n_blocks)
+    assert out["steps"] == steps - 1 and out["clock_ghz"] == pytest.approx(2.0)
+    assert out["timer_step_ns"] == 100  # the fiber waits 100 ns after the wall's post: the closest two stamps
+    expected = {"fiber_resumed": 0.5, "fiber_posted": 3.0, "fiber_ended": 5.0, "fiber_contacts": 2.5,
+                "fiber_passive_nodes": 2.0, "fiber_grains_pairs_done": 2.0, "fiber_grains_forces_seen": 3.5,
+                "fiber_grains_advanced": 4.0, "fiber_grains_wait": 1.5, "blocks_last_arrived": 6.0,
+                "blocks_median_arrived": 5.25, "wall_posted": 10.0}
+    for name, us in expected.items():
+        assert out[name]["mean"] == pytest.approx(us) and out[name]["median"] == pytest.approx(us), name
+
+
 def test_registers_maps_an_ncu_profile_to_the_kernels_functions(tmp_path, monkeypatch):
     """benchmarks/registers.py --profile adds an ncu SASS page's samples and executed
     instructions to the function each instruction was inlined from (matched by position, the

@@ -1,0 +1,224 @@
+"""Where one world's step spends its time on CUDA: the step kernel with clock stamps at the points
+where its parts meet (the fiber block's wait for the grains, its contacts' post, its end; each grain
+at the fiber when its pairs are done, when it has seen the fiber's forces and when it has advanced;
+each block's arrival; the wall's post that ends the step), written by the threads that pass there,
+both the GPU's global timer (ns, one clock for every SM) and the SM's cycle counter (for spans
+within one thread). The same arithmetic as the shipped kernels (on the CPU the stamps are nothing
+and the result is bitwise theirs, `tests/test_gpu.py`). On the bench's bed (the shipped reference
+state, or the latest checkpoint of RUN.h5, only read), after WARM steps, LAUNCHES launches of one
+list-check interval each:
+    PYTHONPATH=/tmp/wf python3 -P benchmarks/step_timeline.py [cuda] [WARM] [LAUNCHES] [RUN.h5|-]
+Prints one JSON line: each span's mean and median over the launches' steps (µs, from the post of
+the step before), so the chain that sets a step's time can be read off: the fiber block's resume,
+its post and end; the grains at the fiber done with their pairs, through their wait, advanced; the
+last block's arrival; the wall posted (the step's period)."""
+import importlib.util
+import json
+import pathlib
+import sys
+import tempfile
+
+import numpy as np
+import warp as wp
+
+from warpfiber import bench, forward
+
+_here = pathlib.Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("contact_variants", _here / "contact_variants.py")
+variants = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(variants)
+
+# the stamps' slots of a step: the fiber block's, the wall's post, then one per CUDA block (its
+# arrival), then three per grain (pairs done, the fiber's forces seen, advanced)
+FIBER_WAITS, FIBER_RESUMES, FIBER_POSTS, FIBER_ENDS, WALL_POSTS, BLOCK0 = range(6)
+
+STAMP = """
+#if defined(__CUDA_ARCH__)
+if (who == 0) {
+    unsigned long long t;
+    asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(t) :: "memory");
+    *wp::address(stamps, step, slot, 0) = (wp::int64)t;
+    *wp::address(stamps, step, slot, 1) = (wp::int64)clock64();
+}
+#endif
+return 0;
+"""
+
+STAMP_FUNC = f'''STAMP = {STAMP!r}
+
+
+@wp.func_native(STAMP)
+def stamp(stamps: wp.array3d(dtype=wp.int64), step: int, slot: int, who: int) -> int:
+    """stamps[step, slot] = (global timer ns, SM cycles) where who == 0; nothing on the CPU."""
+    ...
+
+
+'''
+
+
+def after(line: str, text: str):
+    """A part (`contact_variants.edit`) that adds text after line."""
+    return line, line, line + text
+
+
+def before(line: str, text: str):
+    return line, line, text + line
+
+
+def timeline_source(grain0: int) -> str:
+    """contact.py and step.py as one module with the stamps (grain i's slots from grain0 on)."""
+    await_grains = "                        await_step(barrier, overflow, w, GRAINS_DONE, s, 1)\n"
+    parts = [
+        before("@wp.func\ndef fiber_step(", STAMP_FUNC),
+        after("        overflow: wp.array(dtype=wp.int32),\n", "        stamps: wp.array3d(dtype=wp.int64),\n"),
+        before("                    if s > 0 and n_fiber_grains > 0:\n" + await_grains,
+               f"                    stamp(stamps, s, {FIBER_WAITS}, t)\n"),
+        after(await_grains, f"                    stamp(stamps, s, {FIBER_RESUMES}, t)\n"),
+        ("w, wp.vec2i(t, fiber_threads))\n", "w, wp.vec2i(t, fiber_threads))\n",
+         f"w, wp.vec2i(t, fiber_threads), stamps)\n                    stamp(stamps, s, {FIBER_ENDS}, t)\n"),
+        before('):\n    """Step s of the launch', "    stamps: wp.array3d(dtype=wp.int64),\n"),
+        after("        post_step(barrier, w, FIBER_DONE, s + 1)\n", f"    stamp(stamps, s, {FIBER_POSTS}, lane[0])\n"),
+        before('):\n    """Thread g\'s part of the contact force', "    stamps: wp.array3d(dtype=wp.int64),\n"),
+        ("            await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)\n",
+         "            await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)\n",
+         f"            stamp(stamps, step, {grain0} + 3 * i, 0)\n"
+         "            await_step(barrier, overflow, w, FIBER_DONE, step + 1, 0)\n"
+         f"            stamp(stamps, step, {grain0} + 3 * i + 1, 0)\n"),
+        ("floor_acc, overflow, barrier, s, w, i, gr, g)", "gr, g)", "gr, g, stamps)"),
+        after("                                  rebuild, overflow, w, i)\n",
+              f"                    if gr.n_seg > 0:\n                        stamp(stamps, s, {grain0} + 3 * i + 2, 0)\n"),
+        after("            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)\n",
+              f"            stamp(stamps, s, {BLOCK0} + ((w * n_blocks + block) * slot_threads + g) // block_thread()[1],\n"
+              "                  block_thread()[0])\n"),
+        after("                    post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)\n",
+              f"                stamp(stamps, s, {WALL_POSTS}, block_thread()[0])\n"),
+    ]
+    return variants.edit(variants.engine_source(), parts)
+
+
+def timeline_module(grain0: int):
+    """`timeline_source` imported as warpfiber.kernels.step_v_timeline_GRAIN0 from a file of its own
+    in a temporary folder (the package's relative imports hold: its __package__ is warpfiber.kernels)."""
+    name = f"step_v_timeline_{grain0}"
+    path = pathlib.Path(tempfile.mkdtemp()) / f"{name}.py"
+    path.write_text(timeline_source(grain0))
+    spec = importlib.util.spec_from_file_location(f"warpfiber.kernels.{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def cuda_blocks(m) -> int:
+    """CUDA blocks of one world's step launch (the fiber's first)."""
+    return -(-m.n_blocks * m.slot_threads // m.block_dim) if m.device.startswith("cuda") else m.n_blocks
+
+
+def stamped_pipeline(sim):
+    """(pipeline, stamps): sim's step launches with the timeline kernel, stamps[step, slot, 2]
+    (zeroed before each launch by the caller); the collider's launches as shipped."""
+    m = sim.m
+    if m.nworld != 1 or m.fiber_launch != "shared":
+        raise ValueError("the timeline is of one world, its fiber in the grains' launch")
+    grain0 = BLOCK0 + cuda_blocks(m)
+    module = timeline_module(grain0)
+    stamps = wp.zeros((sim.steps_per_launch, grain0 + 3 * m.n_grains, 2), dtype=wp.int64, device=m.device)
+    launch = wp.launch
+
+    def with_stamps(kernel, dim, inputs, **kwargs):
+        if kernel.module is module.step.module:
+            inputs = [*inputs, stamps]
+        return launch(kernel, dim=dim, inputs=inputs, **kwargs)
+
+    shipped, forward.step, forward.wp.launch = forward.step, module, with_stamps
+    try:
+        pipe = forward.Pipeline(m, sim.d)
+    finally:
+        forward.step, forward.wp.launch = shipped, launch
+    return pipe, stamps
+
+
+def stamped_steps(sim, launches: int) -> list:
+    """The stamps of `launches` launches of one list-check interval each, sim stepped on with the
+    timeline kernel (the collider where due, as `Simulation.step`)."""
+    pipe, stamps = stamped_pipeline(sim)
+    shipped, sim.pipeline = sim.pipeline, pipe
+    out = []
+    try:
+        with wp.ScopedDevice(sim.device):
+            for _ in range(launches):
+                stamps.zero_()
+                sim._advance(sim.step_count, sim.steps_per_launch)
+                sim.step_count += sim.steps_per_launch
+                out.append(stamps.numpy())
+    finally:
+        sim.pipeline = shipped
+    return out
+
+
+def breakdown(launches: list, n_blocks: int) -> dict:
+    """Each span's mean and median (µs) over the steps s >= 1 of the launches' stamps, from the
+    wall's post of step s - 1 (`stamped_pipeline`'s layout; n_blocks: the CUDA blocks of a launch,
+    the fiber's first): the fiber block's resume, post and end, the grains at the fiber (the last
+    of them) done with their pairs, through their wait and advanced, the blocks' last arrival, the
+    wall's post (the step); within the fiber block's thread 0, its contacts and its passive forces
+    and nodes (cycles, at the clock rate the launches' spans give), and the grains' mean wait."""
+    grain0 = BLOCK0 + n_blocks
+    spans = {}
+
+    def add(name, value):
+        spans.setdefault(name, []).append(value)
+
+    rates = []
+    for st in launches:
+        t, c = st[..., 0].astype(np.int64), st[..., 1].astype(np.int64)
+        if t[-1, FIBER_ENDS] > t[0, FIBER_WAITS]:
+            rates.append((c[-1, FIBER_ENDS] - c[0, FIBER_WAITS]) / (t[-1, FIBER_ENDS] - t[0, FIBER_WAITS]))
+    if not rates:
+        raise ValueError("no stamps (the timeline's stamps are written on CUDA only)")
+    ghz = float(np.median(rates))  # cycles per ns
+    times = []
+    for st in launches:
+        t, c = st[..., 0].astype(np.int64), st[..., 1].astype(np.int64)
+        times.append(np.unique(t[t > 0]))
+        for s in range(1, t.shape[0]):
+            t0 = t[s - 1, WALL_POSTS]
+            us = lambda x: (x - t0) * 1e-3  # noqa: E731
+            add("fiber_resumed", us(t[s, FIBER_RESUMES]))
+            add("fiber_posted", us(t[s, FIBER_POSTS]))
+            add("fiber_ended", us(t[s, FIBER_ENDS]))
+            add("fiber_contacts", (c[s, FIBER_POSTS] - c[s, FIBER_RESUMES]) / ghz * 1e-3)
+            add("fiber_passive_nodes", (c[s, FIBER_ENDS] - c[s, FIBER_POSTS]) / ghz * 1e-3)
+            g = t[s, grain0:].reshape(-1, 3)
+            at_fiber = g[:, 0] > 0
+            if at_fiber.any():
+                g = g[at_fiber]
+                add("fiber_grains_pairs_done", us(g[:, 0].max()))
+                add("fiber_grains_forces_seen", us(g[:, 1].max()))
+                add("fiber_grains_advanced", us(g[:, 2].max()))
+                gc = c[s, grain0:].reshape(-1, 3)[at_fiber]
+                add("fiber_grains_wait", float(np.mean(gc[:, 1] - gc[:, 0])) / ghz * 1e-3)
+            blocks = t[s, BLOCK0 + 1:grain0]
+            add("blocks_last_arrived", us(blocks[blocks > 0].max()))
+            add("blocks_median_arrived", us(np.median(blocks[blocks > 0])))
+            add("wall_posted", us(t[s, WALL_POSTS]))
+    tick = min(float(np.diff(u).min()) for u in times if u.size > 1)  # the global timer's step, at most
+    return {"clock_ghz": ghz, "timer_step_ns": tick, "steps": len(spans["wall_posted"]),
+            **{k: {"mean": float(np.mean(v)), "median": float(np.median(v))} for k, v in spans.items()}}
+
+
+def run(device: str, warm: int, launches: int, run_file=None) -> dict:
+    from warpfiber.experiment import checkpoint_simulation
+
+    sim = checkpoint_simulation(run_file or bench.REFERENCE_STATE, device)[1]
+    sim.step(warm - warm % sim.check_every)
+    out = breakdown(stamped_steps(sim, launches), cuda_blocks(sim.m))
+    return {"device": wp.get_device(device).name, "steps_per_launch": sim.steps_per_launch, **out}
+
+
+if __name__ == "__main__":
+    DEVICE = sys.argv[1] if len(sys.argv) > 1 else "cuda"
+    WARM = int(sys.argv[2]) if len(sys.argv) > 2 else 2000
+    LAUNCHES = int(sys.argv[3]) if len(sys.argv) > 3 else 40
+    RUN = sys.argv[4] if len(sys.argv) > 4 and sys.argv[4] != "-" else None
+    print(json.dumps(run(DEVICE, WARM, LAUNCHES, RUN)), flush=True)
