@@ -17,6 +17,7 @@ copies of it in one batch).
 import importlib
 import json
 import pathlib
+import re
 import sys
 
 import warp as wp
@@ -85,8 +86,9 @@ VARIANTS = {
 def engine_source() -> str:
     """kernels/contact.py and kernels/step.py as the text of one module (the step kernel and the
     contact functions it calls), for a variant to edit."""
-    return pathlib.Path(contact.__file__).read_text() + pathlib.Path(base.__file__).read_text().replace(
-        "from .contact import fiber_grain_contacts, grain_contacts\n", "")
+    step_text, n = re.subn(r"(?m)^from \.contact import .*\n", "", pathlib.Path(base.__file__).read_text())
+    assert n == 1, "step.py no longer imports from contact.py in one line"
+    return pathlib.Path(contact.__file__).read_text() + step_text
 
 
 def edit(text: str, parts) -> str:
