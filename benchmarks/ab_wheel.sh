@@ -4,7 +4,7 @@
 # (PATCH: applied to REF first, e.g. an engine variant not timed yet, benchmarks/experiments/*.patch,
 # `git format-patch` of its commit), without the shipped reference state (warpfiber/data/, 1.5 MB:
 # the bench reads the main wheel's), so that several engine variants fit beside the checkout in one
-# device call's 64 MiB (~0.2 MB each).
+# device call's 64 MiB (~0.2 MB each); beside it the ref's step_timeline.py, whose stamps fit its kernels.
 set -euo pipefail
 ref=$1; name=$2; patch=${3:+$(realpath "$3")}
 root="$(git rev-parse --show-toplevel)"
@@ -14,6 +14,7 @@ git -C "$root" worktree add -q --detach "$tree" "$ref"
 [ -n "$patch" ] && git -C "$tree" apply "$patch"
 rm -rf "$out" && mkdir -p "$out"
 python3 -m pip wheel -q --no-deps "$tree" -w "$out"
+cp "$tree"/benchmarks/{step_timeline,contact_variants}.py "$out/"  # the timeline of this engine (gpu_study.sh TIMELINE=1)
 whl=$(ls "$out"/warpfiber-*.whl)
 record=$(unzip -Z1 "$whl" | grep 'dist-info/RECORD$')
 zip -q -d "$whl" 'warpfiber/data/*'

@@ -11,7 +11,8 @@
 # 1. the CPU/CUDA agreement tests (CPU side from .whl/cpu_reference.npz; once per machine; GPU_TESTS=EXPR:
 # only those pytest -k selects), with
 # QUICK=1 then `warpfiber bench` of 1 and 64 worlds of the shipped reference state (QUICK="1 32": of
-# those worlds; once per machine), with TIMELINE=1 benchmarks/step_timeline.py on one world of it (timeline.jsonl),
+# those worlds; once per machine), with TIMELINE=1 benchmarks/step_timeline.py on one world of it (timeline.jsonl; and
+# each AB wheel's own, where ab_wheel.sh put it beside the wheel),
 # with AB="DIR ..." the same state benched with the wheel in each DIR and with this one, alternated AB_REPS times (default 2; AB_WORLDS;
 # AB_OPTS: bench options for both, e.g. "--grain-order spatial"; AB_TESTS=EXPR: the agreement tests pytest -k selects run with each first),
 # with DIMS="64 128 256" the same state at those CUDA block sizes, with OPTS="A|B" with those bench options
@@ -100,7 +101,8 @@ if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers fir
 fi
 if [ -n "${TIMELINE:-}" ] && [ "$(left)" -gt 90 ]; then  # TIMELINE=1: benchmarks/step_timeline.py, one world of the shipped state
   say "step timeline"
-  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 >> "$OUT/timeline.jsonl" 2>> "$LOG"
+  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 \
+    | sed 's|^{|{"variant": "main", |' >> "$OUT/timeline.jsonl" 2>> "$LOG"
 fi
 for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
@@ -109,6 +111,11 @@ for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant)
     say "$ab: tests -k $AB_TESTS"
     PYTHONPATH=/tmp/wfB:$PYTHONPATH WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) - 60 )) \
       python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py -k "$AB_TESTS" 2>&1 | tail -3 >> "$LOG"
+  fi
+  if [ -n "${TIMELINE:-}" ] && [ -f "$REPO/$ab/step_timeline.py" ] && [ "$(left)" -gt 90 ]; then  # its own timeline
+    say "$ab: step timeline"
+    PYTHONPATH=/tmp/wfB:$PYTHONPATH timeout $(( $(left) - 60 )) python "$REPO/$ab/step_timeline.py" cuda 2000 40 \
+      | sed "s|^{|{\"variant\": \"$ab\", |" >> "$OUT/timeline.jsonl" 2>> "$LOG"
   fi
   for n in ${AB_WORLDS:-1 64}; do
     for rep in $(seq ${AB_REPS:-2}); do
