@@ -101,8 +101,8 @@ if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers fir
 fi
 if [ -n "${TIMELINE:-}" ] && [ "$(left)" -gt 90 ]; then  # TIMELINE=1: benchmarks/step_timeline.py, one world of the shipped state
   say "step timeline"
-  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 \
-    | sed 's|^{|{"variant": "main", |' >> "$OUT/timeline.jsonl" 2>> "$LOG"
+  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 "${STATE#--from-run=}" 2>> "$LOG" \
+    | sed 's|^{|{"variant": "main", |' >> "$OUT/timeline.jsonl"
 fi
 for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
@@ -115,7 +115,7 @@ for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant)
   if [ -n "${TIMELINE:-}" ] && [ -f "$REPO/$ab/step_timeline.py" ] && [ "$(left)" -gt 90 ]; then  # its own timeline
     say "$ab: step timeline"
     PYTHONPATH=/tmp/wfB:$PYTHONPATH timeout $(( $(left) - 60 )) python "$REPO/$ab/step_timeline.py" cuda 2000 40 \
-      | sed "s|^{|{\"variant\": \"$ab\", |" >> "$OUT/timeline.jsonl" 2>> "$LOG"
+      "${STATE#--from-run=}" 2>> "$LOG" | sed "s|^{|{\"variant\": \"$ab\", |" >> "$OUT/timeline.jsonl"
   fi
   for n in ${AB_WORLDS:-1 64}; do
     for rep in $(seq ${AB_REPS:-2}); do
