@@ -62,6 +62,7 @@ def after(line: str, text: str):
 
 
 def before(line: str, text: str):
+    """A part that adds text before line."""
     return line, line, text + line
 
 
@@ -182,26 +183,24 @@ def breakdown(launches: list, n_blocks: int) -> dict:
         t, c = st[..., 0].astype(np.int64), st[..., 1].astype(np.int64)
         times.append(np.unique(t[t > 0]))
         for s in range(1, t.shape[0]):
-            t0 = t[s - 1, WALL_POSTS]
-            us = lambda x: (x - t0) * 1e-3  # noqa: E731
-            add("fiber_resumed", us(t[s, FIBER_RESUMES]))
-            add("fiber_posted", us(t[s, FIBER_POSTS]))
-            add("fiber_ended", us(t[s, FIBER_ENDS]))
+            d = (t[s] - t[s - 1, WALL_POSTS]) * 1e-3  # every slot's stamp, µs from the step before's end
+            add("fiber_resumed", d[FIBER_RESUMES])
+            add("fiber_posted", d[FIBER_POSTS])
+            add("fiber_ended", d[FIBER_ENDS])
             add("fiber_contacts", (c[s, FIBER_POSTS] - c[s, FIBER_RESUMES]) / ghz * 1e-3)
             add("fiber_passive_nodes", (c[s, FIBER_ENDS] - c[s, FIBER_POSTS]) / ghz * 1e-3)
-            g = t[s, grain0:].reshape(-1, 3)
-            at_fiber = g[:, 0] > 0
+            at_fiber = t[s, grain0::3] > 0  # the grains that stamped their step
             if at_fiber.any():
-                g = g[at_fiber]
-                add("fiber_grains_pairs_done", us(g[:, 0].max()))
-                add("fiber_grains_forces_seen", us(g[:, 1].max()))
-                add("fiber_grains_advanced", us(g[:, 2].max()))
+                g = d[grain0:].reshape(-1, 3)[at_fiber]
+                add("fiber_grains_pairs_done", g[:, 0].max())
+                add("fiber_grains_forces_seen", g[:, 1].max())
+                add("fiber_grains_advanced", g[:, 2].max())
                 gc = c[s, grain0:].reshape(-1, 3)[at_fiber]
                 add("fiber_grains_wait", float(np.mean(gc[:, 1] - gc[:, 0])) / ghz * 1e-3)
-            blocks = t[s, BLOCK0 + 1:grain0]
-            add("blocks_last_arrived", us(blocks[blocks > 0].max()))
-            add("blocks_median_arrived", us(np.median(blocks[blocks > 0])))
-            add("wall_posted", us(t[s, WALL_POSTS]))
+            blocks = d[BLOCK0 + 1:grain0][t[s, BLOCK0 + 1:grain0] > 0]
+            add("blocks_last_arrived", blocks.max())
+            add("blocks_median_arrived", np.median(blocks))
+            add("wall_posted", d[WALL_POSTS])
     tick = min(float(np.diff(u).min()) for u in times if u.size > 1)  # the global timer's step, at most
     return {"clock_ghz": ghz, "timer_step_ns": tick, "steps": len(spans["wall_posted"]),
             **{k: {"mean": float(np.mean(v)), "median": float(np.median(v))} for k, v in spans.items()}}
