@@ -99,11 +99,13 @@ if [ -n "${QUICK:-}" ] && [ ! -f .quick_done ]; then  # the headline numbers fir
   [ "$QUICK" = 1 ] && QUICK="1 64"
   for n in $QUICK; do bench "$STATE" $n || break; done && touch .quick_done  # not marked done if time ran out first
 fi
-if [ -n "${TIMELINE:-}" ] && [ "$(left)" -gt 90 ]; then  # TIMELINE=1: benchmarks/step_timeline.py, one world of the shipped state
-  say "step timeline"
-  timeout $(( $(left) - 60 )) python "$REPO/benchmarks/step_timeline.py" cuda 2000 40 "${STATE#--from-run=}" 2>> "$LOG" \
-    | sed 's|^{|{"variant": "main", |' >> "$OUT/timeline.jsonl"
-fi
+timeline() {  # timeline LABEL SCRIPT: SCRIPT (a step_timeline.py) on one world of the shipped state into timeline.jsonl
+  [ "$(left)" -gt 90 ] || return 0
+  say "$1: step timeline"
+  timeout $(( $(left) - 60 )) python "$2" cuda 2000 40 "${STATE#--from-run=}" 2>> "$LOG" \
+    | sed "s|^{|{\"variant\": \"$1\", |" >> "$OUT/timeline.jsonl"
+}
+[ -n "${TIMELINE:-}" ] && timeline main "$REPO/benchmarks/step_timeline.py"  # TIMELINE=1
 for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant) against this one, alternated
   rm -rf /tmp/wfB
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/wfB "$REPO/$ab"/warpfiber-*.whl
@@ -112,11 +114,7 @@ for ab in ${AB:-}; do  # AB="DIR ...": the wheel in each DIR (an engine variant)
     PYTHONPATH=/tmp/wfB:$PYTHONPATH WARPFIBER_CPU_REFERENCE=$REPO/.whl/cpu_reference.npz timeout $(( $(left) - 60 )) \
       python -m pytest -q -x -p no:cacheprovider tests/test_gpu.py -k "$AB_TESTS" 2>&1 | tail -3 >> "$LOG"
   fi
-  if [ -n "${TIMELINE:-}" ] && [ -f "$REPO/$ab/step_timeline.py" ] && [ "$(left)" -gt 90 ]; then  # its own timeline
-    say "$ab: step timeline"
-    PYTHONPATH=/tmp/wfB:$PYTHONPATH timeout $(( $(left) - 60 )) python "$REPO/$ab/step_timeline.py" cuda 2000 40 \
-      "${STATE#--from-run=}" 2>> "$LOG" | sed "s|^{|{\"variant\": \"$ab\", |" >> "$OUT/timeline.jsonl"
-  fi
+  [ -n "${TIMELINE:-}" ] && [ -f "$REPO/$ab/step_timeline.py" ] && PYTHONPATH=/tmp/wfB:$PYTHONPATH timeline "$ab" "$REPO/$ab/step_timeline.py"
   for n in ${AB_WORLDS:-1 64}; do
     for rep in $(seq ${AB_REPS:-2}); do
       bench "$STATE ${AB_OPTS:-}" $n "main ${AB_OPTS:-}"

@@ -141,8 +141,13 @@ def stamped_pipeline(sim):
 
 def stamped_steps(sim, launches: int) -> list:
     """The stamps of `launches` launches of one list-check interval each, sim stepped on with the
-    timeline kernel (the collider where due, as `Simulation.step`)."""
+    timeline kernel (the collider where due, as `Simulation.step`), from the next list check on
+    (so that each interval is one launch, its stamps not overwritten by another's). Of the
+    grains' slots only those of the grains that stamped (the grains at the fiber) are kept: the
+    whole array is ~24 MB a launch of the reference bed."""
+    sim.step(sim._to_check(sim.step_count) % sim.steps_per_launch)
     pipe, stamps = stamped_pipeline(sim)
+    grain0 = stamps.shape[1] - 3 * sim.m.n_grains
     shipped, sim.pipeline = sim.pipeline, pipe
     out = []
     try:
@@ -151,7 +156,10 @@ def stamped_steps(sim, launches: int) -> list:
                 stamps.zero_()
                 sim._advance(sim.step_count, sim.steps_per_launch)
                 sim.step_count += sim.steps_per_launch
-                out.append(stamps.numpy())
+                st = stamps.numpy()
+                grains = st[:, grain0:].reshape(len(st), -1, 3, 2)
+                stamped = grains[..., 0, 0].any(axis=0)
+                out.append(np.concatenate([st[:, :grain0], grains[:, stamped].reshape(len(st), -1, 2)], axis=1))
     finally:
         sim.pipeline = shipped
     return out
