@@ -32,7 +32,7 @@ def part(line, old="if g == ", new="if g == -100 + 0 * "):
     return line, old, new
 
 
-ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)"
+ARRIVAL = "last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads, s, steps)"
 # the fiber contacts: the fiber block's (candidates' test, contact law), and the grains' wait for them
 FIBER = [part("    fiber_grain_contacts(prm, grain_rm,", "    fiber_grain_contacts(",
               "    if n_fiber_grains < 0:\n        fiber_grain_contacts("),

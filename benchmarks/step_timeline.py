@@ -123,7 +123,8 @@ def before(line: str, text: str):
 def timeline_source(grain0: int, variant: str = "base") -> str:
     """contact.py and step.py as one module with the stamps (grain i's slots from grain0 on), with
     the parts of one of `contact_variants.VARIANTS` switched off (variant; "base": none)."""
-    await_grains = "                        await_step(barrier, overflow, w, GRAINS_DONE, s, 1)\n"
+    await_grains = ("                        await_grains(params[w], barrier, overflow, w, s, (n_blocks - fiber_groups) * "
+                    "slot_threads)\n")
     parts = [
         before("@wp.func\ndef fiber_step(", STAMP_FUNC + AWAIT_READ_FUNC),
         after("        overflow: wp.array(dtype=wp.int32),\n", "        stamps: wp.array3d(dtype=wp.int64),\n"),
@@ -149,7 +150,7 @@ def timeline_source(grain0: int, variant: str = "base") -> str:
         ("floor_acc, overflow, barrier, s, w, i, gr, g)", "gr, g)", "gr, g, stamps)"),
         after("                                  rebuild, overflow, w, i)\n",
               f"                    if gr.n_seg > 0:\n                        stamp(stamps, s, {grain0} + {GRAIN_SLOTS} * i + 3, 0)\n"),
-        after("            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)\n",
+        after("            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads, s, steps)\n",
               f"            stamp(stamps, s, {BLOCK0} + ((w * n_blocks + block) * slot_threads + g) // block_thread()[1],\n"
               "                  block_thread()[0])\n"),
         after("                    post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)\n",

@@ -327,8 +327,8 @@ if (threadIdx.x == 0) {
     // barrier) before the count; for the last block, the other blocks' ones after it
     unsigned int before;
     asm volatile("atom.acq_rel.gpu.global.add.u32 %0, [%1], 1;" : "=r"(before) : "l"(count) : "memory");
-    last = before == threads / blockDim.x - 1;
-    if (last) *count = 0;
+    last = before + 1 == (step + 1) * (threads / blockDim.x);  // the count goes on over the launch's steps
+    if (last && step + 1 == steps) *count = 0;
 }
 __syncthreads();
 return last;
@@ -342,16 +342,19 @@ return 1;
 
 
 @wp.func_native(LAST_TO_ARRIVE)
-def last_to_arrive(barrier: wp.array2d(dtype=wp.int32), w: int, threads: int) -> int:
-    """1 in every thread of the block (on the CPU: the thread) that finishes world w's part of the
-    step last, once all `threads` threads of the world (whole blocks of it on CUDA) are done
-    and their stores and atomics visible; 0 elsewhere. Every thread calls it once a step,
-    unconditionally. barrier[w, 0] counts the arrivals and is left at 0."""
+def last_to_arrive(barrier: wp.array2d(dtype=wp.int32), w: int, threads: int, step: int, steps: int) -> int:
+    """1 in every thread of the block (on the CPU: the thread) that finishes world w's part of
+    step `step` of the launch's `steps` last, once all `threads` threads of the world (whole blocks
+    of it on CUDA) are done and their stores and atomics visible; 0 elsewhere. Every thread calls
+    it once a step, unconditionally. barrier[w, ARRIVALS] counts the arrivals of the launch's steps
+    so far (on CUDA (step + 1) x its blocks once step is done: what `await_step` can wait for) and
+    is left at 0 after the last."""
     ...
 
 
 # a thread waits this many clock cycles (~10 s) for another block before it gives up (OVERFLOW_BARRIER)
 BARRIER_PATIENCE = 1 << 34
+ARRIVALS = wp.constant(0)  # barrier[w, ARRIVALS]: the grains' blocks' arrivals in the launch so far (`last_to_arrive`)
 GRAINS_DONE = wp.constant(1)  # barrier[w, GRAINS_DONE]: steps of the launch whose grains and wall are written
 FIBER_DONE = wp.constant(2)  # barrier[w, FIBER_DONE]: steps of the launch whose grain-fiber forces are written
 
@@ -380,16 +383,20 @@ AWAIT_STEP = """
 #if defined(__CUDA_ARCH__)
 int* flag = wp::address(barrier, w, slot);
 if (!block || threadIdx.x == 0) {
-    volatile int* flags = wp::address(overflow, w);
-    long long start = clock64();
     int done;
-    do {  // relaxed reads while waiting: an acquire read drops the SM's L1, under the other blocks' loads too
-        asm volatile("ld.relaxed.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
-        if (clock64() - start > %dll || (*flags & %d)) {  // gave up, or another thread did
+    // relaxed reads while waiting: an acquire read drops the SM's L1, under the other blocks' loads too;
+    // the flag first, so that a post already made costs one read
+    asm volatile("ld.relaxed.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
+    long long start = clock64();
+    while (done < target) {
+        int bits;
+        asm volatile("ld.relaxed.gpu.global.u32 %%0, [%%1];" : "=r"(bits) : "l"(wp::address(overflow, w)) : "memory");
+        if (clock64() - start > %dll || (bits & %d)) {  // gave up, or another thread did
             atomicOr(wp::address(overflow, w), %d);
             break;
         }
-    } while (done < target);
+        asm volatile("ld.relaxed.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");
+    }
     // an acquire read of the post: what was written before it is seen after it, without the
     // wait of a fence for this thread's own stores and atomics to complete
     asm volatile("ld.acquire.gpu.global.u32 %%0, [%%1];" : "=r"(done) : "l"(flag) : "memory");

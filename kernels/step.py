@@ -11,7 +11,8 @@ add to their own (FIBER_DONE), then the fiber's passive forces (`fiber.fiber_pas
 nodes' update (`integrate.advance_nodes`), met at block barriers, while the grains go on; the
 block that finishes the grains' part of the step last advances the top wall (`advance_wall`), the
 sum of many threads' atomics. On CUDA one launch can hold several steps, a grid barrier per world
-between them (`common.post_step`, `await_step`), which pays the launch's start (its arguments'
+between them (`common.post_step`, `await_step`; with a free surface, no wall to move, the blocks
+wait for the arrivals' count itself, `await_grains`), which pays the launch's start (its arguments'
 loads, the graph node) once for all of them; on the CPU, which runs a launch's threads in turn,
 the fiber's block runs first. A batch's launch of one step may also be two (`step_kernel`): the
 fiber's blocks alone, then the grains' compiled without the fiber's code, with fiber_groups = 0.
@@ -22,14 +23,27 @@ import functools
 import warp as wp
 
 from .common import (
-    FIBER_DONE, GRAINS_DONE, MAX_BLOCK_DIM, Params, await_step, block_sync, block_thread, fresh, group_sum,
-    last_to_arrive, load_grain, post_step,
+    ARRIVALS, FIBER_DONE, GRAINS_DONE, MAX_BLOCK_DIM, ZERO, Params, await_step, block_sync, block_thread, fresh,
+    group_sum, last_to_arrive, load_grain, post_step,
 )
 from .contact import fiber_grain_contacts, grain_contacts
 from .fiber import fiber_passive
 from .integrate import advance_grain, advance_nodes, advance_wall
 
 wp.set_module_options({"enable_backward": False})  # no autodiff: less than half the compile time
+
+
+@wp.func
+def await_grains(prm: Params, barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), w: int,
+                 s: int, threads: int):
+    """Wait (the calling block) until world w's grains of step s - 1 of the launch, `threads` threads
+    in whole blocks, and its top wall are written: under a top pressure for the wall's post
+    (GRAINS_DONE, by the block that arrived last once it has advanced the wall), else, the wall
+    fixed, for the arrivals themselves (ARRIVALS: s times the grains' blocks), one post less."""
+    if prm.top_pressure > ZERO:
+        await_step(barrier, overflow, w, GRAINS_DONE, s, 1)
+    else:
+        await_step(barrier, overflow, w, ARRIVALS, s * (threads // block_thread()[1]), 1)
 
 
 @wp.func
@@ -98,7 +112,11 @@ def step_function(fiber: bool = True, grains: bool = True):
     """The step kernel's Python function, with the fiber's block's code (fiber) and the grains'
     (grains) or without it (`wp.static`: compiled out). Both: one launch takes a world's fiber and
     its grains (`step`); a CUDA batch may launch them as two kernels (`step_kernel(grains=False)`,
-    then `step_kernel(fiber=False)`), the grains' then without the fiber's registers and spills."""
+    then `step_kernel(fiber=False)`), the grains' then without the fiber's registers and spills.
+    Those two are one step a launch (`Model.fiber_launch`): the grid barriers between a launch's
+    steps (multi) are compiled only into the kernel of both."""
+
+    multi = fiber and grains
 
     def step(
         # Model:
@@ -189,8 +207,9 @@ def step_function(fiber: bool = True, grains: bool = True):
                 if t < fiber_threads:
                     n_fiber_grains = fiber_grain_count[w]
                     # the grains of step s written; without grains at the fiber the fiber needs none of them
-                    if s > 0 and n_fiber_grains > 0:
-                        await_step(barrier, overflow, w, GRAINS_DONE, s, 1)
+                    if wp.static(multi):
+                        if s > 0 and n_fiber_grains > 0:
+                            await_grains(params[w], barrier, overflow, w, s, (n_blocks - fiber_groups) * slot_threads)
                     fiber_step(params[w], grain_rm, grain_inv_inertia, node_inv_mass, node_kinematic, node_count[w],
                                fiber_lanes, x, v, spin, grain_x_build, node_x_build, node_f_ext, drive_v, fiber_grains,
                                n_fiber_grains, seg_cand, seg_count, self_cand, self_count[w], node_x, node_v, node_f,
@@ -210,16 +229,18 @@ def step_function(fiber: bool = True, grains: bool = True):
                 if g == slot_threads - 1:
                     advance_grain(params[w], gr, f, grain_x[1 - now], grain_v[1 - now], grain_w[1 - now], grain_f,
                                   rebuild, overflow, w, i)
-            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads)
+            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads, s, steps)
             if last == 1:  # the wall, which every grain's next step reads, then the grains go on
                 if block_thread()[0] == 0:
                     advance_wall(params[w], wall_y, wall_v, wall_f, w)
                     if s + 1 == steps:  # every grain at the fiber done with the launch's last post
                         barrier[w, FIBER_DONE] = 0
-                if steps > 1:
-                    post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)
-            elif s + 1 < steps:
-                await_step(barrier, overflow, w, GRAINS_DONE, s + 1, 1)
+                if wp.static(multi):
+                    if steps > 1 and params[w].top_pressure > ZERO:  # a wall that moves: posted once advanced
+                        post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)
+            elif wp.static(multi):
+                if s + 1 < steps:
+                    await_grains(params[w], barrier, overflow, w, s + 1, (n_blocks - fiber_groups) * slot_threads)
 
     return step
 
