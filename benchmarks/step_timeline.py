@@ -123,14 +123,14 @@ def before(line: str, text: str):
 def timeline_source(grain0: int, variant: str = "base") -> str:
     """contact.py and step.py as one module with the stamps (grain i's slots from grain0 on), with
     the parts of one of `contact_variants.VARIANTS` switched off (variant; "base": none)."""
-    await_grains = ("                        await_grains(params[w], barrier, overflow, w, s, (n_blocks - fiber_groups) * "
+    await_grains = ("                            await_grains(params[w], barrier, overflow, w, s, (n_blocks - fiber_groups) * "
                     "slot_threads)\n")
     parts = [
         before("@wp.func\ndef fiber_step(", STAMP_FUNC + AWAIT_READ_FUNC),
         after("        overflow: wp.array(dtype=wp.int32),\n", "        stamps: wp.array3d(dtype=wp.int64),\n"),
-        before("                    if s > 0 and n_fiber_grains > 0:\n" + await_grains,
-               f"                    stamp(stamps, s, {FIBER_WAITS}, t)\n"),
-        after(await_grains, f"                    stamp(stamps, s, {FIBER_RESUMES}, t)\n"),
+        before("                        if s > 0 and n_fiber_grains > 0:\n" + await_grains,
+               f"                        stamp(stamps, s, {FIBER_WAITS}, t)\n"),
+        after(await_grains, f"                        stamp(stamps, s, {FIBER_RESUMES}, t)\n"),
         ("w, wp.vec2i(t, fiber_threads))\n", "w, wp.vec2i(t, fiber_threads))\n",
          f"w, wp.vec2i(t, fiber_threads), stamps)\n                    stamp(stamps, s, {FIBER_ENDS}, t)\n"),
         before('):\n    """Step s of the launch', "    stamps: wp.array3d(dtype=wp.int64),\n"),
@@ -153,7 +153,7 @@ def timeline_source(grain0: int, variant: str = "base") -> str:
         after("            last = last_to_arrive(barrier, w, (n_blocks - fiber_groups) * slot_threads, s, steps)\n",
               f"            stamp(stamps, s, {BLOCK0} + ((w * n_blocks + block) * slot_threads + g) // block_thread()[1],\n"
               "                  block_thread()[0])\n"),
-        after("                    post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)\n",
+        after("                        post_step(barrier, w, GRAINS_DONE, (s + 1) % steps)\n",
               f"                stamp(stamps, s, {WALL_POSTS}, block_thread()[0])\n"),
     ]
     try:

@@ -410,7 +410,8 @@ return 0;
 @wp.func_native(AWAIT_STEP)
 def await_step(barrier: wp.array2d(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), w: int, slot: int,
                target: int, block: int) -> int:
-    """Wait until barrier[w, slot] >= target (`post_step`), and see what was written before it: with
+    """Wait until barrier[w, slot] >= target (`post_step`, or the arrivals' count of
+    `last_to_arrive`), and see what was written before it: with
     block 1 every thread of the block (the first one waits), with block 0 the calling thread. A
     grid barrier per world between the steps of one CUDA launch, which needs every block resident
     at once (`Model.multi_step`); a thread that waits longer than BARRIER_PATIENCE cycles stops
