@@ -320,7 +320,7 @@ def group_or(bits: int, lanes: wp.array3d(dtype=wp.int32), w: int, i: int, g: in
 LAST_TO_ARRIVE = """
 #if defined(__CUDA_ARCH__)
 __shared__ int last;
-int* count = wp::address(barrier, w, 0);
+int* count = wp::address(barrier, w, 0);  // barrier[w, ARRIVALS]
 __syncthreads();
 if (threadIdx.x == 0) {
     // acquire and release at GPU scope: the block's stores and atomics (ordered before by the
@@ -333,7 +333,7 @@ if (threadIdx.x == 0) {
 __syncthreads();
 return last;
 #else
-int* count = wp::address(barrier, w, 0);
+int* count = wp::address(barrier, w, 0);  // barrier[w, ARRIVALS]
 if ((*count)++ < threads - 1) return 0;
 *count = 0;
 return 1;
